@@ -35,10 +35,12 @@ from .friction import Friction
 from .servo import STATE_NAMES, Servo
 
 __all__ = ["CASES", "SimResult", "scalar_friction", "plant_function", "lf_controller",
-           "tp_controller", "simulate", "run_case", "rk4_substeps", "MAX_SUBSTEP"]
+           "tp_controller", "simulate", "run_case", "rk4_substeps", "MAX_SUBSTEP",
+           "LoopVerdict", "loop_verdict", "OMEGA_SETTLED"]
 
 CASES = ("lm-lf", "nm-lf", "nm-tp", "open-loop")
 MAX_SUBSTEP = 25e-6
+OMEGA_SETTLED = 0.1   # rad/s: the floor of the settled-velocity limit of loop_verdict
 
 
 @dataclass
@@ -61,6 +63,81 @@ class SimResult:
                 "max_abs_u": float(np.max(np.abs(self.u))),
                 "sampled": self.sampled, "sample_time": self.sample_time,
                 "samples": int(len(self.t)), **self.info}
+
+
+@dataclass(frozen=True)
+class LoopVerdict:
+    """Whether a closed-loop run converged; ``reason`` names the failed condition."""
+
+    converged: bool
+    reason: str | None = None
+
+    def __str__(self) -> str:
+        return "converged" if self.converged else f"DIVERGED ({self.reason})"
+
+
+def loop_verdict(x, u, x0, u_max: float, duration: float, *,
+                 omega_floor: float = OMEGA_SETTLED) -> LoopVerdict:
+    """Judge whether a closed-loop run of the servo converged.
+
+    The one rule of every verification run (``tpgen sil``, ``tpgen sil --sweep``,
+    ``tpgen pil``): C agreeing with its float reference proves nothing about a loop
+    that diverges, so each run is also judged on its own trajectory. Conditions, checked
+    in this order (the first that fails is the reason):
+
+    1. the state (and the input) is finite at every sample;
+    2. |θ(T)| < |θ(0)|: the position offset shrank (for θ(0) = 0: θ(T) = 0);
+    3. |ω(T)| ≤ max(``omega_floor``, |θ(0)|/T): the motor has (nearly) stopped. A loop
+       that removes the offset over the run moves at about |θ0|/T, so a fixed limit
+       would fail a short run of a slow loop (the preset's dominant pole is −1 s⁻¹);
+       with one dominant real pole λ, |ω(T)| = |λ θ0| e^(−|λ|T) ≤ |θ0|/(e T) for every
+       λ, so such a loop always passes, while a loop that keeps swinging does not;
+    4. |u(T)| < u_max: the command is not held at the actuator limit.
+
+    Parameters
+    ----------
+    x : array_like, shape (M, 3)
+        States (θ [rad], ω [rad/s], i [A]) at the samples, x[-1] at the end time T.
+    u : array_like, shape (N,)
+        The commands [V]; u[-1] is the last one computed.
+    x0 : sequence of float
+        Initial state (θ0 is the offset the loop must reduce).
+    u_max : float
+        Actuator limit [V].
+    duration : float
+        T, the run's length [s] (> 0).
+    omega_floor : float, optional
+        Lower bound of the settled-velocity limit [rad/s], default 0.1.
+
+    Returns
+    -------
+    LoopVerdict
+        ``converged`` and, when not, ``reason``: the failed condition with its numbers,
+        e.g. ``"|theta(T)| = 39.9 rad >= |theta0| = 0.2 rad"``.
+    """
+    x = np.asarray(x, dtype=float).reshape(-1, 3)
+    u = np.asarray(u, dtype=float).ravel()
+    if x.shape[0] == 0 or duration <= 0:
+        raise ValueError("loop_verdict: an empty run")
+    bad = ~np.all(np.isfinite(x), axis=1)
+    if bad.any():
+        k = int(np.argmax(bad))
+        return LoopVerdict(False, f"state not finite from sample {k} of {x.shape[0] - 1}")
+    if u.size and not np.all(np.isfinite(u)):
+        k = int(np.argmax(~np.isfinite(u)))
+        return LoopVerdict(False, f"u not finite from sample {k}")
+    th0 = abs(float(x0[0]))
+    th, om = abs(float(x[-1, 0])), abs(float(x[-1, 1]))
+    if not (th < th0 or th == th0 == 0.0):
+        return LoopVerdict(False, f"|theta(T)| = {th:.3g} rad >= |theta0| = {th0:.3g} rad")
+    om_lim = max(omega_floor, th0 / duration)
+    if om > om_lim:
+        return LoopVerdict(False, f"|omega(T)| = {om:.3g} rad/s > {om_lim:.3g} rad/s "
+                           f"(max({omega_floor:g}, |theta0|/T))")
+    if u.size and abs(float(u[-1])) >= u_max:
+        return LoopVerdict(False, f"|u(T)| = {abs(float(u[-1])):.3g} V at the limit "
+                           f"u_max = {u_max:g} V")
+    return LoopVerdict(True)
 
 
 def scalar_friction(fr: Friction):
