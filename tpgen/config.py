@@ -10,8 +10,10 @@ The file format::
     [motor]      J, Kt, Ke, Ra, La                        # SI units
     [friction]   model = "coulomb" | "viscous" | "coulomb-viscous" | "stribeck-exp"
                  | "stribeck-lorentz"; Fc, Fs, Fv, ws, delta, sign, sign_gain
-    [tp]         domain = [a, b], points, hull, keep | tol
-    [control]    poles = [...], sample_time, u_max
+    [tp]         domain = [a, b], points, hull (or "auto" with lmi), keep | tol
+    [control]    method = "place" | "lmi"; poles = [...] (place) | decay_rate,
+                 input_bound, initial_radius, output_matrix, output_bound (lmi);
+                 sample_time, u_max
     [fixedpoint] theta, omega, current = [min, max]; rounding; overflow   (optional)
     [simulation] x0, duration, amplitude, offset, frequency              (optional)
 """
@@ -27,13 +29,17 @@ import tomllib
 from dataclasses import dataclass
 from pathlib import Path
 
+import numpy as np
+
 from .errors import ConfigError
 from .friction import FRICTION_MODELS, Friction
 from .hull import HULL_KINDS
+from .lmi import LMISpec
 from .servo import STATE_NAMES, Motor, Servo
 
 __all__ = ["Config", "TPConfig", "ControlConfig", "FixedPointConfig", "SimulationConfig",
-           "PRESETS", "load_config", "config_from_dict", "C_KEYWORDS"]
+           "PRESETS", "load_config", "config_from_dict", "override_control", "C_KEYWORDS",
+           "CONTROL_METHODS"]
 
 C_KEYWORDS = frozenset("""auto break case char const continue default do double else enum
 extern float for goto if inline int long register restrict return short signed sizeof
@@ -89,9 +95,13 @@ class TPConfig:
 
 @dataclass(frozen=True)
 class ControlConfig:
+    """``method`` "place": ``poles``; "lmi": ``lmi`` (a :class:`tpgen.lmi.LMISpec`)."""
+
     poles: tuple[complex, ...]
     sample_time: float
     u_max: float
+    method: str = "place"
+    lmi: LMISpec | None = None
 
 
 @dataclass(frozen=True)
@@ -161,6 +171,29 @@ def load_config(source: str | Path | None = None) -> Config:
     return config_from_dict(data)
 
 
+def override_control(cfg: Config, *, method: str | None = None,
+                     decay_rate: float | None = None) -> Config:
+    """The config with ``control.method`` and/or ``control.decay_rate`` replaced (the
+    CLI's ``--method`` and ``--decay-rate``), validated again. Switching to "lmi" drops
+    the poles; switching to "place" needs them in the config."""
+    if method is None and decay_rate is None:
+        return cfg
+    raw = copy.deepcopy(cfg.raw)
+    ctl = raw["control"]
+    if method is not None and method != ctl["method"]:
+        for k in (("poles",) if method == "lmi" else _LMI_KEYS):
+            ctl.pop(k, None)
+        ctl["method"] = method
+    if decay_rate is not None:
+        if ctl["method"] != "lmi":
+            raise ConfigError("--decay-rate", "is a setting of the LMI design: add "
+                              "--method lmi (or control.method = \"lmi\")")
+        ctl["decay_rate"] = decay_rate
+    if ctl["method"] == "place" and "poles" not in ctl:
+        raise ConfigError("control.poles", "missing: method = \"place\" needs the poles")
+    return config_from_dict(raw)
+
+
 def config_from_dict(data: dict) -> Config:
     """Validate a config dict (as parsed from TOML) and resolve it into a :class:`Config`."""
     if not isinstance(data, dict):
@@ -180,6 +213,9 @@ def config_from_dict(data: dict) -> Config:
     raw["friction"] = _friction(_table(data, "friction"))
     raw["tp"] = _tp(_table(data, "tp"))
     raw["control"] = _control(_table(data, "control"))
+    if raw["tp"]["hull"] == "auto" and raw["control"]["method"] != "lmi":
+        raise ConfigError("tp.hull", "'auto' picks the hull on which the LMI design reaches "
+                          "the best decay rate: it needs control.method = \"lmi\"")
     fp = _fixedpoint(_table(data, "fixedpoint", optional=True), raw)
     raw["fixedpoint"] = fp
     sim = _simulation(_table(data, "simulation", optional=True))
@@ -195,8 +231,16 @@ def config_from_dict(data: dict) -> Config:
                   keep=t.get("keep"), tol=t.get("tol"))
     c = raw["control"]
     poles = tuple(complex(p[0], p[1]) if isinstance(p, list) else complex(p)
-                  for p in c["poles"])
-    control = ControlConfig(poles=poles, sample_time=c["sample_time"], u_max=c["u_max"])
+                  for p in c.get("poles", ()))
+    spec = None
+    if c["method"] == "lmi":
+        spec = LMISpec(decay_rate=c["decay_rate"], input_bound=c.get("input_bound"),
+                       initial_radius=c.get("initial_radius"),
+                       output_matrix=(np.array(c["output_matrix"]) if "output_matrix" in c
+                                      else None),
+                       output_bound=c.get("output_bound"))
+    control = ControlConfig(poles=poles, sample_time=c["sample_time"], u_max=c["u_max"],
+                            method=c["method"], lmi=spec)
     fixed = FixedPointConfig(ranges={k: tuple(v) for k, v in fp.items()
                                      if k in STATE_NAMES},
                              rounding=fp["rounding"], overflow=fp["overflow"])
@@ -317,7 +361,7 @@ def _tp(t: dict) -> dict:
     if not 2 <= out["points"] <= MAX_POINTS:
         raise ConfigError("tp.points", f"must be between 2 and {MAX_POINTS}, got "
                           f"{out['points']}")
-    out["hull"] = _choice(t, "tp", "hull", HULL_KINDS, default="cno")
+    out["hull"] = _choice(t, "tp", "hull", HULL_KINDS + ("auto",), default="cno")
     if "keep" in t and "tol" in t:
         raise ConfigError("tp.keep", "give either keep or tol, not both")
     if "keep" in t:
@@ -329,10 +373,33 @@ def _tp(t: dict) -> dict:
     return out
 
 
+CONTROL_METHODS = ("place", "lmi")
+_LMI_KEYS = ("decay_rate", "input_bound", "initial_radius", "output_matrix", "output_bound")
+
+
 def _control(t: dict) -> dict:
-    _only(t, "control", ("poles", "sample_time", "u_max"),
-          required=("poles", "sample_time", "u_max"))
-    poles = t["poles"]
+    method = _choice(t, "control", "method", CONTROL_METHODS, default="place")
+    own = ("poles",) if method == "place" else _LMI_KEYS
+    for k in t:
+        if k in ("poles",) + _LMI_KEYS and k not in own:
+            raise ConfigError(f"control.{k}", f"not used by method = {method!r} (it is a "
+                              f"setting of method = {'lmi' if k != 'poles' else 'place'!r})")
+    _only(t, "control", ("method",) + own + ("sample_time", "u_max"),
+          required=(("poles",) if method == "place" else ()) + ("sample_time", "u_max"))
+    out: dict = {"method": method}
+    if method == "place":
+        out["poles"] = _poles(t["poles"])
+    else:
+        out.update(_lmi(t))
+    out["sample_time"] = _number(t, "control", "sample_time", positive=True)
+    out["u_max"] = _number(t, "control", "u_max", positive=True)
+    if out["sample_time"] > 1.0:
+        raise ConfigError("control.sample_time", f"{out['sample_time']} s is not a control"
+                          " sample time (must be <= 1 s)")
+    return out
+
+
+def _poles(poles) -> list:
     if not isinstance(poles, list):
         raise ConfigError("control.poles", "must be a list of numbers or [re, im] pairs")
     if len(poles) != len(STATE_NAMES):
@@ -352,16 +419,39 @@ def _control(t: dict) -> dict:
             raise ConfigError(f"control.poles[{j}]", f"must be a finite number or [re, im], "
                               f"got {p!r}")
         out_poles.append(val)
-    cplx = sorted(complex(*p) for p in out_poles if isinstance(p, list) and p[1] != 0)
-    conj = sorted(complex(p.real, -p.imag) for p in cplx)
+    cplx = sorted(((p[0], p[1]) for p in out_poles if isinstance(p, list) and p[1] != 0))
+    conj = sorted((re, -im) for re, im in cplx)
     if cplx != conj:
         raise ConfigError("control.poles", "complex poles must come in conjugate pairs")
-    out = {"poles": out_poles,
-           "sample_time": _number(t, "control", "sample_time", positive=True),
-           "u_max": _number(t, "control", "u_max", positive=True)}
-    if out["sample_time"] > 1.0:
-        raise ConfigError("control.sample_time", f"{out['sample_time']} s is not a control"
-                          " sample time (must be <= 1 s)")
+    return out_poles
+
+
+def _lmi(t: dict) -> dict:
+    out: dict = {"decay_rate": (_number(t, "control", "decay_rate", nonneg=True)
+                                if "decay_rate" in t else 0.0)}
+    for k in ("input_bound", "initial_radius", "output_bound"):
+        if k in t:
+            out[k] = _number(t, "control", k, positive=True)
+    if "output_bound" in t or "output_matrix" in t:
+        for k in ("output_bound", "output_matrix"):
+            if k not in t:
+                raise ConfigError(f"control.{k}", "missing: an output bound needs both "
+                                  "output_matrix and output_bound")
+        C = t["output_matrix"]
+        if (not isinstance(C, list) or not C
+                or any(not isinstance(row, list) or len(row) != len(STATE_NAMES)
+                       or any(isinstance(v, bool) or not isinstance(v, (int, float))
+                              or not math.isfinite(v) for v in row) for row in C)):
+            raise ConfigError("control.output_matrix", f"must be a list of rows of "
+                              f"{len(STATE_NAMES)} finite numbers (y = C x)")
+        out["output_matrix"] = [[float(v) for v in row] for row in C]
+    bounded = "input_bound" in out or "output_bound" in out
+    if bounded and "initial_radius" not in out:
+        raise ConfigError("control.initial_radius", "missing: input_bound and output_bound "
+                          "hold for initial states with |x(0)| <= initial_radius")
+    if "initial_radius" in out and not bounded:
+        raise ConfigError("control.initial_radius", "only used with input_bound or "
+                          "output_bound")
     return out
 
 

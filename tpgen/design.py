@@ -1,7 +1,8 @@
 """Design stage: one state feedback per vertex system and the blended TP control law.
 
 For every vertex :math:`(A_r, B_r)` of the TP model a gain :math:`K_r` is placed so that
-:math:`\\operatorname{eig}(A_r - B_r K_r)` equals the requested poles (eq. 20); the
+:math:`\\operatorname{eig}(A_r - B_r K_r)` equals the requested poles (eq. 20), or all
+gains come from one LMI problem with a common Lyapunov function (:mod:`tpgen.lmi`); the
 controller blends them with the model's weighting functions (paper, Case 3):
 
 .. math:: u = -\\Big(\\sum_r w_r(p)\\, K_r\\Big) x, \\quad |u| \\le u_{max}.
@@ -16,7 +17,7 @@ from scipy.signal import place_poles
 
 from .errors import DesignError
 
-__all__ = ["TPController", "place", "design", "blend_gain", "control_law"]
+__all__ = ["TPController", "place", "design", "design_lmi", "blend_gain", "control_law"]
 
 
 @dataclass
@@ -28,16 +29,21 @@ class TPController:
     gains : ndarray, shape (I_1, ..., I_N, m, k)
         K_r for every vertex, in the vertex array's index order.
     poles : ndarray
-        The requested closed-loop poles.
+        The requested closed-loop poles (empty for an LMI design).
     closed_loop_poles : ndarray, shape (I_1, ..., I_N, k)
         eig(A_r − B_r K_r) of every vertex, sorted.
     u_max : float
+    method : {"place", "lmi"}
+    lmi : LMIDesign or None
+        The verified LMI solution (X, decay rate, margins) of an LMI design.
     """
 
     gains: np.ndarray
     poles: np.ndarray
     closed_loop_poles: np.ndarray
     u_max: float
+    method: str = "place"
+    lmi: object = None
 
 
 def _controllability_rank(A, B) -> int:
@@ -60,7 +66,8 @@ def place(A, B, poles, *, label: str = "system") -> np.ndarray:
     A : (k, k) array_like
     B : (k, m) array_like
     poles : sequence of complex, length k
-        Repeated poles are allowed up to multiplicity rank(B).
+        Repeated poles are allowed up to multiplicity rank(B), and in any multiplicity
+        for a single input.
     label : str
         Names the system in error messages (e.g. ``"vertex 2"``).
 
@@ -77,7 +84,8 @@ def place(A, B, poles, *, label: str = "system") -> np.ndarray:
     Notes
     -----
     Uses :func:`scipy.signal.place_poles` (Kautsky–Nichols–Van Dooren / Tits–Yang; for a
-    single input the unique gain of Ackermann's formula) and verifies the result.
+    single input the unique gain of Ackermann's formula), or Ackermann's formula on the
+    balanced system for a single input with repeated poles, and verifies the result.
     """
     A = np.asarray(A, dtype=float)
     B = np.asarray(B, dtype=float)
@@ -95,21 +103,44 @@ def place(A, B, poles, *, label: str = "system") -> np.ndarray:
         raise DesignError("poles", "complex poles must come in conjugate pairs")
     mb = np.linalg.matrix_rank(B)
     vals, counts = np.unique(np.round(poles, 12), return_counts=True)
-    if counts.max() > mb:
+    mult = int(counts.max())
+    if mult > mb and B.shape[1] > 1:
         raise DesignError("poles", f"pole {vals[counts.argmax()]} repeated "
-                          f"{counts.max()} times, more than rank(B) = {mb} allows")
-    real = poles.real if np.all(poles.imag == 0) else poles
-    try:
-        res = place_poles(A, B, real, method="YT")
-    except (ValueError, np.linalg.LinAlgError) as exc:
-        raise DesignError(label, f"pole placement failed: {exc}") from None
-    K = np.asarray(res.gain_matrix, dtype=float)
+                          f"{mult} times, more than rank(B) = {mb} allows")
+    if mult > mb:                          # single input: the unique gain (Ackermann)
+        K = _ackermann(A, B, poles)
+    else:
+        real = poles.real if np.all(poles.imag == 0) else poles
+        try:
+            res = place_poles(A, B, real, method="YT")
+        except (ValueError, np.linalg.LinAlgError) as exc:
+            raise DesignError(label, f"pole placement failed: {exc}") from None
+        K = np.asarray(res.gain_matrix, dtype=float)
     got = np.sort_complex(np.linalg.eigvals(A - B @ K))
     want = np.sort_complex(poles)
-    tol = 1e-6 if counts.max() == 1 else 1e-4
+    # a pole of multiplicity q moves by ~ε^(1/q) under rounding ε
+    tol = 1e-6 if mult == 1 else max(1e-4, 10 * np.finfo(float).eps ** (1.0 / mult))
     if not np.allclose(got, want, rtol=tol, atol=tol * max(1.0, np.abs(want).max())):
         raise DesignError(label, f"placed poles {got} miss the requested {want}")
     return K
+
+
+def _ackermann(A, b, poles) -> np.ndarray:
+    """K = e_nᵀ 𝒞⁻¹ φ(A) for a single input (any pole multiplicity).
+
+    Computed on the balanced, time-normalised system x = D x̃, Ã = D⁻¹AD/s (D a power
+    of two: exact), so the controllability matrix is well conditioned; K = K̃ D⁻¹.
+    """
+    from .lmi import state_scaling
+    k = A.shape[0]
+    d, s = state_scaling(A[None])
+    At = A * d[None, :] / d[:, None] / s
+    bt = b[:, 0] / d / s
+    ctrb = np.column_stack([np.linalg.matrix_power(At, j) @ bt for j in range(k)])
+    coef = np.real_if_close(np.poly(poles / s)).real        # φ(λ) = Π (λ − p/s)
+    phi = sum(c * np.linalg.matrix_power(At, k - j) for j, c in enumerate(coef))
+    Kt = np.linalg.solve(ctrb.T, np.eye(k)[:, -1]) @ phi
+    return (Kt / d)[None, :]
 
 
 def design(model, poles, u_max: float) -> TPController:
@@ -123,9 +154,7 @@ def design(model, poles, u_max: float) -> TPController:
     u_max : float
         Actuator limit used by :func:`control_law`.
     """
-    if getattr(model, "hull", None) == "orthonormal":
-        raise DesignError("tp.hull", "the orthonormal HOSVD basis is not convex: its "
-                          "'vertices' are not systems to design for; use snnn, cno, ino or rno")
+    _check_convex(model)
     V = model.vertices
     k = V.shape[-2]
     grid_shape = V.shape[:-2]
@@ -141,6 +170,34 @@ def design(model, poles, u_max: float) -> TPController:
         cl[idx] = np.sort_complex(np.linalg.eigvals(A - B @ K))
     return TPController(gains=gains, poles=np.asarray(poles, dtype=complex),
                         closed_loop_poles=cl, u_max=float(u_max))
+
+
+def _check_convex(model):
+    if getattr(model, "hull", None) == "orthonormal":
+        raise DesignError("tp.hull", "the orthonormal HOSVD basis is not convex: its "
+                          "'vertices' are not systems to design for; use snnn, cno, ino or rno")
+
+
+def design_lmi(model, spec, u_max: float) -> TPController:
+    """PDC gains for every vertex from one verified LMI problem (:func:`tpgen.lmi.lmi_design`).
+
+    Parameters
+    ----------
+    model : TPModel
+    spec : tpgen.lmi.LMISpec
+    u_max : float
+    """
+    from .lmi import flat_vertices, lmi_design
+    _check_convex(model)
+    res = lmi_design(model.vertices, spec)
+    A, B = flat_vertices(model.vertices)
+    grid_shape = model.vertices.shape[:-2]
+    cl = np.stack([np.sort_complex(np.linalg.eigvals(a - b @ K))
+                   for a, b, K in zip(A, B, res.gains)])
+    return TPController(gains=res.gains.reshape(grid_shape + res.gains.shape[1:]),
+                        poles=np.zeros(0, dtype=complex),
+                        closed_loop_poles=cl.reshape(grid_shape + cl.shape[1:]),
+                        u_max=float(u_max), method="lmi", lmi=res)
 
 
 def blend_gain(model, ctrl: TPController, p) -> np.ndarray:

@@ -48,7 +48,7 @@ WEIGHT_FRAC = 30             # weights in Q30, ONE = 2^30
 INPUT_WORD_BITS = 31         # inputs saturate to ±2^30 LSB: one guard bit
 LUT_MAX_BYTES = 1024
 LUT_TARGET_ERROR = 2.5e-4    # max |w_table − w_TP| the layout aims for (report ≤ 1e-3)
-MIN_GAIN_BITS = 16           # every nonzero gain keeps at least this many bits
+MIN_GAIN_BITS = 16           # the gains of a state keep more than this many bits
 I64_MAX = (1 << 63) - 1
 I32_MAX = (1 << 31) - 1
 I32_MIN = -(1 << 31)
@@ -121,6 +121,9 @@ def _frac_for(bound: float, key: str) -> int:
 
 def default_ranges(cfg, sims=None) -> dict:
     """Default declared ranges derived from the model.
+
+    ``sims`` are runs of the published closed-loop cases (:func:`tpgen.pipeline.plan_servo`
+    passes the sampled loops, every sample recorded); without them the model-only bounds.
 
     * theta:   ±2 × the largest |θ| of the published closed-loop cases (≥ 2·|x0_θ|);
     * omega:   the TP velocity domain, widened to 2 × the largest simulated |ω|;
@@ -273,14 +276,16 @@ def plan_controller(name: str, model, K, *, sched, signals, u_max: float,
     if plan is None:
         raise FixedPointError(key, "no accumulator format keeps every intermediate"
                               " inside int64 for the declared ranges")
-    # precision: every nonzero gain keeps MIN_GAIN_BITS significant bits
+    # precision: the gains of every state keep MIN_GAIN_BITS significant bits in the
+    # gain format Q(F − f_j). The differences E_r are held 4× finer (Q(F + 2 − f_j)), so
+    # a small difference between vertices loses nothing the blended gain needs.
     for j in range(nx):
-        for v in [plan.G[j]] + [row[j] for row in plan.E]:
-            if v != 0 and abs(v) < 2 ** MIN_GAIN_BITS:
-                raise FixedPointError(f"{key}.{signals[j]['name']}",
-                                      f"range too wide for the gains: a gain of state "
-                                      f"{signals[j]['name']} keeps only {abs(v).bit_length()} "
-                                      f"bits (< {MIN_GAIN_BITS})")
+        top = int(np.max(np.abs(np.rint(K[:, j] * 2.0 ** (plan.acc_frac - fx[j])))))
+        if top != 0 and top < 2 ** MIN_GAIN_BITS:
+            raise FixedPointError(f"{key}.{signals[j]['name']}",
+                                  f"range too wide for the gains: the gains of state "
+                                  f"{signals[j]['name']} keep only {top.bit_length()} "
+                                  f"bits (< {MIN_GAIN_BITS + 1})")
     for n, lut in enumerate(luts):
         if dims[n] > 1:
             lo, hi = model.domain[n]
