@@ -285,6 +285,8 @@ def _cmd_sil(args) -> int:
         print(f"  max |dtheta|:          {s['max_abs_dtheta']:.3g} rad (limit "
               f"{s['theta_tol']:.3g})")
         print(f"  final theta: C {s['final_theta_c']:.6g}, float {s['final_theta_float']:.6g}")
+        print("  loop: converged" if s["converged"] else
+              f"  loop: DIVERGED ({s['convergence']})")
         print("  PASS" if s["pass"] else "  FAIL")
     return 0 if s["pass"] else 1
 
@@ -305,6 +307,10 @@ def _sweep(args, d) -> int:
         print(f"  worst |du|     C vs host double: {s['worst_abs_du_v']:.3g} V")
         print(f"  C vs bit-exact: {s['mismatches']} mismatches")
         print(f"  converged: {s['converged']}/{s['runs']}")
+        f = s["first_failure"]
+        if f is not None:
+            print(f"  first failure: run {f['run']} (friction x{f['friction_factor']:.3f}, "
+                  f"inertia x{f['inertia_factor']:.3f}): {f['reason']}")
         print("  PASS" if ok else "  FAIL")
     return 0 if ok else 1
 

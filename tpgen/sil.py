@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import math
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -27,7 +28,7 @@ from . import bitexact
 from .build import cache_dir, load_module
 from .config import config_from_dict
 from .pipeline import design_servo, emit_servo, linear_variant
-from .simulate import plant_function, rk4, rk4_substeps, run_case
+from .simulate import loop_verdict, plant_function, rk4, rk4_substeps, run_case
 
 __all__ = ["SilResult", "SweepResult", "SIL_CASES", "run_sil", "run_sweep", "sil_module",
            "float_control_batch",
@@ -55,11 +56,13 @@ class SilResult:
     wall_s: float
     plant: str
     module: str
+    converged: bool          # the C loop's own verdict (tpgen.simulate.loop_verdict)
+    convergence: str | None  # why it did not converge, None when it did
     info: dict = field(default_factory=dict)
 
     @property
     def passed(self) -> bool:
-        return (self.mismatches == 0 and self.max_du_v <= self.du_bound
+        return (self.converged and self.mismatches == 0 and self.max_du_v <= self.du_bound
                 and self.max_dtheta <= self.theta_tol)
 
     def summary(self) -> dict:
@@ -70,8 +73,9 @@ class SilResult:
                 "theta_tol": self.theta_tol,
                 "final_theta_c": float(self.x[-1, 0]),
                 "final_theta_float": float(self.x_float[-1, 0]),
-                "loop_wall_s": self.wall_s, "plant": self.plant, "pass": self.passed,
-                **self.info}
+                "loop_wall_s": self.wall_s, "plant": self.plant,
+                "converged": self.converged, "convergence": self.convergence,
+                "pass": self.passed, **self.info}
 
 
 def float_control_batch(model, ctrl, X) -> np.ndarray:
@@ -115,8 +119,10 @@ def run_sil(module_dir, *, case: str = "nm-tp", duration: float = 1.0,
         Plant time [s].
     theta_tol : float, optional
         Pass limit of max |θ_C − θ_float| [rad]; default 10⁻³ |θ0| (10⁻⁴ rad for the
-        preset). The other pass conditions are guaranteed properties: no mismatch with
-        the bit-exact model and |Δu| ≤ ``du_bound``.
+        preset). The other pass conditions: no mismatch with the bit-exact model,
+        |Δu| ≤ ``du_bound`` (both guaranteed properties of a correct module), and the
+        C loop converged (:func:`tpgen.simulate.loop_verdict`) — C agreeing with its
+        float reference says nothing about a loop that diverges.
     plant : {"auto", "compiled", "python"}
         The plant integrator: the compiled plant (:mod:`tpgen.plant`, the whole loop in
         C), or Python RK4 (same integrator, same results). ``auto``: compiled for the
@@ -152,23 +158,33 @@ def run_sil(module_dir, *, case: str = "nm-tp", duration: float = 1.0,
         from .plant import CompiledLoop, plant_module_dir
         loop = CompiledLoop(module.manifest_dir, plant_module_dir(cfg))
         t0 = time.perf_counter()
-        X, _, XW, UW, _ = loop.run(steps, cfg.simulation.x0)
+        X, _, XW, UW, n_run = loop.run(steps, cfg.simulation.x0)
         XW, UW = XW.astype(np.int64), UW.astype(np.int64)
     else:
-        X, XW, UW = _python_loop(module, plan, f, cfg.simulation.x0, steps, h, n_sub,
-                                 progress)
+        X, XW, UW, n_run = _python_loop(module, plan, f, cfg.simulation.x0, steps, h,
+                                        n_sub, progress)
     wall = time.perf_counter() - t0
+    info = {}
+    if n_run < steps:           # the state became non-finite at sample n_run: stopped
+        X[n_run + 1:] = np.nan
+        XW, UW = XW[:n_run], UW[:n_run]
+        info["steps_run"] = n_run
+    verdict = loop_verdict(X[:n_run + 1], UW * fu, cfg.simulation.x0, cfg.control.u_max,
+                           steps * Ts)
+    n_ok = n_run + 1 if n_run == steps else n_run        # finite states
     ref = run_case(cfg, d.model, d.ctrl, case, duration=duration, sampled=True)
     mism = int(np.sum(bitexact.step(plan, XW) != UW))
-    du = np.abs(UW * fu - float_control_batch(d.model, d.ctrl, X[:-1]))
+    du = np.abs(UW * fu - float_control_batch(d.model, d.ctrl, X[:n_run]))
     return SilResult(case=case, steps=steps, t=np.arange(steps + 1) * Ts, x=X, u_words=UW,
                      x_words=XW, x_float=ref.x, mismatches=mism,
-                     max_du_lsb=float(np.max(du) / fu), max_du_v=float(np.max(du)),
+                     max_du_lsb=float(np.max(du, initial=0.0) / fu),
+                     max_du_v=float(np.max(du, initial=0.0)),
                      du_bound=float(manifest["du_bound"]),
-                     max_dtheta=float(np.max(np.abs(X[:, 0] - ref.x[:, 0]))),
+                     max_dtheta=float(np.max(np.abs(X[:n_ok, 0] - ref.x[:n_ok, 0]))),
                      theta_tol=theta_tol, wall_s=wall,
                      plant="compiled" if plant == "compiled" else "python-rk4",
-                     module=manifest["name"])
+                     module=manifest["name"], converged=verdict.converged,
+                     convergence=verdict.reason, info=info)
 
 
 def _python_loop(module, plan, f, x0, steps, h, n_sub, progress):
@@ -179,8 +195,11 @@ def _python_loop(module, plan, f, x0, steps, h, n_sub, progress):
     XW = np.empty((steps, 3), dtype=np.int64)
     UW = np.empty(steps, dtype=np.int64)
     a, b, c = x0
+    isfinite = math.isfinite
     for k in range(steps):
         X[k] = (a, b, c)
+        if not (isfinite(a) and isfinite(b) and isfinite(c)):    # as the C loop driver
+            return X, XW, UW, k
         w = quantize((a, b, c))
         uq = step(w)
         XW[k] = w
@@ -191,7 +210,7 @@ def _python_loop(module, plan, f, x0, steps, h, n_sub, progress):
     X[steps] = (a, b, c)
     if progress is not None:
         progress(steps, steps)
-    return X, XW, UW
+    return X, XW, UW, steps
 
 
 @dataclass
@@ -207,6 +226,7 @@ class SweepResult:
     wall_s: float
     factors: np.ndarray          # (runs, 2): friction and inertia factors
     final_theta: np.ndarray
+    failures: list = field(default_factory=list)   # (run, reason) of the runs that did not
 
     def summary(self) -> dict:
         return {"runs": self.runs, "duration": self.duration, "seed": self.seed,
@@ -214,7 +234,12 @@ class SweepResult:
                 "mismatches": self.mismatches, "converged": self.converged,
                 "all_converged": self.all_converged, "wall_s": self.wall_s,
                 "worst_final_abs_theta": float(np.max(np.abs(self.final_theta))),
-                "friction_factor_range": [0.7, 1.3], "inertia_factor_range": [0.8, 1.2]}
+                "friction_factor_range": [0.7, 1.3], "inertia_factor_range": [0.8, 1.2],
+                "first_failure": None if not self.failures else {
+                    "run": self.failures[0][0],
+                    "friction_factor": float(self.factors[self.failures[0][0], 0]),
+                    "inertia_factor": float(self.factors[self.failures[0][0], 1]),
+                    "reason": self.failures[0][1]}}
 
 
 def run_sweep(module_dir, runs: int, *, duration: float = 1.0, seed: int = 0,
@@ -227,8 +252,9 @@ def run_sweep(module_dir, runs: int, *, duration: float = 1.0, seed: int = 0,
     fixed-point C module and the double-precision host build of the same controller
     (``--target host``) — and checks the C outputs against the bit-exact model.
 
-    A run *converged* when its state stays finite, |θ(T)| < |θ(0)|, |ω(T)| < 0.1 rad/s
-    and |u(T)| < u_max (not pinned at the actuator limit).
+    A run *converged* by :func:`tpgen.simulate.loop_verdict` on its C loop: the state
+    stays finite, |θ(T)| < |θ(0)|, |ω(T)| ≤ max(0.1 rad/s, |θ0|/T) and |u(T)| < u_max
+    (not pinned at the actuator limit).
     """
     from .plant import CompiledLoop, plant_module_dir, plant_params
 
@@ -242,12 +268,14 @@ def run_sweep(module_dir, runs: int, *, duration: float = 1.0, seed: int = 0,
     c_loop, h_loop = CompiledLoop(mdir, pdir), CompiledLoop(hdir, pdir)
     plan = manifest["plan"]
     steps = int(round(duration / cfg.control.sample_time))
+    T = steps * cfg.control.sample_time
     rng = np.random.default_rng(seed)
     factors = np.column_stack([rng.uniform(0.7, 1.3, runs), rng.uniform(0.8, 1.2, runs)])
     base = plant_params(cfg)
     x0 = cfg.simulation.x0
     worst_th = worst_du = 0.0
     mism = conv = 0
+    failures = []
     finals = np.empty(runs)
     t0 = time.perf_counter()
     for n, (kf, kj) in enumerate(factors):
@@ -260,13 +288,17 @@ def run_sweep(module_dir, runs: int, *, duration: float = 1.0, seed: int = 0,
             worst_th = max(worst_th, float(np.max(np.abs(X[:, 0] - Xh[:, 0]))))
             worst_du = max(worst_du, float(np.max(np.abs(U - Uh))))
             mism += int(np.sum(bitexact.step(plan, XW.astype(np.int64)) != UW))
-        finals[n] = X[-1, 0]
-        if (ok and abs(X[-1, 0]) < abs(x0[0]) and abs(X[-1, 1]) < 0.1
-                and abs(U[-1]) < cfg.control.u_max):
+        finals[n] = X[k1, 0]
+        reason = loop_verdict(X[:k1 + 1], U[:k1], x0, cfg.control.u_max, T).reason
+        if reason is None and k2 != steps:
+            reason = f"host double loop: state not finite from sample {k2} of {steps}"
+        if reason is None:
             conv += 1
+        else:
+            failures.append((n, reason))
         if progress is not None:
             progress(n + 1, runs)
     return SweepResult(runs=runs, duration=duration, seed=seed, worst_dtheta=worst_th,
                        worst_du_v=worst_du, mismatches=mism, converged=conv,
                        all_converged=conv == runs, wall_s=time.perf_counter() - t0,
-                       factors=factors, final_theta=finals)
+                       factors=factors, final_theta=finals, failures=failures)
