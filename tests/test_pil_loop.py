@@ -3,6 +3,8 @@
 import json
 import os
 import shutil
+import tomllib
+from pathlib import Path
 
 import pytest
 
@@ -32,8 +34,30 @@ def test_pil_nm_tp_half_second(cli, module_copy):
     ips = s["instructions_per_step"]
     assert ips["max"] <= 60 and ips["min"] > 20 and ips["n"] > 100
     assert s["flash_bytes"] > 0 and s["ram_bytes"] > 0
+    assert s["converged"] is True and s["convergence"] is None and s["pass"] is True
     m = json.loads((module_copy / "manifest.json").read_text())
     assert m["cortex_m4"]["instructions_per_step"] == ips
+
+
+@needs_target
+def test_pil_fails_a_diverging_loop(cli, tmp_path):
+    from tpgen.config import config_from_dict
+    from tpgen.pipeline import design_servo, emit_servo
+    from tpgen.pil_loop import run_pil
+    raw = tomllib.loads((Path(__file__).resolve().parents[1] / "examples" /
+                         "small_servo.toml").read_text())
+    raw["control"]["sample_time"] = 0.5          # the sampled loop is unstable
+    d = tmp_path / "small_servo"
+    emit_servo(design_servo(config_from_dict(raw)), "dsp", d)
+    r = run_pil(d, duration=1.0)
+    assert r["steps"] == 2 and r["mismatches"] == 0      # the target computes what it should
+    assert r["final_state"]["theta"] < -39.0
+    assert r["converged"] is False and r["pass"] is False
+    assert r["convergence"] == "|theta(T)| = 39.9 rad >= |theta0| = 0.2 rad"
+    c = cli("pil", d, "--duration", "1.0")
+    assert c.returncode == 1, c.stderr
+    assert "mismatches vs bit-exact model: 0" in c.stdout
+    assert "  loop: DIVERGED (|theta(T)| = 39.9 rad >= |theta0| = 0.2 rad)\n  FAIL" in c.stdout
 
 
 @needs_target

@@ -380,7 +380,7 @@ def _cmd_pil(args) -> int:
                     progress=_progress("pil"))
     except _target_errors() as exc:
         raise InputError("pil", _one_line(exc)) from None
-    ok = r["mismatches"] == 0
+    ok = r["pass"]
     if args.json:
         keys = ("steps", "mismatches", "max_abs_du_lsb", "instructions_per_step",
                 "flash_bytes", "ram_bytes", "elf", "hex", "bin")
@@ -395,6 +395,8 @@ def _cmd_pil(args) -> int:
         print(f"  step: {ips['min']}/{ips['mean']:.1f}/{ips['max']} instructions; flash "
               f"{r['flash_bytes']} B, RAM {r['ram_bytes']} B")
         print(f"  final theta {r['final_state']['theta']:.6g} rad")
+        print("  loop: converged" if r["converged"] else
+              f"  loop: DIVERGED ({r['convergence']})")
         print("  PASS" if ok else "  FAIL")
     return 0 if ok else 1
 

@@ -25,7 +25,7 @@ from . import bitexact
 from .build import cache_dir
 from .config import config_from_dict
 from .pipeline import design_servo
-from .simulate import plant_function, rk4, rk4_substeps, run_case
+from .simulate import loop_verdict, plant_function, rk4, rk4_substeps, run_case
 from .util import atomic_write_text
 
 __all__ = ["PIL_CASES", "representative_inputs", "target_cost", "recorded_cost",
@@ -124,7 +124,10 @@ def run_pil(module_dir, *, case: str = "nm-tp", duration: float = 0.5,
     dict
         ``steps, mismatches, max_abs_du_lsb`` (against the bit-exact model),
         ``max_abs_du_float_v``, ``instructions_per_step``, ``flash_bytes``,
-        ``ram_bytes``, ``elf``, ``hex``, ``bin``, ``steps_per_second``, ``final_state``.
+        ``ram_bytes``, ``elf``, ``hex``, ``bin``, ``steps_per_second``, ``final_state``,
+        ``converged`` and ``convergence`` (the loop's verdict and, when it did not
+        converge, why: :func:`tpgen.simulate.loop_verdict`) and ``pass``
+        (no mismatch and converged).
     """
     from .pil import PilSession
     from .sil import float_control_batch, sil_module
@@ -168,8 +171,10 @@ def run_pil(module_dir, *, case: str = "nm-tp", duration: float = 0.5,
     ref = bitexact.step(plan, XW)
     du = np.abs(ref - UW)
     uf = float_control_batch(d.model, d.ctrl, X[:-1])
+    verdict = loop_verdict(X, UW * fu, cfg.simulation.x0, cfg.control.u_max, steps * Ts)
+    mism = int(np.sum(du != 0))
     return {"case": case, "module": module.name, "steps": steps,
-            "mismatches": int(np.sum(du != 0)), "max_abs_du_lsb": int(du.max(initial=0)),
+            "mismatches": mism, "max_abs_du_lsb": int(du.max(initial=0)),
             "max_abs_du_float_v": float(np.max(np.abs(UW * fu - uf))),
             "instructions_per_step": cost["instructions_per_step"],
             "flash_bytes": image.flash_bytes, "ram_bytes": image.ram_bytes,
@@ -177,7 +182,9 @@ def run_pil(module_dir, *, case: str = "nm-tp", duration: float = 0.5,
             "steps_per_second": steps / wall if wall > 0 else None,
             "target_steps_per_second": sps, "wall_s": wall,
             "final_state": dict(zip(("theta", "omega", "current"), map(float, x))),
-            "plant": "compiled" if getattr(advance, "compiled", False) else "python-rk4"}
+            "plant": "compiled" if getattr(advance, "compiled", False) else "python-rk4",
+            "converged": verdict.converged, "convergence": verdict.reason,
+            "pass": mism == 0 and verdict.converged}
 
 
 def _plant_stepper(cfg, plant: str):
