@@ -123,3 +123,48 @@ def test_du_bound_holds_on_random_inputs(plan, preset, dsp_module):
     u_c = dsp_module.step_batch(bitexact.quantize_state(plan, x)) * 2.0 ** -plan.output["frac_bits"]
     u_f = float_control_batch(preset.model, preset.ctrl, x)
     assert np.max(np.abs(u_c - u_f)) <= plan.du_bound
+
+
+def _sampled_peaks(d):
+    from tpgen.simulate import run_case
+    runs = [run_case(d.cfg, d.model, d.ctrl, c, sampled=True)
+            for c in ("lm-lf", "nm-lf", "nm-tp")]
+    return np.max([np.max(np.abs(r.x), axis=0) for r in runs], axis=0)   # θ, ω, i
+
+
+def _assert_ranges_hold_the_peaks(p, peaks):
+    for i, peak, margin in zip(p.inputs, peaks, (2.0, 2.0, 2.5)):
+        # default_ranges: ±2 × the peak (current ±1.25 × 2 ×), in the declared range and
+        # therefore in the format
+        assert i["declared_min"] <= -margin * peak and margin * peak <= i["declared_max"]
+        assert i["min"] <= -peak and peak <= i["max"]
+
+
+def test_default_ranges_of_an_exact_sign_model():
+    # The exact sign made the continuous (LSODA) runs chatter at ω = 0 for minutes; the
+    # ranges now come from the sampled loops, whose cost does not depend on the friction.
+    from tpgen.pipeline import plan_servo
+    raw = copy.deepcopy(PRESETS["dc-servo"])
+    raw["friction"]["sign"] = "exact"
+    del raw["friction"]["sign_gain"]
+    raw["tp"]["points"] = 800                 # even: the grid does not sample ω = 0
+    assert "fixedpoint" not in raw
+    d = design_servo(config_from_dict(raw))
+    p = plan_servo(d)
+    peaks = _sampled_peaks(d)
+    assert peaks[2] > 3.0                     # the current peak the C loop sees (3.38 A)
+    _assert_ranges_hold_the_peaks(p, peaks)
+
+
+def test_default_ranges_hold_every_sample_of_the_loop():
+    # From θ0 = −0.5 rad the current peaks within the first millisecond: the continuous
+    # runs, recorded every 1 ms, saw 7.79 A; the sampled loop sees all 8.30 A, and the
+    # current range (±1.25 × 2 × peak, above the stall current) must hold it.
+    from tpgen.pipeline import plan_servo
+    raw = copy.deepcopy(PRESETS["dc-servo"])
+    raw["simulation"] = {"x0": [-0.5, 0.0, 0.0]}
+    d = design_servo(config_from_dict(raw))
+    p = plan_servo(d)
+    peaks = _sampled_peaks(d)
+    assert 2.0 * peaks[2] > d.cfg.control.u_max / d.cfg.servo.motor.Ra   # the peak decides
+    _assert_ranges_hold_the_peaks(p, peaks)
