@@ -6,7 +6,9 @@ the compiled C controller steps at Ts on the quantised state, and beside it
 
 * the float sampled controller runs its own closed loop from the same x0 (Δθ);
 * the float controller is evaluated on the C loop's states (Δu, within ``du_bound``);
-* the bit-exact Python model is evaluated on the same input words (must be identical).
+* the bit-exact Python model is evaluated on the same input words (must be identical);
+* the C loop itself is judged by :func:`tpgen.simulate.loop_verdict` (it must converge:
+  C that reproduces its float reference exactly still fails on a diverging loop).
 
 Cases: ``nm-tp`` runs the emitted TP module; ``nm-lf`` and ``lm-lf`` run its linear
 variant (vertex 1, gain K¹; emitted from the same manifest into the build cache) on the
