@@ -47,11 +47,41 @@ def test_uncontrollable_vertex_is_reported():
         place(A, B, [-3.0, -4.0], label="vertex 2")
 
 
-def test_impossible_pole_sets():
+def test_single_input_takes_any_pole_multiplicity():
     A = np.array([[0.0, 1.0], [0.0, 0.0]])
     B = np.array([[0.0], [1.0]])
+    # double integrator, (s + 1)²: the unique gain of Ackermann's formula is [1, 2]
+    assert place(A, B, [-1.0, -1.0]) == pytest.approx(np.array([[1.0, 2.0]]), abs=1e-12)
+
+
+def test_repeated_poles_on_the_servo_vertices(preset):
+    # Ackermann on the balanced vertex: the characteristic polynomial is (s + 300)³
+    for r in range(2):
+        V = preset.model.vertices[r]
+        A, B = V[:, :3], V[:, 3:]
+        K = place(A, B, [-300.0] * 3)
+        assert np.poly(A - B @ K) == pytest.approx(np.poly([-300.0] * 3), rel=1e-9)
+
+
+def test_pole_pairs_as_re_im_from_the_config():
+    from tpgen.config import PRESETS, config_from_dict
+    from tpgen.pipeline import design_servo
+    import copy
+    raw = copy.deepcopy(PRESETS["dc-servo"])
+    raw["control"]["poles"] = [-40.0, [-600.0, 300.0], [-600.0, -300.0]]
+    d = design_servo(config_from_dict(raw))
+    want = np.sort_complex(np.array([-40.0, -600 + 300j, -600 - 300j]))
+    for cl in d.ctrl.closed_loop_poles:
+        assert cl == pytest.approx(want, abs=1e-6)
+
+
+def test_impossible_pole_sets():
+    A = np.array([[0.0, 1.0, 0.0], [0.0, 0.0, 1.0], [-1.0, -2.0, -3.0]])
+    B = np.array([[0.0, 0.0], [1.0, 0.0], [0.0, 1.0]])
     with pytest.raises(DesignError, match="repeated"):
-        place(A, B, [-1.0, -1.0])            # multiplicity 2 > rank(B) = 1
+        place(A, B, [-2.0, -2.0, -2.0])       # two inputs: multiplicity 3 > rank(B) = 2
+    A = np.array([[0.0, 1.0], [0.0, 0.0]])
+    B = np.array([[0.0], [1.0]])
     with pytest.raises(DesignError, match="poles"):
         place(A, B, [-1.0])
     with pytest.raises(DesignError, match="conjugate"):

@@ -363,7 +363,7 @@ def _sampled(cp, G, T: float) -> LyapunovPart:
                         P=Pt / d[:, None] / d[None, :], margin=float(mg * s))
 
 
-def _bisect(solve, ub: float, rel_tol: float = 1e-3):
+def _bisect(solve, ub: float, rel_tol: float = 1e-4):
     """Largest x in [0, ub] with solve(x) not None (monotone); (x, result) or None."""
     r0 = solve(0.0)
     if r0 is None:

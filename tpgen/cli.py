@@ -32,6 +32,11 @@ def _add_module_dir(p):
 def _add_config(p):
     p.add_argument("config", nargs="?", default=None,
                    help="TOML config file or preset name (default: the dc-servo preset)")
+    p.add_argument("--method", choices=["place", "lmi"], default=None,
+                   help="override control.method (place: per-vertex pole placement; lmi: "
+                        "PDC design with a common Lyapunov function)")
+    p.add_argument("--decay-rate", type=_nonneg, default=None, metavar="ALPHA",
+                   help="override control.decay_rate of the LMI design [1/s]")
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -63,6 +68,8 @@ def _parser() -> argparse.ArgumentParser:
                    help="output folder (default: build/<name>)")
     p.add_argument("--force", action="store_true",
                    help="overwrite files tpgen did not write")
+    p.add_argument("--require-certificate", action="store_true",
+                   help="refuse a controller whose stability is not certified")
     p.add_argument("--json", action="store_true", help="print the manifest")
 
     p = sub.add_parser("sil", help="software-in-the-loop: C controller in closed loop")
@@ -112,6 +119,11 @@ def _positive(text: str) -> float:
                          "a finite number > 0")
 
 
+def _nonneg(text: str) -> float:
+    return _parse_number(text, float, lambda v: np.isfinite(v) and v >= 0,
+                         "a finite number >= 0")
+
+
 def _count(text: str) -> int:
     return _parse_number(text, int, lambda v: 1 <= v <= 1_000_000, "between 1 and 1000000")
 
@@ -133,10 +145,15 @@ def main(argv=None) -> int:
 
 # -- commands --------------------------------------------------------------------------
 
+def _config(args):
+    from .config import load_config, override_control
+    return override_control(load_config(args.config), method=args.method,
+                            decay_rate=args.decay_rate)
+
+
 def _designed(args):
-    from .config import load_config
     from .pipeline import design_servo
-    return design_servo(load_config(args.config))
+    return design_servo(_config(args))
 
 
 def _poles_json(cl):
@@ -144,14 +161,14 @@ def _poles_json(cl):
             for z in cl]
 
 
-def design_report(d) -> dict:
+def design_report(d, cert=None) -> dict:
     """The JSON object of ``tpgen design --json``."""
     m, c = d.model, d.ctrl
     k = m.vertices.shape[-2]
     flat_v = m.vertices.reshape((-1,) + m.vertices.shape[-2:])
     flat_k = c.gains.reshape((-1,) + c.gains.shape[-2:])
     flat_p = c.closed_loop_poles.reshape(-1, c.closed_loop_poles.shape[-1])
-    return {
+    out = {
         "model": d.cfg.to_dict(),
         "singular_values": [s.tolist() for s in m.singular_values],
         "ranks": list(m.ranks),
@@ -160,12 +177,23 @@ def design_report(d) -> dict:
         "gains": [K.tolist() for K in flat_k],
         "closed_loop_poles": [_poles_json(p) for p in flat_p],
         "tp_error": {"max": m.error["max"], "mean": m.error["mean"]},
+        "method": c.method,
     }
+    if c.lmi is not None:
+        out["lmi"] = {"decay_rate": c.lmi.decay_rate, "X": c.lmi.X.tolist(),
+                      "margins": c.lmi.margins, "solver": c.lmi.solver}
+    if d.hulls:
+        out["hulls"] = d.hulls
+    if cert is not None:
+        out["certificate"] = cert.to_dict()
+    return out
 
 
 def _cmd_design(args) -> int:
+    from .pipeline import certify_servo
     d = _designed(args)
-    rep = design_report(d)
+    cert = certify_servo(d)
+    rep = design_report(d, cert)
     if args.json:
         print(json.dumps(rep, indent=2))
         return 0
@@ -184,7 +212,27 @@ def _cmd_design(args) -> int:
         ps = ", ".join(f"{x:.6g}" if not isinstance(x, list) else f"{x[0]:.6g}{x[1]:+.6g}j"
                        for x in p)
         print(f"{r:>6} {v['A'][1][1]:>12.6g}  {ks:<40} {ps}")
+    for h in d.hulls:
+        reach = ("infeasible" if h["max_decay_rate"] is None else
+                 f"decay rate up to {h['max_decay_rate']:.4g} 1/s" + (" (search cap)"
+                                                                        if h["capped"] else ""))
+        print(f"hull {h['hull']:<5} {reach}" + ("  <- chosen" if h["hull"] == m.hull else ""))
+    _print_certificate(cert)
     return 0
+
+
+def _print_certificate(cert) -> None:
+    fz = cert.frozen
+    print(f"frozen loop over {fz.points} grid points: max Re(eig) {fz.continuous_max_real:.6g}"
+          f" 1/s, sampled max |eig| {fz.sampled_max_abs:.8g}")
+    for name, part in (("continuous", cert.continuous), ("sampled", cert.sampled)):
+        if part.certified:
+            print(f"certificate ({name}): common quadratic Lyapunov function, decay rate "
+                  f"{part.decay_rate:.6g} 1/s")
+        else:
+            print(f"certificate ({name}): none ({part.reason})")
+    print(f"stability: {cert.verdict}" + (f", decay rate {cert.decay_rate:.6g} 1/s"
+                                          if cert.certified else ""))
 
 
 def _cmd_simulate(args) -> int:
@@ -215,10 +263,9 @@ def _cmd_simulate(args) -> int:
 
 
 def _cmd_emit(args) -> int:
-    from .config import load_config
-    from .pipeline import design_servo, emit_servo
+    from .pipeline import certify_servo, design_servo, emit_servo, stability_gate
     from pathlib import Path
-    cfg = load_config(args.config)
+    cfg = _config(args)
     if args.target == "plant":
         from .plant import emit_plant
         out = Path(args.output) if args.output else Path("build") / f"{cfg.name}_plant"
@@ -232,7 +279,12 @@ def _cmd_emit(args) -> int:
                   f"{m['sample_time_s']:g} s sample")
         return 0
     out = Path(args.output) if args.output else Path("build") / cfg.name
-    res = emit_servo(design_servo(cfg), args.target, out, force=args.force)
+    d = design_servo(cfg)
+    cert = certify_servo(d)
+    warnings = stability_gate(d, cert, require_certificate=args.require_certificate)
+    res = emit_servo(d, args.target, out, force=args.force, certificate=cert.summary())
+    for w in warnings:                       # only for a module that was written
+        print(f"tpgen: warning: {w}", file=sys.stderr)
     m = res.manifest
     if args.json:
         print(json.dumps({k: v for k, v in m.items() if k not in ("plan", "model")},
@@ -246,6 +298,8 @@ def _cmd_emit(args) -> int:
     lut = m["lut"]
     print(f"weight table: {lut['points']} points, {lut['bytes']} bytes, max weight error "
           f"{lut['max_weight_error']:.3g}; |u_C - u_float| <= {m['du_bound']:.3g} V")
+    print(f"stability: {cert.verdict}" + (f", decay rate {cert.decay_rate:.6g} 1/s"
+                                          if cert.certified else ""))
     return 0
 
 

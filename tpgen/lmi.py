@@ -49,7 +49,7 @@ __all__ = ["LMISpec", "LMIDesign", "SolverMissing", "lmi_design", "max_decay_rat
 MARGIN = 1e-6          # δ: verification margin, in units of the normalised decay rate
 _SOLVER_OPTS = {"tol_gap_abs": 1e-10, "tol_gap_rel": 1e-10, "tol_feas": 1e-10,
                 "max_iter": 200}
-_BOUND_SLACK = 1e-5    # μ and λ are solved for (1 − slack)·bound, φ for (1 + slack)·φ
+_BOUND_SLACK = 1e-3    # μ and λ are solved for (1 − slack)·bound, φ for (1 + slack)·φ
 
 
 class SolverMissing(InputError):
@@ -352,22 +352,27 @@ def lmi_design(vertices, spec: LMISpec) -> LMIDesign:
     p = _build(cp, A, B, spec)
     res, why = _solve(cp, p, spec.decay_rate)
     if res is None:
-        key = "control.decay_rate"
-        if spec.input_bound is not None:
-            key = "control.input_bound"
-        elif spec.output_bound is not None:
-            key = "control.output_bound"
-        # name the culprit: is the decay rate alone feasible?
-        if spec.bounded() and spec.decay_rate > 0:
-            alone = _solve(cp, _build(cp, A, B, LMISpec(spec.decay_rate)), spec.decay_rate)
-            if alone[0] is None:
-                key = "control.decay_rate"
-        raise DesignError(key, f"LMI design infeasible for decay rate {spec.decay_rate:g} "
-                          f"1/s{_bounds_text(spec)}: {why}")
+        raise DesignError(*_infeasible(cp, p, spec, why))
     gains, X, margins = res
     return LMIDesign(gains=gains, X=X, decay_rate=spec.decay_rate, margins=margins,
                      scaling=p.d, time_scale=p.s,
                      info={"status": p.prob.status, "vertices": A.shape[0]})
+
+
+def _infeasible(cp, p: _Problem, spec: LMISpec, why: str) -> tuple[str, str]:
+    """The key and message of an infeasible request: a decay rate beyond reach (with
+    the largest one reachable) or bounds too tight even for α = 0."""
+    head = (f"LMI design infeasible for decay rate {spec.decay_rate:g} 1/s"
+            f"{_bounds_text(spec)}")
+    if spec.decay_rate > 0 and _solve(cp, p, 0.0)[0] is not None:
+        best, _ = _max_alpha(cp, p)
+        return "control.decay_rate", (f"{head}: beyond reach, the largest decay rate "
+                                      f"these conditions reach is {best:.4g} 1/s")
+    if spec.bounded():
+        key = "control.input_bound" if spec.input_bound is not None else \
+            "control.output_bound"
+        return key, f"{head}: the bounds cannot be met even with decay rate 0 ({why})"
+    return "control.decay_rate", f"{head}: {why}"
 
 
 def _bounds_text(spec: LMISpec) -> str:
@@ -394,9 +399,14 @@ def max_decay_rate(vertices, spec: LMISpec, *, rel_tol: float = 1e-3,
     A, B = flat_vertices(vertices)
     _check(A, B, dataclasses.replace(spec, decay_rate=0.0))
     p = _build(cp, A, B, spec)
-    cap = 1e3 * p.s if cap is None else cap
     if _solve(cp, p, 0.0)[0] is None:
         return None, False
+    return _max_alpha(cp, p, rel_tol=rel_tol, cap=cap)
+
+
+def _max_alpha(cp, p: _Problem, *, rel_tol: float = 1e-3, cap: float | None = None):
+    """Bisection for the largest feasible α of a built problem feasible at α = 0."""
+    cap = 1e3 * p.s if cap is None else cap
     lo, hi = 0.0, p.s * 1e-3
     while _solve(cp, p, hi)[0] is not None:
         lo, hi = hi, hi * 10
