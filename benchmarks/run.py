@@ -197,6 +197,55 @@ def case_pil():
             "wall_seconds": r["wall_s"]}
 
 
+def _lmi_preset():
+    import copy
+    from tpgen.config import PRESETS, config_from_dict
+    raw = copy.deepcopy(PRESETS["dc-servo"])
+    del raw["control"]["poles"]
+    raw["control"].update(method="lmi", decay_rate=0.5, input_bound=22.0, initial_radius=0.1)
+    return config_from_dict(raw)
+
+
+def case_lmi_servo():
+    from tpgen import lmi
+    from tpgen.pipeline import _transform
+    cfg = _lmi_preset()
+    m = _transform(cfg, "cno")
+    t, _ = _best(lambda: lmi.lmi_design(m.vertices, cfg.control.lmi), repeat=3)
+    return {"what": "LMI design of the preset (decay 0.5, |u| <= 22 for |x0| <= 0.1; model,"
+                    " compile, solve, verify)", "seconds": t, "target_s": 1.0}
+
+
+def case_lmi_10_vertices():
+    sys.path.insert(0, str(ROOT / "tests"))
+    from test_lmi import ten_vertex_model
+    from tpgen import lmi
+    V = ten_vertex_model()
+    t, _ = _best(lambda: lmi.lmi_design(V, lmi.LMISpec(decay_rate=0.1)), repeat=3)
+    return {"what": "LMI design, 10 vertices, 4 states, decay 0.1", "seconds": t,
+            "target_s": 10.0}
+
+
+def case_certificate():
+    from tpgen.config import load_config
+    from tpgen.pipeline import certify_servo, design_servo
+    d = design_servo(load_config())
+    dl = design_servo(_lmi_preset())
+    t1, c1 = _best(lambda: certify_servo(d), repeat=3)
+    t2, c2 = _best(lambda: certify_servo(dl), repeat=3)
+    return {"what": "certificate of the preset (place: not certified, solver-free) and of "
+                    "its LMI design (certified, continuous + sampled bisection)",
+            "seconds_place": t1, "verdict_place": c1.verdict, "seconds_lmi": t2,
+            "verdict_lmi": c2.verdict, "decay_rate_lmi": c2.decay_rate, "target_s": 0.5}
+
+
+def case_design_cli():
+    t, _ = _best(lambda: subprocess.run([sys.executable, "-m", "tpgen.cli", "design"],
+                                        check=True, capture_output=True), repeat=5)
+    return {"what": "`tpgen design` on the preset, whole process (imports, transform, "
+                    "placement, certificate)", "seconds": t, "target_s": 1.0}
+
+
 CASES = {n[5:]: f for n, f in dict(globals()).items() if n.startswith("case_")}
 
 

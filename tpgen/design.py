@@ -13,7 +13,6 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.signal import place_poles
 
 from .errors import DesignError
 
@@ -83,9 +82,9 @@ def place(A, B, poles, *, label: str = "system") -> np.ndarray:
 
     Notes
     -----
-    Uses :func:`scipy.signal.place_poles` (Kautsky–Nichols–Van Dooren / Tits–Yang; for a
-    single input the unique gain of Ackermann's formula), or Ackermann's formula on the
-    balanced system for a single input with repeated poles, and verifies the result.
+    A single input has one gain for any pole set (of any multiplicity): Ackermann's
+    formula on the balanced system. Several inputs use :func:`scipy.signal.place_poles`
+    (Kautsky–Nichols–Van Dooren / Tits–Yang). The result is verified.
     """
     A = np.asarray(A, dtype=float)
     B = np.asarray(B, dtype=float)
@@ -107,9 +106,10 @@ def place(A, B, poles, *, label: str = "system") -> np.ndarray:
     if mult > mb and B.shape[1] > 1:
         raise DesignError("poles", f"pole {vals[counts.argmax()]} repeated "
                           f"{mult} times, more than rank(B) = {mb} allows")
-    if mult > mb:                          # single input: the unique gain (Ackermann)
+    if B.shape[1] == 1:                    # single input: the unique gain (Ackermann)
         K = _ackermann(A, B, poles)
     else:
+        from scipy.signal import place_poles     # 0.6 s to import: only for MIMO
         real = poles.real if np.all(poles.imag == 0) else poles
         try:
             res = place_poles(A, B, real, method="YT")
