@@ -55,8 +55,8 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.linalg import expm
 
-from .lmi import (MARGIN, SolverMissing, flat_vertices, gen_max_eig, require_solver,
-                  state_scaling, sym)
+from .lmi import (MARGIN, SolverMissing, flat_vertices, gen_max_eig, pairs,
+                  require_solver, state_scaling, sym)
 
 __all__ = ["Certificate", "LyapunovPart", "FrozenView", "certify", "frozen_view",
            "zoh", "cqlf_obstruction", "KIND"]
@@ -239,10 +239,6 @@ def frozen_view(model, gains, sample_time: float, *,
                       vertex_sampled_max_abs=vs.tolist())
 
 
-def _pairs(R):
-    return [(r, r) for r in range(R)] + [(r, q) for r in range(R) for q in range(r + 1, R)]
-
-
 def _continuous(cp, H, ub: float) -> LyapunovPart:
     """Best α with a verified P for the continuous blended loop H (R, R, k, k)."""
     R, k = H.shape[0], H.shape[-1]
@@ -255,7 +251,7 @@ def _continuous(cp, H, ub: float) -> LyapunovPart:
     def F(Hm):
         return sym(Hm.T @ P)
 
-    for r, q in _pairs(R):
+    for r, q in pairs(R):
         if r == q:
             cons.append(2 * F(Ht[r, r]) + (2 * a + 4 * MARGIN) * P << 0)
         else:
@@ -264,7 +260,7 @@ def _continuous(cp, H, ub: float) -> LyapunovPart:
 
     def check(alpha_n, Pt):
         worst = -math.inf
-        for r, q in _pairs(R):
+        for r, q in pairs(R):
             if r == q:
                 Hm, w = Ht[r, r], 2.0
             else:
@@ -317,7 +313,7 @@ def _sampled(cp, G, T: float) -> LyapunovPart:
     def E(w):
         return cp.bmat([[w * P, Z], [Z, w * P]])
 
-    for r, q in _pairs(R):
+    for r, q in pairs(R):
         if r == q:
             cons.append(sym(N(Dt[r, r], 1.0)) + 4 * MARGIN * E(1.0) << 0)
         else:
@@ -326,7 +322,7 @@ def _sampled(cp, G, T: float) -> LyapunovPart:
 
     def check(cn, Pt):
         worst = -math.inf
-        for r, q in _pairs(R):
+        for r, q in pairs(R):
             Dm, w = (Dt[r, r], 1.0) if r == q else (Dt[r, q] + Dt[q, r], 2.0)
             Nm = np.block([[Dm.T @ Pt + Pt @ Dm + w * cn * Pt, Dm.T @ Pt],
                            [Pt @ Dm, -(w / Tn) * Pt]])

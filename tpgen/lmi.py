@@ -44,7 +44,7 @@ from scipy.linalg import matrix_balance
 from .errors import DesignError, InputError
 
 __all__ = ["LMISpec", "LMIDesign", "SolverMissing", "lmi_design", "max_decay_rate",
-           "flat_vertices", "state_scaling", "require_solver", "MARGIN"]
+           "flat_vertices", "state_scaling", "require_solver", "pairs", "MARGIN"]
 
 MARGIN = 1e-6          # δ: verification margin, in units of the normalised decay rate
 _SOLVER_OPTS = {"tol_gap_abs": 1e-10, "tol_gap_rel": 1e-10, "tol_feas": 1e-10,
@@ -97,7 +97,9 @@ class LMIDesign:
     decay_rate : float
         The α the design is verified for.
     margins : dict
-        The smallest verified margin of each condition group (normalised units; ≥ δ).
+        The smallest verified margin of each condition group: ``decay_vertex``,
+        ``decay_pairs`` in 1/s (the conditions hold for α + margin; at least δ·s), and
+        ``initial_ball``, ``input_bound``, ``output_bound`` as fractions of the bound.
     scaling : ndarray (k,)
         The state scaling D used by the solver.
     """
@@ -186,7 +188,8 @@ class _Problem:
     spec: LMISpec
 
 
-def _pairs(R):
+def pairs(R):
+    """The condition index pairs of the relaxed PDC conditions: (r, r), then r < s."""
     return [(r, r) for r in range(R)] + [(r, q) for r in range(R) for q in range(r + 1, R)]
 
 
@@ -206,7 +209,7 @@ def _build(cp, A, B, spec: LMISpec) -> _Problem:
     def G(r, q):
         return sym(X @ At[r].T + At[r] @ X - Bt[r] @ M[q] - M[q].T @ Bt[r].T) + 2 * alpha * X
 
-    for r, q in _pairs(R):
+    for r, q in pairs(R):
         if r == q:
             cons.append(G(r, r) + 4 * MARGIN * X << 0)          # decay rate α + 2δ
         else:
@@ -247,7 +250,7 @@ def _verify(p: _Problem, Xt, Mt, alpha_n) -> tuple[dict, str | None]:
         return E + 2 * alpha_n * Xt
 
     worst_v = worst_p = -math.inf
-    for r, q in _pairs(R):
+    for r, q in pairs(R):
         if r == q:
             worst_v = max(worst_v, gen_max_eig(G(r, r), Xt) / 2)
         else:
@@ -354,6 +357,9 @@ def lmi_design(vertices, spec: LMISpec) -> LMIDesign:
     if res is None:
         raise DesignError(*_infeasible(cp, p, spec, why))
     gains, X, margins = res
+    for k in ("decay_vertex", "decay_pairs"):             # normalised → 1/s
+        if k in margins:
+            margins[k] *= p.s
     return LMIDesign(gains=gains, X=X, decay_rate=spec.decay_rate, margins=margins,
                      scaling=p.d, time_scale=p.s,
                      info={"status": p.prob.status, "vertices": A.shape[0]})
