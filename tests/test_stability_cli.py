@@ -7,24 +7,10 @@ from pathlib import Path
 
 import pytest
 
+from .test_cli import toml_of
+
 ROOT = Path(__file__).resolve().parents[1]
 SMALL = ROOT / "examples" / "small_servo.toml"
-
-
-def toml_dump(d: dict) -> str:
-    """Enough TOML for a config dict: top-level strings, tables of scalars and lists."""
-    def val(v):
-        if isinstance(v, str):
-            return json.dumps(v)
-        if isinstance(v, list):
-            return "[" + ", ".join(val(x) for x in v) + "]"
-        return repr(v)
-    lines = [f"{k} = {val(v)}" for k, v in d.items() if not isinstance(v, dict)]
-    for k, t in d.items():
-        if isinstance(t, dict):
-            lines.append(f"[{k}]")
-            lines += [f"{kk} = {val(vv)}" for kk, vv in t.items()]
-    return "\n".join(lines) + "\n"
 
 
 def small(tmp_path, **changes) -> Path:
@@ -37,7 +23,7 @@ def small(tmp_path, **changes) -> Path:
         else:
             d[sec][key] = v
     p = tmp_path / "servo.toml"
-    p.write_text(toml_dump(d))
+    p.write_text(toml_of(d))
     return p
 
 
@@ -49,7 +35,7 @@ def lmi_preset_toml(tmp_path, **control) -> Path:
     d["control"].update({"method": "lmi", "decay_rate": 0.5, "input_bound": 22.0,
                          "initial_radius": 0.1, **control})
     p = tmp_path / "lmi.toml"
-    p.write_text(toml_dump(d))
+    p.write_text(toml_of(d))
     return p
 
 
@@ -102,7 +88,7 @@ def test_exact_sign_default_ranges_finish(cli, tmp_path):
     d["friction"]["sign"] = "exact"
     d["tp"]["points"] = 800
     p = tmp_path / "exact.toml"
-    p.write_text(toml_dump(d))
+    p.write_text(toml_of(d))
     r = cli("emit", p, "--target", "dsp", "-o", tmp_path / "m")
     assert r.returncode == 0, r.stderr
     m = json.loads((tmp_path / "m" / "manifest.json").read_text())
@@ -132,9 +118,9 @@ def test_design_json_certificate_of_an_lmi_design(cli, tmp_path):
     assert len(c["continuous"]["P"]) == 3 and len(c["sampled"]["P"]) == 3
 
 
-def test_lmi_emit_records_the_certificate_without_warning(cli, tmp_path):
+def test_lmi_example_emits_with_its_certificate_and_passes_sil(cli, tmp_path):
     out = tmp_path / "m"
-    r = cli("emit", lmi_preset_toml(tmp_path), "--target", "dsp", "-o", out,
+    r = cli("emit", ROOT / "examples" / "dc_servo_lmi.toml", "--target", "dsp", "-o", out,
             "--require-certificate")
     assert r.returncode == 0, r.stderr
     assert "warning" not in r.stderr
@@ -169,7 +155,7 @@ def test_hull_auto_compares_the_hulls(cli, tmp_path):
     d["tp"]["hull"] = "auto"
     d["control"].update(method="lmi", decay_rate=0.3, input_bound=22.0, initial_radius=0.1)
     p = tmp_path / "auto.toml"
-    p.write_text(toml_dump(d))
+    p.write_text(toml_of(d))
     r = cli("design", p, "--json")
     assert r.returncode == 0, r.stderr
     rep = json.loads(r.stdout)

@@ -49,22 +49,19 @@ systems whose system matrices are in companion form", IEEE TAC 48(4), 2003.
 from __future__ import annotations
 
 import math
-import warnings
 from dataclasses import dataclass
 
 import numpy as np
 from scipy.linalg import expm
 
 from .lmi import (MARGIN, SolverMissing, flat_vertices, gen_max_eig, pairs,
-                  require_solver, state_scaling, sym)
+                  require_solver, run_solver, state_scaling, sym)
 
 __all__ = ["Certificate", "LyapunovPart", "FrozenView", "certify", "frozen_view",
            "zoh", "cqlf_obstruction", "KIND"]
 
 KIND = ("common quadratic Lyapunov function V = x'Px of the blended loop "
         "sum_r sum_s w_r w_s (A_r - B_r K_s) (Tanaka-Wang relaxed PDC conditions)")
-_SOLVER_OPTS = {"tol_gap_abs": 1e-10, "tol_gap_rel": 1e-10, "tol_feas": 1e-10,
-                "max_iter": 200}
 _FROZEN_POINTS = 20_000
 _PENCIL_T = np.logspace(-12, 12, 481)
 
@@ -268,23 +265,7 @@ def _continuous(cp, H, ub: float) -> LyapunovPart:
             worst = max(worst, gen_max_eig(Hm.T @ Pt + Pt @ Hm + w * alpha_n * Pt, Pt) / w)
         return -worst                         # verified extra decay, normalised
 
-    def solve(alpha_n):
-        a.value = alpha_n
-        try:
-            with warnings.catch_warnings():  # "inaccurate": the verification decides
-                warnings.simplefilter("ignore")
-                prob.solve(solver="CLARABEL", **_SOLVER_OPTS)
-        except cp.error.SolverError:
-            return None
-        if P.value is None:
-            return None
-        Pt = (np.asarray(P.value) + np.asarray(P.value).T) / 2
-        if np.min(np.linalg.eigvalsh(Pt)) <= 0:
-            return None
-        mg = check(alpha_n, Pt)
-        return (Pt, mg) if mg >= MARGIN else None
-
-    best = _bisect(solve, ub / s)
+    best = _bisect(_verified(cp, prob, P, a, check), ub / s)
     if best is None:
         return LyapunovPart(certified=False, reason="no common quadratic Lyapunov function "
                             "found (the LMI conditions are infeasible)")
@@ -330,25 +311,9 @@ def _sampled(cp, G, T: float) -> LyapunovPart:
             worst = max(worst, gen_max_eig(Nm, Em) / 2)
         return -worst
 
-    def solve(cn):
-        c.value = cn
-        try:
-            with warnings.catch_warnings():  # "inaccurate": the verification decides
-                warnings.simplefilter("ignore")
-                prob.solve(solver="CLARABEL", **_SOLVER_OPTS)
-        except cp.error.SolverError:
-            return None
-        if P.value is None:
-            return None
-        Pt = (np.asarray(P.value) + np.asarray(P.value).T) / 2
-        if np.min(np.linalg.eigvalsh(Pt)) <= 0:
-            return None
-        mg = check(cn, Pt)
-        return (Pt, mg) if mg >= MARGIN else None
-
     rho_lb = max(float(np.max(np.abs(np.linalg.eigvals(G[r, r])))) for r in range(R))
     ub = min((1.0 - rho_lb ** 2) / Tn, 0.999 / Tn)
-    best = _bisect(solve, ub)
+    best = _bisect(_verified(cp, prob, P, c, check), ub)
     if best is None:
         return LyapunovPart(certified=False, reason="no common quadratic Lyapunov function "
                             "found for the sampled loop (the LMI conditions are infeasible)")
@@ -357,6 +322,21 @@ def _sampled(cp, G, T: float) -> LyapunovPart:
     decay = -math.log(rho) / T if rho > 0 else math.inf
     return LyapunovPart(certified=True, decay_rate=float(decay), rho=rho,
                         P=Pt / d[:, None] / d[None, :], margin=float(mg * s))
+
+
+def _verified(cp, prob, P, param, check):
+    """``solve(x)``: the problem at parameter value x; ``(P̃, margin)`` when numpy finds
+    the margin of every condition ≥ δ (``check``), else None."""
+    def solve(x):
+        param.value = x
+        if not run_solver(cp, prob) or P.value is None:
+            return None
+        Pt = (np.asarray(P.value) + np.asarray(P.value).T) / 2
+        if np.min(np.linalg.eigvalsh(Pt)) <= 0:
+            return None
+        mg = check(x, Pt)
+        return (Pt, mg) if mg >= MARGIN else None
+    return solve
 
 
 def _bisect(solve, ub: float, rel_tol: float = 1e-4):
@@ -398,7 +378,7 @@ def certify(model, gains, sample_time: float, *, frozen: FrozenView | None = Non
     Certificate
     """
     A, B = flat_vertices(model.vertices)
-    R, k = A.shape[0], A.shape[1]
+    R = A.shape[0]
     K = np.asarray(gains, dtype=float).reshape((R,) + np.shape(gains)[-2:])
     H = A[:, None] - np.einsum("rij,sjk->rsik", B, K)            # H[r, s] = A_r − B_r K_s
     Phi, Gam = zoh(A, B, sample_time)

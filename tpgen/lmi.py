@@ -44,7 +44,8 @@ from scipy.linalg import matrix_balance
 from .errors import DesignError, InputError
 
 __all__ = ["LMISpec", "LMIDesign", "SolverMissing", "lmi_design", "max_decay_rate",
-           "flat_vertices", "state_scaling", "require_solver", "pairs", "MARGIN"]
+           "flat_vertices", "state_scaling", "require_solver", "run_solver", "pairs",
+           "MARGIN"]
 
 MARGIN = 1e-6          # δ: verification margin, in units of the normalised decay rate
 _SOLVER_OPTS = {"tol_gap_abs": 1e-10, "tol_gap_rel": 1e-10, "tol_feas": 1e-10,
@@ -154,6 +155,18 @@ def state_scaling(mats) -> tuple[np.ndarray, float]:
     scaled = mats.reshape(-1, k, k) * d[None, None, :] / d[None, :, None]   # D⁻¹ M D
     s = max(float(np.max(np.linalg.norm(scaled, 2, axis=(1, 2)))), 1e-12)
     return d, s
+
+
+def run_solver(cp, prob) -> bool:
+    """Solve with Clarabel at tight tolerances; False on a solver failure. Its warnings
+    ("solution may be inaccurate") are silenced: the caller verifies every answer."""
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            prob.solve(solver="CLARABEL", **_SOLVER_OPTS)
+    except cp.error.SolverError:
+        return False
+    return True
 
 
 def sym(E):
@@ -286,12 +299,8 @@ def _verify(p: _Problem, Xt, Mt, alpha_n) -> tuple[dict, str | None]:
 def _solve(cp, p: _Problem, alpha: float):
     """Solve at decay rate α [1/s]; returns (gains, X, margins) or (None, reason)."""
     p.alpha.value = alpha / p.s
-    try:
-        with warnings.catch_warnings():      # "inaccurate": the verification decides
-            warnings.simplefilter("ignore")
-            p.prob.solve(solver="CLARABEL", **_SOLVER_OPTS)
-    except cp.error.SolverError as exc:
-        return None, f"solver failure: {exc}"
+    if not run_solver(cp, p.prob):
+        return None, "solver failure"
     if p.X.value is None:
         return None, f"solver status {p.prob.status}"
     Xt = np.asarray(p.X.value, dtype=float)
