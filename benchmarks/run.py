@@ -217,8 +217,7 @@ def case_lmi_servo():
 
 
 def case_lmi_10_vertices():
-    sys.path.insert(0, str(ROOT / "tests"))
-    from test_lmi import ten_vertex_model
+    from tests.conftest import ten_vertex_model
     from tpgen import lmi
     V = ten_vertex_model()
     t, _ = _best(lambda: lmi.lmi_design(V, lmi.LMISpec(decay_rate=0.1)), repeat=3)

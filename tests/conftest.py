@@ -6,6 +6,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -69,3 +70,32 @@ def run_cli(*args, cwd=None, env=None):
 @pytest.fixture
 def cli():
     return run_cli
+
+
+def toml_of(d: dict) -> str:
+    """A small TOML writer for the config dicts used here."""
+    def val(v):
+        if isinstance(v, bool):
+            return "true" if v else "false"
+        if isinstance(v, str):
+            return json.dumps(v)
+        if isinstance(v, list):
+            return "[" + ", ".join(val(x) for x in v) + "]"
+        return repr(v)
+    lines = [f"{k} = {val(v)}" for k, v in d.items() if not isinstance(v, dict)]
+    for k, v in d.items():
+        if isinstance(v, dict):
+            lines.append(f"[{k}]")
+            lines += [f"{kk} = {val(vv)}" for kk, vv in v.items()]
+    return "\n".join(lines) + "\n"
+
+
+def ten_vertex_model():
+    """10 vertices of a 4-state single-input system: matched variations (in the range of
+    B) and small unmatched ones (seeded)."""
+    rng = np.random.default_rng(3)
+    base = np.array([[0, 1, 0, 0], [-2, -0.5, 1, 0], [0, 0, 0, 1], [1, 0, -3, -0.2]], float)
+    b = np.array([[0.0], [1.0], [0.0], [0.5]])
+    return np.array([np.hstack([base + b @ rng.standard_normal((1, 4))
+                                + 0.05 * rng.standard_normal((4, 4)), b])
+                     for _ in range(10)])

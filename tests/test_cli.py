@@ -7,25 +7,9 @@ import pytest
 
 from tpgen.config import PRESETS
 
+from .conftest import toml_of
+
 PRESET = PRESETS["dc-servo"]
-
-
-def toml_of(d: dict) -> str:
-    """A small TOML writer for the config dicts used here."""
-    def val(v):
-        if isinstance(v, bool):
-            return "true" if v else "false"
-        if isinstance(v, str):
-            return json.dumps(v)
-        if isinstance(v, list):
-            return "[" + ", ".join(val(x) for x in v) + "]"
-        return repr(v)
-    lines = [f"{k} = {val(v)}" for k, v in d.items() if not isinstance(v, dict)]
-    for k, v in d.items():
-        if isinstance(v, dict):
-            lines.append(f"[{k}]")
-            lines += [f"{kk} = {val(vv)}" for kk, vv in v.items()]
-    return "\n".join(lines) + "\n"
 
 
 def test_design_json_reproduces_the_paper(cli):

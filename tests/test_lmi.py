@@ -9,6 +9,8 @@ import pytest
 from tpgen import lmi
 from tpgen.errors import DesignError
 
+from .conftest import ten_vertex_model
+
 # Inverted pendulum on a cart, two-rule T-S model (Wang, Tanaka & Griffin, IEEE TFS 1996;
 # Tanaka & Wang 2001, Example 2.2): x = (angle, angular velocity), a textbook polytope
 # with a known feasible PDC design.
@@ -130,17 +132,6 @@ def test_ten_vertex_four_state_model():
         H = _blend(A, B, res.gains, w)
         L = H.T @ P + P @ H + 0.2 * P
         assert np.linalg.eigvalsh((L + L.T) / 2).max() < 0
-
-
-def ten_vertex_model():
-    """10 vertices of a 4-state single-input system: matched variations (in the range of
-    B) and small unmatched ones (seeded)."""
-    rng = np.random.default_rng(3)
-    base = np.array([[0, 1, 0, 0], [-2, -0.5, 1, 0], [0, 0, 0, 1], [1, 0, -3, -0.2]], float)
-    b = np.array([[0.0], [1.0], [0.0], [0.5]])
-    return np.array([np.hstack([base + b @ rng.standard_normal((1, 4))
-                                + 0.05 * rng.standard_normal((4, 4)), b])
-                     for _ in range(10)])
 
 
 def test_scaling_is_exact_powers_of_two():

@@ -7,7 +7,7 @@ from pathlib import Path
 
 import pytest
 
-from .test_cli import toml_of
+from .conftest import toml_of
 
 ROOT = Path(__file__).resolve().parents[1]
 SMALL = ROOT / "examples" / "small_servo.toml"
