@@ -211,9 +211,13 @@ def case_lmi_servo():
     from tpgen.pipeline import _transform
     cfg = _lmi_preset()
     m = _transform(cfg, "cno")
+    t0 = time.perf_counter()
+    lmi.lmi_design(m.vertices, cfg.control.lmi)          # cvxpy imported here
+    first = time.perf_counter() - t0
     t, _ = _best(lambda: lmi.lmi_design(m.vertices, cfg.control.lmi), repeat=3)
     return {"what": "LMI design of the preset (decay 0.5, |u| <= 22 for |x0| <= 0.1; model,"
-                    " compile, solve, verify)", "seconds": t, "target_s": 1.0}
+                    " compile, solve, verify)", "first_call_s": first, "seconds": t,
+            "target_s": 1.0}
 
 
 def case_lmi_10_vertices():
@@ -241,8 +245,13 @@ def case_certificate():
 def case_design_cli():
     t, _ = _best(lambda: subprocess.run([sys.executable, "-m", "tpgen.cli", "design"],
                                         check=True, capture_output=True), repeat=5)
+    t2, _ = _best(lambda: subprocess.run(
+        [sys.executable, "-m", "tpgen.cli", "design", str(ROOT / "examples" /
+                                                            "dc_servo_lmi.toml")],
+        check=True, capture_output=True), repeat=3)
     return {"what": "`tpgen design` on the preset, whole process (imports, transform, "
-                    "placement, certificate)", "seconds": t, "target_s": 1.0}
+                    "placement, certificate)", "seconds": t, "target_s": 1.0,
+            "seconds_lmi_example": t2}
 
 
 CASES = {n[5:]: f for n, f in dict(globals()).items() if n.startswith("case_")}
