@@ -99,3 +99,32 @@ def ten_vertex_model():
     return np.array([np.hstack([base + b @ rng.standard_normal((1, 4))
                                 + 0.05 * rng.standard_normal((4, 4)), b])
                      for _ in range(10)])
+
+
+GOLDEN = ROOT / "tests" / "golden"
+GOLDEN_CONFIGS = {"dc_servo": "dc-servo", "small_servo": str(ROOT / "examples" /
+                                                              "small_servo.toml")}
+
+
+def emit_golden(out_root: Path, which: str) -> Path:
+    """Emit every generated file of one golden config into ``out_root/<which>``: the dsp
+    and host modules (as `tpgen emit` writes them, certificate included), the plant, the
+    firmware glue header and the test harness. Returns that folder."""
+    from tpgen.config import load_config
+    from tpgen.emit import render_harness
+    from tpgen.firmware import read_module, render_glue_header
+    from tpgen.pipeline import certify_servo, design_servo, emit_servo, plan_servo
+    from tpgen.plant import emit_plant
+    out = Path(out_root) / which
+    cfg = load_config(GOLDEN_CONFIGS[which])
+    d = design_servo(cfg)
+    cert = certify_servo(d).summary()
+    plan = plan_servo(d)
+    for target in ("dsp", "host"):
+        emit_servo(d, target, out / target, plan=plan, certificate=cert, force=True)
+    emit_plant(cfg, out / "plant", force=True)
+    (out / "glue").mkdir(parents=True, exist_ok=True)
+    (out / "glue" / "tpgen_glue.h").write_text(render_glue_header(read_module(out / "dsp")))
+    manifest = json.loads((out / "dsp" / "manifest.json").read_text())
+    (out / "glue" / "harness.c").write_bytes(render_harness(manifest))
+    return out
