@@ -30,17 +30,13 @@ from pathlib import Path
 
 import numpy as np
 
-from .errors import InputError
+from .errors import BuildError, InputError
 
 __all__ = ["CFLAGS", "BuildError", "LoadedModule", "load_module", "load_extension",
            "compile_check",
            "build_harness", "run_harness", "cache_dir"]
 
 CFLAGS = ("-std=c99", "-O2", "-Wall", "-Wextra", "-Wconversion", "-Wpedantic", "-Werror")
-
-
-class BuildError(RuntimeError):
-    """The C compiler rejected a generated module (message: its first error line)."""
 
 
 @dataclass

@@ -132,8 +132,8 @@ def main(argv=None) -> int:
     try:
         args = _parser().parse_args(argv)
         return _COMMANDS[args.command](args)
-    except InputError as exc:
-        print(f"tpgen: error: {exc}", file=sys.stderr)
+    except InputError as exc:             # every error a user can cause: one line
+        print(f"tpgen: error: {' '.join(str(exc).split())[:500]}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print("tpgen: interrupted", file=sys.stderr)
@@ -313,7 +313,6 @@ def _module_dir(arg) -> str:
 
 
 def _cmd_sil(args) -> int:
-    from .build import BuildError
     from .sil import run_sil
     d = _module_dir(args.dir)
     _require_target(d, "dsp")
@@ -321,12 +320,8 @@ def _cmd_sil(args) -> int:
         return _sweep(args, d)
     if args.plant == "compiled" and args.case == "lm-lf":
         raise InputError("--plant", "lm-lf runs the linear plant: use --plant python/auto")
-    try:
-        res = run_sil(d, case=args.case, duration=args.duration,
-                      theta_tol=args.theta_tol, plant=args.plant,
-                      progress=_progress("sil"))
-    except BuildError as exc:
-        raise InputError(d, f"cannot build the module: {exc}") from None
+    res = run_sil(d, case=args.case, duration=args.duration, theta_tol=args.theta_tol,
+                  plant=args.plant, progress=_progress("sil"))
     s = res.summary()
     if args.json:
         print(json.dumps(s, indent=2))
@@ -390,13 +385,6 @@ def _progress(label):
     return show
 
 
-def _target_errors():
-    """Exceptions of the target side that are the user's environment or input."""
-    from .firmware import FirmwareBuildError, TargetToolError
-    from .pil import PilError
-    return (TargetToolError, FirmwareBuildError, PilError)
-
-
 def _cmd_firmware(args) -> int:
     from pathlib import Path
     from .pil_loop import firmware_for, record_cost, recorded_cost, target_cost
@@ -404,11 +392,8 @@ def _cmd_firmware(args) -> int:
     _require_target(d, "dsp")
     m = json.loads((Path(d) / "manifest.json").read_text())
     out = Path(args.output) if args.output else Path(d).parent / f"{m['name']}_fw"
-    try:
-        img = firmware_for(d, out, hal=args.hal)
-        cost = record_cost(d, recorded_cost(d) or target_cost(d), img)
-    except _target_errors() as exc:
-        raise InputError("firmware", _one_line(exc)) from None
+    img = firmware_for(d, out, hal=args.hal)
+    cost = record_cost(d, recorded_cost(d) or target_cost(d), img)
     ips = cost["instructions_per_step"]
     if args.json:
         print(json.dumps({"elf": str(img.elf), "bin": str(img.bin), "hex": str(img.hex),
@@ -429,11 +414,8 @@ def _cmd_pil(args) -> int:
     from .pil_loop import run_pil
     d = _module_dir(args.dir)
     _require_target(d, "dsp")
-    try:
-        r = run_pil(d, case=args.case, duration=args.duration, timeout=args.timeout,
-                    progress=_progress("pil"))
-    except _target_errors() as exc:
-        raise InputError("pil", _one_line(exc)) from None
+    r = run_pil(d, case=args.case, duration=args.duration, timeout=args.timeout,
+                progress=_progress("pil"))
     ok = r["pass"]
     if args.json:
         keys = ("steps", "mismatches", "max_abs_du_lsb", "instructions_per_step",
@@ -453,10 +435,6 @@ def _cmd_pil(args) -> int:
               f"  loop: DIVERGED ({r['convergence']})")
         print("  PASS" if ok else "  FAIL")
     return 0 if ok else 1
-
-
-def _one_line(exc) -> str:
-    return " ".join(str(exc).split())[:500]
 
 
 _COMMANDS = {"design": _cmd_design, "simulate": _cmd_simulate, "emit": _cmd_emit,

@@ -25,7 +25,9 @@ import subprocess
 from dataclasses import asdict, dataclass, field
 from functools import lru_cache
 from pathlib import Path
-from typing import Any, Iterable, Sequence
+from typing import Any, Iterable
+
+from .errors import FirmwareBuildError, FloatLinkedError, TargetToolError
 
 __all__ = [
     "TARGET_CPU_FLAGS",
@@ -79,35 +81,6 @@ _FLOAT_SYM = re.compile(
     r"|modf|fmin|fmax|copysign)[fl]?"
     r")$"
 )
-
-
-class TargetToolError(RuntimeError):
-    """A tool needed for the target stage is missing (one-line message names it)."""
-
-
-class FirmwareBuildError(RuntimeError):
-    """Compiling or linking the firmware failed.
-
-    Attributes
-    ----------
-    log : str
-        Complete output of ``make``.
-    command : list of str
-        The command that failed.
-    """
-
-    def __init__(self, message: str, log: str = "", command: Sequence[str] = ()):
-        super().__init__(message)
-        self.log = log
-        self.command = list(command)
-
-
-class FloatLinkedError(FirmwareBuildError):
-    """The image links floating-point helpers; ``symbols`` lists them."""
-
-    def __init__(self, message: str, symbols: Sequence[str]):
-        super().__init__(message)
-        self.symbols = list(symbols)
 
 
 @dataclass(frozen=True)

@@ -48,6 +48,8 @@ import math
 
 import numpy as np
 
+from .errors import HullError
+
 __all__ = ["HULL_KINDS", "hull", "HullError"]
 
 HULL_KINDS = ("snnn", "cno", "ino", "rno", "orthonormal")
@@ -57,10 +59,6 @@ HULL_KINDS = ("snnn", "cno", "ino", "rno", "orthonormal")
 _PEAK_TOL = 1e-9
 # A linear programme's answer is accepted only if W stays this well conditioned.
 _MAX_COND = 1e8
-
-
-class HullError(ValueError):
-    """Invalid input to :func:`hull`; the message names the offending argument."""
 
 
 def hull(U: np.ndarray, kind: str = "cno", *, tol: float = 1e-12) -> np.ndarray:
@@ -146,7 +144,7 @@ def hull(U: np.ndarray, kind: str = "cno", *, tol: float = 1e-12) -> np.ndarray:
     A, Y = _affine_coordinates(U, tol)
     n, K = A.shape
     if n < K:
-        raise HullError(f"U: needs at least r' = {K} grid points (rows) for {K} convex "
+        raise HullError("U", f"needs at least r' = {K} grid points (rows) for {K} convex "
                         f"weighting functions, got n = {n}")
     if K == 1:
         return np.ones((n, 1))
@@ -168,29 +166,29 @@ def hull(U: np.ndarray, kind: str = "cno", *, tol: float = 1e-12) -> np.ndarray:
 
 def _check_input(U, kind, tol) -> np.ndarray:
     if not isinstance(kind, str) or kind not in HULL_KINDS:
-        raise HullError(f"kind: unknown hull kind {kind!r}; expected one of "
+        raise HullError("kind", f"unknown hull kind {kind!r}; expected one of "
                         f"{', '.join(HULL_KINDS)}")
     if isinstance(tol, bool) or not isinstance(tol, (int, float, np.floating, np.integer)) \
             or not math.isfinite(float(tol)) or tol < 0:
-        raise HullError(f"tol: must be a finite number >= 0, got {tol!r}")
+        raise HullError("tol", f"must be a finite number >= 0, got {tol!r}")
     try:
         U = np.array(U, dtype=float, order="C")   # layout-independent results
     except (TypeError, ValueError) as exc:
-        raise HullError(f"U: must be a numeric 2-D array ({exc})") from None
+        raise HullError("U", f"must be a numeric 2-D array ({exc})") from None
     if U.ndim != 2:
-        raise HullError(f"U: must be a 2-D array (n grid points × r functions), "
+        raise HullError("U", f"must be a 2-D array (n grid points × r functions), "
                         f"got shape {U.shape}")
     n, r = U.shape
     if n == 0 or r == 0:
-        raise HullError(f"U: must be non-empty, got shape {U.shape}")
+        raise HullError("U", f"must be non-empty, got shape {U.shape}")
     if not np.all(np.isfinite(U)):
-        raise HullError("U: contains non-finite values (NaN or inf)")
+        raise HullError("U", "contains non-finite values (NaN or inf)")
     if n < r:
-        raise HullError(f"U: needs at least as many grid points as columns, got shape "
+        raise HullError("U", f"needs at least as many grid points as columns, got shape "
                         f"{U.shape}")
     s = np.linalg.svd(U, compute_uv=False)
     if s[0] == 0 or s[-1] <= max(n, r) * np.finfo(float).eps * s[0]:
-        raise HullError(f"U: must have full column rank (singular values "
+        raise HullError("U", f"must have full column rank (singular values "
                         f"{s[0]:.3g} … {s[-1]:.3g})")
     return U
 
@@ -216,7 +214,7 @@ def _affine_coordinates(U: np.ndarray, tol: float) -> tuple[np.ndarray, np.ndarr
     Xc = X - X.mean(axis=0)
     P, s, _ = np.linalg.svd(Xc, full_matrices=False)
     if s[-1] <= n * np.finfo(float).eps * max(s[0], 1.0):
-        raise HullError("U: [U, 1] is numerically rank deficient; adjust tol")
+        raise HullError("U", "[U, 1] is numerically rank deficient; adjust tol")
     Y = P * math.sqrt(n)
     return np.column_stack([one, Y]), Y
 

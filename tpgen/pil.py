@@ -38,6 +38,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Iterable, Sequence
 
+from .errors import PilError
 from .firmware import FirmwareImage, require_tools
 
 __all__ = [
@@ -110,11 +111,6 @@ _ERR_NAMES = {
 #: ``"corrupt_reply"``: flip a bit of the received reply before checking it
 #: (the host's CRC check must catch it).
 FAULTS = frozenset({"corrupt", "drop", "truncate", "bad_seq", "corrupt_reply"})
-
-
-class PilError(RuntimeError):
-    """The PIL link failed: lost, late, corrupt, rejected or out-of-sequence
-    frame, protocol mismatch, or qemu died."""
 
 
 def _crc_table() -> tuple[int, ...]:
