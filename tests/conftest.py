@@ -112,7 +112,8 @@ def emit_golden(out_root: Path, which: str) -> Path:
     firmware glue header and the test harness. Returns that folder."""
     from tpgen.config import load_config
     from tpgen.emit import render_harness
-    from tpgen.firmware import read_module, render_glue_header
+    from tpgen.firmware import render_glue_header
+    from tpgen.manifest import Module
     from tpgen.pipeline import certify_servo, design_servo, emit_servo, plan_servo
     from tpgen.plant import emit_plant
     out = Path(out_root) / which
@@ -124,7 +125,7 @@ def emit_golden(out_root: Path, which: str) -> Path:
         emit_servo(d, target, out / target, plan=plan, certificate=cert, force=True)
     emit_plant(cfg, out / "plant", force=True)
     (out / "glue").mkdir(parents=True, exist_ok=True)
-    (out / "glue" / "tpgen_glue.h").write_text(render_glue_header(read_module(out / "dsp")))
+    (out / "glue" / "tpgen_glue.h").write_text(render_glue_header(Module.from_dir(out / "dsp")))
     manifest = json.loads((out / "dsp" / "manifest.json").read_text())
     (out / "glue" / "harness.c").write_bytes(render_harness(manifest))
     return out

@@ -21,9 +21,9 @@ from tpgen.firmware import (
     check_no_float,
     firmware_source_dir,
     missing_tools,
-    read_module,
     render_glue_header,
 )
+from tpgen.manifest import Module, ModuleError
 
 FIXTURE = Path(__file__).parent / "fixtures" / "pilmod"
 ARM_TOOLS = ("make", "arm-none-eabi-gcc", "arm-none-eabi-objcopy", "arm-none-eabi-size",
@@ -62,27 +62,27 @@ def image(tmp_path_factory):
 # -------------------------------------------------------------- no toolchain
 
 
-def test_read_module_fixture():
-    spec = read_module(FIXTURE)
+def test_module_from_the_fixture():
+    spec = Module.from_dir(FIXTURE)
     assert (spec.name, spec.nx, spec.sample_period_ns) == ("pilmod", 3, 50000)
     assert spec.q_range(0) == (-4 * 2**16, 4 * 2**16)
 
 
-def test_read_module_rejects_bad_manifests(tmp_path):
+def test_module_rejects_bad_manifests(tmp_path):
     d = write_module(tmp_path / "m", "okname", "int32_t okname_step(okname_state_t *s, const int32_t *x) { return x[0]; }")
     m = json.loads((d / "manifest.json").read_text())
     (d / "manifest.json").write_text(json.dumps(dict(m, name="not-an-identifier")))
     with pytest.raises(ValueError, match="C identifier"):
-        read_module(d)
+        Module.from_dir(d)
     (d / "manifest.json").write_text(json.dumps(dict(m, inputs=m["inputs"] * 2)))
-    with pytest.raises(ValueError, match="OKNAME_NX = 1 but manifest lists 2"):
-        read_module(d)
-    with pytest.raises(FileNotFoundError):
-        read_module(tmp_path / "nowhere")
+    with pytest.raises(ValueError, match="OKNAME_NX = 1 but the manifest lists 2"):
+        Module.from_dir(d)
+    with pytest.raises(ModuleError, match="no manifest.json"):
+        Module.from_dir(tmp_path / "nowhere")
 
 
 def test_glue_header_has_only_names_from_the_manifest():
-    text = render_glue_header(read_module(FIXTURE))
+    text = render_glue_header(Module.from_dir(FIXTURE))
     assert '#include "pilmod.h"' in text
     assert re.search(r"#define CTRL_STEP\s+pilmod_step", text)
     assert re.search(r"#define CTRL_NX\s+PILMOD_NX", text)

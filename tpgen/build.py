@@ -18,7 +18,6 @@ from __future__ import annotations
 import fcntl
 import hashlib
 import importlib.util
-import json
 import os
 import shutil
 import subprocess
@@ -30,7 +29,8 @@ from pathlib import Path
 
 import numpy as np
 
-from .errors import BuildError, InputError
+from .errors import BuildError
+from .manifest import Module
 
 __all__ = ["CFLAGS", "BuildError", "LoadedModule", "load_module", "load_extension",
            "compile_check",
@@ -50,6 +50,7 @@ class LoadedModule:
     manifest: dict
     nx: int
     manifest_dir: Path | None = None
+    module: Module | None = None
 
     def new_state(self):
         st = self.ffi.new(f"{self.name}_state_t *")
@@ -89,23 +90,6 @@ def cache_dir() -> Path:
     return Path(base) / "tpgen"
 
 
-def _read_module(module_dir) -> tuple[dict, Path, Path]:
-    d = Path(module_dir)
-    try:
-        manifest = json.loads((d / "manifest.json").read_text())
-    except FileNotFoundError:
-        raise InputError(str(d), "no manifest.json: not an emitted module (run tpgen emit)") \
-            from None
-    except ValueError as exc:
-        raise InputError(str(d / "manifest.json"), f"not valid JSON: {exc}") from None
-    name = manifest.get("name")
-    src, hdr = d / f"{name}.c", d / f"{name}.h"
-    for p in (src, hdr):
-        if not p.is_file():
-            raise InputError(str(p), "missing: the module is incomplete")
-    return manifest, src, hdr
-
-
 def _cc_version(cc: str) -> str:
     try:
         return subprocess.run([cc, "--version"], capture_output=True, text=True,
@@ -124,9 +108,9 @@ def _compile(cc, args, cwd=None):
 
 def compile_check(module_dir, cc: str = "gcc", extra=("-Wsign-conversion",)) -> None:
     """Compile the module's source with ``CFLAGS`` (+ ``extra``); raise BuildError."""
-    manifest, src, _ = _read_module(module_dir)
+    m = Module.from_dir(module_dir, target=("dsp", "host"))
     with tempfile.TemporaryDirectory() as tmp:
-        _compile(cc, [*CFLAGS, *extra, "-c", str(src), "-o", str(Path(tmp) / "m.o")])
+        _compile(cc, [*CFLAGS, *extra, "-c", str(m.c_file), "-o", str(Path(tmp) / "m.o")])
 
 
 def _decls(name: str, target: str, nx: int) -> str:
@@ -148,13 +132,12 @@ def _batch_source(name: str, target: str) -> str:
 
 def load_module(module_dir, *, cc: str = "gcc") -> LoadedModule:
     """Compile (or reuse from the cache) and import a generated module through cffi."""
-    manifest, src, hdr = _read_module(module_dir)
-    name, target = manifest["name"], manifest.get("target", "dsp")
-    nx = len(manifest["inputs"])
-    mod = load_extension(f"{name}_{target}", [src], [hdr], _decls(name, target, nx),
-                         _batch_source(name, target), cc=cc)
-    return LoadedModule(name=name, target=target, ffi=mod.ffi, lib=mod.lib,
-                        manifest=manifest, nx=nx, manifest_dir=Path(module_dir))
+    m = Module.from_dir(module_dir, target=("dsp", "host"))
+    target = m.target or "dsp"
+    mod = load_extension(f"{m.name}_{target}", [m.c_file], [m.h_file],
+                         _decls(m.name, target, m.nx), _batch_source(m.name, target), cc=cc)
+    return LoadedModule(name=m.name, target=target, ffi=mod.ffi, lib=mod.lib,
+                        manifest=m.raw, nx=m.nx, manifest_dir=Path(module_dir), module=m)
 
 
 def load_extension(tag: str, sources, headers, cdef: str, glue: str, *, cc: str = "gcc",
@@ -218,13 +201,13 @@ def build_harness(module_dir, out_dir, *, cc: str = "gcc", extra=()) -> Path:
     """Build the test harness executable for a dsp module; returns its path."""
     from .emit import render_harness
 
-    manifest, src, hdr = _read_module(module_dir)
+    m = Module.from_dir(module_dir, target="dsp")
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     h = out / "harness.c"
-    h.write_bytes(render_harness(manifest))
+    h.write_bytes(render_harness(m.raw))
     exe = out / "harness"
-    _compile(cc, [*CFLAGS, *extra, "-I", str(src.parent), str(src), str(h), "-o", str(exe)])
+    _compile(cc, [*CFLAGS, *extra, "-I", str(m.dir), str(m.c_file), str(h), "-o", str(exe)])
     return exe
 
 

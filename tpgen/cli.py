@@ -303,19 +303,15 @@ def _cmd_emit(args) -> int:
     return 0
 
 
-def _module_dir(arg) -> str:
-    from pathlib import Path
-    d = Path(arg) if arg else Path("build") / "dc_servo"
-    if not (d / "manifest.json").is_file():
-        raise InputError(str(d), "not an emitted module (no manifest.json); run "
-                         "`tpgen emit --target dsp` first")
-    return str(d)
+def _dsp_module(arg):
+    """The validated dsp module in ``DIR`` (default ``build/dc_servo``)."""
+    from .manifest import Module
+    return Module.from_dir(arg or "build/dc_servo", target="dsp")
 
 
 def _cmd_sil(args) -> int:
     from .sil import run_sil
-    d = _module_dir(args.dir)
-    _require_target(d, "dsp")
+    d = str(_dsp_module(args.dir).dir)
     if args.sweep:
         return _sweep(args, d)
     if args.plant == "compiled" and args.case == "lm-lf":
@@ -364,13 +360,6 @@ def _sweep(args, d) -> int:
     return 0 if ok else 1
 
 
-def _require_target(d, target):
-    from pathlib import Path
-    m = json.loads((Path(d) / "manifest.json").read_text())
-    if m.get("target") != target:
-        raise InputError(d, f"module target is {m.get('target')!r}, need {target!r}")
-
-
 def _progress(label):
     """A progress bar on stderr when it is a terminal, else nothing."""
     if not sys.stderr.isatty():
@@ -388,10 +377,9 @@ def _progress(label):
 def _cmd_firmware(args) -> int:
     from pathlib import Path
     from .pil_loop import firmware_for, record_cost, recorded_cost, target_cost
-    d = _module_dir(args.dir)
-    _require_target(d, "dsp")
-    m = json.loads((Path(d) / "manifest.json").read_text())
-    out = Path(args.output) if args.output else Path(d).parent / f"{m['name']}_fw"
+    m = _dsp_module(args.dir)
+    d = str(m.dir)
+    out = Path(args.output) if args.output else m.dir.parent / f"{m.name}_fw"
     img = firmware_for(d, out, hal=args.hal)
     cost = record_cost(d, recorded_cost(d) or target_cost(d), img)
     ips = cost["instructions_per_step"]
@@ -412,8 +400,7 @@ def _cmd_firmware(args) -> int:
 
 def _cmd_pil(args) -> int:
     from .pil_loop import run_pil
-    d = _module_dir(args.dir)
-    _require_target(d, "dsp")
+    d = str(_dsp_module(args.dir).dir)
     r = run_pil(d, case=args.case, duration=args.duration, timeout=args.timeout,
                 progress=_progress("pil"))
     ok = r["pass"]

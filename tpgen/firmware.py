@@ -16,8 +16,6 @@ run-time library (``__aeabi_fadd``, ``__aeabi_d2iz``, ...), and
 
 from __future__ import annotations
 
-import json
-import math
 import os
 import re
 import shutil
@@ -28,6 +26,7 @@ from pathlib import Path
 from typing import Any, Iterable
 
 from .errors import FirmwareBuildError, FloatLinkedError, TargetToolError
+from .manifest import Module
 
 __all__ = [
     "TARGET_CPU_FLAGS",
@@ -37,9 +36,7 @@ __all__ = [
     "TargetToolError",
     "FirmwareBuildError",
     "FloatLinkedError",
-    "ModuleSpec",
     "FirmwareImage",
-    "read_module",
     "firmware_source_dir",
     "missing_tools",
     "require_tools",
@@ -66,7 +63,6 @@ TARGET_CFLAGS: tuple[str, ...] = (
 HALS: dict[str, str] = {"pil": "hal_pil_uart.c", "skeleton": "hal_skeleton.c"}
 
 ARM_PREFIX = "arm-none-eabi-"
-_C_IDENT = re.compile(r"^[A-Za-z_][A-Za-z0-9_]*$")
 
 # Symbols of the soft-float run-time (ARM EABI names and libgcc's generic
 # names) and of libm.  Keep in sync with FLOAT_SYMS in firmware/Makefile.
@@ -81,65 +77,6 @@ _FLOAT_SYM = re.compile(
     r"|modf|fmin|fmax|copysign)[fl]?"
     r")$"
 )
-
-
-@dataclass(frozen=True)
-class ModuleSpec:
-    """What the target stage needs from a generated module's ``manifest.json``.
-
-    Attributes
-    ----------
-    name : str
-        C identifier of the module (``<name>.c``, ``<name>_step``).
-    nx : int
-        Number of state inputs (length of ``inputs``).
-    sample_time_s : float
-        Controller sample time in seconds.
-    inputs : list of dict
-        One dict per state input, in x order (``name``, ``unit``,
-        ``frac_bits``, ``word_bits``, ``min``, ``max``).
-    output : dict
-        The same fields for the command u.
-    module_dir : Path
-        Directory holding the module.
-    """
-
-    name: str
-    nx: int
-    sample_time_s: float
-    inputs: list[dict[str, Any]]
-    output: dict[str, Any]
-    module_dir: Path
-
-    @property
-    def c_file(self) -> Path:
-        """Path of ``<name>.c``."""
-        return self.module_dir / f"{self.name}.c"
-
-    @property
-    def h_file(self) -> Path:
-        """Path of ``<name>.h``."""
-        return self.module_dir / f"{self.name}.h"
-
-    @property
-    def sample_period_ns(self) -> int:
-        """Sample time rounded to an integer number of nanoseconds."""
-        return int(round(self.sample_time_s * 1e9))
-
-    def q_range(self, j: int) -> tuple[int, int]:
-        """Integer range of ``x[j]`` (manifest min/max times ``2**frac_bits``).
-
-        Parameters
-        ----------
-        j : int
-            Index of the state input.
-
-        Returns
-        -------
-        tuple of int
-            ``(lo, hi)``, clipped to the int32 range.
-        """
-        return _q_range(self.inputs[j])
 
 
 @dataclass(frozen=True)
@@ -195,66 +132,6 @@ class FirmwareImage:
 # --------------------------------------------------------------------------
 # module manifest
 # --------------------------------------------------------------------------
-
-def _q_range(sig: dict[str, Any]) -> tuple[int, int]:
-    f = int(sig["frac_bits"])
-    lo = max(-(2**31), min(2**31 - 1, math.ceil(float(sig["min"]) * 2.0**f)))
-    hi = max(-(2**31), min(2**31 - 1, math.floor(float(sig["max"]) * 2.0**f)))
-    return lo, hi
-
-
-def read_module(module_dir: str | os.PathLike) -> ModuleSpec:
-    """Read and check a generated module directory.
-
-    Parameters
-    ----------
-    module_dir : path-like
-        Directory with ``manifest.json``, ``<name>.c`` and ``<name>.h``.
-
-    Returns
-    -------
-    ModuleSpec
-
-    Raises
-    ------
-    FileNotFoundError
-        If the manifest or the module's C files are missing.
-    ValueError
-        If the manifest is malformed (bad name, no inputs, non-positive
-        sample time, header ``<NAME>_NX`` disagreeing with the inputs).
-    """
-    mdir = Path(module_dir).resolve()
-    mpath = mdir / "manifest.json"
-    if not mpath.is_file():
-        raise FileNotFoundError(f"no manifest.json in {mdir}")
-    data = json.loads(mpath.read_text())
-    name = data.get("name")
-    if not isinstance(name, str) or not _C_IDENT.match(name):
-        raise ValueError(f"{mpath}: 'name' must be a C identifier, got {name!r}")
-    inputs = data.get("inputs")
-    if not isinstance(inputs, list) or not inputs:
-        raise ValueError(f"{mpath}: 'inputs' must be a non-empty list")
-    for sig in [*inputs, data.get("output") or {}]:
-        missing = {"name", "frac_bits", "min", "max"} - set(sig)
-        if missing:
-            raise ValueError(f"{mpath}: signal {sig.get('name')!r} lacks {sorted(missing)}")
-    output = data.get("output")
-    if not isinstance(output, dict):
-        raise ValueError(f"{mpath}: 'output' missing")
-    ts = float(data.get("sample_time_s", 0.0))
-    if not ts > 0.0:
-        raise ValueError(f"{mpath}: 'sample_time_s' must be > 0, got {ts!r}")
-    spec = ModuleSpec(name=name, nx=len(inputs), sample_time_s=ts, inputs=list(inputs),
-                      output=dict(output), module_dir=mdir)
-    for p in (spec.c_file, spec.h_file):
-        if not p.is_file():
-            raise FileNotFoundError(f"module file {p} not found")
-    m = re.search(rf"#\s*define\s+{name.upper()}_NX\s+\(?\s*(\d+)", spec.h_file.read_text())
-    if m and int(m.group(1)) != spec.nx:
-        raise ValueError(
-            f"{spec.h_file}: {name.upper()}_NX = {m.group(1)} but manifest lists {spec.nx} inputs")
-    return spec
-
 
 # --------------------------------------------------------------------------
 # tools and sources
@@ -366,15 +243,15 @@ def _c_int(v: int) -> str:
     return "-2147483647 - 1" if v == -(2**31) else str(v)
 
 
-def render_glue_header(spec: ModuleSpec) -> str:
+def render_glue_header(spec: Module) -> str:
     """Render ``tpgen_glue.h`` (``templates/firmware_glue.h.j2``) for a module.
 
     All numbers are decided here; the template only places them.
 
     Parameters
     ----------
-    spec : ModuleSpec
-        The module, from :func:`read_module`.
+    spec : Module
+        The module (:meth:`tpgen.manifest.Module.from_dir`).
 
     Returns
     -------
@@ -386,7 +263,7 @@ def render_glue_header(spec: ModuleSpec) -> str:
     env = jinja2.Environment(loader=jinja2.FileSystemLoader(str(_template_dir())),
                              undefined=jinja2.StrictUndefined, trim_blocks=True,
                              lstrip_blocks=True, keep_trailing_newline=True)
-    u_lo, u_hi = _q_range(spec.output)
+    u_lo, u_hi = spec.output.q_range()
     ctx = {
         "manifest_path": f"{spec.name}/manifest.json",
         "name": spec.name,
@@ -394,11 +271,11 @@ def render_glue_header(spec: ModuleSpec) -> str:
         "nx": spec.nx,
         "sample_time_s": repr(spec.sample_time_s),
         "sample_period_ns": spec.sample_period_ns,
-        "inputs": [{"name": s["name"], "unit": s.get("unit", ""), "frac_bits": int(s["frac_bits"]),
-                    "min": s["min"], "max": s["max"]} for s in spec.inputs],
-        "x_frac_bits": [int(s["frac_bits"]) for s in spec.inputs],
-        "output": {"name": spec.output["name"], "unit": spec.output.get("unit", ""),
-                   "frac_bits": int(spec.output["frac_bits"])},
+        "inputs": [{"name": s.name, "unit": s.unit, "frac_bits": s.frac_bits,
+                    "min": s.min, "max": s.max} for s in spec.inputs],
+        "x_frac_bits": [s.frac_bits for s in spec.inputs],
+        "output": {"name": spec.output.name, "unit": spec.output.unit,
+                   "frac_bits": spec.output.frac_bits},
         "u_min_q": _c_int(u_lo),
         "u_max_q": _c_int(u_hi),
     }
@@ -506,12 +383,12 @@ def build_firmware(
         raise ValueError(f"hal must be one of {sorted(HALS)}, got {hal!r}")
     if tick_limit is not None and (int(tick_limit) != tick_limit or tick_limit < 1):
         raise ValueError(f"tick_limit must be a positive integer, got {tick_limit!r}")
-    spec = read_module(module_dir)
+    spec = Module.from_dir(module_dir)
     _require_arm_build_tools()
     src = firmware_source_dir()
     bdir = Path(build_dir).resolve()
     bdir.mkdir(parents=True, exist_ok=True)
-    for p in (bdir, spec.module_dir, src):
+    for p in (bdir, spec.dir, src):
         if any(ch.isspace() for ch in str(p)):
             raise FirmwareBuildError(f"path with whitespace not supported by make: {p}")
 
@@ -525,7 +402,7 @@ def build_firmware(
     cmd = [
         "make", "--no-print-directory", "-f", str(src / "Makefile"), "-C", str(bdir),
         f"-j{jobs or os.cpu_count() or 1}",
-        f"NAME={spec.name}", f"MODULE_DIR={spec.module_dir}", f"GLUE_DIR={bdir}",
+        f"NAME={spec.name}", f"MODULE_DIR={spec.dir}", f"GLUE_DIR={bdir}",
         f"BUILD_DIR={bdir}", f"HAL={hal}", f"SEMIHOSTING={int(bool(semihosting))}",
         f"TICK_LIMIT={'' if tick_limit is None else int(tick_limit)}",
         f"CPU_FLAGS={' '.join(TARGET_CPU_FLAGS)}", f"OPT={TARGET_OPT}",
@@ -552,7 +429,7 @@ def build_firmware(
         name=spec.name, nx=spec.nx, hal=hal, elf=outs["elf"], bin=outs["bin"], hex=outs["hex"],
         map=outs["map"], flash_bytes=sizes["flash"], ram_bytes=sizes["ram"],
         stack_bytes=(estack - sstack) if sstack is not None and estack is not None else 0,
-        sample_time_s=spec.sample_time_s, build_dir=bdir, module_dir=spec.module_dir,
+        sample_time_s=spec.sample_time_s, build_dir=bdir, module_dir=spec.dir,
         float_symbols=tuple(floats),
     )
 

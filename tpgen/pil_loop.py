@@ -24,6 +24,7 @@ import numpy as np
 from . import bitexact
 from .build import cache_dir
 from .config import config_from_dict
+from .manifest import Module
 from .pipeline import design_servo
 from .simulate import loop_verdict, plant_function, rk4, rk4_substeps, run_case
 from .util import atomic_write_text
@@ -35,16 +36,17 @@ __all__ = ["PIL_CASES", "representative_inputs", "target_cost", "recorded_cost",
 PIL_CASES = ("nm-tp", "nm-lf")
 
 
-def _manifest(module_dir) -> dict:
-    return json.loads((Path(module_dir) / "manifest.json").read_text())
-
-
 def representative_inputs(module_dir, *, n_random: int = 200, stride: int = 400,
                           seed: int = 0) -> np.ndarray:
     """Input words for cost counts: trajectories, random in-range words, extremes."""
-    m = _manifest(module_dir)
-    plan = m["plan"]
-    cfg = config_from_dict(m["model"])
+    return _representative_inputs(Module.from_dir(module_dir, target="dsp"),
+                                  n_random=n_random, stride=stride, seed=seed)
+
+
+def _representative_inputs(m: Module, *, n_random: int = 200, stride: int = 400,
+                           seed: int = 0) -> np.ndarray:
+    plan = m.plan
+    cfg = config_from_dict(m.model)
     d = design_servo(cfg)
     rows = []
     for case in ("nm-tp", "nm-lf"):
@@ -62,11 +64,14 @@ def representative_inputs(module_dir, *, n_random: int = 200, stride: int = 400,
 def target_cost(module_dir) -> dict:
     """Instructions per step (min/mean/max over :func:`representative_inputs`), checked
     against the bit-exact model, plus the step's code and stack size."""
+    return _target_cost(Module.from_dir(module_dir, target="dsp"))
+
+
+def _target_cost(m: Module) -> dict:
     from .target_cost import count_step_instructions
-    X = representative_inputs(module_dir)
-    r = count_step_instructions(module_dir, X.tolist())
-    plan = _manifest(module_dir)["plan"]
-    ref = bitexact.step(plan, X)
+    X = _representative_inputs(m)
+    r = count_step_instructions(m.dir, X.tolist())
+    ref = bitexact.step(m.plan, X)
     mism = int(np.sum(np.asarray(r["outputs"], dtype=np.int64) != ref))
     return {"instructions_per_step": {"min": r["min"], "mean": r["mean"], "max": r["max"],
                                       "n": r["n"]},
@@ -77,33 +82,36 @@ def target_cost(module_dir) -> dict:
 
 def recorded_cost(module_dir) -> dict | None:
     """The ``cortex_m4`` cost in the manifest, if it was counted for the current source."""
-    m = _manifest(module_dir)
-    c = m.get("cortex_m4")
-    if c and c.get("source_sha256") == m["files"].get(f"{m['name']}.c"):
+    return _recorded_cost(Module.from_dir(module_dir, target="dsp"))
+
+
+def _recorded_cost(m: Module) -> dict | None:
+    c = m.raw.get("cortex_m4")
+    if c and c.get("source_sha256") == m.files.get(m.c_file.name):
         return {k: v for k, v in c.items() if k not in ("flash_bytes", "ram_bytes")}
     return None
 
 
 def record_cost(module_dir, cost: dict, image=None) -> dict:
     """Write ``cortex_m4`` (cost and, with an image, its footprint) into the manifest."""
-    path = Path(module_dir) / "manifest.json"
-    m = json.loads(path.read_text())
-    entry = dict(cost, source_sha256=m["files"][f"{m['name']}.c"])
+    m = Module.from_dir(module_dir, target="dsp")
+    entry = dict(cost, source_sha256=m.files[m.c_file.name])
     if image is not None:
         entry.update({"flash_bytes": image.flash_bytes, "ram_bytes": image.ram_bytes})
-    m["cortex_m4"] = entry
-    atomic_write_text(path, json.dumps(m, indent=2, sort_keys=True) + "\n")
+    atomic_write_text(m.dir / "manifest.json",
+                      json.dumps(dict(m.raw, cortex_m4=entry), indent=2, sort_keys=True)
+                      + "\n")
     return entry
 
 
 def firmware_for(module_dir, build_dir=None, *, hal: str = "pil"):
     """Build (or rebuild: make is incremental) the firmware image of a module."""
     from .firmware import build_firmware
-    m = _manifest(module_dir)
+    m = Module.from_dir(module_dir, target="dsp")
     if build_dir is None:
-        key = m["files"][f"{m['name']}.c"][:16]
-        build_dir = cache_dir() / "firmware" / f"{m['name']}-{hal}-{key}"
-    return build_firmware(module_dir, build_dir, hal=hal)
+        key = m.files[m.c_file.name][:16]
+        build_dir = cache_dir() / "firmware" / f"{m.name}-{hal}-{key}"
+    return build_firmware(m.dir, build_dir, hal=hal)
 
 
 def run_pil(module_dir, *, case: str = "nm-tp", duration: float = 0.5,
@@ -140,7 +148,7 @@ def run_pil(module_dir, *, case: str = "nm-tp", duration: float = 0.5,
     if build_dir is None and case == "nm-tp":      # beside the module, as tpgen firmware
         build_dir = Path(module_dir).parent / f"{module.name}_fw"
     image = firmware_for(mdir, build_dir)
-    cost = recorded_cost(mdir) or target_cost(mdir)
+    cost = _recorded_cost(module.module) or _target_cost(module.module)
     record_cost(mdir, cost, image)
     Ts = cfg.control.sample_time
     steps = int(round(duration / Ts))

@@ -30,12 +30,11 @@ from .firmware import (
     ARM_PREFIX,
     TARGET_CFLAGS,
     FirmwareBuildError,
-    ModuleSpec,
     TargetToolError,
     _first_error_line,
     _require_arm_build_tools,
-    read_module,
 )
+from .manifest import Module
 
 __all__ = ["CostImage", "build_cost_image", "step_footprint", "count_step_instructions",
            "CODE_BASE", "RAM_BASE", "RETURN_STUB"]
@@ -78,7 +77,7 @@ class CostImage:
 
     Attributes
     ----------
-    spec : ModuleSpec
+    spec : Module
         The module.
     elf : Path
         Linked image (code at :data:`CODE_BASE`).
@@ -94,7 +93,7 @@ class CostImage:
         ``sizeof(<name>_state_t)``.
     """
 
-    spec: ModuleSpec
+    spec: Module
     elf: Path
     bin: Path
     obj: Path
@@ -149,13 +148,13 @@ def build_cost_image(module_dir: str | os.PathLike, work_dir: str | os.PathLike)
     FirmwareBuildError
         The module does not compile or link on its own.
     """
-    spec = read_module(module_dir)
+    spec = Module.from_dir(module_dir)
     _require_arm_build_tools()
     wdir = Path(work_dir).resolve()
     wdir.mkdir(parents=True, exist_ok=True)
     gcc = f"{ARM_PREFIX}gcc"
     obj = wdir / f"{spec.name}.o"
-    _run([gcc, *TARGET_CFLAGS, "-I", str(spec.module_dir), "-c", str(spec.c_file), "-o", str(obj)],
+    _run([gcc, *TARGET_CFLAGS, "-I", str(spec.dir), "-c", str(spec.c_file), "-o", str(obj)],
          f"compiling {spec.c_file.name}")
     info_c = wdir / "tpgen_cost_info.c"
     info_c.write_text(
@@ -164,7 +163,7 @@ def build_cost_image(module_dir: str | os.PathLike, work_dir: str | os.PathLike)
         f"const uint32_t tpgen_cost_info[2] = {{ (uint32_t)sizeof({spec.name}_state_t), "
         f"(uint32_t)({spec.name.upper()}_NX) }};\n")
     info_o = wdir / "tpgen_cost_info.o"
-    _run([gcc, *TARGET_CFLAGS, "-I", str(spec.module_dir), "-c", str(info_c), "-o", str(info_o)],
+    _run([gcc, *TARGET_CFLAGS, "-I", str(spec.dir), "-c", str(info_c), "-o", str(info_o)],
          "compiling the size probe")
     ld = wdir / "cost.ld"
     ld.write_text(_LINKER_SCRIPT)

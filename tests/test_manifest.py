@@ -1,0 +1,87 @@
+"""The one reader of manifest.json: typed, validated, and it refuses stale modules."""
+
+import json
+import shutil
+from pathlib import Path
+
+import pytest
+
+from tpgen.manifest import Module, ModuleError, Signal
+
+FIXTURE = Path(__file__).parent / "fixtures" / "pilmod"
+
+
+@pytest.fixture
+def copy_of(dsp_dir, tmp_path):
+    d = tmp_path / "dc_servo"
+    shutil.copytree(dsp_dir, d)
+    return d
+
+
+def test_generated_module_is_typed(dsp_dir):
+    m = Module.from_dir(dsp_dir, target="dsp")
+    assert (m.name, m.target, m.nx, m.sample_period_ns) == ("dc_servo", "dsp", 3, 50000)
+    assert [s.name for s in m.inputs] == ["theta", "omega", "current"]
+    assert isinstance(m.output, Signal) and m.output.frac_bits == 16
+    assert m.inputs[1].frac_bits == 28 and m.inputs[1].declared_max == 4.0
+    assert m.q_range(1) == (-(2 ** 30), 2 ** 30 - 1)
+    assert m.plan["name"] == "dc_servo" and m.model["name"] == "dc_servo"
+    assert set(m.files) == {"dc_servo.c", "dc_servo.h"}
+
+
+def test_hand_written_module_needs_four_keys():
+    m = Module.from_dir(FIXTURE)
+    assert m.target is None and m.files == {} and m.nx == 3
+    with pytest.raises(ModuleError, match="'plan' missing"):
+        m.plan
+
+
+def test_an_edited_file_is_refused(copy_of, cli):
+    with open(copy_of / "dc_servo.c", "a") as fh:
+        fh.write("/* edited */\n")
+    with pytest.raises(ModuleError, match="edited since tpgen wrote it"):
+        Module.from_dir(copy_of)
+    r = cli("sil", copy_of, "--duration", "0.01")
+    assert r.returncode == 2 and "edited since" in r.stderr
+    assert len(r.stderr.strip().splitlines()) == 1 and r.stdout == ""
+
+
+@pytest.mark.parametrize("damage,match", [
+    (lambda d: (d / "dc_servo.h").unlink(), "missing"),
+    (lambda d: (d / "manifest.json").write_text("{not json"), "not a readable JSON"),
+    (lambda d: (d / "manifest.json").write_text("[]"), "JSON object"),
+    (lambda d: _edit(d, sample_time_s=0), "sample_time_s"),
+    (lambda d: _edit(d, inputs=[]), "inputs"),
+    (lambda d: _edit(d, name="dc-servo"), "C identifier"),
+    (lambda d: _edit(d, files=["dc_servo.c"]), "'files'"),
+])
+def test_malformed_modules_are_one_error(copy_of, damage, match):
+    damage(copy_of)
+    with pytest.raises(ModuleError, match=match):
+        Module.from_dir(copy_of)
+
+
+def _edit(d, **changes):
+    m = json.loads((d / "manifest.json").read_text())
+    m.update(changes)
+    (d / "manifest.json").write_text(json.dumps(m))
+
+
+def test_target_is_checked(cli, tmp_path):
+    out = tmp_path / "h"
+    assert cli("emit", "--target", "host", "-o", out).returncode == 0
+    with pytest.raises(ModuleError, match="need 'dsp'"):
+        Module.from_dir(out, target="dsp")
+    assert Module.from_dir(out, target=("dsp", "host")).target == "host"
+    r = cli("pil", out)
+    assert r.returncode == 2 and "module target is 'host'" in r.stderr
+
+
+def test_plant_module(tmp_path):
+    from tpgen.config import load_config
+    from tpgen.plant import emit_plant
+    emit_plant(load_config(), tmp_path / "p")
+    m = Module.from_dir(tmp_path / "p", target="plant")
+    assert m.c_file.name == "dc_servo_plant.c" and m.inputs == () and m.output is None
+    with pytest.raises(ModuleError, match="need 'dsp'"):
+        Module.from_dir(tmp_path / "p", target="dsp")

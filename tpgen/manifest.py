@@ -1,0 +1,239 @@
+"""Emit stage: the description of an emitted module — the one reader of ``manifest.json``.
+
+``tpgen emit`` writes ``DIR/manifest.json`` beside the generated files; everything that
+later reads a module (the cffi build, SIL, the firmware build, the target cost, PIL, the
+CLI) goes through :meth:`Module.from_dir`, which parses and validates it once and
+returns typed signal formats. A bad, incomplete or stale module (a file edited since
+tpgen wrote it) is one :class:`ModuleError`, which the CLI reports as one line.
+
+A hand-written controller that follows the generated API can be built into firmware
+with a manifest of four keys: ``name``, ``sample_time_s``, ``inputs`` and ``output``
+(signals with ``name``, ``frac_bits``, ``min``, ``max``; optional ``unit``,
+``word_bits``). Generated modules also carry ``target``, ``files`` (name → SHA-256),
+``plan``, ``model`` and the rest of what emit wrote (:attr:`Module.raw`).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+import re
+from dataclasses import dataclass
+from pathlib import Path
+
+from .errors import InputError
+
+__all__ = ["Signal", "Module", "ModuleError", "TARGETS"]
+
+TARGETS = ("dsp", "host", "plant")
+_C_IDENT = re.compile(r"^[A-Za-z_][A-Za-z0-9_]*$")
+_SIGNAL_KEYS = ("name", "frac_bits", "min", "max")
+
+
+class ModuleError(InputError):
+    """An emitted module is missing, malformed, incomplete or edited since emit."""
+
+
+@dataclass(frozen=True)
+class Signal:
+    """One signal of a module: a state input x[j] or the output u.
+
+    ``frac_bits`` is the Q format's fraction (value = word · 2^−frac_bits); ``min`` and
+    ``max`` the representable range, ``declared_min``/``declared_max`` the range the
+    config declared (generated modules).
+    """
+
+    name: str
+    unit: str
+    frac_bits: int
+    word_bits: int
+    min: float
+    max: float
+    declared_min: float | None = None
+    declared_max: float | None = None
+
+    def q_range(self) -> tuple[int, int]:
+        """The integer range: ``(ceil(min·2^f), floor(max·2^f))`` clipped to int32."""
+        f = self.frac_bits
+        lo = max(-(2 ** 31), min(2 ** 31 - 1, math.ceil(self.min * 2.0 ** f)))
+        hi = max(-(2 ** 31), min(2 ** 31 - 1, math.floor(self.max * 2.0 ** f)))
+        return lo, hi
+
+    def to_dict(self) -> dict:
+        return {"name": self.name, "unit": self.unit, "frac_bits": self.frac_bits,
+                "word_bits": self.word_bits, "min": self.min, "max": self.max}
+
+
+@dataclass(frozen=True)
+class Module:
+    """A validated emitted (or hand-written) module.
+
+    Attributes
+    ----------
+    dir : Path
+        The module's folder (resolved).
+    name : str
+        C prefix of every symbol.
+    target : str or None
+        "dsp", "host" or "plant"; None for a hand-written controller.
+    sample_time_s : float
+    inputs : tuple of Signal
+        The state inputs (empty for a plant).
+    output : Signal or None
+        The command u (None for a plant).
+    files : dict
+        Generated file name → SHA-256 ({} for a hand-written module).
+    raw : dict
+        The manifest as read.
+    """
+
+    dir: Path
+    name: str
+    target: str | None
+    sample_time_s: float
+    inputs: tuple
+    output: Signal | None
+    files: dict
+    raw: dict
+
+    @classmethod
+    def from_dir(cls, path, *, target: str | tuple | None = None) -> "Module":
+        """Read and validate ``path/manifest.json`` and the module's files.
+
+        Parameters
+        ----------
+        path : path-like
+            The module's folder.
+        target : str or tuple of str, optional
+            The target(s) the caller needs; any other is an error.
+
+        Raises
+        ------
+        ModuleError
+            No or invalid manifest; a name that is not a C identifier; the wrong target;
+            missing or malformed signals; a non-positive sample time; a missing file; a
+            file whose SHA-256 differs from the manifest's (edited since emit); a header
+            whose ``<NAME>_NX`` disagrees with the inputs.
+        """
+        d = Path(path).resolve()
+        mpath = d / "manifest.json"
+        try:
+            data = json.loads(mpath.read_text())
+        except FileNotFoundError:
+            raise ModuleError(str(path), "not an emitted module (no manifest.json); run "
+                              "`tpgen emit --target dsp` first") from None
+        except (OSError, UnicodeDecodeError, ValueError) as exc:
+            raise ModuleError(str(mpath), f"not a readable JSON manifest: {exc}") from None
+        if not isinstance(data, dict):
+            raise ModuleError(str(mpath), "must be a JSON object")
+        name = data.get("name")
+        if not isinstance(name, str) or not _C_IDENT.match(name):
+            raise ModuleError(str(mpath), f"'name' must be a C identifier, got {name!r}")
+        tgt = data.get("target")
+        if tgt is not None and tgt not in TARGETS:
+            raise ModuleError(str(mpath), f"unknown target {tgt!r}")
+        wanted = (target,) if isinstance(target, str) else target
+        if wanted is not None and (tgt or "dsp") not in wanted:
+            raise ModuleError(str(path), f"module target is {tgt!r}, need "
+                              f"{' or '.join(repr(w) for w in wanted)}")
+        ts = data.get("sample_time_s")
+        if isinstance(ts, bool) or not isinstance(ts, (int, float)) or not ts > 0:
+            raise ModuleError(str(mpath), f"'sample_time_s' must be > 0, got {ts!r}")
+        inputs: tuple = ()
+        output = None
+        if tgt != "plant":
+            raw_in = data.get("inputs")
+            if not isinstance(raw_in, list) or not raw_in:
+                raise ModuleError(str(mpath), "'inputs' must be a non-empty list")
+            inputs = tuple(_signal(s, mpath) for s in raw_in)
+            if not isinstance(data.get("output"), dict):
+                raise ModuleError(str(mpath), "'output' missing")
+            output = _signal(data["output"], mpath)
+        files = data.get("files") or {}
+        if not isinstance(files, dict):
+            raise ModuleError(str(mpath), "'files' must map file names to SHA-256")
+        mod = cls(dir=d, name=name, target=tgt, sample_time_s=float(ts), inputs=inputs,
+                  output=output, files=dict(files), raw=data)
+        mod._check_files()
+        return mod
+
+    # -- derived ------------------------------------------------------------------------
+
+    @property
+    def nx(self) -> int:
+        return len(self.inputs)
+
+    @property
+    def c_file(self) -> Path:
+        return self.dir / (f"{self.name}_plant.c" if self.target == "plant" else
+                           f"{self.name}.c")
+
+    @property
+    def h_file(self) -> Path:
+        return self.dir / (f"{self.name}_plant.h" if self.target == "plant" else
+                           f"{self.name}.h")
+
+    @property
+    def sample_period_ns(self) -> int:
+        """The sample time rounded to whole nanoseconds."""
+        return int(round(self.sample_time_s * 1e9))
+
+    @property
+    def plan(self) -> dict:
+        """The fixed-point plan the module was rendered from (generated dsp/host)."""
+        return self._required("plan")
+
+    @property
+    def model(self) -> dict:
+        """The resolved config the module was generated from."""
+        return self._required("model")
+
+    def q_range(self, j: int) -> tuple[int, int]:
+        """The integer range of x[j]."""
+        return self.inputs[j].q_range()
+
+    def _required(self, key: str):
+        if key not in self.raw:
+            raise ModuleError(str(self.dir / "manifest.json"), f"'{key}' missing: not a "
+                              "module generated by tpgen emit")
+        return self.raw[key]
+
+    def _check_files(self) -> None:
+        for p in (self.c_file, self.h_file):
+            if not p.is_file():
+                raise ModuleError(str(p), "missing: the module is incomplete")
+        for fname, sha in sorted(self.files.items()):
+            p = self.dir / fname
+            try:
+                got = hashlib.sha256(p.read_bytes()).hexdigest()
+            except OSError:
+                raise ModuleError(str(p), "missing: the module is incomplete") from None
+            if got != sha:
+                raise ModuleError(str(p), "edited since tpgen wrote it (its SHA-256 "
+                                  "differs from the manifest's): emit the module again")
+        if self.target != "plant":
+            up = self.name.upper()
+            m = re.search(rf"#\s*define\s+{up}_NX\s+\(?\s*(\d+)", self.h_file.read_text())
+            if m and int(m.group(1)) != self.nx:
+                raise ModuleError(str(self.h_file), f"{up}_NX = {m.group(1)} but the "
+                                  f"manifest lists {self.nx} inputs")
+
+
+def _signal(s, mpath) -> Signal:
+    if not isinstance(s, dict):
+        raise ModuleError(str(mpath), f"a signal must be an object, got {s!r}")
+    missing = [k for k in _SIGNAL_KEYS if k not in s]
+    if missing:
+        raise ModuleError(str(mpath), f"signal {s.get('name')!r} lacks {missing}")
+    try:
+        return Signal(name=str(s["name"]), unit=str(s.get("unit", "")),
+                      frac_bits=int(s["frac_bits"]), word_bits=int(s.get("word_bits", 32)),
+                      min=float(s["min"]), max=float(s["max"]),
+                      declared_min=(None if s.get("declared_min") is None
+                                    else float(s["declared_min"])),
+                      declared_max=(None if s.get("declared_max") is None
+                                    else float(s["declared_max"])))
+    except (TypeError, ValueError):
+        raise ModuleError(str(mpath), f"signal {s.get('name')!r} has a non-numeric "
+                          "format") from None
