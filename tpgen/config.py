@@ -76,12 +76,6 @@ PRESETS: dict[str, dict] = {
 
 _SECTIONS = ("name", "motor", "friction", "tp", "control", "fixedpoint", "simulation")
 _REQUIRED = ("name", "motor", "friction", "tp", "control")
-_FRICTION_REQUIRED = {
-    "coulomb": ("Fc",), "viscous": ("Fv",), "coulomb-viscous": ("Fc", "Fv"),
-    "stribeck-exp": ("Fc", "Fs", "Fv", "ws", "delta"),
-    "stribeck-lorentz": ("Fc", "Fs", "Fv", "ws"),
-}
-_FRICTION_OPTIONAL = {"coulomb": ("Fs",), "coulomb-viscous": ("delta",)}
 
 
 @dataclass(frozen=True)
@@ -338,9 +332,9 @@ def _choice(table: dict, section: str, key: str, choices, default=None) -> str:
 
 def _friction(t: dict) -> dict:
     model = _choice(t, "friction", "model", tuple(FRICTION_MODELS))
-    params = _FRICTION_REQUIRED[model] + _FRICTION_OPTIONAL.get(model, ())
-    _only(t, "friction", ("model",) + params + ("sign", "sign_gain"),
-          required=_FRICTION_REQUIRED[model])
+    spec = FRICTION_MODELS[model]          # the model's required and optional parameters
+    params = spec.params
+    _only(t, "friction", ("model",) + params + ("sign", "sign_gain"), required=spec.required)
     out: dict = {"model": model}
     for k in params:
         if k in t:

@@ -16,7 +16,8 @@ import numpy as np
 
 from .errors import DesignError
 
-__all__ = ["TPController", "place", "design", "design_lmi", "blend_gain", "control_law"]
+__all__ = ["TPController", "place", "design", "design_lmi", "blend_gain", "control_law",
+           "control_law_batch"]
 
 
 @dataclass
@@ -201,7 +202,26 @@ def design_lmi(model, spec, u_max: float) -> TPController:
 
 
 def blend_gain(model, ctrl: TPController, p) -> np.ndarray:
-    """K(p) = Σ_r ∏_n w_{n,i_n}(p_n) K_{i_1…i_N}: the blended gain (m, k)."""
+    """The blended gain K(p) at one point.
+
+    Parameters
+    ----------
+    model : TPModel
+    ctrl : TPController
+    p : array_like, shape (N,)
+        The scheduling parameters.
+
+    Returns
+    -------
+    K : ndarray, shape (m, k)
+
+    Notes
+    -----
+    .. math:: K(p) = \\sum_{i_1 \\ldots i_N} \\prod_n w_{n,i_n}(p_n)\\, K_{i_1 \\ldots i_N}
+
+    with the model's weights (:meth:`TPModel.weight`: linear between grid points,
+    clamped outside the domain).
+    """
     out = ctrl.gains
     for w in model.weight(p):
         out = np.tensordot(w, out, axes=([0], [0]))
@@ -209,6 +229,63 @@ def blend_gain(model, ctrl: TPController, p) -> np.ndarray:
 
 
 def control_law(model, ctrl: TPController, p, x) -> np.ndarray:
-    """u = sat(−K(p) x, ±u_max)."""
+    """The TP control law at one point: the reference every other form is tested against.
+
+    Parameters
+    ----------
+    model : TPModel
+    ctrl : TPController
+    p : array_like, shape (N,)
+        The scheduling parameters.
+    x : array_like, shape (k,)
+        The state.
+
+    Returns
+    -------
+    u : ndarray, shape (m,)
+
+    Notes
+    -----
+    .. math:: u = \\operatorname{sat}_{\\pm u_{max}}\\big(-K(p)\\, x\\big)
+
+    with K(p) from :func:`blend_gain`. :func:`control_law_batch` is its batch form,
+    :func:`tpgen.sil.float_control_batch` the servo's (scheduled by
+    :data:`tpgen.servo.SCHED`) and :func:`tpgen.simulate.tp_controller` its scalar fast
+    path; ``tests/test_law.py`` holds them to it.
+    """
     u = -blend_gain(model, ctrl, p) @ np.asarray(x, dtype=float)
+    return np.clip(u, -ctrl.u_max, ctrl.u_max)
+
+
+def control_law_batch(model, ctrl: TPController, P, X) -> np.ndarray:
+    """The TP control law (:func:`control_law`) at many points at once.
+
+    Parameters
+    ----------
+    model : TPModel
+    ctrl : TPController
+    P : array_like, shape (M, N)
+        Scheduling parameters, one row per point.
+    X : array_like, shape (M, k)
+        States, one row per point.
+
+    Returns
+    -------
+    U : ndarray, shape (M, m)
+        ``U[i] = control_law(model, ctrl, P[i], X[i])``.
+
+    Notes
+    -----
+    .. math:: U_i = \\operatorname{sat}_{\\pm u_{max}}\\Big(-\\sum_{i_1 \\ldots i_N}
+              \\prod_n w_{n,i_n}(P_{in})\\, K_{i_1 \\ldots i_N} X_i\\Big)
+
+    The gains are contracted with the weights (:meth:`TPModel.weights_batch`) mode by
+    mode, as :func:`blend_gain` does for one point.
+    """
+    X = np.asarray(X, dtype=float)
+    ws = model.weights_batch(np.asarray(P, dtype=float).reshape(X.shape[0], model.n_params))
+    K = np.tensordot(ws[0], ctrl.gains, axes=([1], [0]))          # (M, I_2, ..., m, k)
+    for w in ws[1:]:
+        K = np.einsum("ri,ri...->r...", w, K)                     # (M, m, k) at the end
+    u = -np.einsum("rjk,rk->rj", K, X)
     return np.clip(u, -ctrl.u_max, ctrl.u_max)

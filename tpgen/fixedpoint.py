@@ -39,7 +39,7 @@ import numpy as np
 
 from .errors import FixedPointError
 from .lut import plan_layout
-from .servo import STATE_NAMES, STATE_UNITS
+from .servo import SCHED, STATE_NAMES, STATE_UNITS
 
 __all__ = ["FixedPointPlan", "make_plan", "default_ranges", "prove", "WEIGHT_FRAC",
            "INPUT_WORD_BITS", "LUT_MAX_BYTES", "LUT_TARGET_ERROR"]
@@ -150,7 +150,7 @@ def make_plan(cfg, model, ctrl, ranges: dict | None = None) -> FixedPointPlan:
     Parameters
     ----------
     cfg : Config
-    model : TPModel (1 scheduling parameter, ω = state 1)
+    model : TPModel (scheduled as :data:`tpgen.servo.SCHED`: one parameter, ω = state 1)
     ctrl : TPController
     ranges : dict, optional
         state name → (min, max); missing states take :func:`default_ranges` (which the
@@ -161,7 +161,7 @@ def make_plan(cfg, model, ctrl, ranges: dict | None = None) -> FixedPointPlan:
     FixedPointError
         A range cannot be represented, or no accumulator format passes the proof.
     """
-    if model.n_params != 1:
+    if model.n_params != len(SCHED):
         raise FixedPointError("tp", "the servo is scheduled by one parameter (ω)")
     R = int(np.prod(model.vertices.shape[:-2]))
     K = ctrl.gains.reshape(R, -1, ctrl.gains.shape[-1])
@@ -171,7 +171,7 @@ def make_plan(cfg, model, ctrl, ranges: dict | None = None) -> FixedPointPlan:
     rng.update({k: list(v) for k, v in (ranges or {}).items()})
     rng.update({k: list(v) for k, v in cfg.fixedpoint.ranges.items()})
     signals = [{"name": n, "unit": u, "range": rng[n]} for n, u in zip(STATE_NAMES, STATE_UNITS)]
-    return plan_controller(cfg.name, model, K[:, 0, :], sched=[1], signals=signals,
+    return plan_controller(cfg.name, model, K[:, 0, :], sched=list(SCHED), signals=signals,
                            u_max=cfg.control.u_max, sample_time=cfg.control.sample_time,
                            rounding=cfg.fixedpoint.rounding, overflow=cfg.fixedpoint.overflow)
 

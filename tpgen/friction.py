@@ -16,16 +16,50 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-__all__ = ["FRICTION_MODELS", "Friction", "smooth_sign", "friction_torque",
+__all__ = ["FRICTION_MODELS", "FrictionModel", "Friction", "smooth_sign", "friction_torque",
            "equivalent_viscosity"]
 
-#: Model names and the parameters each one uses (besides ``sign_gain``).
-FRICTION_MODELS: dict[str, tuple[str, ...]] = {
-    "coulomb": ("Fc", "Fs"),
-    "viscous": ("Fv",),
-    "coulomb-viscous": ("Fc", "Fv", "delta"),
-    "stribeck-exp": ("Fc", "Fs", "Fv", "ws", "delta"),
-    "stribeck-lorentz": ("Fc", "Fs", "Fv", "ws"),
+
+@dataclass(frozen=True)
+class FrictionModel:
+    """One friction model's entry in :data:`FRICTION_MODELS`.
+
+    Attributes
+    ----------
+    required : tuple of str
+        The :class:`Friction` parameters a config must give (besides ``sign`` and
+        ``sign_gain``).
+    optional : tuple of str
+        The parameters it may give; an omitted one keeps :class:`Friction`'s default.
+    formula : str
+        τ_f(ω) as plain text (``w`` for ω, ``sgn`` the exact or smooth sign), as the
+        generated plant's header prints it.
+    """
+
+    required: tuple[str, ...]
+    optional: tuple[str, ...]
+    formula: str
+
+    @property
+    def params(self) -> tuple[str, ...]:
+        """Every parameter the model uses: required, then optional."""
+        return self.required + self.optional
+
+
+#: The one table of the friction models: per model its parameters and its formula
+#: (config validation, the generated plant's documentation and the tests read it).
+#: :func:`friction_torque` computes these formulas, the scalar fast path
+#: :func:`tpgen.simulate.scalar_friction` and the C plant (``templates/plant.c.j2``)
+#: repeat them and are tested against it (``tests/test_law.py``).
+FRICTION_MODELS: dict[str, FrictionModel] = {
+    "coulomb": FrictionModel(("Fc",), ("Fs",), "Fc sgn(w)"),
+    "viscous": FrictionModel(("Fv",), (), "Fv w"),
+    "coulomb-viscous": FrictionModel(("Fc", "Fv"), ("delta",),
+                                     "(Fc + Fv |w|^delta) sgn(w)"),
+    "stribeck-exp": FrictionModel(("Fc", "Fs", "Fv", "ws", "delta"), (),
+                                  "(Fc + (Fs - Fc) exp(-|w/ws|^delta)) sgn(w) + Fv w"),
+    "stribeck-lorentz": FrictionModel(("Fc", "Fs", "Fv", "ws"), (),
+                                      "(Fc + (Fs - Fc) / (1 + (w/ws)^2)) sgn(w) + Fv w"),
 }
 
 # Below this |k w / 2| the series of tanh(x)/x is used: its first dropped term is
@@ -140,6 +174,12 @@ def friction_torque(fr: Friction, w, applied=None):
     stribeck-exp (6)     τ = (Fc + (Fs − Fc) e^(−|ω/ωs|^δ)) sgn(ω) + Fv ω
     stribeck-lorentz (7) τ = (Fc + (Fs − Fc)/(1 + (ω/ωs)²)) sgn(ω) + Fv ω
     ===================  =====================================================
+
+    (:data:`FRICTION_MODELS` holds the same formulas as text.) sgn is
+    :func:`smooth_sign`; both signs are 0 at ω = 0, so every model gives τ = 0 there,
+    except ``coulomb`` with the exact sign and ``applied``. This is the reference of
+    the plant's friction: :func:`tpgen.simulate.scalar_friction` and the C plant
+    compute the same formulas (without ``applied``).
     """
     w = np.asarray(w, dtype=float)
     s = smooth_sign(w, fr.sign_gain)

@@ -10,7 +10,6 @@ that whole SIL runs and parameter sweeps execute in C.
 from __future__ import annotations
 
 import hashlib
-import json
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -19,19 +18,14 @@ import numpy as np
 from . import __version__
 from .build import cache_dir, load_extension
 from .emit import _env, emit_files
+from .friction import FRICTION_MODELS
+from .manifest import Module
 from .simulate import rk4_substeps
 
 __all__ = ["PARAM_NAMES", "plant_params", "render_plant", "emit_plant", "plant_module_dir",
            "CompiledPlant", "CompiledLoop"]
 
 PARAM_NAMES = ("J", "Kt", "Ke", "Ra", "La", "Fc", "Fs", "Fv", "ws", "delta", "sign_gain", "Ts")
-_DOC = {
-    "coulomb": "Fc sgn(w)",
-    "viscous": "Fv w",
-    "coulomb-viscous": "(Fc + Fv |w|^delta) sgn(w)",
-    "stribeck-exp": "(Fc + (Fs - Fc) exp(-|w/ws|^delta)) sgn(w) + Fv w",
-    "stribeck-lorentz": "(Fc + (Fs - Fc) / (1 + (w/ws)^2)) sgn(w) + Fv w",
-}
 
 
 def plant_params(cfg) -> dict:
@@ -49,7 +43,8 @@ def render_plant(cfg) -> dict:
     ctx = {"name": cfg.name, "NAME": cfg.name.upper(), "generator_version": __version__,
            "model_sha256": cfg.sha256(), "sample_time_s": cfg.control.sample_time,
            "substeps": rk4_substeps(cfg.control.sample_time), "friction_model": fr.model,
-           "friction_doc": _DOC[fr.model], "smooth_sign": fr.sign_gain is not None,
+           "friction_doc": FRICTION_MODELS[fr.model].formula,
+           "smooth_sign": fr.sign_gain is not None,
            "p": {k: repr(float(v)) for k, v in plant_params(cfg).items()}}
     env = _env()
     return {f"{cfg.name}_plant.h": env.get_template("plant.h.j2").render(ctx).encode(),
@@ -86,14 +81,6 @@ def _plant_decls(name: str) -> str:
             f"void {name}_plant_step({name}_plant_t *pl, double u);\n")
 
 
-def _plant_files(plant_dir):
-    m = json.loads((Path(plant_dir) / "manifest.json").read_text())
-    if m.get("target") != "plant":
-        raise ValueError(f"{plant_dir}: not a plant module")
-    n = m["name"]
-    return m, Path(plant_dir) / f"{n}_plant.c", Path(plant_dir) / f"{n}_plant.h"
-
-
 def _set_params(ffi, name, params: dict):
     p = ffi.new(f"{name}_plant_params_t *")
     for k in PARAM_NAMES:
@@ -112,11 +99,11 @@ class CompiledPlant:
 
     @classmethod
     def load(cls, plant_dir, params: dict | None = None):
-        m, src, hdr = _plant_files(plant_dir)
-        name = m["name"]
-        mod = load_extension(f"{name}_plant", [src], [hdr], _plant_decls(name),
-                             f'#include "{name}_plant.h"\n', libraries=("m",))
-        return cls(name=name, params=dict(params or m["params"]), ffi=mod.ffi, lib=mod.lib)
+        m = Module.from_dir(plant_dir, target="plant")
+        mod = load_extension(f"{m.name}_plant", [m.c_file], [m.h_file], _plant_decls(m.name),
+                             f'#include "{m.name}_plant.h"\n', libraries=("m",))
+        return cls(name=m.name, params=dict(params or m.raw["params"]), ffi=mod.ffi,
+                   lib=mod.lib)
 
     def stepper(self):
         """A fast closure ``advance(state3, u) -> state3`` (one sample, u held)."""
@@ -140,13 +127,14 @@ class CompiledLoop:
     """Controller module + compiled plant + loop driver, in one cffi extension."""
 
     def __init__(self, module_dir, plant_dir):
-        from .build import _read_module
-        manifest, src, hdr = _read_module(module_dir)
-        pm, psrc, phdr = _plant_files(plant_dir)
-        self.manifest, self.plant_manifest = manifest, pm
-        name, pname = manifest["name"], pm["name"]
+        mod = Module.from_dir(module_dir, target=("dsp", "host"))
+        pmod = Module.from_dir(plant_dir, target="plant")
+        manifest, src, hdr = mod.raw, mod.c_file, mod.h_file
+        psrc, phdr = pmod.c_file, pmod.h_file
+        self.manifest, self.plant_manifest = manifest, pmod.raw
+        name, pname = mod.name, pmod.name
         self.name, self.pname = name, pname
-        self.target = manifest.get("target", "dsp")
+        self.target = mod.target or "dsp"
         fixed = self.target == "dsp"
         ctx = {"name": name, "plant_name": pname, "target": self.target, "fixed": fixed,
                "generator_version": __version__}

@@ -24,11 +24,14 @@ import numpy as np
 
 from .friction import Friction, equivalent_viscosity, friction_torque
 
-__all__ = ["Motor", "Servo", "STATE_NAMES", "STATE_UNITS", "servo_matrices", "servo_lpv",
-           "plant_rhs"]
+__all__ = ["Motor", "Servo", "STATE_NAMES", "STATE_UNITS", "SCHED", "servo_matrices",
+           "servo_lpv", "plant_rhs"]
 
 STATE_NAMES = ("theta", "omega", "current")
 STATE_UNITS = ("rad", "rad/s", "A")
+#: The scheduling map: TP parameter n of :func:`servo_lpv` is state ``SCHED[n]``
+#: (the servo has one parameter, ω = state 1), so ``P = X[:, list(SCHED)]``.
+SCHED = (1,)
 
 
 @dataclass(frozen=True)

@@ -22,14 +22,16 @@ import json
 import math
 import time
 from dataclasses import dataclass, field
-from pathlib import Path
 
 import numpy as np
 
 from . import bitexact
 from .build import cache_dir, load_module
 from .config import config_from_dict
+from .design import control_law_batch
+from .manifest import Module
 from .pipeline import design_servo, emit_servo, linear_variant
+from .servo import SCHED
 from .simulate import loop_verdict, plant_function, rk4, rk4_substeps, run_case
 
 __all__ = ["SilResult", "SweepResult", "SIL_CASES", "run_sil", "run_sweep", "sil_module",
@@ -81,30 +83,47 @@ class SilResult:
 
 
 def float_control_batch(model, ctrl, X) -> np.ndarray:
-    """The float TP controller u = sat(−Σ w_r(ω) K_r x) for many states X (M, 3)."""
+    """The servo's float TP controller at many states.
+
+    Parameters
+    ----------
+    model : TPModel
+        The servo's TP model (scheduled as :data:`tpgen.servo.SCHED`).
+    ctrl : TPController
+        Single-input gains.
+    X : array_like, shape (M, 3)
+        States (θ, ω, i).
+
+    Returns
+    -------
+    u : ndarray, shape (M,)
+
+    Notes
+    -----
+    .. math:: u = \\operatorname{sat}_{\\pm u_{max}}\\big(-K(p)\\, x\\big),
+              \\quad p_n = x_{\\mathrm{SCHED}[n]}
+
+    :func:`tpgen.design.control_law_batch` with the parameters taken from the states.
+    """
     X = np.asarray(X, dtype=float)
-    W = model.weights_batch(X[:, 1:2])[0]                          # (M, R)
-    Kr = ctrl.gains.reshape(W.shape[1], -1)                         # (R, nx)
-    u = -np.einsum("mr,rj,mj->m", W, Kr, X)
-    return np.clip(u, -ctrl.u_max, ctrl.u_max)
+    return control_law_batch(model, ctrl, X[:, list(SCHED)], X)[:, 0]
 
 
 def sil_module(module_dir, case: str):
     """The loaded C module and the designed controller it implements for ``case``."""
-    mdir = Path(module_dir)
-    manifest = json.loads((mdir / "manifest.json").read_text())
-    cfg = config_from_dict(manifest["model"])
+    m = Module.from_dir(module_dir, target=("dsp", "host"))
+    cfg = config_from_dict(m.model)
     d = design_servo(cfg)
     if case == "nm-tp":
-        return load_module(mdir), d
+        return load_module(m.dir), d
     lf = linear_variant(d)
     # keyed by what the variant derives from (not the whole manifest, which
     # `tpgen firmware` annotates)
-    key = hashlib.sha256(json.dumps([manifest["files"], manifest["model_sha256"],
-                                     manifest["plan"]], sort_keys=True).encode()).hexdigest()[:16]
+    key = hashlib.sha256(json.dumps([m.files, m.raw["model_sha256"], m.plan],
+                                    sort_keys=True).encode()).hexdigest()[:16]
     out = cache_dir() / "variants" / f"{lf.cfg.name}-{key}"
     if not (out / "manifest.json").exists():
-        emit_servo(lf, manifest.get("target", "dsp"), out, force=True)
+        emit_servo(lf, m.target or "dsp", out, force=True)
     return load_module(out), lf
 
 
@@ -260,15 +279,15 @@ def run_sweep(module_dir, runs: int, *, duration: float = 1.0, seed: int = 0,
     """
     from .plant import CompiledLoop, plant_module_dir, plant_params
 
-    mdir = Path(module_dir)
-    manifest = json.loads((mdir / "manifest.json").read_text())
-    cfg = config_from_dict(manifest["model"])
+    m = Module.from_dir(module_dir, target="dsp")
+    mdir = m.dir
+    cfg = config_from_dict(m.model)
     hdir = cache_dir() / "variants" / f"{cfg.name}-host-{cfg.sha256()[:16]}"
     if not (hdir / "manifest.json").exists():
         emit_servo(design_servo(cfg), "host", hdir, force=True, plan=None)
     pdir = plant_module_dir(cfg)
     c_loop, h_loop = CompiledLoop(mdir, pdir), CompiledLoop(hdir, pdir)
-    plan = manifest["plan"]
+    plan = m.plan
     steps = int(round(duration / cfg.control.sample_time))
     T = steps * cfg.control.sample_time
     rng = np.random.default_rng(seed)

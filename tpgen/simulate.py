@@ -32,7 +32,7 @@ from scipy.integrate import solve_ivp
 
 from .design import TPController
 from .friction import Friction
-from .servo import STATE_NAMES, Servo
+from .servo import SCHED, STATE_NAMES, Servo
 
 __all__ = ["CASES", "SimResult", "scalar_friction", "plant_function", "lf_controller",
            "tp_controller", "simulate", "run_case", "rk4_substeps", "MAX_SUBSTEP",
@@ -141,15 +141,42 @@ def loop_verdict(x, u, x0, u_max: float, duration: float, *,
 
 
 def scalar_friction(fr: Friction):
-    """τ_f(ω) for one Python float (fast path of :func:`tpgen.friction.friction_torque`)."""
+    """The friction torque τ_f(ω) as a closure on one Python float.
+
+    The fast path of :func:`tpgen.friction.friction_torque` (the reference) for the
+    inner loop of the Python RK4 plant, written in the operation order of the C plant
+    (``templates/plant.c.j2``), so that the two plants agree bit for bit.
+
+    Parameters
+    ----------
+    fr : Friction
+
+    Returns
+    -------
+    tau : callable
+        ``tau(w) -> float`` [N·m].
+
+    Notes
+    -----
+    The formulas of :data:`tpgen.friction.FRICTION_MODELS`, e.g. for the Lorentzian
+    Stribeck model
+
+    .. math:: \\tau_f(\\omega) = \\Big(F_c + \\frac{F_s - F_c}{1 + (\\omega/\\omega_s)^2}\\Big)
+              \\operatorname{sgn}(\\omega) + F_v\\,\\omega,
+
+    with sgn(ω) = tanh(kω/2) (smooth) or the exact sign, 0 at ω = 0 (as the reference
+    and the C plant; the static friction at rest that ``friction_torque(...,
+    applied=...)`` models for ``coulomb`` is not part of the plant). ``tests/test_law.py``
+    compares it with the reference for every model and both signs.
+    """
     k2 = None if fr.sign_gain is None else 0.5 * fr.sign_gain
     Fc, Fs, Fv, ws, d = fr.Fc, fr.Fs, fr.Fv, fr.ws, fr.delta
-    tanh, exp, copysign = math.tanh, math.exp, math.copysign
+    tanh, exp = math.tanh, math.exp
 
     def sgn(w):
         if k2 is not None:
             return tanh(k2 * w)
-        return 0.0 if w == 0.0 else copysign(1.0, w)
+        return 1.0 if w > 0.0 else (-1.0 if w < 0.0 else 0.0)     # as the C plant
 
     m = fr.model
     if m == "coulomb":
@@ -160,7 +187,8 @@ def scalar_friction(fr: Friction):
         return lambda w: (Fc + Fv * abs(w) ** d) * sgn(w)
     if m == "stribeck-exp":
         return lambda w: (Fc + (Fs - Fc) * exp(-abs(w / ws) ** d)) * sgn(w) + Fv * w
-    return lambda w: (Fc + (Fs - Fc) / (1.0 + (w / ws) ** 2)) * sgn(w) + Fv * w
+    # (w/ws)*(w/ws) as in C: (w/ws)**2 calls pow(), which is not always the product
+    return lambda w: (Fc + (Fs - Fc) / (1.0 + (w / ws) * (w / ws))) * sgn(w) + Fv * w
 
 
 def plant_function(servo: Servo, linear_A=None, linear_B=None):
@@ -199,11 +227,40 @@ def lf_controller(K, u_max: float):
 
 
 def tp_controller(model, ctrl: TPController):
-    """Blended TP feedback u = sat(−(Σ w_r(ω) K_r) x) for the servo's 1-D TP model."""
-    if model.n_params != 1:
+    """The servo's TP control law as a closure on Python floats.
+
+    The fast path of :func:`tpgen.design.control_law` (the reference) for the sampled
+    loop, which calls it every sample: the servo's one parameter is ω (state 1,
+    :data:`tpgen.servo.SCHED`).
+
+    Parameters
+    ----------
+    model : TPModel
+        One scheduling parameter (ω) on a uniform grid.
+    ctrl : TPController
+        Single-input gains.
+
+    Returns
+    -------
+    u : callable
+        ``u(theta, omega, current) -> float`` [V].
+
+    Notes
+    -----
+    .. math:: u = \\operatorname{sat}_{\\pm u_{max}}\\Big(-\\sum_r w_r(\\omega) K_r\\, x\\Big)
+
+    The weights are linear between grid points (clamped outside the domain), so K(ω) is
+    too: the gains blended at every grid point are interpolated instead of the weights.
+    ``tests/test_law.py`` compares it with the reference (inside and outside the domain
+    and on the grid points). A NaN ω gives NaN, as the reference does.
+    """
+    if model.n_params != len(SCHED):
         raise ValueError("the servo controller is scheduled by one parameter (ω)")
     g = model.grid[0]
-    a, h, n = float(g[0]), float(g[1] - g[0]), len(g)
+    # the grid spacing as TPModel.weight computes it: g[1] - g[0] differs in the last
+    # bits, which moves the position mid-grid by 2e-11 of a cell for the preset
+    n = len(g)
+    a, h = float(g[0]), float((g[-1] - g[0]) / (n - 1))
     # gains blended at every grid point: the weights are linear between grid points, so
     # K(ω) is too and interpolating the blended gains is exact
     Kg = np.einsum("gi,imk->gmk", model.grid_weights[0], ctrl.gains)[:, 0, :]
@@ -212,17 +269,17 @@ def tp_controller(model, ctrl: TPController):
 
     def u(th, om, cu):
         pos = (om - a) / h
-        if pos <= 0.0:
-            K0, K1, K2 = Kl[0]
-        elif pos >= n - 1:
-            K0, K1, K2 = Kl[-1]
-        else:
+        if 0.0 < pos < n - 1:
             j = int(pos)
             t = pos - j
             p, q = Kl[j], Kl[j + 1]
             K0 = p[0] + t * (q[0] - p[0])
             K1 = p[1] + t * (q[1] - p[1])
             K2 = p[2] + t * (q[2] - p[2])
+        elif pos >= n - 1:
+            K0, K1, K2 = Kl[-1]
+        else:                                  # pos <= 0, or NaN (u is NaN then)
+            K0, K1, K2 = Kl[0]
         v = -(K0 * th + K1 * om + K2 * cu)
         return u_max if v > u_max else (-u_max if v < -u_max else v)
     return u
