@@ -85,3 +85,30 @@ def test_plant_module(tmp_path):
     assert m.c_file.name == "dc_servo_plant.c" and m.inputs == () and m.output is None
     with pytest.raises(ModuleError, match="need 'dsp'"):
         Module.from_dir(tmp_path / "p", target="dsp")
+
+
+def test_the_recorded_design_is_the_design(preset, dsp_dir):
+    import numpy as np
+    d = Module.from_dir(dsp_dir).designed()
+    assert d.cfg.sha256() == preset.cfg.sha256()
+    assert np.array_equal(d.ctrl.gains, preset.ctrl.gains)
+    assert np.array_equal(d.model.vertices, preset.model.vertices)
+    assert all(np.array_equal(a, b) for a, b in zip(d.model.grid_weights,
+                                                     preset.model.grid_weights))
+    P = np.linspace(-5, 5, 1001)[:, None]
+    assert np.array_equal(d.model.evaluate_batch(P), preset.model.evaluate_batch(P))
+
+
+def test_verification_never_designs_again(dsp_dir, monkeypatch):
+    import tpgen.pipeline
+    from tpgen.pil_loop import representative_inputs
+    from tpgen.sil import run_sil, run_sweep
+
+    def refuse(*a, **k):
+        raise AssertionError("verification re-ran the design")
+    monkeypatch.setattr(tpgen.pipeline, "design_servo", refuse)
+    monkeypatch.setattr(tpgen.pipeline, "_transform", refuse)
+    for case in ("nm-tp", "nm-lf", "lm-lf"):
+        assert run_sil(dsp_dir, case=case, duration=0.05).passed
+    assert run_sweep(dsp_dir, 1, duration=0.05).mismatches == 0
+    assert representative_inputs(dsp_dir).shape[1] == 3

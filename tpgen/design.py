@@ -10,13 +10,15 @@ controller blends them with the model's weighting functions (paper, Case 3):
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+import copy
+import dataclasses
+from dataclasses import dataclass, field
 
 import numpy as np
 
 from .errors import DesignError
 
-__all__ = ["TPController", "place", "design", "design_lmi", "blend_gain", "control_law",
+__all__ = ["TPController", "Designed", "linear_variant", "place", "design", "design_lmi", "blend_gain", "control_law",
            "control_law_batch"]
 
 
@@ -44,6 +46,55 @@ class TPController:
     u_max: float
     method: str = "place"
     lmi: object = None
+
+    def to_dict(self) -> dict:
+        """JSON-serialisable (complex numbers as [re, im]; the LMI solution is not kept)."""
+        def cplx(a):
+            a = np.asarray(a, dtype=complex)
+            return {"shape": list(a.shape), "re": a.real.ravel().tolist(),
+                    "im": a.imag.ravel().tolist()}
+        return {"gain_shape": list(self.gains.shape), "gains": self.gains.ravel().tolist(),
+                "poles": cplx(self.poles), "closed_loop_poles": cplx(self.closed_loop_poles),
+                "u_max": self.u_max, "method": self.method}
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "TPController":
+        def cplx(c):
+            return (np.asarray(c["re"], dtype=float) + 1j * np.asarray(c["im"], dtype=float)
+                    ).reshape(c["shape"])
+        return cls(gains=np.asarray(d["gains"], dtype=float).reshape(d["gain_shape"]),
+                   poles=cplx(d["poles"]), closed_loop_poles=cplx(d["closed_loop_poles"]),
+                   u_max=float(d["u_max"]), method=d["method"])
+
+
+@dataclass
+class Designed:
+    """A config with its TP model and per-vertex controller.
+
+    ``hulls`` (``tp.hull = "auto"``): per hull tried, ``{"hull", "feasible",
+    "max_decay_rate", "capped"}``; the model is the one on the chosen hull.
+    """
+
+    cfg: object
+    model: object
+    ctrl: TPController
+    hulls: list = field(default_factory=list)
+
+
+def linear_variant(d: Designed) -> Designed:
+    """The linear-feedback controller of the published LF cases: vertex 1 and K¹ only,
+    as a one-vertex TP model (weight ≡ 1), named ``<name>_lf``."""
+    m = d.model
+    V1 = m.vertices.reshape((-1,) + m.vertices.shape[-2:])[:1]
+    K1 = d.ctrl.gains.reshape((-1,) + d.ctrl.gains.shape[-2:])[:1]
+    model = dataclasses.replace(m, vertices=V1, ranks=(1,),
+                                grid_weights=[np.ones((len(m.grid[0]), 1))])
+    ctrl = dataclasses.replace(d.ctrl, gains=K1, closed_loop_poles=d.ctrl.closed_loop_poles
+                               .reshape(-1, d.ctrl.closed_loop_poles.shape[-1])[:1])
+    raw = copy.deepcopy(d.cfg.raw)
+    raw["name"] = f"{d.cfg.name}_lf"[:31]
+    cfg = dataclasses.replace(d.cfg, name=raw["name"], raw=raw)
+    return Designed(cfg=cfg, model=model, ctrl=ctrl)
 
 
 def _controllability_rank(A, B) -> int:

@@ -19,8 +19,10 @@ import jinja2
 
 from . import __version__
 from .errors import EmitError
+from .fixedpoint import plan_servo
 
 __all__ = ["TARGETS", "EmitResult", "template_dir", "render", "render_plan", "emit_files",
+           "emit_servo",
            "manifest_for", "manifest_for_plan"]
 
 TARGETS = ("dsp", "host")
@@ -84,6 +86,26 @@ def context_for(plan, target: str, model_sha256: str) -> dict:
 def render(cfg, plan, target: str) -> dict:
     """Render ``<name>.h`` and ``<name>.c`` of a servo config: file name → bytes."""
     return render_plan(plan, target, cfg.sha256())
+
+
+def emit_servo(d, target: str, out_dir, *, force: bool = False, plan=None,
+               certificate: dict | None = None) -> "EmitResult":
+    """Plan (unless ``plan`` is given), render and write the controller module of a
+    designed servo (:class:`tpgen.design.Designed`) for ``target``.
+
+    The manifest records the design itself (``tp_model``: vertices, grid and weights;
+    ``controller``: the vertex gains), so verification reads the law the module
+    implements instead of designing again; ``certificate`` (a
+    :meth:`tpgen.certify.Certificate.summary`) is recorded too.
+    """
+    plan = plan_servo(d) if plan is None else plan
+    files = render(d.cfg, plan, target)
+    manifest = manifest_for(d.cfg, plan, target, files)
+    manifest["tp_model"] = d.model.to_dict()
+    manifest["controller"] = d.ctrl.to_dict()
+    if certificate is not None:
+        manifest["certificate"] = certificate
+    return emit_files(out_dir, files, manifest, force=force)
 
 
 def render_plan(plan, target: str, model_sha256: str) -> dict:

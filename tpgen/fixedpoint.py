@@ -40,6 +40,7 @@ import numpy as np
 from .errors import FixedPointError
 from .lut import plan_layout
 from .servo import SCHED, STATE_NAMES, STATE_UNITS
+from .simulate import run_case
 
 __all__ = ["FixedPointPlan", "make_plan", "default_ranges", "prove", "WEIGHT_FRAC",
            "INPUT_WORD_BITS", "LUT_MAX_BYTES", "LUT_TARGET_ERROR"]
@@ -87,6 +88,11 @@ class FixedPointPlan:
 
     def to_dict(self) -> dict:
         return asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "FixedPointPlan":
+        """The plan of :meth:`to_dict` (a manifest's ``plan``)."""
+        return cls(**d)
 
     @property
     def lut(self) -> dict:
@@ -142,6 +148,23 @@ def default_ranges(cfg, sims=None) -> dict:
 
 def _q(v: float, f: int) -> int:
     return int(np.floor(v * 2.0 ** f + 0.5))
+
+
+def plan_servo(d) -> FixedPointPlan:
+    """The fixed-point plan of a designed servo (:class:`tpgen.design.Designed`), with
+    default ranges from the published cases simulated.
+
+    The ranges a config does not declare come from the three closed-loop cases run as
+    the sampled loop (zero-order hold at the controller's sample time, fixed-step RK4
+    between samples, every sample recorded): the loop the C code runs. Its cost is fixed
+    by the number of samples, whatever the friction: the continuous-control LSODA run
+    chatters at ω = 0 with an exact sign and takes minutes.
+    """
+    sims = []
+    if any(n not in d.cfg.fixedpoint.ranges for n in STATE_NAMES):
+        sims = [run_case(d.cfg, d.model, d.ctrl, c, sampled=True)
+                for c in ("lm-lf", "nm-lf", "nm-tp")]
+    return make_plan(d.cfg, d.model, d.ctrl, default_ranges(d.cfg, sims))
 
 
 def make_plan(cfg, model, ctrl, ranges: dict | None = None) -> FixedPointPlan:

@@ -10,7 +10,8 @@ A hand-written controller that follows the generated API can be built into firmw
 with a manifest of four keys: ``name``, ``sample_time_s``, ``inputs`` and ``output``
 (signals with ``name``, ``frac_bits``, ``min``, ``max``; optional ``unit``,
 ``word_bits``). Generated modules also carry ``target``, ``files`` (name → SHA-256),
-``plan``, ``model`` and the rest of what emit wrote (:attr:`Module.raw`).
+``plan``, ``model`` (the resolved config), ``tp_model`` and ``controller`` (the design:
+:meth:`Module.designed`) and the rest of what emit wrote (:attr:`Module.raw`).
 """
 
 from __future__ import annotations
@@ -22,7 +23,10 @@ import re
 from dataclasses import dataclass
 from pathlib import Path
 
+from .config import config_from_dict
+from .design import Designed, TPController
 from .errors import InputError
+from .transform import TPModel
 
 __all__ = ["Signal", "Module", "ModuleError", "TARGETS"]
 
@@ -188,6 +192,24 @@ class Module:
     def model(self) -> dict:
         """The resolved config the module was generated from."""
         return self._required("model")
+
+    def designed(self) -> Designed:
+        """The design the module was generated from, as emit recorded it (config, TP
+        model, vertex gains): verification reads it instead of designing again."""
+        try:
+            return Designed(cfg=config_from_dict(self.model),
+                            model=TPModel.from_dict(self._required("tp_model")),
+                            ctrl=TPController.from_dict(self._required("controller")))
+        except (KeyError, TypeError, ValueError) as exc:
+            if isinstance(exc, ModuleError):
+                raise
+            raise ModuleError(str(self.dir / "manifest.json"), f"the recorded design is "
+                              f"malformed ({type(exc).__name__}: {exc})") from None
+
+    def declared_ranges(self) -> dict:
+        """State name → [declared_min, declared_max] of the module's inputs."""
+        return {s.name: [s.declared_min, s.declared_max] for s in self.inputs
+                if s.declared_min is not None and s.declared_max is not None}
 
     def q_range(self, j: int) -> tuple[int, int]:
         """The integer range of x[j]."""

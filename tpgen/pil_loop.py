@@ -23,9 +23,7 @@ import numpy as np
 
 from . import bitexact
 from .build import cache_dir
-from .config import config_from_dict
 from .manifest import Module
-from .pipeline import design_servo
 from .simulate import loop_verdict, plant_function, rk4, rk4_substeps, run_case
 from .util import atomic_write_text
 
@@ -46,8 +44,8 @@ def representative_inputs(module_dir, *, n_random: int = 200, stride: int = 400,
 def _representative_inputs(m: Module, *, n_random: int = 200, stride: int = 400,
                            seed: int = 0) -> np.ndarray:
     plan = m.plan
-    cfg = config_from_dict(m.model)
-    d = design_servo(cfg)
+    d = m.designed()
+    cfg = d.cfg
     rows = []
     for case in ("nm-tp", "nm-lf"):
         r = run_case(cfg, d.model, d.ctrl, case, duration=2.0, sampled=True)

@@ -4,10 +4,9 @@ functions."""
 from __future__ import annotations
 
 import dataclasses
-from dataclasses import dataclass, field
 
 from .config import Config
-from .design import TPController, design, design_lmi
+from .design import Designed, design, design_lmi, linear_variant
 from .errors import ConfigError, DesignError, TransformError
 from .servo import servo_lpv
 from .transform import TPModel, transform
@@ -15,21 +14,11 @@ from .transform import TPModel, transform
 __all__ = ["Designed", "AUTO_HULLS", "design_servo", "certify_servo", "stability_gate",
            "linear_variant", "plan_servo", "emit_servo"]
 
+# the later stages' entry points, for the CLI and library users (defined there)
+from .emit import emit_servo  # noqa: E402
+from .fixedpoint import plan_servo  # noqa: E402
+
 AUTO_HULLS = ("snnn", "cno", "ino", "rno")     # the convex hulls ``hull = "auto"`` tries
-
-
-@dataclass
-class Designed:
-    """A config with its TP model and per-vertex controller.
-
-    ``hulls`` (``tp.hull = "auto"``): per hull tried, ``{"hull", "feasible",
-    "max_decay_rate", "capped"}``; the model is the one on the chosen hull.
-    """
-
-    cfg: Config
-    model: TPModel
-    ctrl: TPController
-    hulls: list = field(default_factory=list)
 
 
 def design_servo(cfg: Config) -> Designed:
@@ -128,58 +117,3 @@ def _transform(cfg: Config, hull: str) -> TPModel:
         if exc.key == "keep":
             raise ConfigError("tp.keep", exc.message) from None
         raise
-
-
-def linear_variant(d: Designed) -> Designed:
-    """The linear-feedback controller of the published LF cases: vertex 1 and K¹ only,
-    as a one-vertex TP model (weight ≡ 1), named ``<name>_lf``."""
-    import copy
-    import dataclasses
-
-    import numpy as np
-
-    m = d.model
-    V1 = m.vertices.reshape((-1,) + m.vertices.shape[-2:])[:1]
-    K1 = d.ctrl.gains.reshape((-1,) + d.ctrl.gains.shape[-2:])[:1]
-    model = dataclasses.replace(m, vertices=V1, ranks=(1,),
-                                grid_weights=[np.ones((len(m.grid[0]), 1))])
-    ctrl = dataclasses.replace(d.ctrl, gains=K1, closed_loop_poles=d.ctrl.closed_loop_poles
-                               .reshape(-1, d.ctrl.closed_loop_poles.shape[-1])[:1])
-    raw = copy.deepcopy(d.cfg.raw)
-    raw["name"] = f"{d.cfg.name}_lf"[:31]
-    cfg = dataclasses.replace(d.cfg, name=raw["name"], raw=raw)
-    return Designed(cfg=cfg, model=model, ctrl=ctrl)
-
-
-def plan_servo(d: Designed):
-    """The fixed-point plan, with default ranges from the published cases simulated.
-
-    The ranges a config does not declare come from the three closed-loop cases run as
-    the sampled loop (zero-order hold at the controller's sample time, fixed-step RK4
-    between samples, every sample recorded): the loop the C code runs. Its cost is fixed
-    by the number of samples, whatever the friction: the continuous-control LSODA run
-    chatters at ω = 0 with an exact sign and takes minutes.
-    """
-    from .fixedpoint import default_ranges, make_plan
-    from .servo import STATE_NAMES
-    from .simulate import run_case
-
-    sims = []
-    if any(n not in d.cfg.fixedpoint.ranges for n in STATE_NAMES):
-        sims = [run_case(d.cfg, d.model, d.ctrl, c, sampled=True)
-                for c in ("lm-lf", "nm-lf", "nm-tp")]
-    return make_plan(d.cfg, d.model, d.ctrl, default_ranges(d.cfg, sims))
-
-
-def emit_servo(d: Designed, target: str, out_dir, *, force: bool = False, plan=None,
-               certificate: dict | None = None):
-    """Plan, render and write the controller module for ``target``; ``certificate`` (a
-    :meth:`tpgen.certify.Certificate.summary`) is recorded in the manifest."""
-    from .emit import emit_files, manifest_for, render
-
-    plan = plan_servo(d) if plan is None else plan
-    files = render(d.cfg, plan, target)
-    manifest = manifest_for(d.cfg, plan, target, files)
-    if certificate is not None:
-        manifest["certificate"] = certificate
-    return emit_files(out_dir, files, manifest, force=force)

@@ -27,10 +27,10 @@ import numpy as np
 
 from . import bitexact
 from .build import cache_dir, load_module
-from .config import config_from_dict
-from .design import control_law_batch
+from .design import control_law_batch, linear_variant
+from .emit import emit_servo
+from .fixedpoint import FixedPointPlan, make_plan
 from .manifest import Module
-from .pipeline import design_servo, emit_servo, linear_variant
 from .servo import SCHED
 from .simulate import loop_verdict, plant_function, rk4, rk4_substeps, run_case
 
@@ -112,8 +112,7 @@ def float_control_batch(model, ctrl, X) -> np.ndarray:
 def sil_module(module_dir, case: str):
     """The loaded C module and the designed controller it implements for ``case``."""
     m = Module.from_dir(module_dir, target=("dsp", "host"))
-    cfg = config_from_dict(m.model)
-    d = design_servo(cfg)
+    d = m.designed()
     if case == "nm-tp":
         return load_module(m.dir), d
     lf = linear_variant(d)
@@ -122,8 +121,9 @@ def sil_module(module_dir, case: str):
     key = hashlib.sha256(json.dumps([m.files, m.raw["model_sha256"], m.plan],
                                     sort_keys=True).encode()).hexdigest()[:16]
     out = cache_dir() / "variants" / f"{lf.cfg.name}-{key}"
-    if not (out / "manifest.json").exists():
-        emit_servo(lf, m.target or "dsp", out, force=True)
+    if not (out / "manifest.json").exists():     # the formats of the module under test
+        plan = make_plan(lf.cfg, lf.model, lf.ctrl, m.declared_ranges())
+        emit_servo(lf, m.target or "dsp", out, force=True, plan=plan)
     return load_module(out), lf
 
 
@@ -281,10 +281,11 @@ def run_sweep(module_dir, runs: int, *, duration: float = 1.0, seed: int = 0,
 
     m = Module.from_dir(module_dir, target="dsp")
     mdir = m.dir
-    cfg = config_from_dict(m.model)
-    hdir = cache_dir() / "variants" / f"{cfg.name}-host-{cfg.sha256()[:16]}"
-    if not (hdir / "manifest.json").exists():
-        emit_servo(design_servo(cfg), "host", hdir, force=True, plan=None)
+    d = m.designed()
+    cfg = d.cfg
+    hdir = cache_dir() / "variants" / f"{cfg.name}-host-{m.files[m.c_file.name][:16]}"
+    if not (hdir / "manifest.json").exists():     # the same plan, in double precision
+        emit_servo(d, "host", hdir, force=True, plan=FixedPointPlan.from_dict(m.plan))
     pdir = plant_module_dir(cfg)
     c_loop, h_loop = CompiledLoop(mdir, pdir), CompiledLoop(hdir, pdir)
     plan = m.plan

@@ -72,6 +72,30 @@ class TPModel:
     error: dict = field(default_factory=dict)
     evaluations: int = 0
 
+    def to_dict(self) -> dict:
+        """JSON-serialisable: every field but the HOSVD bases (floats exact in JSON)."""
+        return {"domain": [list(map(float, d)) for d in self.domain],
+                "grid": [g.tolist() for g in self.grid],
+                "singular_values": [np.asarray(s).tolist() for s in self.singular_values],
+                "ranks": list(self.ranks), "hull": self.hull,
+                "vertex_shape": list(self.vertices.shape),
+                "vertices": self.vertices.ravel().tolist(),
+                "grid_weights": [W.tolist() for W in self.grid_weights],
+                "error": dict(self.error), "evaluations": int(self.evaluations)}
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "TPModel":
+        """The model of :meth:`to_dict` (without the bases: they are not needed to
+        evaluate it)."""
+        return cls(domain=[tuple(x) for x in d["domain"]],
+                   grid=[np.asarray(g, dtype=float) for g in d["grid"]],
+                   singular_values=[np.asarray(s, dtype=float) for s in d["singular_values"]],
+                   ranks=tuple(d["ranks"]), hull=d["hull"],
+                   vertices=np.asarray(d["vertices"], dtype=float).reshape(d["vertex_shape"]),
+                   grid_weights=[np.asarray(W, dtype=float) for W in d["grid_weights"]],
+                   bases=[], error=dict(d.get("error", {})),
+                   evaluations=int(d.get("evaluations", 0)))
+
     @property
     def n_params(self) -> int:
         return len(self.domain)
