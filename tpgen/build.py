@@ -27,10 +27,12 @@ import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 
+import cffi
 import numpy as np
 
 from .errors import BuildError
 from .manifest import Module
+from .emit import render_harness
 
 __all__ = ["CFLAGS", "BuildError", "LoadedModule", "load_module", "load_extension",
            "compile_check",
@@ -148,8 +150,6 @@ def load_extension(tag: str, sources, headers, cdef: str, glue: str, *, cc: str 
     object; ``glue`` is the cffi wrapper's own source (compiled with Python's flags).
     The extension's name is a hash of everything that goes into it.
     """
-    import cffi
-
     flags = list(CFLAGS if flags is None else flags) + ["-fPIC"]
     key = hashlib.sha256()
     for part in ([Path(f).read_bytes() for f in sources] + [Path(h).read_bytes() for h in headers]
@@ -176,8 +176,6 @@ def load_extension(tag: str, sources, headers, cdef: str, glue: str, *, cc: str 
 
 
 def _build_extension(modname, so, sources, headers, cdef, glue, flags, cc, libraries):
-    import cffi
-
     with tempfile.TemporaryDirectory(dir=so.parent, prefix=".build-") as tmp:
         tmp = Path(tmp)
         for f in list(sources) + list(headers):
@@ -199,7 +197,6 @@ def _build_extension(modname, so, sources, headers, cdef, glue, flags, cc, libra
 
 def build_harness(module_dir, out_dir, *, cc: str = "gcc", extra=()) -> Path:
     """Build the test harness executable for a dsp module; returns its path."""
-    from .emit import render_harness
 
     m = Module.from_dir(module_dir, target="dsp")
     out = Path(out_dir)

@@ -10,11 +10,21 @@ import argparse
 import json
 import os
 import sys
+from pathlib import Path
 
 import numpy as np
 
 from . import __version__
+from .config import load_config, override_control
 from .errors import InputError
+from .manifest import Module
+from .pil_loop import firmware_for, record_cost, recorded_cost, run_pil, target_cost
+from .pipeline import certify_servo, design_servo, emit_servo, stability_gate
+from .plant import emit_plant
+from .servo import STATE_NAMES
+from .sil import run_sil, run_sweep
+from .simulate import run_case
+from .util import atomic_write_text
 
 __all__ = ["main"]
 
@@ -146,13 +156,11 @@ def main(argv=None) -> int:
 # -- commands --------------------------------------------------------------------------
 
 def _config(args):
-    from .config import load_config, override_control
     return override_control(load_config(args.config), method=args.method,
                             decay_rate=args.decay_rate)
 
 
 def _designed(args):
-    from .pipeline import design_servo
     return design_servo(_config(args))
 
 
@@ -190,7 +198,6 @@ def design_report(d, cert=None) -> dict:
 
 
 def _cmd_design(args) -> int:
-    from .pipeline import certify_servo
     d = _designed(args)
     cert = certify_servo(d)
     rep = design_report(d, cert)
@@ -236,13 +243,10 @@ def _print_certificate(cert) -> None:
 
 
 def _cmd_simulate(args) -> int:
-    from .simulate import run_case
-    from .servo import STATE_NAMES
     d = _designed(args)
     res = run_case(d.cfg, d.model, d.ctrl, args.case, duration=args.duration,
                    sampled=args.sampled)
     if args.csv:
-        from .util import atomic_write_text
         lines = ["t," + ",".join(STATE_NAMES) + ",u"]
         lines += [",".join(repr(float(v)) for v in (t, *x, u))
                   for t, x, u in zip(res.t, res.x, res.u)]
@@ -263,11 +267,8 @@ def _cmd_simulate(args) -> int:
 
 
 def _cmd_emit(args) -> int:
-    from .pipeline import certify_servo, design_servo, emit_servo, stability_gate
-    from pathlib import Path
     cfg = _config(args)
     if args.target == "plant":
-        from .plant import emit_plant
         out = Path(args.output) if args.output else Path("build") / f"{cfg.name}_plant"
         m = emit_plant(cfg, out, force=args.force).manifest
         if args.json:
@@ -305,12 +306,10 @@ def _cmd_emit(args) -> int:
 
 def _dsp_module(arg):
     """The validated dsp module in ``DIR`` (default ``build/dc_servo``)."""
-    from .manifest import Module
     return Module.from_dir(arg or "build/dc_servo", target="dsp")
 
 
 def _cmd_sil(args) -> int:
-    from .sil import run_sil
     d = str(_dsp_module(args.dir).dir)
     if args.sweep:
         return _sweep(args, d)
@@ -337,7 +336,6 @@ def _cmd_sil(args) -> int:
 
 
 def _sweep(args, d) -> int:
-    from .sil import run_sweep
     r = run_sweep(d, args.sweep, duration=args.duration, seed=args.seed,
                   progress=_progress("sweep"))
     s = r.summary()
@@ -375,8 +373,6 @@ def _progress(label):
 
 
 def _cmd_firmware(args) -> int:
-    from pathlib import Path
-    from .pil_loop import firmware_for, record_cost, recorded_cost, target_cost
     m = _dsp_module(args.dir)
     d = str(m.dir)
     out = Path(args.output) if args.output else m.dir.parent / f"{m.name}_fw"
@@ -399,7 +395,6 @@ def _cmd_firmware(args) -> int:
 
 
 def _cmd_pil(args) -> int:
-    from .pil_loop import run_pil
     d = str(_dsp_module(args.dir).dir)
     r = run_pil(d, case=args.case, duration=args.duration, timeout=args.timeout,
                 progress=_progress("pil"))

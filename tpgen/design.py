@@ -17,6 +17,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .errors import DesignError
+from .lmi import flat_vertices, lmi_design, state_scaling
 
 __all__ = ["TPController", "Designed", "linear_variant", "place", "design", "design_lmi", "blend_gain", "control_law",
            "control_law_batch"]
@@ -183,7 +184,6 @@ def _ackermann(A, b, poles) -> np.ndarray:
     Computed on the balanced, time-normalised system x = D x̃, Ã = D⁻¹AD/s (D a power
     of two: exact), so the controllability matrix is well conditioned; K = K̃ D⁻¹.
     """
-    from .lmi import state_scaling
     k = A.shape[0]
     d, s = state_scaling(A[None])
     At = A * d[None, :] / d[:, None] / s
@@ -239,7 +239,6 @@ def design_lmi(model, spec, u_max: float) -> TPController:
     spec : tpgen.lmi.LMISpec
     u_max : float
     """
-    from .lmi import flat_vertices, lmi_design
     _check_convex(model)
     res = lmi_design(model.vertices, spec)
     A, B = flat_vertices(model.vertices)

@@ -25,8 +25,11 @@ from functools import lru_cache
 from pathlib import Path
 from typing import Any, Iterable
 
+import jinja2
+
 from .errors import FirmwareBuildError, FloatLinkedError, TargetToolError
 from .manifest import Module
+from .emit import template_dir
 
 __all__ = [
     "TARGET_CPU_FLAGS",
@@ -235,7 +238,6 @@ def firmware_source_dir() -> Path:
 
 
 def _template_dir() -> Path:
-    from .emit import template_dir
     return template_dir()
 
 
@@ -258,7 +260,6 @@ def render_glue_header(spec: Module) -> str:
     str
         The header text.
     """
-    import jinja2
 
     env = jinja2.Environment(loader=jinja2.FileSystemLoader(str(_template_dir())),
                              undefined=jinja2.StrictUndefined, trim_blocks=True,

@@ -41,6 +41,7 @@ from .errors import FixedPointError
 from .lut import plan_layout
 from .servo import SCHED, STATE_NAMES, STATE_UNITS
 from .simulate import run_case
+from .bitexact import lut_weights
 
 __all__ = ["FixedPointPlan", "make_plan", "default_ranges", "prove", "WEIGHT_FRAC",
            "INPUT_WORD_BITS", "LUT_MAX_BYTES", "LUT_TARGET_ERROR"]
@@ -479,7 +480,6 @@ def _du_bound(plan: FixedPointPlan, K: np.ndarray, model) -> float:
 def weight_errors(plan: FixedPointPlan, model, w_pts, dim: int = 0) -> np.ndarray:
     """|w_table(p) − w_TP(p)| of parameter ``dim`` at the given values, per weight
     (M, I_dim); the table is evaluated bit-exactly at the rounded input word."""
-    from .bitexact import lut_weights
     j = plan.sched[dim]
     inp = plan.inputs[j]
     q = np.clip(np.floor(np.asarray(w_pts) * 2.0 ** inp["frac_bits"] + 0.5), inp["sat_min"],

@@ -23,6 +23,7 @@ the kernel if this process dies (``PR_SET_PDEATHSIG``).
 from __future__ import annotations
 
 import atexit
+import ctypes
 import contextlib
 import os
 import signal
@@ -271,7 +272,6 @@ def _install_signal_handlers() -> None:
 
 
 if sys.platform.startswith("linux"):
-    import ctypes
 
     try:
         _prctl = ctypes.CDLL(None, use_errno=True).prctl

@@ -26,6 +26,11 @@ from .build import cache_dir
 from .manifest import Module
 from .simulate import loop_verdict, plant_function, rk4, rk4_substeps, run_case
 from .util import atomic_write_text
+from .target_cost import count_step_instructions
+from .firmware import build_firmware
+from .pil import PilSession
+from .sil import float_control_batch, sil_module
+from .plant import CompiledPlant, plant_module_dir
 
 __all__ = ["PIL_CASES", "representative_inputs", "target_cost", "recorded_cost",
            "record_cost",
@@ -66,7 +71,6 @@ def target_cost(module_dir) -> dict:
 
 
 def _target_cost(m: Module) -> dict:
-    from .target_cost import count_step_instructions
     X = _representative_inputs(m)
     r = count_step_instructions(m.dir, X.tolist())
     ref = bitexact.step(m.plan, X)
@@ -104,7 +108,6 @@ def record_cost(module_dir, cost: dict, image=None) -> dict:
 
 def firmware_for(module_dir, build_dir=None, *, hal: str = "pil"):
     """Build (or rebuild: make is incremental) the firmware image of a module."""
-    from .firmware import build_firmware
     m = Module.from_dir(module_dir, target="dsp")
     if build_dir is None:
         key = m.files[m.c_file.name][:16]
@@ -135,8 +138,6 @@ def run_pil(module_dir, *, case: str = "nm-tp", duration: float = 0.5,
         converge, why: :func:`tpgen.simulate.loop_verdict`) and ``pass``
         (no mismatch and converged).
     """
-    from .pil import PilSession
-    from .sil import float_control_batch, sil_module
     if case not in PIL_CASES:
         raise ValueError(f"case: unknown PIL case {case!r}")
     module, d = sil_module(module_dir, case)
@@ -196,7 +197,6 @@ def run_pil(module_dir, *, case: str = "nm-tp", duration: float = 0.5,
 def _plant_stepper(cfg, plant: str):
     if plant in ("auto", "compiled"):
         try:
-            from .plant import CompiledPlant, plant_module_dir
             adv = CompiledPlant.load(plant_module_dir(cfg)).stepper()
             adv.compiled = True
             return adv

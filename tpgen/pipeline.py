@@ -5,18 +5,18 @@ from __future__ import annotations
 
 import dataclasses
 
+from .certify import certify
 from .config import Config
 from .design import Designed, design, design_lmi, linear_variant
+from .emit import emit_servo
 from .errors import ConfigError, DesignError, TransformError
+from .fixedpoint import plan_servo
+from .lmi import max_decay_rate
 from .servo import servo_lpv
 from .transform import TPModel, transform
 
 __all__ = ["Designed", "AUTO_HULLS", "design_servo", "certify_servo", "stability_gate",
            "linear_variant", "plan_servo", "emit_servo"]
-
-# the later stages' entry points, for the CLI and library users (defined there)
-from .emit import emit_servo  # noqa: E402
-from .fixedpoint import plan_servo  # noqa: E402
 
 AUTO_HULLS = ("snnn", "cno", "ino", "rno")     # the convex hulls ``hull = "auto"`` tries
 
@@ -35,7 +35,6 @@ def design_servo(cfg: Config) -> Designed:
     if cfg.tp.hull != "auto":
         model = _transform(cfg, cfg.tp.hull)
         return Designed(cfg=cfg, model=model, ctrl=design_lmi(model, c.lmi, c.u_max))
-    from .lmi import max_decay_rate
     report, models = [], {}
     for h in AUTO_HULLS:
         model = _transform(cfg, h)
@@ -61,7 +60,6 @@ def design_servo(cfg: Config) -> Designed:
 def certify_servo(d: Designed, *, solver: bool = True):
     """The stability certificate of a designed servo at its sample time
     (:func:`tpgen.certify.certify`)."""
-    from .certify import certify
     return certify(d.model, d.ctrl.gains, d.cfg.control.sample_time, solver=solver)
 
 

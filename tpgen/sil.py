@@ -33,6 +33,7 @@ from .fixedpoint import FixedPointPlan, make_plan
 from .manifest import Module
 from .servo import SCHED
 from .simulate import loop_verdict, plant_function, rk4, rk4_substeps, run_case
+from .plant import CompiledLoop, plant_module_dir, plant_params
 
 __all__ = ["SilResult", "SweepResult", "SIL_CASES", "run_sil", "run_sweep", "sil_module",
            "float_control_batch",
@@ -176,7 +177,6 @@ def run_sil(module_dir, *, case: str = "nm-tp", duration: float = 1.0,
     fu = 2.0 ** -plan["output"]["frac_bits"]
     t0 = time.perf_counter()
     if plant == "compiled":
-        from .plant import CompiledLoop, plant_module_dir
         loop = CompiledLoop(module.manifest_dir, plant_module_dir(cfg))
         t0 = time.perf_counter()
         X, _, XW, UW, n_run = loop.run(steps, cfg.simulation.x0)
@@ -277,7 +277,6 @@ def run_sweep(module_dir, runs: int, *, duration: float = 1.0, seed: int = 0,
     stays finite, |θ(T)| < |θ(0)|, |ω(T)| ≤ max(0.1 rad/s, |θ0|/T) and |u(T)| < u_max
     (not pinned at the actuator limit).
     """
-    from .plant import CompiledLoop, plant_module_dir, plant_params
 
     m = Module.from_dir(module_dir, target="dsp")
     mdir = m.dir
