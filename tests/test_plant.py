@@ -4,7 +4,7 @@ import json
 
 import numpy as np
 
-from tpgen.plant import CompiledPlant, plant_module_dir
+from tpgen.compiled import CompiledPlant, plant_module_dir
 from tpgen.simulate import plant_function, rk4, rk4_substeps
 
 

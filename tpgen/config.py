@@ -34,10 +34,9 @@ import numpy as np
 from .errors import ConfigError
 from .friction import FRICTION_MODELS, Friction
 from .hull import HULL_KINDS
-from .lmi import LMISpec
 from .servo import STATE_NAMES, Motor, Servo
 
-__all__ = ["Config", "TPConfig", "ControlConfig", "FixedPointConfig", "SimulationConfig",
+__all__ = ["LMISpec", "Config", "TPConfig", "ControlConfig", "FixedPointConfig", "SimulationConfig",
            "PRESETS", "load_config", "config_from_dict", "override_control", "C_KEYWORDS",
            "CONTROL_METHODS"]
 
@@ -76,6 +75,34 @@ PRESETS: dict[str, dict] = {
 
 _SECTIONS = ("name", "motor", "friction", "tp", "control", "fixedpoint", "simulation")
 _REQUIRED = ("name", "motor", "friction", "tp", "control")
+
+
+@dataclass(frozen=True)
+class LMISpec:
+    """What the LMI design must guarantee.
+
+    Attributes
+    ----------
+    decay_rate : float
+        α ≥ 0 [1/s]: V(x(t)) ≤ e^{−2αt} V(x(0)).
+    input_bound : float or None
+        μ [input units]: |u(t)| ≤ μ for every ‖x(0)‖ ≤ ``initial_radius``.
+    initial_radius : float or None
+        φ: the ball of initial states the bounds hold for (needed by either bound).
+    output_matrix : ndarray (p, k) or None
+        C of the bounded output y = C x.
+    output_bound : float or None
+        λ: ‖y(t)‖ ≤ λ for every ‖x(0)‖ ≤ φ.
+    """
+
+    decay_rate: float = 0.0
+    input_bound: float | None = None
+    initial_radius: float | None = None
+    output_matrix: np.ndarray | None = None
+    output_bound: float | None = None
+
+    def bounded(self) -> bool:
+        return self.input_bound is not None or self.output_bound is not None
 
 
 @dataclass(frozen=True)

@@ -21,7 +21,7 @@ from . import __version__
 from .errors import EmitError
 from .fixedpoint import plan_servo
 
-__all__ = ["TARGETS", "EmitResult", "template_dir", "render", "render_plan", "emit_files",
+__all__ = ["TARGETS", "EmitResult", "template_dir", "jinja_env", "render", "render_plan", "emit_files",
            "emit_servo",
            "manifest_for", "manifest_for_plan"]
 
@@ -46,7 +46,8 @@ def template_dir() -> Path:
     raise FileNotFoundError("tpgen templates not found (broken installation)")
 
 
-def _env() -> jinja2.Environment:
+def jinja_env() -> jinja2.Environment:
+    """The Jinja2 environment of every generated file (strict undefined, no escaping)."""
     return jinja2.Environment(loader=jinja2.FileSystemLoader(str(template_dir())),
                               undefined=jinja2.StrictUndefined, keep_trailing_newline=True,
                               autoescape=False)
@@ -113,7 +114,7 @@ def render_plan(plan, target: str, model_sha256: str) -> dict:
     if target not in TARGETS:
         raise EmitError("--target", f"unknown target {target!r}; expected one of "
                         f"{', '.join(TARGETS)}")
-    env = _env()
+    env = jinja_env()
     ctx = context_for(plan, target, model_sha256)
     return {f"{plan.name}.h": env.get_template("controller.h.j2").render(ctx).encode(),
             f"{plan.name}.c": env.get_template("controller.c.j2").render(ctx).encode()}
@@ -221,4 +222,4 @@ def render_harness(manifest: dict) -> bytes:
     """The stand-alone test harness for an emitted dsp module."""
     ctx = {"name": manifest["name"], "NAME": manifest["name"].upper(),
            "nx": len(manifest["inputs"]), "generator_version": __version__}
-    return _env().get_template("harness.c.j2").render(ctx).encode()
+    return jinja_env().get_template("harness.c.j2").render(ctx).encode()

@@ -30,7 +30,7 @@ from .target_cost import count_step_instructions
 from .firmware import build_firmware
 from .pil import PilSession
 from .sil import float_control_batch, sil_module
-from .plant import CompiledPlant, plant_module_dir
+from .compiled import CompiledPlant, plant_module_dir
 
 __all__ = ["PIL_CASES", "representative_inputs", "target_cost", "recorded_cost",
            "record_cost",

@@ -33,7 +33,8 @@ from .fixedpoint import FixedPointPlan, make_plan
 from .manifest import Module
 from .servo import SCHED
 from .simulate import loop_verdict, plant_function, rk4, rk4_substeps, run_case
-from .plant import CompiledLoop, plant_module_dir, plant_params
+from .compiled import CompiledLoop, plant_module_dir
+from .plant import plant_params
 
 __all__ = ["SilResult", "SweepResult", "SIL_CASES", "run_sil", "run_sweep", "sil_module",
            "float_control_batch",
@@ -146,7 +147,7 @@ def run_sil(module_dir, *, case: str = "nm-tp", duration: float = 1.0,
         C loop converged (:func:`tpgen.simulate.loop_verdict`) — C agreeing with its
         float reference says nothing about a loop that diverges.
     plant : {"auto", "compiled", "python"}
-        The plant integrator: the compiled plant (:mod:`tpgen.plant`, the whole loop in
+        The plant integrator: the compiled plant (:mod:`tpgen.compiled`, the whole loop in
         C), or Python RK4 (same integrator, same results). ``auto``: compiled for the
         nonlinear cases, Python for the linear plant of lm-lf.
     progress : callable, optional

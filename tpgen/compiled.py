@@ -1,0 +1,140 @@
+"""Verify stage: the compiled plant and the compiled closed loop (cffi).
+
+:func:`plant_module_dir` emits the plant of a config into the build cache;
+:class:`CompiledPlant` steps it from Python; :class:`CompiledLoop` links it with a
+generated controller and a closed-loop driver (``templates/sil_loop.c.j2``) so that
+whole SIL runs and parameter sweeps execute in C.
+"""
+
+from __future__ import annotations
+
+import hashlib
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from . import __version__
+from .build import cache_dir, load_extension
+from .emit import jinja_env
+from .manifest import Module
+from .plant import PARAM_NAMES, emit_plant
+
+__all__ = ["plant_module_dir", "CompiledPlant", "CompiledLoop"]
+
+
+def plant_module_dir(cfg) -> Path:
+    """A plant module for cfg in the build cache (emitted on first use)."""
+    out = cache_dir() / "plants" / f"{cfg.name}-{cfg.sha256()[:16]}"
+    if not (out / "manifest.json").exists():
+        emit_plant(cfg, out, force=True)
+    return out
+
+
+def _plant_decls(name: str) -> str:
+    fields = "double " + ", ".join(PARAM_NAMES) + ";"
+    return (f"typedef struct {{ {fields} }} {name}_plant_params_t;\n"
+            f"typedef struct {{ double x[3]; ...; }} {name}_plant_t;\n"
+            f"void {name}_plant_default_params({name}_plant_params_t *p);\n"
+            f"void {name}_plant_init({name}_plant_t *pl, const {name}_plant_params_t *p,"
+            f" const double x0[3]);\n"
+            f"void {name}_plant_step({name}_plant_t *pl, double u);\n")
+
+
+def _set_params(ffi, name, params: dict):
+    p = ffi.new(f"{name}_plant_params_t *")
+    for k in PARAM_NAMES:
+        setattr(p, k, float(params[k]))
+    return p
+
+
+@dataclass
+class CompiledPlant:
+    """The compiled plant through cffi: ``step((θ, ω, i), u) -> (θ, ω, i)``."""
+
+    name: str
+    params: dict
+    ffi: object
+    lib: object
+
+    @classmethod
+    def load(cls, plant_dir, params: dict | None = None):
+        m = Module.from_dir(plant_dir, target="plant")
+        mod = load_extension(f"{m.name}_plant", [m.c_file], [m.h_file], _plant_decls(m.name),
+                             f'#include "{m.name}_plant.h"\n', libraries=("m",))
+        return cls(name=m.name, params=dict(params or m.raw["params"]), ffi=mod.ffi,
+                   lib=mod.lib)
+
+    def stepper(self):
+        """A fast closure ``advance(state3, u) -> state3`` (one sample, u held)."""
+        ffi, lib, n = self.ffi, self.lib, self.name
+        pl = ffi.new(f"{n}_plant_t *")
+        pp = _set_params(ffi, n, self.params)
+        init = getattr(lib, f"{n}_plant_init")
+        step = getattr(lib, f"{n}_plant_step")
+        x0 = ffi.new("double[3]")
+        init(pl, pp, x0)
+        xs = pl.x
+
+        def advance(x, u):
+            xs[0], xs[1], xs[2] = x
+            step(pl, u)
+            return xs[0], xs[1], xs[2]
+        return advance
+
+
+class CompiledLoop:
+    """Controller module + compiled plant + loop driver, in one cffi extension."""
+
+    def __init__(self, module_dir, plant_dir):
+        mod = Module.from_dir(module_dir, target=("dsp", "host"))
+        pmod = Module.from_dir(plant_dir, target="plant")
+        manifest, src, hdr = mod.raw, mod.c_file, mod.h_file
+        psrc, phdr = pmod.c_file, pmod.h_file
+        self.manifest, self.plant_manifest = manifest, pmod.raw
+        name, pname = mod.name, pmod.name
+        self.name, self.pname = name, pname
+        self.target = mod.target or "dsp"
+        fixed = self.target == "dsp"
+        ctx = {"name": name, "plant_name": pname, "target": self.target, "fixed": fixed,
+               "generator_version": __version__}
+        if fixed:
+            plan = manifest["plan"]
+            ctx["scales"] = [repr(2.0 ** i["frac_bits"]) for i in plan["inputs"]]
+            ctx["u_scale"] = repr(2.0 ** -plan["output"]["frac_bits"])
+        loop_c = jinja_env().get_template("sil_loop.c.j2").render(ctx)
+        cdef = (_plant_decls(pname) +
+                f"long {name}_loop_run(const {pname}_plant_params_t *pp, const double x0[3], "
+                f"long steps, double *x_out, double *u_out, int32_t *xw_out, "
+                f"int32_t *uw_out);\n")
+        tmpdir = cache_dir() / "loops"
+        tmpdir.mkdir(parents=True, exist_ok=True)
+        loop_file = tmpdir / f"{name}_loop_{hashlib.sha256(loop_c.encode()).hexdigest()[:12]}.c"
+        if not loop_file.exists():
+            part = loop_file.with_suffix(".tmp")
+            part.write_text(loop_c)
+            part.replace(loop_file)
+        # the controller keeps the strict flags; the plant and driver use libm
+        mod = load_extension(f"{name}_{self.target}_loop", [src, psrc, loop_file], [hdr, phdr],
+                             cdef, f'#include "{pname}_plant.h"\n#include <stdint.h>\n'
+                             f'long {name}_loop_run(const {pname}_plant_params_t *pp, '
+                             f'const double x0[3], long steps, double *x_out, double *u_out, '
+                             f'int32_t *xw_out, int32_t *uw_out);\n', libraries=("m",))
+        self.ffi, self.lib = mod.ffi, mod.lib
+
+    def run(self, steps: int, x0, params: dict | None = None, words: bool = True):
+        """Run the closed loop; returns (X (steps+1, 3), U (steps,), XW, UW, n_run)."""
+        ffi = self.ffi
+        pp = _set_params(ffi, self.pname, params or self.plant_manifest["params"])
+        X = np.empty((steps + 1, 3))
+        U = np.empty(steps)
+        fixed = self.target == "dsp" and words
+        XW = np.empty((steps, 3), dtype=np.int32) if fixed else None
+        UW = np.empty(steps, dtype=np.int32) if fixed else None
+        x0c = ffi.new("double[3]", [float(v) for v in x0])
+        n = getattr(self.lib, f"{self.name}_loop_run")(
+            pp, x0c, steps, ffi.cast("double *", X.ctypes.data),
+            ffi.cast("double *", U.ctypes.data),
+            ffi.cast("int32_t *", XW.ctypes.data) if fixed else ffi.NULL,
+            ffi.cast("int32_t *", UW.ctypes.data) if fixed else ffi.NULL)
+        return X, U, XW, UW, int(n)
