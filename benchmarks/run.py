@@ -39,9 +39,9 @@ def _best(fn, repeat=5):
 # -- cases ------------------------------------------------------------------------------
 
 def case_transform_preset():
-    from tpgen.config import load_config
-    from tpgen.servo import servo_lpv
-    from tpgen.transform import transform
+    from tpgen.model.config import load_config
+    from tpgen.model.servo import servo_lpv
+    from tpgen.tp.transform import transform
     cfg = load_config()
     S = servo_lpv(cfg.servo)
     base = _rss_mb()
@@ -64,7 +64,7 @@ def _two_param():
 
 
 def case_transform_2param():
-    from tpgen.transform import transform
+    from tpgen.tp.transform import transform
     S = _two_param()
     base = _rss_mb()
     t, m = _best(lambda: transform(S, [(-2.0, 2.0), (-1.0, 1.5)], [101, 101], hull="cno"))
@@ -75,7 +75,7 @@ def case_transform_2param():
 
 def case_transform_2param_pointwise():
     import numpy as np
-    from tpgen.transform import transform
+    from tpgen.tp.transform import transform
     Sv = _two_param()
 
     def S(p):
@@ -89,7 +89,7 @@ def case_transform_2param_pointwise():
 
 def case_transform_4param():
     import numpy as np
-    from tpgen.transform import transform
+    from tpgen.tp.transform import transform
     rng = np.random.default_rng(1)
     C = rng.standard_normal((8, 4, 5))
     term_of = rng.integers(0, 8, size=(4, 5))          # one term, <= 2 parameters, each
@@ -111,7 +111,7 @@ def case_transform_4param():
 
 
 def case_lut():
-    from tpgen.config import load_config
+    from tpgen.model.config import load_config
     from tpgen.pipeline import design_servo, plan_servo
     p = plan_servo(design_servo(load_config()))
     return {"what": "weight lookup table of the preset", "entries": p.lut["entries"],
@@ -120,10 +120,10 @@ def case_lut():
 
 
 def case_sil():
-    from tpgen.config import load_config
+    from tpgen.model.config import load_config
     from tpgen.pipeline import design_servo, emit_servo
-    from tpgen.build import load_module
-    from tpgen.sil import run_sil
+    from tpgen.verify.build import load_module
+    from tpgen.verify.sil import run_sil
     with tempfile.TemporaryDirectory() as tmp:
         os.environ["TPGEN_CACHE_DIR"] = tmp
         d = Path(tmp) / "m"
@@ -138,7 +138,7 @@ def case_sil():
 
 
 def _module(tmp):
-    from tpgen.config import load_config
+    from tpgen.model.config import load_config
     from tpgen.pipeline import design_servo, emit_servo
     os.environ["TPGEN_CACHE_DIR"] = tmp
     d = Path(tmp) / "dc_servo"
@@ -147,7 +147,7 @@ def _module(tmp):
 
 
 def case_sil_compiled():
-    from tpgen.sil import run_sil
+    from tpgen.verify.sil import run_sil
     with tempfile.TemporaryDirectory() as tmp:
         d = _module(tmp)
         run_sil(d, case="nm-tp", duration=0.01, plant="compiled")      # build, not timed
@@ -160,7 +160,7 @@ def case_sil_compiled():
 
 
 def case_sweep():
-    from tpgen.sil import run_sweep
+    from tpgen.verify.sil import run_sweep
     with tempfile.TemporaryDirectory() as tmp:
         d = _module(tmp)
         run_sweep(d, 1, duration=0.01)                                   # build, not timed
@@ -173,7 +173,7 @@ def case_sweep():
 
 
 def case_target():
-    from tpgen.pil_loop import firmware_for, target_cost
+    from tpgen.target.pil_loop import firmware_for, target_cost
     with tempfile.TemporaryDirectory() as tmp:
         d = _module(tmp)
         c = target_cost(d)
@@ -187,7 +187,7 @@ def case_target():
 
 
 def case_pil():
-    from tpgen.pil_loop import run_pil
+    from tpgen.target.pil_loop import run_pil
     with tempfile.TemporaryDirectory() as tmp:
         d = _module(tmp)
         run_pil(d, duration=0.01)                                        # build, not timed
@@ -199,7 +199,7 @@ def case_pil():
 
 def _lmi_preset():
     import copy
-    from tpgen.config import PRESETS, config_from_dict
+    from tpgen.model.config import PRESETS, config_from_dict
     raw = copy.deepcopy(PRESETS["dc-servo"])
     del raw["control"]["poles"]
     raw["control"].update(method="lmi", decay_rate=0.5, input_bound=22.0, initial_radius=0.1)
@@ -207,7 +207,7 @@ def _lmi_preset():
 
 
 def case_lmi_servo():
-    from tpgen import lmi
+    from tpgen.control import lmi
     from tpgen.pipeline import _transform
     cfg = _lmi_preset()
     m = _transform(cfg, "cno")
@@ -222,7 +222,7 @@ def case_lmi_servo():
 
 def case_lmi_10_vertices():
     from tests.conftest import ten_vertex_model
-    from tpgen import lmi
+    from tpgen.control import lmi
     V = ten_vertex_model()
     t, _ = _best(lambda: lmi.lmi_design(V, lmi.LMISpec(decay_rate=0.1)), repeat=3)
     return {"what": "LMI design, 10 vertices, 4 states, decay 0.1", "seconds": t,
@@ -230,7 +230,7 @@ def case_lmi_10_vertices():
 
 
 def case_certificate():
-    from tpgen.config import load_config
+    from tpgen.model.config import load_config
     from tpgen.pipeline import certify_servo, design_servo
     d = design_servo(load_config())
     dl = design_servo(_lmi_preset())

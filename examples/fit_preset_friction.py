@@ -19,9 +19,9 @@ import copy
 import numpy as np
 from scipy.optimize import fsolve, minimize_scalar
 
-from tpgen.config import PRESETS, config_from_dict
-from tpgen.servo import servo_lpv
-from tpgen.transform import transform
+from tpgen.model.config import PRESETS, config_from_dict
+from tpgen.model.servo import servo_lpv
+from tpgen.tp.transform import transform
 
 BASE = copy.deepcopy(PRESETS["dc-servo"])
 M = BASE["motor"]

@@ -1,4 +1,4 @@
-"""tpgen.transform as a library: a 2-parameter LPV system, its hull, vertices, weights.
+"""tpgen.tp.transform as a library: a 2-parameter LPV system, its hull, vertices, weights.
 
 Run: python examples/two_parameter_tp.py
 """

@@ -27,7 +27,7 @@ def _cache_dir(tmp_path_factory):
 
 @pytest.fixture(scope="session")
 def preset():
-    from tpgen.config import load_config
+    from tpgen.model.config import load_config
     from tpgen.pipeline import design_servo
     return design_servo(load_config("dc-servo"))
 
@@ -48,7 +48,7 @@ def dsp_dir(preset, plan, tmp_path_factory):
 
 @pytest.fixture(scope="session")
 def dsp_module(dsp_dir):
-    from tpgen.build import load_module
+    from tpgen.verify.build import load_module
     return load_module(dsp_dir)
 
 
@@ -110,12 +110,12 @@ def emit_golden(out_root: Path, which: str) -> Path:
     """Emit every generated file of one golden config into ``out_root/<which>``: the dsp
     and host modules (as `tpgen emit` writes them, certificate included), the plant, the
     firmware glue header and the test harness. Returns that folder."""
-    from tpgen.config import load_config
-    from tpgen.emit import render_harness
-    from tpgen.firmware import render_glue_header
-    from tpgen.manifest import Module
+    from tpgen.model.config import load_config
+    from tpgen.codegen.emit import render_harness
+    from tpgen.target.firmware import render_glue_header
+    from tpgen.codegen.manifest import Module
     from tpgen.pipeline import certify_servo, design_servo, emit_servo, plan_servo
-    from tpgen.plant import emit_plant
+    from tpgen.codegen.plant import emit_plant
     out = Path(out_root) / which
     cfg = load_config(GOLDEN_CONFIGS[which])
     d = design_servo(cfg)

@@ -7,9 +7,9 @@ from fractions import Fraction
 import numpy as np
 import pytest
 
-from tpgen import certify
-from tpgen.config import PRESETS, config_from_dict
-from tpgen.lmi import flat_vertices
+from tpgen.control import certify
+from tpgen.model.config import PRESETS, config_from_dict
+from tpgen.control.lmi import flat_vertices
 from tpgen.pipeline import certify_servo, design_servo
 
 
@@ -112,7 +112,7 @@ def test_lmi_design_of_the_preset_is_certified_with_a_checkable_P(lmi_designed):
 
 
 def test_lmi_preset_converges_in_nm_tp_from_the_published_state(lmi_designed):
-    from tpgen.simulate import run_case
+    from tpgen.control.simulate import run_case
     r = run_case(lmi_designed.cfg, lmi_designed.model, lmi_designed.ctrl, "nm-tp",
                  duration=8.0)
     assert abs(r.x[-1, 0]) < 0.01 * 0.1 and np.all(np.isfinite(r.x))
@@ -120,7 +120,7 @@ def test_lmi_preset_converges_in_nm_tp_from_the_published_state(lmi_designed):
 
 
 def test_lmi_input_bound_holds_from_the_worst_state_on_the_sphere(lmi_designed):
-    from tpgen.simulate import run_case
+    from tpgen.control.simulate import run_case
     d = lmi_designed
     phi, mu = 0.1, 22.0
     K = d.ctrl.gains.reshape(2, 3)
@@ -154,8 +154,8 @@ def test_obstruction_only_when_no_cqlf():
 def test_two_parameter_model_certificate():
     """N = 2: a mass–spring–damper with stiffness and damping scheduled separately."""
     import tpgen
-    from tpgen.design import design_lmi
-    from tpgen.lmi import LMISpec
+    from tpgen.control.design import design_lmi
+    from tpgen.control.lmi import LMISpec
 
     def S(p):
         k, c = 1.0 + 0.5 * np.sin(p[0]), 0.2 + 0.1 * p[1] ** 2

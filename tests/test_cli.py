@@ -5,7 +5,7 @@ import json
 
 import pytest
 
-from tpgen.config import PRESETS
+from tpgen.model.config import PRESETS
 
 from .conftest import toml_of
 

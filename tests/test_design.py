@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from tpgen.design import blend_gain, control_law, place
+from tpgen.control.design import blend_gain, control_law, place
 from tpgen.errors import DesignError
 
 POLES = [-1.0, -1750.0, -2500.0]
@@ -64,7 +64,7 @@ def test_repeated_poles_on_the_servo_vertices(preset):
 
 
 def test_pole_pairs_as_re_im_from_the_config():
-    from tpgen.config import PRESETS, config_from_dict
+    from tpgen.model.config import PRESETS, config_from_dict
     from tpgen.pipeline import design_servo
     import copy
     raw = copy.deepcopy(PRESETS["dc-servo"])

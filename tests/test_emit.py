@@ -6,7 +6,7 @@ import json
 import pytest
 
 from tests.test_cli import PRESET, toml_of
-from tpgen.emit import emit_files
+from tpgen.codegen.emit import emit_files
 from tpgen.errors import EmitError
 
 

@@ -7,10 +7,10 @@ from tpgen import errors
 
 
 def test_every_user_error_is_an_input_error():
-    from tpgen.build import BuildError
-    from tpgen.firmware import FirmwareBuildError, FloatLinkedError, TargetToolError
-    from tpgen.hull import HullError
-    from tpgen.pil import PilError
+    from tpgen.verify.build import BuildError
+    from tpgen.target.firmware import FirmwareBuildError, FloatLinkedError, TargetToolError
+    from tpgen.tp.hull import HullError
+    from tpgen.target.pil import PilError
     for cls in (BuildError, FirmwareBuildError, FloatLinkedError, TargetToolError,
                 HullError, PilError):
         assert issubclass(cls, errors.InputError)

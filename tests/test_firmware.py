@@ -11,7 +11,7 @@ from pathlib import Path
 
 import pytest
 
-from tpgen.firmware import (
+from tpgen.target.firmware import (
     TARGET_CPU_FLAGS,
     TARGET_OPT,
     FirmwareBuildError,
@@ -23,7 +23,7 @@ from tpgen.firmware import (
     missing_tools,
     render_glue_header,
 )
-from tpgen.manifest import Module, ModuleError
+from tpgen.codegen.manifest import Module, ModuleError
 
 FIXTURE = Path(__file__).parent / "fixtures" / "pilmod"
 ARM_TOOLS = ("make", "arm-none-eabi-gcc", "arm-none-eabi-objcopy", "arm-none-eabi-size",

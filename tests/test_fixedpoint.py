@@ -5,10 +5,10 @@ import copy
 import numpy as np
 import pytest
 
-from tpgen import bitexact
-from tpgen.config import PRESETS, config_from_dict
+from tpgen.codegen import bitexact
+from tpgen.model.config import PRESETS, config_from_dict
 from tpgen.errors import ConfigError, FixedPointError
-from tpgen.fixedpoint import I64_MAX, make_plan, prove, weight_errors
+from tpgen.codegen.fixedpoint import I64_MAX, make_plan, prove, weight_errors
 from tpgen.pipeline import design_servo
 
 
@@ -115,7 +115,7 @@ def test_bad_fixedpoint_config(fp, key):
 
 
 def test_du_bound_holds_on_random_inputs(plan, preset, dsp_module):
-    from tpgen.sil import float_control_batch
+    from tpgen.verify.sil import float_control_batch
     rng = np.random.default_rng(3)
     lo = np.array([i["min"] for i in plan.inputs])
     hi = np.array([i["max"] for i in plan.inputs])
@@ -126,7 +126,7 @@ def test_du_bound_holds_on_random_inputs(plan, preset, dsp_module):
 
 
 def _sampled_peaks(d):
-    from tpgen.simulate import run_case
+    from tpgen.control.simulate import run_case
     runs = [run_case(d.cfg, d.model, d.ctrl, c, sampled=True)
             for c in ("lm-lf", "nm-lf", "nm-tp")]
     return np.max([np.max(np.abs(r.x), axis=0) for r in runs], axis=0)   # θ, ω, i

@@ -6,7 +6,7 @@ import warnings
 import numpy as np
 import pytest
 
-from tpgen.friction import (FRICTION_MODELS, Friction, equivalent_viscosity,
+from tpgen.model.friction import (FRICTION_MODELS, Friction, equivalent_viscosity,
                             friction_torque, smooth_sign)
 
 

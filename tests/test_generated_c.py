@@ -7,8 +7,8 @@ import shutil
 import numpy as np
 import pytest
 
-from tpgen import bitexact
-from tpgen.build import build_harness, compile_check, run_harness
+from tpgen.codegen import bitexact
+from tpgen.verify.build import build_harness, compile_check, run_harness
 
 STRICT = ("-Wsign-conversion",)
 
@@ -57,7 +57,7 @@ def test_extreme_inputs_match_bit_exact(dsp_module, manifest):
 
 
 def test_closed_loop_trajectories_match_bit_exact(dsp_dir):
-    from tpgen.sil import run_sil
+    from tpgen.verify.sil import run_sil
     for case in ("nm-tp", "nm-lf", "lm-lf"):
         r = run_sil(dsp_dir, case=case, duration=0.3)
         assert r.mismatches == 0, case
@@ -65,7 +65,7 @@ def test_closed_loop_trajectories_match_bit_exact(dsp_dir):
 
 
 def r_plan(r, dsp_dir, case):
-    from tpgen.sil import sil_module
+    from tpgen.verify.sil import sil_module
     return sil_module(dsp_dir, case)[0].manifest["plan"]
 
 
@@ -135,8 +135,8 @@ def test_user_servo_modules_match_bit_exact(tmp_path, domain):
     """examples/small_servo.toml, with a symmetric (folded table) and an asymmetric
     (three-segment, unfolded table) velocity domain."""
     import tomllib
-    from tpgen.build import load_module
-    from tpgen.config import config_from_dict
+    from tpgen.verify.build import load_module
+    from tpgen.model.config import config_from_dict
     from tpgen.pipeline import design_servo, emit_servo
     from tests.conftest import ROOT
     d = tomllib.loads((ROOT / "examples" / "small_servo.toml").read_text())

@@ -1,4 +1,4 @@
-"""Tests of tpgen.hull: convex hull manipulation of the weighting functions.
+"""Tests of tpgen.tp.hull: convex hull manipulation of the weighting functions.
 
 Known answers: the two-vertex hull of an affine p(ω) is the pair of normalised
 barycentric coordinates of p; a simplex's own vertices are recovered exactly; the
@@ -14,7 +14,7 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from tpgen.hull import HULL_KINDS, HullError, hull
+from tpgen.tp.hull import HULL_KINDS, HullError, hull
 
 CONVEX = ("snnn", "cno", "ino", "rno")
 TIGHT = ("cno", "ino", "rno")

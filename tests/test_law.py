@@ -1,13 +1,13 @@
 """One reference for each piece of physics and law; every fast path is held to it.
 
-* friction: :data:`tpgen.friction.FRICTION_MODELS` is the one table (parameters and
+* friction: :data:`tpgen.model.friction.FRICTION_MODELS` is the one table (parameters and
   formula) that config validation and the plant's documentation read;
-  :func:`tpgen.friction.friction_torque` is the reference, the scalar fast path
-  :func:`tpgen.simulate.scalar_friction` agrees with it to ``FRICTION_RTOL`` and the C
+  :func:`tpgen.model.friction.friction_torque` is the reference, the scalar fast path
+  :func:`tpgen.control.simulate.scalar_friction` agrees with it to ``FRICTION_RTOL`` and the C
   plant agrees with the scalar path bit for bit;
-* the TP law: :func:`tpgen.design.control_law` is the reference,
-  :func:`tpgen.design.control_law_batch`, :func:`tpgen.sil.float_control_batch` and
-  :func:`tpgen.simulate.tp_controller` agree with it to ``LAW_RTOL`` of the size of
+* the TP law: :func:`tpgen.control.design.control_law` is the reference,
+  :func:`tpgen.control.design.control_law_batch`, :func:`tpgen.verify.sil.float_control_batch` and
+  :func:`tpgen.control.simulate.tp_controller` agree with it to ``LAW_RTOL`` of the size of
   the sum they saturate (inside and outside the domain, on and beside the grid points).
 
 All inputs are seeded.
@@ -22,17 +22,17 @@ import subprocess
 import numpy as np
 import pytest
 
-from tpgen.build import CFLAGS
-from tpgen.config import PRESETS, config_from_dict, load_config
-from tpgen.design import TPController, control_law, control_law_batch
+from tpgen.verify.build import CFLAGS
+from tpgen.model.config import PRESETS, config_from_dict, load_config
+from tpgen.control.design import TPController, control_law, control_law_batch
 from tpgen.errors import ConfigError
-from tpgen.friction import FRICTION_MODELS, Friction, friction_torque
+from tpgen.model.friction import FRICTION_MODELS, Friction, friction_torque
 from tpgen.pipeline import design_servo
-from tpgen.plant import render_plant
-from tpgen.servo import SCHED, STATE_NAMES
-from tpgen.sil import float_control_batch
-from tpgen.simulate import scalar_friction, tp_controller
-from tpgen.transform import transform
+from tpgen.codegen.plant import render_plant
+from tpgen.model.servo import SCHED, STATE_NAMES
+from tpgen.verify.sil import float_control_batch
+from tpgen.control.simulate import scalar_friction, tp_controller
+from tpgen.tp.transform import transform
 
 from .conftest import ROOT
 

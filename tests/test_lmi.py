@@ -6,7 +6,7 @@ import sys
 import numpy as np
 import pytest
 
-from tpgen import lmi
+from tpgen.control import lmi
 from tpgen.errors import DesignError
 
 from .conftest import ten_vertex_model

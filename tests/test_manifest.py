@@ -6,7 +6,7 @@ from pathlib import Path
 
 import pytest
 
-from tpgen.manifest import Module, ModuleError, Signal
+from tpgen.codegen.manifest import Module, ModuleError, Signal
 
 FIXTURE = Path(__file__).parent / "fixtures" / "pilmod"
 
@@ -78,8 +78,8 @@ def test_target_is_checked(cli, tmp_path):
 
 
 def test_plant_module(tmp_path):
-    from tpgen.config import load_config
-    from tpgen.plant import emit_plant
+    from tpgen.model.config import load_config
+    from tpgen.codegen.plant import emit_plant
     emit_plant(load_config(), tmp_path / "p")
     m = Module.from_dir(tmp_path / "p", target="plant")
     assert m.c_file.name == "dc_servo_plant.c" and m.inputs == () and m.output is None
@@ -101,8 +101,8 @@ def test_the_recorded_design_is_the_design(preset, dsp_dir):
 
 def test_verification_never_designs_again(dsp_dir, monkeypatch):
     import tpgen.pipeline
-    from tpgen.pil_loop import representative_inputs
-    from tpgen.sil import run_sil, run_sweep
+    from tpgen.target.pil_loop import representative_inputs
+    from tpgen.verify.sil import run_sil, run_sweep
 
     def refuse(*a, **k):
         raise AssertionError("verification re-ran the design")

@@ -9,12 +9,12 @@ import shutil
 import numpy as np
 import pytest
 
-from tpgen import bitexact
-from tpgen.build import compile_check, load_module
-from tpgen.design import design
-from tpgen.emit import emit_files, manifest_for_plan, render_plan
-from tpgen.fixedpoint import plan_controller, weight_errors
-from tpgen.transform import transform
+from tpgen.codegen import bitexact
+from tpgen.verify.build import compile_check, load_module
+from tpgen.control.design import design
+from tpgen.codegen.emit import emit_files, manifest_for_plan, render_plan
+from tpgen.codegen.fixedpoint import plan_controller, weight_errors
+from tpgen.tp.transform import transform
 
 RANGES = [(-1.0, 1.0), (-2.0, 2.0), (-5.0, 5.0)]
 
@@ -120,7 +120,7 @@ def test_arm_dsp_path_equals_bit_exact(nd):
     pytest.importorskip("unicorn")
     if shutil.which("arm-none-eabi-gcc") is None:
         pytest.skip("arm-none-eabi-gcc not installed")
-    from tpgen.target_cost import count_step_instructions
+    from tpgen.target.target_cost import count_step_instructions
     _, _, plan, out = nd
     X = np.random.default_rng(4).integers(-2 ** 31, 2 ** 31, size=(200, 3))
     r = count_step_instructions(out / "dsp", X.tolist())

@@ -17,9 +17,9 @@ from pathlib import Path
 
 import pytest
 
-from tpgen import pil
-from tpgen.firmware import build_firmware, firmware_source_dir, missing_tools
-from tpgen.pil import (
+from tpgen.target import pil
+from tpgen.target.firmware import build_firmware, firmware_source_dir, missing_tools
+from tpgen.target.pil import (
     FAULTS,
     PilError,
     PilSession,
@@ -255,7 +255,7 @@ def test_qemu_dies_with_its_parent(image, tmp_path):
     """PR_SET_PDEATHSIG: a SIGKILLed host process leaves no qemu behind."""
     code = textwrap.dedent(f"""\
         import sys, time
-        from tpgen.pil import PilSession
+        from tpgen.target.pil import PilSession
         s = PilSession({str(image.elf)!r}).start()
         print(s.pid, flush=True)
         time.sleep(60)

@@ -8,7 +8,7 @@ from pathlib import Path
 
 import pytest
 
-from tpgen.firmware import check_no_float
+from tpgen.target.firmware import check_no_float
 
 needs_target = pytest.mark.skipif(
     not (shutil.which("arm-none-eabi-gcc") and shutil.which("qemu-system-arm")),
@@ -41,9 +41,9 @@ def test_pil_nm_tp_half_second(cli, module_copy):
 
 @needs_target
 def test_pil_fails_a_diverging_loop(cli, tmp_path):
-    from tpgen.config import config_from_dict
+    from tpgen.model.config import config_from_dict
     from tpgen.pipeline import design_servo, emit_servo
-    from tpgen.pil_loop import run_pil
+    from tpgen.target.pil_loop import run_pil
     raw = tomllib.loads((Path(__file__).resolve().parents[1] / "examples" /
                          "small_servo.toml").read_text())
     raw["control"]["sample_time"] = 0.5          # the sampled loop is unstable
@@ -76,8 +76,8 @@ def test_firmware_cli(cli, module_copy, tmp_path):
 @needs_target
 @pytest.mark.parametrize("fault", ["corrupt", "drop"])
 def test_pil_detects_faults_and_cleans_up(module_copy, fault):
-    from tpgen.pil import PilError
-    from tpgen.pil_loop import run_pil
+    from tpgen.target.pil import PilError
+    from tpgen.target.pil_loop import run_pil
     before = _qemu_pids()
     with pytest.raises(PilError) as e:
         run_pil(module_copy, duration=0.05, timeout=0.5, fault_at={300: fault})

@@ -4,8 +4,8 @@ import json
 
 import numpy as np
 
-from tpgen.compiled import CompiledPlant, plant_module_dir
-from tpgen.simulate import plant_function, rk4, rk4_substeps
+from tpgen.verify.compiled import CompiledPlant, plant_module_dir
+from tpgen.control.simulate import plant_function, rk4, rk4_substeps
 
 
 def test_compiled_plant_matches_python_plant(preset):
@@ -27,7 +27,7 @@ def test_compiled_plant_matches_python_plant(preset):
 
 
 def test_sil_compiled_and_python_plant_agree(dsp_dir):
-    from tpgen.sil import run_sil
+    from tpgen.verify.sil import run_sil
     a = run_sil(dsp_dir, case="nm-tp", duration=0.5, plant="compiled")
     b = run_sil(dsp_dir, case="nm-tp", duration=0.5, plant="python")
     assert a.plant == "compiled" and b.plant == "python-rk4"
@@ -46,7 +46,7 @@ def test_emit_plant_cli(cli, tmp_path):
 
 
 def test_sweep(dsp_dir, cli):
-    from tpgen.sil import run_sweep
+    from tpgen.verify.sil import run_sweep
     r = run_sweep(dsp_dir, 12, duration=0.5, seed=3)
     assert r.runs == 12 and r.all_converged and r.mismatches == 0
     f = r.factors

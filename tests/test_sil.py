@@ -6,7 +6,7 @@ from pathlib import Path
 
 import pytest
 
-from tpgen.sil import run_sil, run_sweep
+from tpgen.verify.sil import run_sil, run_sweep
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -14,7 +14,7 @@ ROOT = Path(__file__).resolve().parents[1]
 def diverging_module(out, **control):
     """examples/small_servo.toml with ``control`` changed, emitted through the library
     (which, unlike `tpgen design`, has no stability gate)."""
-    from tpgen.config import config_from_dict
+    from tpgen.model.config import config_from_dict
     from tpgen.pipeline import design_servo, emit_servo
     raw = tomllib.loads((ROOT / "examples" / "small_servo.toml").read_text())
     raw["control"].update(control)

@@ -5,7 +5,7 @@ import warnings
 import numpy as np
 import pytest
 
-from tpgen.simulate import run_case
+from tpgen.control.simulate import run_case
 
 
 @pytest.fixture(scope="module")

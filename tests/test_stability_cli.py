@@ -28,7 +28,7 @@ def small(tmp_path, **changes) -> Path:
 
 
 def lmi_preset_toml(tmp_path, **control) -> Path:
-    from tpgen.config import PRESETS
+    from tpgen.model.config import PRESETS
     import copy
     d = copy.deepcopy(PRESETS["dc-servo"])
     del d["control"]["poles"]
@@ -82,7 +82,7 @@ def test_re_im_pole_pairs_from_the_readme_form(cli, tmp_path):
 
 
 def test_exact_sign_default_ranges_finish(cli, tmp_path):
-    from tpgen.config import PRESETS
+    from tpgen.model.config import PRESETS
     import copy
     d = copy.deepcopy(PRESETS["dc-servo"])
     d["friction"]["sign"] = "exact"
@@ -149,7 +149,7 @@ def test_infeasible_lmi_requests_exit_2_and_emit_nothing(cli, tmp_path, control,
 
 def test_hull_auto_compares_the_hulls(cli, tmp_path):
     import copy
-    from tpgen.config import PRESETS
+    from tpgen.model.config import PRESETS
     d = copy.deepcopy(PRESETS["dc-servo"])
     del d["control"]["poles"]
     d["tp"]["hull"] = "auto"

@@ -14,8 +14,8 @@ from pathlib import Path
 
 import pytest
 
-from tpgen import target_cost as tc
-from tpgen.firmware import TargetToolError, build_firmware, missing_tools
+from tpgen.target import target_cost as tc
+from tpgen.target.firmware import TargetToolError, build_firmware, missing_tools
 
 FIXTURE = Path(__file__).parent / "fixtures" / "pilmod"
 _spec = importlib.util.spec_from_file_location("pilmod_ref", FIXTURE / "pilmod_ref.py")

@@ -4,8 +4,8 @@ import numpy as np
 import pytest
 
 from tpgen.errors import TransformError
-from tpgen.hull import HULL_KINDS
-from tpgen.transform import transform
+from tpgen.tp.hull import HULL_KINDS
+from tpgen.tp.transform import transform
 
 A0 = np.array([[0.0, 1.0, 0.5], [-2.0, -3.0, 1.0]])
 A1 = np.array([[1.0, 0.0, 0.0], [0.0, 2.0, -1.0]])

@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from tpgen.simulate import LoopVerdict, loop_verdict
+from tpgen.control.simulate import LoopVerdict, loop_verdict
 
 U_MAX = 22.0
 

@@ -6,6 +6,6 @@ fixed-point plan → emit → verify.
 
 __version__ = "0.1.0"
 
-from .transform import TPModel, transform  # noqa: E402
+from .tp.transform import TPModel, transform  # noqa: E402
 
 __all__ = ["__version__", "transform", "TPModel"]

@@ -15,15 +15,15 @@ from pathlib import Path
 import numpy as np
 
 from . import __version__
-from .config import load_config, override_control
+from .model.config import load_config, override_control
 from .errors import InputError
-from .manifest import Module
-from .pil_loop import firmware_for, record_cost, recorded_cost, run_pil, target_cost
+from .codegen.manifest import Module
+from .target.pil_loop import firmware_for, record_cost, recorded_cost, run_pil, target_cost
 from .pipeline import certify_servo, design_servo, emit_servo, stability_gate
-from .plant import emit_plant
-from .servo import STATE_NAMES
-from .sil import run_sil, run_sweep
-from .simulate import run_case
+from .codegen.plant import emit_plant
+from .model.servo import STATE_NAMES
+from .verify.sil import run_sil, run_sweep
+from .control.simulate import run_case
 from .util import atomic_write_text
 
 __all__ = ["main"]

@@ -5,15 +5,15 @@ from __future__ import annotations
 
 import dataclasses
 
-from .certify import certify
-from .config import Config
-from .design import Designed, design, design_lmi, linear_variant
-from .emit import emit_servo
+from .control.certify import certify
+from .model.config import Config
+from .control.design import Designed, design, design_lmi, linear_variant
+from .codegen.emit import emit_servo
 from .errors import ConfigError, DesignError, TransformError
-from .fixedpoint import plan_servo
-from .lmi import max_decay_rate
-from .servo import servo_lpv
-from .transform import TPModel, transform
+from .codegen.fixedpoint import plan_servo
+from .control.lmi import max_decay_rate
+from .model.servo import servo_lpv
+from .tp.transform import TPModel, transform
 
 __all__ = ["Designed", "AUTO_HULLS", "design_servo", "certify_servo", "stability_gate",
            "linear_variant", "plan_servo", "emit_servo"]
@@ -24,7 +24,7 @@ AUTO_HULLS = ("snnn", "cno", "ino", "rno")     # the convex hulls ``hull = "auto
 def design_servo(cfg: Config) -> Designed:
     """Run the model, transform and design stages for a servo config.
 
-    ``control.method = "lmi"`` designs the PDC gains by :func:`tpgen.design.design_lmi`;
+    ``control.method = "lmi"`` designs the PDC gains by :func:`tpgen.control.design.design_lmi`;
     with ``tp.hull = "auto"`` on each hull of :data:`AUTO_HULLS`, keeping the one whose
     LMI conditions reach the largest decay rate (the requested one or more).
     """
@@ -59,7 +59,7 @@ def design_servo(cfg: Config) -> Designed:
 
 def certify_servo(d: Designed, *, solver: bool = True):
     """The stability certificate of a designed servo at its sample time
-    (:func:`tpgen.certify.certify`)."""
+    (:func:`tpgen.control.certify.certify`)."""
     return certify(d.model, d.ctrl.gains, d.cfg.control.sample_time, solver=solver)
 
 

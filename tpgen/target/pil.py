@@ -1,7 +1,7 @@
 """verify stage: processor-in-the-loop (PIL) run of the firmware in qemu.
 
 :class:`PilSession` starts ``qemu-system-arm -M mps2-an386`` on a firmware
-image built with ``hal="pil"`` (:func:`tpgen.firmware.build_firmware`),
+image built with ``hal="pil"`` (:func:`tpgen.target.firmware.build_firmware`),
 connects the emulated UART0 to a TCP socket on 127.0.0.1 and exchanges
 frames with it: every :meth:`PilSession.step` sends the state ``x`` (the
 controller's Q-format integers) and returns the command ``u`` computed by the
@@ -39,7 +39,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Iterable, Sequence
 
-from .errors import PilError
+from ..errors import PilError
 from .firmware import FirmwareImage, require_tools
 
 __all__ = [

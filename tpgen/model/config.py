@@ -31,9 +31,9 @@ from pathlib import Path
 
 import numpy as np
 
-from .errors import ConfigError
+from ..errors import ConfigError
 from .friction import FRICTION_MODELS, Friction
-from .hull import HULL_KINDS
+from ..tp.hull import HULL_KINDS
 from .servo import STATE_NAMES, Motor, Servo
 
 __all__ = ["LMISpec", "Config", "TPConfig", "ControlConfig", "FixedPointConfig", "SimulationConfig",
@@ -116,7 +116,7 @@ class TPConfig:
 
 @dataclass(frozen=True)
 class ControlConfig:
-    """``method`` "place": ``poles``; "lmi": ``lmi`` (a :class:`tpgen.lmi.LMISpec`)."""
+    """``method`` "place": ``poles``; "lmi": ``lmi`` (a :class:`tpgen.control.lmi.LMISpec`)."""
 
     poles: tuple[complex, ...]
     sample_time: float

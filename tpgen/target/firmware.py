@@ -21,15 +21,16 @@ import re
 import shutil
 import subprocess
 from dataclasses import asdict, dataclass, field
+from importlib.resources import files
 from functools import lru_cache
 from pathlib import Path
 from typing import Any, Iterable
 
 import jinja2
 
-from .errors import FirmwareBuildError, FloatLinkedError, TargetToolError
-from .manifest import Module
-from .emit import template_dir
+from ..errors import FirmwareBuildError, FloatLinkedError, TargetToolError
+from ..codegen.manifest import Module
+from ..codegen.emit import template_dir
 
 __all__ = [
     "TARGET_CPU_FLAGS",
@@ -205,10 +206,10 @@ def _require_arm_build_tools() -> None:
 def firmware_source_dir() -> Path:
     """Directory of the firmware sources (``Makefile``, ``main.c``, ...).
 
-    Looked up as package data (importlib.resources ``tpgen.firmware_src``,
-    the name pyproject gives the repository's ``firmware/`` directory, then
-    ``tpgen.firmware``), then beside this module (installed layouts), then as
-    the repository's top-level ``firmware/`` directory (source checkout).
+    Looked up as package data (importlib.resources ``tpgen.firmware_src``, the name
+    pyproject gives the repository's ``firmware/`` directory), then in the installed
+    package (``tpgen/firmware_src``), then as the repository's top-level ``firmware/``
+    directory (source checkout).
 
     Returns
     -------
@@ -220,16 +221,12 @@ def firmware_source_dir() -> Path:
         If no candidate holds the firmware sources.
     """
     candidates: list[Path] = []
-    from importlib.resources import files
-
-    for pkg in ("tpgen.firmware_src", "tpgen.firmware"):
-        try:
-            candidates.append(Path(str(files(pkg))))
-        except Exception:  # noqa: BLE001 - not importable as a package in this layout
-            pass
-    here = Path(__file__).resolve()
-    candidates += [here.parent / "firmware_src", here.with_suffix(""),
-                   here.parents[1] / "firmware"]
+    try:
+        candidates.append(Path(str(files("tpgen.firmware_src"))))
+    except Exception:  # noqa: BLE001 - not importable as a package in this layout
+        pass
+    pkg = Path(__file__).resolve().parents[1]            # tpgen/
+    candidates += [pkg / "firmware_src", pkg.parent / "firmware"]
     for c in candidates:
         if (c / "Makefile").is_file() and (c / "main.c").is_file() and (c / "hal.h").is_file():
             return c
@@ -253,7 +250,7 @@ def render_glue_header(spec: Module) -> str:
     Parameters
     ----------
     spec : Module
-        The module (:meth:`tpgen.manifest.Module.from_dir`).
+        The module (:meth:`tpgen.codegen.manifest.Module.from_dir`).
 
     Returns
     -------
@@ -349,7 +346,7 @@ def build_firmware(
         files and ``<name>_fw.{elf,bin,hex,map}``.
     hal : {"pil", "skeleton"}
         ``"pil"``: processor-in-the-loop over UART0, host-clocked (for
-        :class:`tpgen.pil.PilSession`).  ``"skeleton"``: SysTick-clocked
+        :class:`tpgen.target.pil.PilSession`).  ``"skeleton"``: SysTick-clocked
         loop with the driver skeleton, for a real board.
     tick_limit : int, optional
         Skeleton self-test: exit (status 0) after this many SysTick periods.

@@ -17,8 +17,8 @@ from pathlib import Path
 
 import jinja2
 
-from . import __version__
-from .errors import EmitError
+from .. import __version__
+from ..errors import EmitError
 from .fixedpoint import plan_servo
 
 __all__ = ["TARGETS", "EmitResult", "template_dir", "jinja_env", "render", "render_plan", "emit_files",
@@ -39,8 +39,8 @@ class EmitResult:
 def template_dir() -> Path:
     """The templates folder: installed inside the package (``tpgen/templates``, from the
     wheel), or the source checkout's top-level ``templates/``."""
-    here = Path(__file__).resolve().parent
-    for d in (here / "templates", here.parent / "templates"):
+    pkg = Path(__file__).resolve().parents[1]            # tpgen/
+    for d in (pkg / "templates", pkg.parent / "templates"):
         if (d / "controller.c.j2").is_file():
             return d
     raise FileNotFoundError("tpgen templates not found (broken installation)")
@@ -92,12 +92,12 @@ def render(cfg, plan, target: str) -> dict:
 def emit_servo(d, target: str, out_dir, *, force: bool = False, plan=None,
                certificate: dict | None = None) -> "EmitResult":
     """Plan (unless ``plan`` is given), render and write the controller module of a
-    designed servo (:class:`tpgen.design.Designed`) for ``target``.
+    designed servo (:class:`tpgen.control.design.Designed`) for ``target``.
 
     The manifest records the design itself (``tp_model``: vertices, grid and weights;
     ``controller``: the vertex gains), so verification reads the law the module
     implements instead of designing again; ``certificate`` (a
-    :meth:`tpgen.certify.Certificate.summary`) is recorded too.
+    :meth:`tpgen.control.certify.Certificate.summary`) is recorded too.
     """
     plan = plan_servo(d) if plan is None else plan
     files = render(d.cfg, plan, target)

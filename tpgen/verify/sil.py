@@ -1,13 +1,13 @@
 """Verify stage: software-in-the-loop — the generated C controller in closed loop.
 
 The nonlinear plant is integrated between samples (RK4 substeps, as
-:func:`tpgen.simulate.simulate` does for the sampled reference; or a compiled plant),
+:func:`tpgen.control.simulate.simulate` does for the sampled reference; or a compiled plant),
 the compiled C controller steps at Ts on the quantised state, and beside it
 
 * the float sampled controller runs its own closed loop from the same x0 (Δθ);
 * the float controller is evaluated on the C loop's states (Δu, within ``du_bound``);
 * the bit-exact Python model is evaluated on the same input words (must be identical);
-* the C loop itself is judged by :func:`tpgen.simulate.loop_verdict` (it must converge:
+* the C loop itself is judged by :func:`tpgen.control.simulate.loop_verdict` (it must converge:
   C that reproduces its float reference exactly still fails on a diverging loop).
 
 Cases: ``nm-tp`` runs the emitted TP module; ``nm-lf`` and ``lm-lf`` run its linear
@@ -25,16 +25,16 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from . import bitexact
+from ..codegen import bitexact
 from .build import cache_dir, load_module
-from .design import control_law_batch, linear_variant
-from .emit import emit_servo
-from .fixedpoint import FixedPointPlan, make_plan
-from .manifest import Module
-from .servo import SCHED
-from .simulate import loop_verdict, plant_function, rk4, rk4_substeps, run_case
+from ..control.design import control_law_batch, linear_variant
+from ..codegen.emit import emit_servo
+from ..codegen.fixedpoint import FixedPointPlan, make_plan
+from ..codegen.manifest import Module
+from ..model.servo import SCHED
+from ..control.simulate import loop_verdict, plant_function, rk4, rk4_substeps, run_case
 from .compiled import CompiledLoop, plant_module_dir
-from .plant import plant_params
+from ..codegen.plant import plant_params
 
 __all__ = ["SilResult", "SweepResult", "SIL_CASES", "run_sil", "run_sweep", "sil_module",
            "float_control_batch",
@@ -62,7 +62,7 @@ class SilResult:
     wall_s: float
     plant: str
     module: str
-    converged: bool          # the C loop's own verdict (tpgen.simulate.loop_verdict)
+    converged: bool          # the C loop's own verdict (tpgen.control.simulate.loop_verdict)
     convergence: str | None  # why it did not converge, None when it did
     info: dict = field(default_factory=dict)
 
@@ -90,7 +90,7 @@ def float_control_batch(model, ctrl, X) -> np.ndarray:
     Parameters
     ----------
     model : TPModel
-        The servo's TP model (scheduled as :data:`tpgen.servo.SCHED`).
+        The servo's TP model (scheduled as :data:`tpgen.model.servo.SCHED`).
     ctrl : TPController
         Single-input gains.
     X : array_like, shape (M, 3)
@@ -105,7 +105,7 @@ def float_control_batch(model, ctrl, X) -> np.ndarray:
     .. math:: u = \\operatorname{sat}_{\\pm u_{max}}\\big(-K(p)\\, x\\big),
               \\quad p_n = x_{\\mathrm{SCHED}[n]}
 
-    :func:`tpgen.design.control_law_batch` with the parameters taken from the states.
+    :func:`tpgen.control.design.control_law_batch` with the parameters taken from the states.
     """
     X = np.asarray(X, dtype=float)
     return control_law_batch(model, ctrl, X[:, list(SCHED)], X)[:, 0]
@@ -144,10 +144,10 @@ def run_sil(module_dir, *, case: str = "nm-tp", duration: float = 1.0,
         Pass limit of max |θ_C − θ_float| [rad]; default 10⁻³ |θ0| (10⁻⁴ rad for the
         preset). The other pass conditions: no mismatch with the bit-exact model,
         |Δu| ≤ ``du_bound`` (both guaranteed properties of a correct module), and the
-        C loop converged (:func:`tpgen.simulate.loop_verdict`) — C agreeing with its
+        C loop converged (:func:`tpgen.control.simulate.loop_verdict`) — C agreeing with its
         float reference says nothing about a loop that diverges.
     plant : {"auto", "compiled", "python"}
-        The plant integrator: the compiled plant (:mod:`tpgen.compiled`, the whole loop in
+        The plant integrator: the compiled plant (:mod:`tpgen.verify.compiled`, the whole loop in
         C), or Python RK4 (same integrator, same results). ``auto``: compiled for the
         nonlinear cases, Python for the linear plant of lm-lf.
     progress : callable, optional
@@ -274,7 +274,7 @@ def run_sweep(module_dir, runs: int, *, duration: float = 1.0, seed: int = 0,
     fixed-point C module and the double-precision host build of the same controller
     (``--target host``) — and checks the C outputs against the bit-exact model.
 
-    A run *converged* by :func:`tpgen.simulate.loop_verdict` on its C loop: the state
+    A run *converged* by :func:`tpgen.control.simulate.loop_verdict` on its C loop: the state
     stays finite, |θ(T)| < |θ(0)|, |ω(T)| ≤ max(0.1 rad/s, |θ0|/T) and |u(T)| < u_max
     (not pinned at the actuator limit).
     """

@@ -1,13 +1,13 @@
 """Verify stage: processor-in-the-loop closed loop and the controller's cost on the target.
 
 :func:`run_pil` builds the firmware for an emitted dsp module, starts it in
-``qemu-system-arm -M mps2-an386`` (:class:`tpgen.pil.PilSession`) and closes the loop:
+``qemu-system-arm -M mps2-an386`` (:class:`tpgen.target.pil.PilSession`) and closes the loop:
 the host integrates the nonlinear plant (the compiled plant when a C compiler is there,
 else Python RK4 — the same integrator), sends the quantised state every sample and
 applies the u the Cortex-M4 computed. Every u is compared with the bit-exact model.
 
 :func:`target_cost` counts the Cortex-M4 instructions of one ``<name>_step``
-(:func:`tpgen.target_cost.count_step_instructions`) over a representative input set —
+(:func:`tpgen.target.target_cost.count_step_instructions`) over a representative input set —
 the published cases' sampled trajectories, random words in the declared ranges and the
 extreme words — and :func:`record_cost` writes it, with the image footprint, into the
 module's manifest.
@@ -21,16 +21,16 @@ from pathlib import Path
 
 import numpy as np
 
-from . import bitexact
-from .build import cache_dir
-from .manifest import Module
-from .simulate import loop_verdict, plant_function, rk4, rk4_substeps, run_case
-from .util import atomic_write_text
+from ..codegen import bitexact
+from ..verify.build import cache_dir
+from ..codegen.manifest import Module
+from ..control.simulate import loop_verdict, plant_function, rk4, rk4_substeps, run_case
+from ..util import atomic_write_text
 from .target_cost import count_step_instructions
 from .firmware import build_firmware
 from .pil import PilSession
-from .sil import float_control_batch, sil_module
-from .compiled import CompiledPlant, plant_module_dir
+from ..verify.sil import float_control_batch, sil_module
+from ..verify.compiled import CompiledPlant, plant_module_dir
 
 __all__ = ["PIL_CASES", "representative_inputs", "target_cost", "recorded_cost",
            "record_cost",
@@ -126,7 +126,7 @@ def run_pil(module_dir, *, case: str = "nm-tp", duration: float = 0.5,
         Emitted dsp module (``nm-lf`` runs its linear variant, as ``tpgen sil`` does).
     fault_at : dict, optional
         ``{step_index: fault}`` frames to corrupt or drop (tests); see
-        :data:`tpgen.pil.FAULTS`.
+        :data:`tpgen.target.pil.FAULTS`.
 
     Returns
     -------
@@ -135,7 +135,7 @@ def run_pil(module_dir, *, case: str = "nm-tp", duration: float = 0.5,
         ``max_abs_du_float_v``, ``instructions_per_step``, ``flash_bytes``,
         ``ram_bytes``, ``elf``, ``hex``, ``bin``, ``steps_per_second``, ``final_state``,
         ``converged`` and ``convergence`` (the loop's verdict and, when it did not
-        converge, why: :func:`tpgen.simulate.loop_verdict`) and ``pass``
+        converge, why: :func:`tpgen.control.simulate.loop_verdict`) and ``pass``
         (no mismatch and converged).
     """
     if case not in PIL_CASES:

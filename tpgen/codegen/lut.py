@@ -10,7 +10,7 @@ symmetric, the table covers |p| only (folded).
 
 At run time, in segment s starting at breakpoint value ``start_s`` with spacing
 ``h_s``, the position is ``(|p| − start_s) · (1/h_s)`` — a precomputed reciprocal, no
-division. Formats are not decided here: :mod:`tpgen.fixedpoint` quantises the layout.
+division. Formats are not decided here: :mod:`tpgen.codegen.fixedpoint` quantises the layout.
 """
 
 from __future__ import annotations

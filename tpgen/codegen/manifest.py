@@ -23,10 +23,10 @@ import re
 from dataclasses import dataclass
 from pathlib import Path
 
-from .config import config_from_dict
-from .design import Designed, TPController
-from .errors import InputError
-from .transform import TPModel
+from ..model.config import config_from_dict
+from ..control.design import Designed, TPController
+from ..errors import InputError
+from ..tp.transform import TPModel
 
 __all__ = ["Signal", "Module", "ModuleError", "TARGETS"]
 

@@ -31,8 +31,8 @@ import numpy as np
 from scipy.integrate import solve_ivp
 
 from .design import TPController
-from .friction import Friction
-from .servo import SCHED, STATE_NAMES, Servo
+from ..model.friction import Friction
+from ..model.servo import SCHED, STATE_NAMES, Servo
 
 __all__ = ["CASES", "SimResult", "scalar_friction", "plant_function", "lf_controller",
            "tp_controller", "simulate", "run_case", "rk4_substeps", "MAX_SUBSTEP",
@@ -143,7 +143,7 @@ def loop_verdict(x, u, x0, u_max: float, duration: float, *,
 def scalar_friction(fr: Friction):
     """The friction torque τ_f(ω) as a closure on one Python float.
 
-    The fast path of :func:`tpgen.friction.friction_torque` (the reference) for the
+    The fast path of :func:`tpgen.model.friction.friction_torque` (the reference) for the
     inner loop of the Python RK4 plant, written in the operation order of the C plant
     (``templates/plant.c.j2``), so that the two plants agree bit for bit.
 
@@ -158,7 +158,7 @@ def scalar_friction(fr: Friction):
 
     Notes
     -----
-    The formulas of :data:`tpgen.friction.FRICTION_MODELS`, e.g. for the Lorentzian
+    The formulas of :data:`tpgen.model.friction.FRICTION_MODELS`, e.g. for the Lorentzian
     Stribeck model
 
     .. math:: \\tau_f(\\omega) = \\Big(F_c + \\frac{F_s - F_c}{1 + (\\omega/\\omega_s)^2}\\Big)
@@ -229,9 +229,9 @@ def lf_controller(K, u_max: float):
 def tp_controller(model, ctrl: TPController):
     """The servo's TP control law as a closure on Python floats.
 
-    The fast path of :func:`tpgen.design.control_law` (the reference) for the sampled
+    The fast path of :func:`tpgen.control.design.control_law` (the reference) for the sampled
     loop, which calls it every sample: the servo's one parameter is ω (state 1,
-    :data:`tpgen.servo.SCHED`).
+    :data:`tpgen.model.servo.SCHED`).
 
     Parameters
     ----------

@@ -1,8 +1,8 @@
 """Emit stage: the nonlinear servo plant as C, for host-side HIL and fast SIL.
 
 ``tpgen emit --target plant`` writes ``<name>_plant.c/.h`` (double precision, libm,
-RK4 with the same substeps and operation order as :func:`tpgen.simulate.rk4`) — the
-model a HIL rig runs against a real controller board. :mod:`tpgen.compiled` builds and
+RK4 with the same substeps and operation order as :func:`tpgen.control.simulate.rk4`) — the
+model a HIL rig runs against a real controller board. :mod:`tpgen.verify.compiled` builds and
 loads it for the closed loops of SIL and the sweeps.
 """
 
@@ -10,10 +10,10 @@ from __future__ import annotations
 
 import hashlib
 
-from . import __version__
+from .. import __version__
 from .emit import emit_files, jinja_env
-from .friction import FRICTION_MODELS
-from .simulate import rk4_substeps
+from ..model.friction import FRICTION_MODELS
+from ..control.simulate import rk4_substeps
 
 __all__ = ["PARAM_NAMES", "plant_params", "render_plant", "emit_plant"]
 

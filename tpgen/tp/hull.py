@@ -47,8 +47,10 @@ from __future__ import annotations
 import math
 
 import numpy as np
+from scipy.optimize import linprog
+from scipy.spatial import ConvexHull
 
-from .errors import HullError
+from ..errors import HullError
 
 __all__ = ["HULL_KINDS", "hull", "HullError"]
 
@@ -276,7 +278,6 @@ def _touch(A: np.ndarray, Q: np.ndarray) -> np.ndarray:
 
 def _hull_2d(Y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Indices and coordinates of the convex hull vertices, counter-clockwise."""
-    from scipy.spatial import ConvexHull
     rows = ConvexHull(Y).vertices          # counter-clockwise for 2-D input
     return rows, Y[rows]
 
@@ -534,7 +535,6 @@ def _cutting_plane_lp(A, rows, seed, c, A_eq, b_eq, A_ub=None, b_ub=None, *,
     samples until none is violated (then the answer is that of the full LP).  Returns
     x, or None if the LP is infeasible or fails.
     """
-    from scipy.optimize import linprog
     K = A.shape[1]
     nv = len(c)
     A_ub = np.zeros((0, nv)) if A_ub is None else A_ub

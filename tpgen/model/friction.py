@@ -49,7 +49,7 @@ class FrictionModel:
 #: The one table of the friction models: per model its parameters and its formula
 #: (config validation, the generated plant's documentation and the tests read it).
 #: :func:`friction_torque` computes these formulas, the scalar fast path
-#: :func:`tpgen.simulate.scalar_friction` and the C plant (``templates/plant.c.j2``)
+#: :func:`tpgen.control.simulate.scalar_friction` and the C plant (``templates/plant.c.j2``)
 #: repeat them and are tested against it (``tests/test_law.py``).
 FRICTION_MODELS: dict[str, FrictionModel] = {
     "coulomb": FrictionModel(("Fc",), ("Fs",), "Fc sgn(w)"),
@@ -178,7 +178,7 @@ def friction_torque(fr: Friction, w, applied=None):
     (:data:`FRICTION_MODELS` holds the same formulas as text.) sgn is
     :func:`smooth_sign`; both signs are 0 at ω = 0, so every model gives τ = 0 there,
     except ``coulomb`` with the exact sign and ``applied``. This is the reference of
-    the plant's friction: :func:`tpgen.simulate.scalar_friction` and the C plant
+    the plant's friction: :func:`tpgen.control.simulate.scalar_friction` and the C plant
     compute the same formulas (without ``applied``).
     """
     w = np.asarray(w, dtype=float)

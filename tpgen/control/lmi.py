@@ -41,8 +41,8 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.linalg import matrix_balance
 
-from .config import LMISpec
-from .errors import DesignError, InputError
+from ..model.config import LMISpec
+from ..errors import DesignError, InputError
 
 __all__ = ["LMISpec", "LMIDesign", "SolverMissing", "lmi_design", "max_decay_rate",
            "flat_vertices", "state_scaling", "require_solver", "run_solver", "pairs",

@@ -14,11 +14,11 @@ from pathlib import Path
 
 import numpy as np
 
-from . import __version__
+from .. import __version__
 from .build import cache_dir, load_extension
-from .emit import jinja_env
-from .manifest import Module
-from .plant import PARAM_NAMES, emit_plant
+from ..codegen.emit import jinja_env
+from ..codegen.manifest import Module
+from ..codegen.plant import PARAM_NAMES, emit_plant
 
 __all__ = ["plant_module_dir", "CompiledPlant", "CompiledLoop"]
 

@@ -30,9 +30,9 @@ from pathlib import Path
 import cffi
 import numpy as np
 
-from .errors import BuildError
-from .manifest import Module
-from .emit import render_harness
+from ..errors import BuildError
+from ..codegen.manifest import Module
+from ..codegen.emit import render_harness
 
 __all__ = ["CFLAGS", "BuildError", "LoadedModule", "load_module", "load_extension",
            "compile_check",

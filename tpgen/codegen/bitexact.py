@@ -1,8 +1,8 @@
 """Verify stage (reference): bit-exact model of the generated fixed-point arithmetic.
 
 numpy int64, the same operations in the same order as the generated C
-(``templates/controller.c.j2``), driven by the same :class:`~tpgen.fixedpoint.FixedPointPlan`.
-Vectorised over a batch of input vectors. See :mod:`tpgen.fixedpoint` for the equations.
+(``templates/controller.c.j2``), driven by the same :class:`~tpgen.codegen.fixedpoint.FixedPointPlan`.
+Vectorised over a batch of input vectors. See :mod:`tpgen.codegen.fixedpoint` for the equations.
 """
 
 from __future__ import annotations

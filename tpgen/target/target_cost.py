@@ -1,7 +1,7 @@
 """verify stage: target cost of the controller step on the Cortex-M4.
 
 :func:`count_step_instructions` compiles ``<name>.c`` with the firmware's
-code-generation flags (:data:`tpgen.firmware.TARGET_CFLAGS`, i.e.
+code-generation flags (:data:`tpgen.target.firmware.TARGET_CFLAGS`, i.e.
 ``arm-none-eabi-gcc -mcpu=cortex-m4 -mthumb -mfloat-abi=soft -O2``), links
 it alone at a fixed address, loads it into the unicorn CPU emulator
 (``UC_ARCH_ARM``, ``UC_MODE_THUMB | UC_MODE_MCLASS``, CPU model Cortex-M4)
@@ -34,7 +34,7 @@ from .firmware import (
     _first_error_line,
     _require_arm_build_tools,
 )
-from .manifest import Module
+from ..codegen.manifest import Module
 
 __all__ = ["CostImage", "build_cost_image", "step_footprint", "count_step_instructions",
            "CODE_BASE", "RAM_BASE", "RETURN_STUB"]

@@ -25,7 +25,7 @@ affine in Δ, so the same relaxation applies to N_rr and N_rs + N_sr. The decay 
 reported is the continuous equivalent −ln(ρ)/T.
 
 The best decay rate is found by bisection; every accepted P is checked by numpy
-eigenvalues with a margin (:data:`tpgen.lmi.MARGIN`), so the verdict does not rest on
+eigenvalues with a margin (:data:`tpgen.control.lmi.MARGIN`), so the verdict does not rest on
 the solver's status. Without the optional extra ``tpgen[lmi]`` no P is searched and the
 verdict is "not certified" (with the reason).
 

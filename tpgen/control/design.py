@@ -2,7 +2,7 @@
 
 For every vertex :math:`(A_r, B_r)` of the TP model a gain :math:`K_r` is placed so that
 :math:`\\operatorname{eig}(A_r - B_r K_r)` equals the requested poles (eq. 20), or all
-gains come from one LMI problem with a common Lyapunov function (:mod:`tpgen.lmi`); the
+gains come from one LMI problem with a common Lyapunov function (:mod:`tpgen.control.lmi`); the
 controller blends them with the model's weighting functions (paper, Case 3):
 
 .. math:: u = -\\Big(\\sum_r w_r(p)\\, K_r\\Big) x, \\quad |u| \\le u_{max}.
@@ -16,7 +16,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .errors import DesignError
+from ..errors import DesignError
 from .lmi import flat_vertices, lmi_design, state_scaling
 
 __all__ = ["TPController", "Designed", "linear_variant", "place", "design", "design_lmi", "blend_gain", "control_law",
@@ -231,12 +231,12 @@ def _check_convex(model):
 
 
 def design_lmi(model, spec, u_max: float) -> TPController:
-    """PDC gains for every vertex from one verified LMI problem (:func:`tpgen.lmi.lmi_design`).
+    """PDC gains for every vertex from one verified LMI problem (:func:`tpgen.control.lmi.lmi_design`).
 
     Parameters
     ----------
     model : TPModel
-    spec : tpgen.lmi.LMISpec
+    spec : tpgen.control.lmi.LMISpec
     u_max : float
     """
     _check_convex(model)
@@ -299,8 +299,8 @@ def control_law(model, ctrl: TPController, p, x) -> np.ndarray:
     .. math:: u = \\operatorname{sat}_{\\pm u_{max}}\\big(-K(p)\\, x\\big)
 
     with K(p) from :func:`blend_gain`. :func:`control_law_batch` is its batch form,
-    :func:`tpgen.sil.float_control_batch` the servo's (scheduled by
-    :data:`tpgen.servo.SCHED`) and :func:`tpgen.simulate.tp_controller` its scalar fast
+    :func:`tpgen.verify.sil.float_control_batch` the servo's (scheduled by
+    :data:`tpgen.model.servo.SCHED`) and :func:`tpgen.control.simulate.tp_controller` its scalar fast
     path; ``tests/test_law.py`` holds them to it.
     """
     u = -blend_gain(model, ctrl, p) @ np.asarray(x, dtype=float)

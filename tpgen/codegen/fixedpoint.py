@@ -1,7 +1,7 @@
 """Fixed-point plan stage: every format, shift and constant of the generated controller.
 
 This is the only place where fixed-point decisions are made. The templates
-(:mod:`tpgen.emit`) and the bit-exact model (:mod:`tpgen.bitexact`) both read the
+(:mod:`tpgen.codegen.emit`) and the bit-exact model (:mod:`tpgen.codegen.bitexact`) both read the
 :class:`FixedPointPlan`, so they cannot drift apart.
 
 Arithmetic (CMSIS-DSP / TI IQmath conventions: int32 storage, int64 accumulation, one
@@ -25,7 +25,7 @@ by 32 of an accumulator bounded by 2^63 − 2^31 always fits int32: the interval
 (:func:`prove`) establishes those bounds over every input word, so no intermediate can
 overflow for *any* int32 input.
 
-The weight table (:mod:`tpgen.lut`) is interpolated as ``w = t_i + ((t_{i+1} − t_i)·φ
+The weight table (:mod:`tpgen.codegen.lut`) is interpolated as ``w = t_i + ((t_{i+1} − t_i)·φ
 + RND31) >> 31`` with the fraction φ in Q31 and the position from a precomputed
 reciprocal: ``pos = (d · M_s) >> 32`` in Q(k_s) index units, ``d = |ω| − start_s ≥ 0``.
 """
@@ -37,10 +37,10 @@ from dataclasses import dataclass, field, asdict
 
 import numpy as np
 
-from .errors import FixedPointError
+from ..errors import FixedPointError
 from .lut import plan_layout
-from .servo import SCHED, STATE_NAMES, STATE_UNITS
-from .simulate import run_case
+from ..model.servo import SCHED, STATE_NAMES, STATE_UNITS
+from ..control.simulate import run_case
 from .bitexact import lut_weights
 
 __all__ = ["FixedPointPlan", "make_plan", "default_ranges", "prove", "WEIGHT_FRAC",
@@ -152,7 +152,7 @@ def _q(v: float, f: int) -> int:
 
 
 def plan_servo(d) -> FixedPointPlan:
-    """The fixed-point plan of a designed servo (:class:`tpgen.design.Designed`), with
+    """The fixed-point plan of a designed servo (:class:`tpgen.control.design.Designed`), with
     default ranges from the published cases simulated.
 
     The ranges a config does not declare come from the three closed-loop cases run as
@@ -174,7 +174,7 @@ def make_plan(cfg, model, ctrl, ranges: dict | None = None) -> FixedPointPlan:
     Parameters
     ----------
     cfg : Config
-    model : TPModel (scheduled as :data:`tpgen.servo.SCHED`: one parameter, ω = state 1)
+    model : TPModel (scheduled as :data:`tpgen.model.servo.SCHED`: one parameter, ω = state 1)
     ctrl : TPController
     ranges : dict, optional
         state name → (min, max); missing states take :func:`default_ranges` (which the

@@ -16,7 +16,7 @@ Implements the TP model transformation (paper section 3, eq. 11):
    squared-conditioned Gram matrix). Singular values below ``tol`` (relative) are
    dropped, or ``keep`` are kept.
 3. *Hull.* The orthonormal bases :math:`U_n` are transformed into convex weighting
-   functions :math:`W_n` (:func:`tpgen.hull.hull`); with :math:`U_n = W_n T_n` the
+   functions :math:`W_n` (:func:`tpgen.tp.hull.hull`); with :math:`U_n = W_n T_n` the
    vertices are :math:`\\mathcal{S} = \\mathcal{C} \\times_1 T_1 \\cdots \\times_N T_N` where
    :math:`\\mathcal{C} = \\mathcal{S}^D \\times_1 U_1^T \\cdots \\times_N U_N^T` is the core.
 """
@@ -29,7 +29,7 @@ from typing import Callable, Sequence
 
 import numpy as np
 
-from .errors import TransformError
+from ..errors import TransformError
 from .hull import HULL_KINDS, hull as hull_weights
 
 __all__ = ["TPModel", "transform", "MAX_GRID_POINTS"]

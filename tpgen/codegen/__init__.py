@@ -1,0 +1,1 @@
+"""Code generation: the fixed-point plan, the bit-exact model, rendering and the module description."""

@@ -1,0 +1,1 @@
+"""Control design: pole placement, LMI design, the stability certificate, simulation."""

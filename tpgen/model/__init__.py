@@ -1,0 +1,1 @@
+"""The servo model: friction, the LPV servo and the config that describes it."""

@@ -1,0 +1,1 @@
+"""The target: firmware build, instruction counts, processor-in-the-loop."""

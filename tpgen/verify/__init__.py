@@ -1,0 +1,1 @@
+"""Verification on the host: the cffi build, the compiled plant loop, SIL and sweeps."""
