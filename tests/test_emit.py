@@ -5,9 +5,13 @@ import json
 
 import pytest
 
-from tests.test_cli import PRESET, toml_of
 from tpgen.codegen.emit import emit_files
 from tpgen.errors import EmitError
+from tpgen.model.config import PRESETS
+
+from .conftest import toml_of
+
+PRESET = PRESETS["dc-servo"]
 
 
 def test_emit_writes_module_and_manifest(cli, tmp_path):
