@@ -15,6 +15,7 @@ module's manifest.
 
 from __future__ import annotations
 
+import itertools
 import json
 import time
 from pathlib import Path
@@ -22,15 +23,16 @@ from pathlib import Path
 import numpy as np
 
 from ..codegen import bitexact
-from ..verify.build import cache_dir
 from ..codegen.manifest import Module
 from ..control.simulate import loop_verdict, plant_function, rk4, rk4_substeps, run_case
 from ..util import atomic_write_text
-from .target_cost import count_step_instructions
+from ..verify.build import cache_dir
+from ..verify.compiled import CompiledPlant, plant_module_dir
+from ..verify.loop import closed_loop
+from ..verify.sil import float_control_batch, sil_module
 from .firmware import build_firmware
 from .pil import PilSession
-from ..verify.sil import float_control_batch, sil_module
-from ..verify.compiled import CompiledPlant, plant_module_dir
+from .target_cost import count_step_instructions
 
 __all__ = ["PIL_CASES", "representative_inputs", "target_cost", "recorded_cost",
            "record_cost",
@@ -152,37 +154,28 @@ def run_pil(module_dir, *, case: str = "nm-tp", duration: float = 0.5,
     Ts = cfg.control.sample_time
     steps = int(round(duration / Ts))
     advance = _plant_stepper(cfg, plant)
-    quantize = bitexact.scalar_quantizer(plan)
     fu = 2.0 ** -plan["output"]["frac_bits"]
-    X = np.empty((steps + 1, 3))
-    XW = np.empty((steps, 3), dtype=np.int64)
-    UW = np.empty(steps, dtype=np.int64)
-    x = tuple(cfg.simulation.x0)
     faults = fault_at or {}
+    sample = itertools.count()
     with PilSession(image, timeout=timeout) as s:
         t0 = time.perf_counter()
-        for k in range(steps):
-            X[k] = x
-            w = quantize(x)
-            uq = s.step(w, fault=faults.get(k))
-            XW[k] = w
-            UW[k] = uq
-            x = advance(x, uq * fu)
-            if progress is not None and k % 500 == 0:
-                progress(k, steps)
+        run = closed_loop(lambda w: s.step(w, fault=faults.get(next(sample))), advance,
+                          bitexact.scalar_quantizer(plan), cfg.simulation.x0, steps, fu,
+                          progress=progress, progress_every=500)
         wall = time.perf_counter() - t0
         sps = s.steps_per_second
-    if progress is not None:
-        progress(steps, steps)
-    X[steps] = x
+    X, XW, UW = run.x, run.x_words, run.u_words
+    x = tuple(X[run.samples])
     ref = bitexact.step(plan, XW)
     du = np.abs(ref - UW)
-    uf = float_control_batch(d.model, d.ctrl, X[:-1])
-    verdict = loop_verdict(X, UW * fu, cfg.simulation.x0, cfg.control.u_max, steps * Ts)
+    n = run.samples                       # < steps: stopped at a non-finite state
+    uf = float_control_batch(d.model, d.ctrl, X[:n])
+    verdict = loop_verdict(X[:n + 1], UW * fu, cfg.simulation.x0, cfg.control.u_max,
+                           steps * Ts)
     mism = int(np.sum(du != 0))
     return {"case": case, "module": module.name, "steps": steps,
             "mismatches": mism, "max_abs_du_lsb": int(du.max(initial=0)),
-            "max_abs_du_float_v": float(np.max(np.abs(UW * fu - uf))),
+            "max_abs_du_float_v": float(np.max(np.abs(UW * fu - uf), initial=0.0)),
             "instructions_per_step": cost["instructions_per_step"],
             "flash_bytes": image.flash_bytes, "ram_bytes": image.ram_bytes,
             "elf": str(image.elf), "hex": str(image.hex), "bin": str(image.bin),

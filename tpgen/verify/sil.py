@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import hashlib
 import json
-import math
 import time
 from dataclasses import dataclass, field
 
@@ -34,6 +33,7 @@ from ..codegen.manifest import Module
 from ..model.servo import SCHED
 from ..control.simulate import loop_verdict, plant_function, rk4, rk4_substeps, run_case
 from .compiled import CompiledLoop, plant_module_dir
+from .loop import closed_loop
 from ..codegen.plant import plant_params
 
 __all__ = ["SilResult", "SweepResult", "SIL_CASES", "run_sil", "run_sweep", "sil_module",
@@ -183,8 +183,10 @@ def run_sil(module_dir, *, case: str = "nm-tp", duration: float = 1.0,
         X, _, XW, UW, n_run = loop.run(steps, cfg.simulation.x0)
         XW, UW = XW.astype(np.int64), UW.astype(np.int64)
     else:
-        X, XW, UW, n_run = _python_loop(module, plan, f, cfg.simulation.x0, steps, h,
-                                        n_sub, progress)
+        run = closed_loop(module.stepper(), lambda x, u: rk4(f, *x, u, h, n_sub),
+                          bitexact.scalar_quantizer(plan), cfg.simulation.x0, steps, fu,
+                          progress=progress)
+        X, XW, UW, n_run = run.x, run.x_words, run.u_words, run.samples
     wall = time.perf_counter() - t0
     info = {}
     if n_run < steps:           # the state became non-finite at sample n_run: stopped
@@ -207,32 +209,6 @@ def run_sil(module_dir, *, case: str = "nm-tp", duration: float = 1.0,
                      plant="compiled" if plant == "compiled" else "python-rk4",
                      module=manifest["name"], converged=verdict.converged,
                      convergence=verdict.reason, info=info)
-
-
-def _python_loop(module, plan, f, x0, steps, h, n_sub, progress):
-    quantize = bitexact.scalar_quantizer(plan)
-    fu = 2.0 ** -plan["output"]["frac_bits"]
-    step = module.stepper()
-    X = np.empty((steps + 1, 3))
-    XW = np.empty((steps, 3), dtype=np.int64)
-    UW = np.empty(steps, dtype=np.int64)
-    a, b, c = x0
-    isfinite = math.isfinite
-    for k in range(steps):
-        X[k] = (a, b, c)
-        if not (isfinite(a) and isfinite(b) and isfinite(c)):    # as the C loop driver
-            return X, XW, UW, k
-        w = quantize((a, b, c))
-        uq = step(w)
-        XW[k] = w
-        UW[k] = uq
-        a, b, c = rk4(f, a, b, c, uq * fu, h, n_sub)
-        if progress is not None and k % 2000 == 0:
-            progress(k, steps)
-    X[steps] = (a, b, c)
-    if progress is not None:
-        progress(steps, steps)
-    return X, XW, UW, steps
 
 
 @dataclass
