@@ -26,11 +26,10 @@ from functools import lru_cache
 from pathlib import Path
 from typing import Any, Iterable
 
-import jinja2
 
 from ..errors import FirmwareBuildError, FloatLinkedError, TargetToolError
 from ..codegen.manifest import Module
-from ..codegen.emit import template_dir
+from ..codegen.emit import jinja_env
 
 __all__ = [
     "TARGET_CPU_FLAGS",
@@ -234,10 +233,6 @@ def firmware_source_dir() -> Path:
                             + ", ".join(str(c) for c in candidates))
 
 
-def _template_dir() -> Path:
-    return template_dir()
-
-
 def _c_int(v: int) -> str:
     return "-2147483647 - 1" if v == -(2**31) else str(v)
 
@@ -258,9 +253,7 @@ def render_glue_header(spec: Module) -> str:
         The header text.
     """
 
-    env = jinja2.Environment(loader=jinja2.FileSystemLoader(str(_template_dir())),
-                             undefined=jinja2.StrictUndefined, trim_blocks=True,
-                             lstrip_blocks=True, keep_trailing_newline=True)
+    env = jinja_env()
     u_lo, u_hi = spec.output.q_range()
     ctx = {
         "manifest_path": f"{spec.name}/manifest.json",
