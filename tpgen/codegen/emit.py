@@ -19,7 +19,7 @@ import jinja2
 
 from .. import __version__
 from ..errors import EmitError
-from .fixedpoint import plan_servo
+from .fixedpoint import WEIGHT_FRAC, plan_servo
 
 __all__ = ["TARGETS", "EmitResult", "template_dir", "jinja_env", "render", "render_plan", "emit_files",
            "emit_servo",
@@ -80,6 +80,9 @@ def context_for(plan, target: str, model_sha256: str) -> dict:
         "sample_time_ns": int(round(ts * 1e9)), "u_max": p["u_max"],
         "signals": signals, "word_t": "int32_t" if fixed else "double",
         "input_word_bits": p["inputs"][0]["word_bits"],
+        # the input words' saturation limits and the weights' ONE, as the plan has them
+        "word_sat_min": p["inputs"][0]["sat_min"], "word_sat_max": p["inputs"][0]["sat_max"],
+        "weight_one": 1 << WEIGHT_FRAC,
     })
     return ctx
 
