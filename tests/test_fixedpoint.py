@@ -1,6 +1,7 @@
 """The fixed-point plan: formats, the overflow proof, the weight table, du_bound."""
 
 import copy
+import dataclasses
 
 import numpy as np
 import pytest
@@ -38,9 +39,8 @@ def test_proof_bounds(plan):
 
 
 def test_proof_refuses_overflow(plan):
-    bad = copy.deepcopy(plan)
-    bad.G = [2 ** 31 - 1] * 3
-    bad.E = [[2 ** 31 - 1] * 3]
+    bad = dataclasses.replace(copy.deepcopy(plan), G=[2 ** 31 - 1] * 3,
+                              E=[[2 ** 31 - 1] * 3])
     prove(bad)                       # the guard bit of the saturated inputs saves it
     for i in bad.inputs:             # without input saturation: 3 · 2^62 > 2^63
         i["sat_min"], i["sat_max"] = -2 ** 31, 2 ** 31 - 1

@@ -11,7 +11,7 @@ import math
 
 import numpy as np
 
-__all__ = ["scalar_quantizer", "saturate_inputs", "lut_weights", "vertex_weights", "step", "quantize_state"]
+__all__ = ["scalar_quantizer", "saturate_inputs", "lut_weights", "table_weights", "vertex_weights", "step", "quantize_state"]
 
 
 def _plan(plan):
@@ -53,7 +53,13 @@ def lut_weights(plan, w, dim: int = 0) -> np.ndarray:
     """Weights (M, I_dim) in Q30 of parameter ``dim`` from its saturated scheduling
     words w (M,); the last is ONE minus the others."""
     p = _plan(plan)
-    lut = p["luts"][dim]
+    return table_weights(p["luts"][dim], p["rnd31"], w)
+
+
+def table_weights(lut: dict, rnd31: int, w) -> np.ndarray:
+    """The weights (M, I) in Q30 one weight table gives for scheduling words w (M,):
+    the C lookup (segment, reciprocal position, linear interpolation with the rounding
+    constant ``rnd31``), the last weight ONE minus the others."""
     w = np.asarray(w, dtype=np.int64)
     one = np.int64(1) << 30
     if not lut.get("segments"):
@@ -77,7 +83,7 @@ def lut_weights(plan, w, dim: int = 0) -> np.ndarray:
     t0 = T[row]
     t1 = T[row + 1]
     # hi32 of 2·(t1 − t0)·frac with rounding: SMMULR (nearest) / SMMUL (floor)
-    ws = t0 + ((2 * (t1 - t0) * frac[:, None] + 2 * p["rnd31"]) >> 32)
+    ws = t0 + ((2 * (t1 - t0) * frac[:, None] + 2 * rnd31) >> 32)
     last = one - ws.sum(axis=1)
     return np.column_stack([ws, last])
 

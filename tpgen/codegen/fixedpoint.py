@@ -32,8 +32,9 @@ reciprocal: ``pos = (d · M_s) >> 32`` in Q(k_s) index units, ``d = |ω| − sta
 
 from __future__ import annotations
 
+import dataclasses
 import math
-from dataclasses import dataclass, field, asdict
+from dataclasses import asdict, dataclass, field
 
 import numpy as np
 
@@ -41,7 +42,7 @@ from ..errors import FixedPointError
 from .lut import plan_layout
 from ..model.servo import SCHED, STATE_NAMES, STATE_UNITS
 from ..control.simulate import run_case
-from .bitexact import lut_weights
+from .bitexact import table_weights
 
 __all__ = ["FixedPointPlan", "make_plan", "default_ranges", "prove", "WEIGHT_FRAC",
            "INPUT_WORD_BITS", "LUT_MAX_BYTES", "LUT_TARGET_ERROR"]
@@ -56,7 +57,7 @@ I32_MAX = (1 << 31) - 1
 I32_MIN = -(1 << 31)
 
 
-@dataclass
+@dataclass(frozen=True)
 class FixedPointPlan:
     """Everything the generator and the bit-exact model need (JSON-serialisable)."""
 
@@ -261,7 +262,7 @@ def plan_controller(name: str, model, K, *, sched, signals, u_max: float,
     luts = []
     for n, j in enumerate(sched):
         if dims[n] > 1:
-            lut = _plan_lut(model, inputs[j], fx[j], dims[n], dim=n,
+            lut = _plan_lut(model, inputs[j], fx[j], dims[n], rnd31=rnd31, dim=n,
                             max_bytes=LUT_MAX_BYTES // n_dims, key=f"{key}.{signals[j]['name']}")
             lut["suffix"] = "" if n_dims == 1 else f"_d{n}"
         else:
@@ -292,10 +293,9 @@ def plan_controller(name: str, model, K, *, sched, signals, u_max: float,
             vertex_index=[list(ix) for ix in np.ndindex(*dims)],
             float_gains=K.tolist())
         try:
-            cand.bounds = prove(cand)
+            plan = dataclasses.replace(cand, bounds=prove(cand))
         except OverflowError:
             continue
-        plan = cand
         break
     if plan is None:
         raise FixedPointError(key, "no accumulator format keeps every intermediate"
@@ -310,18 +310,14 @@ def plan_controller(name: str, model, K, *, sched, signals, u_max: float,
                                   f"range too wide for the gains: the gains of state "
                                   f"{signals[j]['name']} keep only {top.bit_length()} "
                                   f"bits (< {MIN_GAIN_BITS + 1})")
-    for n, lut in enumerate(luts):
-        if dims[n] > 1:
-            lo, hi = model.domain[n]
-            pts = np.union1d(np.linspace(lo, hi, 100_001), model.grid[n])
-            lut["max_weight_error"] = float(np.max(weight_errors(plan, model, pts, dim=n)))
-    plan.du_bound = _du_bound(plan, K, model)
-    return plan
+    return dataclasses.replace(plan, du_bound=_du_bound(plan, K, model))
 
 
-def _plan_lut(model, inp, f_w: int, R: int, *, dim: int = 0,
+def _plan_lut(model, inp, f_w: int, R: int, *, rnd31: int, dim: int = 0,
               max_bytes: int = LUT_MAX_BYTES, key: str = "fixedpoint.omega") -> dict:
-    """Quantised table layout over one scheduling state (in Q(f_w)); R weights."""
+    """Quantised table layout over one scheduling state (in Q(f_w)); R weights; with its
+    max weight error against the TP model, measured bit-exactly at every grid point and
+    100 001 points more."""
     grid = model.grid[dim]
     W = model.grid_weights[dim]
     bytes_per_row = 4 * max(R - 1, 1)
@@ -365,7 +361,7 @@ def _plan_lut(model, inp, f_w: int, R: int, *, dim: int = 0,
     a_max = inp["sat_max"] + (abs(center_q) if layout.folded else 0)
     float_table = [[float(layout.values[i, r]) for r in range(max(R - 1, 1))] for i in bp]
     float_table.append(list(float_table[-1]))
-    return {"folded": layout.folded, "center_q": center_q, "end_q": end_q, "k": k,
+    lut = {"folded": layout.folded, "center_q": center_q, "end_q": end_q, "k": k,
             "frac_shift": 32 - k,
             "center": float(layout.center), "float_table": float_table,
             "size": len(table) * max(R - 1, 1),
@@ -374,6 +370,10 @@ def _plan_lut(model, inp, f_w: int, R: int, *, dim: int = 0,
             "weight_frac": WEIGHT_FRAC,
             "bytes": 4 * len(table) * max(R - 1, 1) + 16 * len(segs),
             "grid": [float(grid[0]), float(grid[-1]), int(len(grid))]}
+    lo, hi = model.domain[dim]
+    pts = np.union1d(np.linspace(lo, hi, 100_001), grid)
+    err = _table_error(model, lut, inp, rnd31, dim, pts)
+    return dict(lut, max_weight_error=float(np.max(err)))
 
 
 def prove(plan: FixedPointPlan) -> dict:
@@ -480,11 +480,14 @@ def _du_bound(plan: FixedPointPlan, K: np.ndarray, model) -> float:
 def weight_errors(plan: FixedPointPlan, model, w_pts, dim: int = 0) -> np.ndarray:
     """|w_table(p) − w_TP(p)| of parameter ``dim`` at the given values, per weight
     (M, I_dim); the table is evaluated bit-exactly at the rounded input word."""
-    j = plan.sched[dim]
-    inp = plan.inputs[j]
+    return _table_error(model, plan.luts[dim], plan.inputs[plan.sched[dim]], plan.rnd31,
+                        dim, w_pts)
+
+
+def _table_error(model, lut: dict, inp: dict, rnd31: int, dim: int, w_pts) -> np.ndarray:
     q = np.clip(np.floor(np.asarray(w_pts) * 2.0 ** inp["frac_bits"] + 0.5), inp["sat_min"],
                 inp["sat_max"]).astype(np.int64)
-    wq = lut_weights(plan, q, dim) / float(1 << WEIGHT_FRAC)
+    wq = table_weights(lut, rnd31, q) / float(1 << WEIGHT_FRAC)
     P = np.zeros((len(q), model.n_params))
     P[:, dim] = np.asarray(w_pts)
     wt = model.weights_batch(P)[dim]
