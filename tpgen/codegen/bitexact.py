@@ -1,7 +1,7 @@
 """Verify stage (reference): bit-exact model of the generated fixed-point arithmetic.
 
 numpy int64, the same operations in the same order as the generated C
-(``templates/controller.c.j2``), driven by the same :class:`~tpgen.codegen.fixedpoint.FixedPointPlan`.
+(``templates/controller_fixed.c.j2``), driven by the same :class:`~tpgen.codegen.fixedpoint.FixedPointPlan`.
 Vectorised over a batch of input vectors. See :mod:`tpgen.codegen.fixedpoint` for the equations.
 """
 

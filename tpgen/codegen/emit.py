@@ -21,11 +21,16 @@ from .. import __version__
 from ..errors import EmitError
 from .fixedpoint import WEIGHT_FRAC, plan_servo
 
-__all__ = ["TARGETS", "EmitResult", "template_dir", "jinja_env", "render", "render_plan", "emit_files",
+__all__ = ["TARGETS", "TARGET_TEMPLATES", "EmitResult", "template_dir", "jinja_env", "render", "render_plan", "emit_files",
            "emit_servo",
            "manifest_for", "manifest_for_plan"]
 
 TARGETS = ("dsp", "host")
+# what each target renders: (template, output file) — the one declared list
+TARGET_TEMPLATES = {
+    "dsp": (("controller.h.j2", "{name}.h"), ("controller_fixed.c.j2", "{name}.c")),
+    "host": (("controller.h.j2", "{name}.h"), ("controller_double.c.j2", "{name}.c")),
+}
 _TITLES = {"dsp": "fixed-point DSP target", "host": "double-precision host reference"}
 
 
@@ -41,7 +46,7 @@ def template_dir() -> Path:
     wheel), or the source checkout's top-level ``templates/``."""
     pkg = Path(__file__).resolve().parents[1]            # tpgen/
     for d in (pkg / "templates", pkg.parent / "templates"):
-        if (d / "controller.c.j2").is_file():
+        if (d / "controller_fixed.c.j2").is_file():
             return d
     raise FileNotFoundError("tpgen templates not found (broken installation)")
 
@@ -119,8 +124,8 @@ def render_plan(plan, target: str, model_sha256: str) -> dict:
                         f"{', '.join(TARGETS)}")
     env = jinja_env()
     ctx = context_for(plan, target, model_sha256)
-    return {f"{plan.name}.h": env.get_template("controller.h.j2").render(ctx).encode(),
-            f"{plan.name}.c": env.get_template("controller.c.j2").render(ctx).encode()}
+    return {out.format(name=plan.name): env.get_template(tpl).render(ctx).encode()
+            for tpl, out in TARGET_TEMPLATES[target]}
 
 
 def manifest_for(cfg, plan, target: str, files: dict) -> dict:
