@@ -76,7 +76,12 @@ def context_for(plan, target: str, model_sha256: str) -> dict:
                     "max": o["max"], "declared": False})
     ts = p["sample_time"]
     ctx = dict(p)
-    ctx["lut"] = p["luts"][0]                  # the one table of a 1-parameter model
+    # per table, the row offset of the next breakpoint's weight j: j + cols
+    ctx["luts"] = [dict(t, upper=[j + t["cols"] for j in range(t["cols"])]) if t["segments"]
+                   else t for t in p["luts"]]
+    ctx["lut"] = ctx["luts"][0]                # the one table of a 1-parameter model
+    ctx["vertex_weight_expr"] = [_product_weight(p["name"], ix) for ix in
+                                 p["vertex_index"][:p["n_vertices"] - 1]]
     ctx.update({
         "name": p["name"], "NAME": p["name"].upper(), "target": target,
         "target_title": _TITLES[target], "fixed": fixed,
@@ -90,6 +95,15 @@ def context_for(plan, target: str, model_sha256: str) -> dict:
         "weight_one": 1 << WEIGHT_FRAC,
     })
     return ctx
+
+
+def _product_weight(name: str, index) -> str:
+    """The C expression of vertex (i_1, …, i_N)'s weight in Q30: w0[i_1], then per
+    further parameter the rounded high word of the product times 4 (Q30 · Q30 → Q28)."""
+    expr = f"w0[{index[0]}]"
+    for n, i in enumerate(index[1:], 1):
+        expr = f"{name}_mmul({expr}, w{n}[{i}]) * 4"
+    return expr
 
 
 def render(cfg, plan, target: str) -> dict:
