@@ -1,4 +1,5 @@
-"""Processor-in-the-loop: frame codec, host-side detection, and runs in qemu."""
+"""Processor-in-the-loop: the frame codec, the protocol against a fake firmware (no
+qemu), and the real firmware in qemu (the transport's process handling included)."""
 
 from __future__ import annotations
 
@@ -7,25 +8,35 @@ import os
 import random
 import re
 import signal
-import socket
 import struct
 import subprocess
 import sys
 import textwrap
 import time
+from collections import deque
+from dataclasses import replace
 from pathlib import Path
 
 import pytest
 
 from tpgen.target import pil
-from tpgen.target.firmware import build_firmware, firmware_source_dir, missing_tools
+from tpgen.target.firmware import (
+    FirmwareImage,
+    build_firmware,
+    firmware_source_dir,
+    missing_tools,
+)
 from tpgen.target.pil import (
     FAULTS,
+    LinkError,
     PilError,
+    PilProtocol,
     PilSession,
+    QemuTransport,
     TargetInfo,
     crc16_ccitt_false,
     decode_frame,
+    encode_frame,
     encode_step,
     encode_stop,
 )
@@ -39,6 +50,8 @@ _missing = missing_tools("make", "arm-none-eabi-gcc", "arm-none-eabi-objcopy",
                          "arm-none-eabi-size", "arm-none-eabi-nm", "qemu-system-arm")
 requires_target = pytest.mark.skipif(
     bool(_missing), reason=f"ARM toolchain / qemu missing: {', '.join(_missing)} not on PATH")
+requires_qemu = pytest.mark.skipif(
+    bool(missing_tools("qemu-system-arm")), reason="qemu-system-arm not on PATH")
 
 
 def gone(pid: int) -> bool:
@@ -51,7 +64,7 @@ def gone(pid: int) -> bool:
 
 
 @pytest.fixture(scope="module")
-def image(tmp_path_factory):
+def image(tmp_path_factory: pytest.TempPathFactory) -> FirmwareImage:
     return build_firmware(FIXTURE, tmp_path_factory.mktemp("pilfw"))
 
 
@@ -102,44 +115,297 @@ def test_protocol_constants_match_firmware_headers():
         assert getattr(pil, name) == value, name
 
 
-def _host_side_session(tmp_path):
-    """A session object wired to a socketpair instead of qemu (host checks only)."""
-    elf = tmp_path / "dummy.elf"
-    elf.write_bytes(b"\x7fELF")
-    s = PilSession(elf, timeout=0.2)
-    a, b = socket.socketpair()
-    s._sock = a
-    s.info = TargetInfo(version=1, nx=3, host_clocked=True, sample_period_ns=1, name="x")
-    return s, b
+# ----------------------------------------------- the protocol over a fake firmware
 
 
-def _reply(status, seq, payload):
-    body = bytes((status, seq, len(payload))) + payload
-    return bytes((0x5A,)) + body + struct.pack("<H", crc16_ccitt_false(body))
+class FakeFirmware:
+    """The firmware's side of the PIL link, in-process: a transport for PilProtocol.
+
+    It reads the host's bytes as ``hal_pil_uart.c`` does (hunts the sync byte, then
+    checks the CRC, the type, LEN and SEQ, and rejects a frame with the same status and
+    detail), answers STEP with the bit-exact model's u (``PilmodRef``) and STOP with
+    BYE, and says HELLO first (``announce`` overrides its fields; ``hello=False``: no
+    HELLO).
+
+    ``misbehave`` maps the index of an accepted STEP to what the firmware does wrong
+    with its reply: ``"drop"`` (no reply), ``"truncate"`` (its last byte never comes),
+    ``"corrupt"`` (a payload bit flipped after the CRC), ``"wrong_seq"`` (the previous
+    SEQ), ``"stray_byte"`` (a 0x00 before it), ``"die"`` (the emulator exits with a
+    HardFault: what was sent can still be read, then the link is gone) or
+    ``"interrupt"`` (Ctrl-C while the host waits).  A ``send_error`` makes ``send``
+    raise it; ``chunk`` delivers at most that many bytes per ``recv`` (reassembly).
+    ``max_in_flight`` is the most frames the host had sent without reading the reply.
+    """
+
+    def __init__(self, *, misbehave: dict[int, str] | None = None, chunk: int | None = None,
+                 hello: bool = True, **announce: object) -> None:
+        self.info = replace(TargetInfo(1, 3, True, 50000, "pilmod"), **announce)
+        self.model = pilmod_ref.PilmodRef()
+        self.misbehave = dict(misbehave or {})
+        self.chunk = chunk
+        self.rx, self.tx = bytearray(), bytearray()
+        self.expected_seq = self.steps = self.rejected = 0
+        self.closed = self.dead = self.interrupted = False
+        self.send_error: LinkError | None = None
+        self.max_in_flight = 0
+        self._sent = self._delivered = 0
+        self._reply_ends: deque[int] = deque()
+        if hello:
+            self.say(pil.PIL_S_HELLO, 0, self.info.to_payload())
+
+    # -- the transport interface
+    def send(self, data: bytes | bytearray) -> None:
+        if self.closed:
+            raise LinkError("send failed (link closed)")
+        if self.send_error is not None:
+            raise self.send_error
+        if self.dead:
+            return                         # nobody reads it any more
+        self.rx += data
+        while (frame := self._next_frame()) is not None:
+            self._handle(frame)
+        self.max_in_flight = max(self.max_in_flight, len(self._reply_ends))
+
+    def recv(self, n: int, deadline: float) -> bytes:
+        if self.closed:
+            raise LinkError("receive failed (link closed)")
+        if self.interrupted:
+            raise KeyboardInterrupt
+        if not self.tx:
+            if self.dead:
+                raise LinkError("UART connection closed",
+                                exited="qemu exited with status 3 (HardFault)",
+                                log="; qemu said: bye")
+            time.sleep(max(0.0, deadline - time.monotonic()))   # nothing is coming
+            return b""
+        k = min(n, len(self.tx), self.chunk or n)
+        out = bytes(self.tx[:k])
+        del self.tx[:k]
+        self._delivered += k
+        while self._reply_ends and self._reply_ends[0] <= self._delivered:
+            self._reply_ends.popleft()
+        return out
+
+    def close(self) -> None:
+        self.closed = True
+
+    # -- the firmware
+    def say(self, status: int, seq: int, payload: bytes) -> None:
+        """Send one frame to the host."""
+        self._put(encode_frame(pil.PIL_SYNC_T2H, status, seq, payload))
+
+    def _next_frame(self) -> bytes | None:
+        while self.rx and self.rx[0] != pil.PIL_SYNC_H2T:
+            del self.rx[0]
+        if len(self.rx) < 4 or len(self.rx) < 6 + self.rx[3]:
+            return None
+        frame = bytes(self.rx[:6 + self.rx[3]])
+        del self.rx[:len(frame)]
+        return frame
+
+    def _handle(self, frame: bytes) -> None:
+        kind, seq, n, payload = frame[1], frame[2], frame[3], frame[4:-2]
+        crc = frame[-2] | frame[-1] << 8
+        if crc != crc16_ccitt_false(frame[1:-2]):
+            return self._reject(pil.PIL_S_ERR_CRC, seq, crc)
+        if kind == pil.PIL_T_STOP:
+            return self.say(pil.PIL_S_BYE, seq, struct.pack("<II", self.steps, self.rejected))
+        if kind != pil.PIL_T_STEP:
+            return self._reject(pil.PIL_S_ERR_TYPE, seq, kind)
+        if n != 4 * self.info.nx:
+            return self._reject(pil.PIL_S_ERR_LEN, seq, 4 * self.info.nx)
+        if seq != self.expected_seq:
+            return self._reject(pil.PIL_S_ERR_SEQ, seq, self.expected_seq)
+        self.expected_seq = (seq + 1) & 0xFF
+        u = self.model.step(struct.unpack(f"<{self.info.nx}i", payload))
+        how = self.misbehave.get(self.steps)
+        self.steps += 1
+        self._answer(seq, u, how)
+
+    def _answer(self, seq: int, u: int, how: str | None) -> None:
+        reply = encode_frame(pil.PIL_SYNC_T2H, pil.PIL_S_OK, seq - (how == "wrong_seq"),
+                             struct.pack("<i", u))
+        if how == "corrupt":
+            reply[4] ^= 0x04
+        elif how == "truncate":
+            reply = reply[:-1]
+        elif how == "stray_byte":
+            reply = b"\x00" + reply
+        elif how == "die":
+            self.dead = True
+        elif how == "interrupt":
+            self.interrupted = True
+        if how not in ("drop", "die"):
+            self._put(reply)
+
+    def _reject(self, status: int, seq: int, detail: int) -> None:
+        self.rejected += 1
+        self.say(status, seq, struct.pack("<I", detail))
+
+    def _put(self, data: bytes | bytearray) -> None:
+        self.tx += data
+        self._sent += len(data)
+        self._reply_ends.append(self._sent)
 
 
-@pytest.mark.parametrize("wire, match", [
-    (_reply(0x00, 4, struct.pack("<i", -9)), "out-of-sequence reply: expected seq 5, got 4"),
-    (b"", "timeout: no complete reply"),                                   # lost / late
-    (_reply(0x00, 5, struct.pack("<i", -9))[:-1], "timeout"),               # truncated
-    (bytes([0x5A, 0, 5, 4, 1, 2, 3, 4, 0, 0]), "corrupt frame: CRC"),       # corrupt
-    (b"\x00" + _reply(0x00, 5, b"1234"), "framing error"),                  # stray byte
-    (_reply(0x81, 5, struct.pack("<I", 3)), "unexpected sequence number"),  # target reject
+def started(fw: FakeFirmware, timeout: float = 0.05) -> PilProtocol:
+    """A protocol over ``fw`` that has read its HELLO."""
+    p = PilProtocol(fw, timeout=timeout)
+    assert p.hello(1.0, nx=3, name="pilmod") == fw.info
+    return p
+
+
+def test_target_info_roundtrip():
+    info = TargetInfo(1, 3, True, 50000, "pilmod")
+    assert TargetInfo.from_payload(info.to_payload()) == info
+    assert info.to_payload()[:8] == bytes([1, 3, 1, 0]) + struct.pack("<I", 50000)
+
+
+def test_steps_and_pipelined_run_match_the_model():
+    fw = FakeFirmware(chunk=3)              # replies arrive 3 bytes at a time
+    p = started(fw)
+    xs = pilmod_ref.random_inputs(random.Random(5), 700)
+    ref = pilmod_ref.PilmodRef()
+    assert [p.step(x) for x in xs[:300]] == [ref.step(x) for x in xs[:300]]
+    assert fw.max_in_flight == 1
+    assert p.run(xs[300:], window=6) == [ref.step(x) for x in xs[300:]]
+    assert fw.max_in_flight == 6             # the window is filled, never exceeded
+    assert p.steps == 700 and p.steps_per_second > 0
+    assert p.stop(1.0) == (700, 0) == p.bye  # SEQ wrapped around twice, none rejected
+    p.close()
+    assert fw.closed
+    with pytest.raises(PilError, match="session is closed"):
+        p.step(xs[0])
+
+
+@pytest.mark.parametrize("announce, match", [
+    ({"version": 2}, "firmware speaks PIL protocol v2, host v1"),
+    ({"nx": 4}, "firmware expects NX=4, image says 3"),
+    ({"name": "other"}, "firmware runs module 'other', image says 'pilmod'"),
 ])
-def test_host_detects_bad_replies(tmp_path, wire, match):
-    s, peer = _host_side_session(tmp_path)
-    peer.sendall(wire)
+def test_hello_that_disagrees_with_the_image(announce, match):
+    fw = FakeFirmware(**announce)
     with pytest.raises(PilError, match=match):
-        s._read_reply(5, time.monotonic() + 0.2)
-    assert s._failed is not None
-    peer.close()
+        PilProtocol(fw).hello(1.0, nx=3, name="pilmod")
+    assert fw.closed
 
 
-def test_good_reply_accepted(tmp_path):
-    s, peer = _host_side_session(tmp_path)
-    peer.sendall(_reply(0x00, 5, struct.pack("<i", -123456)))
-    assert s._read_reply(5, time.monotonic() + 1.0) == -123456
-    peer.close()
+def test_hello_missing_or_not_a_hello():
+    fw = FakeFirmware(hello=False)
+    with pytest.raises(PilError, match=r"timeout: no complete HELLO within 0\.05 s"):
+        PilProtocol(fw).hello(0.05)
+    assert fw.closed
+    fw = FakeFirmware(hello=False)
+    fw.say(pil.PIL_S_OK, 0, b"1234")
+    with pytest.raises(PilError, match="expected HELLO from the firmware, got status 0x00"):
+        PilProtocol(fw).hello(1.0)
+
+
+@pytest.mark.parametrize("fault", sorted(FAULTS))
+def test_every_host_fault_is_detected_and_closes_the_link(fault):
+    """The host-side fault injection of the qemu test, against the fake firmware."""
+    fw = FakeFirmware()
+    p = started(fw)
+    for i in range(3):
+        p.step([i, 1, 2])
+    t0 = time.monotonic()
+    with pytest.raises(PilError) as ei:
+        p.step([1, 2, 3], fault=fault)
+    expected = {"corrupt": "target rejected frame seq 3: CRC mismatch (status 0x80)",
+                "drop": "timeout: no complete reply to frame seq 3 within 0.05 s",
+                "truncate": "timeout: no complete reply to frame seq 3",
+                "bad_seq": "target rejected frame seq 4: unexpected sequence number "
+                           "(status 0x81, target expected seq 3)",
+                "corrupt_reply": "corrupt frame: CRC"}
+    assert str(ei.value).startswith(expected[fault])
+    if fault in ("drop", "truncate"):
+        assert time.monotonic() - t0 >= 0.05
+    assert fw.rejected == (fault in ("corrupt", "bad_seq"))
+    assert fw.closed and p.failed == str(ei.value) and not p.in_sync
+    with pytest.raises(PilError, match="earlier error"):
+        p.step([1, 2, 3])
+
+
+_CRC = r"corrupt frame: CRC 0x[0-9A-F]{4} received, 0x[0-9A-F]{4} computed in reply to frame seq 3"
+
+
+@pytest.mark.parametrize("how, lockstep, pipelined", [
+    # a lost or cut reply: lock-step waits for it; pipelined, the next reply arrives
+    ("drop", r"timeout: no complete reply to frame seq 3 within 0\.05 s \(frame lost, or "
+             r"target stalled\); 0 of 4 bytes received",
+     "out-of-sequence reply: expected seq 3, got 4"),
+    ("truncate", r"timeout: .*; 9 of 10 bytes received", _CRC),
+    ("corrupt", _CRC, _CRC),
+    ("wrong_seq", "out-of-sequence reply: expected seq 3, got 2", None),
+    ("stray_byte", "framing error in reply to frame seq 3: expected sync 0x5A, got 0x00",
+     None),
+    ("die", r"qemu exited with status 3 \(HardFault\) at step 3: UART connection closed "
+            r"while waiting for reply to frame seq 3; qemu said: bye", None),
+])
+@pytest.mark.parametrize("mode", ["lock-step", "pipelined"])
+def test_every_bad_reply_is_detected_and_closes_the_link(how, lockstep, pipelined, mode):
+    fw = FakeFirmware(misbehave={3: how})
+    p = started(fw)
+    xs = [[i, 1, 2] for i in range(8)]
+    with pytest.raises(PilError) as ei:
+        if mode == "pipelined":
+            p.run(xs, window=4)
+        else:
+            for x in xs:
+                p.step(x)
+    expected = lockstep if mode == "lock-step" or pipelined is None else pipelined
+    assert re.fullmatch(expected, str(ei.value)), str(ei.value)
+    assert p.steps == 3 and fw.closed
+    with pytest.raises(PilError, match="earlier error"):
+        p.run(xs)
+
+
+def test_a_dead_link_on_send():
+    fw = FakeFirmware()
+    p = started(fw)
+    p.step([0, 0, 0])
+    fw.send_error = LinkError("send failed ([Errno 32] Broken pipe)")
+    with pytest.raises(PilError, match=r"^send failed \(\[Errno 32\] Broken pipe\) at step 1$"):
+        p.step([0, 0, 0])
+    assert fw.closed
+
+
+def test_interrupt_during_an_exchange_closes_the_link():
+    fw = FakeFirmware(misbehave={1: "interrupt"})
+    p = started(fw)
+    p.step([0, 0, 0])
+    with pytest.raises(KeyboardInterrupt):
+        p.step([0, 0, 0])
+    assert fw.closed and p.failed == "interrupted by KeyboardInterrupt"
+
+
+def test_bad_arguments_leave_the_link_up():
+    fw = FakeFirmware()
+    p = started(fw)
+    with pytest.raises(ValueError, match="expected 3 state values, got 2"):
+        p.step([1, 2])
+    with pytest.raises(ValueError, match="fault must be one of"):
+        p.step([1, 2, 3], fault="flood")
+    with pytest.raises(ValueError, match="int32"):
+        p.step([2**31, 0, 0])
+    with pytest.raises(ValueError, match="window must be in 1..14 for NX=3"):
+        p.run([[0, 0, 0]], window=15)   # 15 x 18 bytes would overrun the 256-byte RX ring
+    assert pil.max_window(3) == 14
+    with pytest.raises(ValueError, match="expected 3 state values"):
+        p.run([[0, 0, 0], [0]])
+    assert p.in_sync and not fw.closed and p.step([1, 2, 3]) == \
+        pilmod_ref.PilmodRef().step([1, 2, 3])
+    with pytest.raises(PilError, match="no HELLO"):
+        PilProtocol(FakeFirmware()).step([0, 0, 0])
+
+
+def test_a_reply_other_than_bye_to_stop():
+    fw = FakeFirmware()
+    p = started(fw)
+    fw.say(pil.PIL_S_OK, 0, b"1234")        # a stale reply sits before the BYE
+    with pytest.raises(PilError, match="expected BYE, got status 0x00"):
+        p.stop(1.0)
+    assert not fw.closed and p.failed is None  # well framed: the link is still in sync
 
 
 # ----------------------------------------------------------------- in qemu
@@ -244,33 +510,104 @@ def test_keyboard_interrupt_kills_qemu(image):
 
 @requires_target
 def test_wrong_image_rejected_at_hello(image):
-    from dataclasses import replace
-
     with pytest.raises(PilError, match="NX=3, image says 4"):
         PilSession(replace(image, nx=4)).start()
 
 
 @requires_target
-def test_qemu_dies_with_its_parent(image, tmp_path):
-    """PR_SET_PDEATHSIG: a SIGKILLed host process leaves no qemu behind."""
+@pytest.mark.parametrize("ending", ["killed", "terminated", "exits"])
+def test_qemu_dies_with_its_parent(image, ending):
+    """No qemu is left behind when the host process is SIGKILLed (PR_SET_PDEATHSIG), gets
+    SIGTERM (the signal handler) or exits without closing its session (atexit; the kernel's
+    PDEATHSIG backs up the other two, so the last case also checks that tpgen's own exit
+    handler stopped qemu before the interpreter ended)."""
     code = textwrap.dedent(f"""\
-        import sys, time
+        import atexit, sys
+        # atexit runs last-registered first: this reports after tpgen's handler has run
+        atexit.register(lambda: print("alive" if s.alive else "stopped", flush=True))
         from tpgen.target.pil import PilSession
         s = PilSession({str(image.elf)!r}).start()
         print(s.pid, flush=True)
-        time.sleep(60)
+        sys.stdin.readline()
         """)
     env = dict(os.environ, PYTHONPATH=os.pathsep.join(
         [str(Path(__file__).resolve().parents[1]), os.environ.get("PYTHONPATH", "")]))
-    child = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, text=True,
-                             env=env)
+    child = subprocess.Popen([sys.executable, "-c", code], stdin=subprocess.PIPE,
+                             stdout=subprocess.PIPE, text=True, env=env)
     try:
         pid = int(child.stdout.readline())
         assert not gone(pid)
+        if ending == "killed":
+            child.kill()
+        elif ending == "terminated":
+            child.terminate()
+        else:
+            child.stdin.close()
+        rc = child.wait(timeout=20)
     finally:
-        child.kill()
-        child.wait()
+        if child.poll() is None:
+            child.kill()
+            child.wait()
+    assert rc == {"killed": -signal.SIGKILL, "terminated": -signal.SIGTERM, "exits": 0}[ending]
+    assert child.stdout.read() == ("stopped\n" if ending == "exits" else "")
     deadline = time.monotonic() + 5
     while not gone(pid) and time.monotonic() < deadline:
         time.sleep(0.05)
     assert gone(pid)
+
+
+@requires_target
+def test_qemu_transport_carries_bytes(image):
+    """The transport alone: the HELLO's bytes in, STOP out, BYE in, qemu's own exit."""
+    t = QemuTransport(image.elf)
+    assert "-echr" in t.command(1234) and "port=1234" in " ".join(t.command(1234))
+    t.open(15.0)
+    try:
+        rx = bytearray()
+        deadline = time.monotonic() + 15
+        while len(rx) < 6 or len(rx) < 6 + rx[3]:
+            rx += t.recv(4096, deadline)
+        assert decode_frame(rx)[0] == pil.PIL_S_HELLO
+        assert t.recv(4096, time.monotonic() + 0.05) == b""       # nothing more: timeout
+        t.send(encode_stop(0))
+        rx = bytearray()
+        while len(rx) < 14:
+            rx += t.recv(4096, deadline)
+        assert decode_frame(rx)[0] == pil.PIL_S_BYE
+        assert t.wait(5.0)
+        with pytest.raises(LinkError, match=r"qemu exited with status 0 \(clean stop\): "
+                                            r"UART connection closed"):
+            t.recv(1, time.monotonic() + 1)
+    finally:
+        t.close()
+    assert t.exit_code == 0 and not t.killed and gone(t.pid)
+    with pytest.raises(LinkError, match="link closed"):
+        t.send(b"x")
+
+
+@requires_qemu
+def test_qemu_that_does_not_start(tmp_path):
+    elf = tmp_path / "any.elf"
+    elf.write_bytes(b"\x7fELF")
+    s = PilSession(elf, machine="no-such-board")
+    with pytest.raises(PilError, match=r"qemu exited with status 1 \(qemu error\) before "
+                                       r"connecting UART0; qemu said: .*unsupported machine type"):
+        s.start()
+    assert gone(s.pid) and s.close() == 1     # qemu's own status, no PIL close error
+    assert s.protocol.failed.startswith("qemu exited with status 1")
+    with pytest.raises(PilError, match="session already started"):
+        s.start()
+
+
+@requires_qemu
+def test_firmware_that_locks_up_before_hello(tmp_path):
+    """An image that is no firmware: qemu connects UART0, then aborts (a lockup)."""
+    elf = tmp_path / "not-firmware.elf"
+    elf.write_bytes(b"\x7fELF")
+    s = PilSession(elf)
+    with pytest.raises(PilError, match=r"^qemu exited with status -6 \(killed by SIGABRT\) at "
+                                       r"step 0: UART connection closed while waiting for "
+                                       r"HELLO; qemu said: qemu: fatal: Lockup"):
+        s.start()
+    assert gone(s.pid) and not s.killed
+    assert s.close() == -6         # after a failure, close only reports the status

@@ -142,6 +142,14 @@ def test_bad_inputs_rejected():
 # ------------------------------------------------- cross-check against qemu
 
 
+# Where the gdb-driven calls put the stack, the state and x: the board's RAM, chosen here
+# (a count and its u do not depend on the addresses, so the cross-check needs only
+# tc.RAM_BASE from the counter).
+QEMU_STACK_TOP = tc.RAM_BASE + 0x8000
+QEMU_STATE = tc.RAM_BASE + 0x10000
+QEMU_X = tc.RAM_BASE + 0x20000
+
+
 class _Rsp:
     """Minimal GDB remote-serial-protocol client (enough to single-step qemu)."""
 
@@ -173,7 +181,7 @@ class _Rsp:
         """Call ``addr`` as unicorn does; count gdb single-steps until it returns."""
         for i, a in enumerate(args):
             self.wreg(i, a)
-        self.wreg(13, tc._STACK_TOP)
+        self.wreg(13, QEMU_STACK_TOP)
         self.wreg(14, tc.RETURN_STUB | 1)
         self.wreg(25, 0x01000000)  # xPSR: Thumb
         self.wreg(15, addr)
@@ -218,10 +226,10 @@ def test_unicorn_count_matches_qemu_single_step(tmp_path):
         counts, outs = [], []
         init_n = None
         for x in xs:
-            init_n, _ = g.call_single_step(img.address("pilmod_init"), [tc._STATE_ADDR])
+            init_n, _ = g.call_single_step(img.address("pilmod_init"), [QEMU_STATE])
             data = b"".join(int(v).to_bytes(4, "little", signed=True) for v in x)
-            assert g.cmd(f"M{tc._X_ADDR:x},{len(data):x}:{data.hex()}") == "OK"
-            n, u = g.call_single_step(img.address("pilmod_step"), [tc._STATE_ADDR, tc._X_ADDR])
+            assert g.cmd(f"M{QEMU_X:x},{len(data):x}:{data.hex()}") == "OK"
+            n, u = g.call_single_step(img.address("pilmod_step"), [QEMU_STATE, QEMU_X])
             counts.append(n)
             outs.append(u)
         conn.close()

@@ -1,11 +1,20 @@
-"""verify stage: processor-in-the-loop (PIL) run of the firmware in qemu.
+"""target stage: processor-in-the-loop (PIL) run of the firmware in qemu.
 
-:class:`PilSession` starts ``qemu-system-arm -M mps2-an386`` on a firmware
-image built with ``hal="pil"`` (:func:`tpgen.target.firmware.build_firmware`),
-connects the emulated UART0 to a TCP socket on 127.0.0.1 and exchanges
-frames with it: every :meth:`PilSession.step` sends the state ``x`` (the
-controller's Q-format integers) and returns the command ``u`` computed by the
-real Cortex-M4 code.  The host is the clock: one frame is one sample.
+:class:`PilSession` runs a firmware image built with ``hal="pil"``
+(:func:`tpgen.target.firmware.build_firmware`) and exchanges frames with it:
+every :meth:`PilSession.step` sends the state ``x`` (the controller's Q-format
+integers) and returns the command ``u`` computed by the real Cortex-M4 code.
+The host is the clock: one frame is one sample.  A session is two parts:
+
+* :class:`QemuTransport` moves bytes: it starts ``qemu-system-arm -M
+  mps2-an386`` and carries the emulated UART0 over a TCP socket on
+  127.0.0.1.  qemu always runs in its own process group and is terminated
+  (then killed) on close, on errors, on ``KeyboardInterrupt``, at
+  interpreter exit, on SIGTERM/SIGHUP, and by the kernel if this process
+  dies (``PR_SET_PDEATHSIG``).
+* :class:`PilProtocol` speaks the frame protocol over any :class:`Transport`
+  (``send``, ``recv``, ``close``): frames, CRC, sequence numbers, the checks
+  of every reply, the pipelining window and fault injection for tests.
 
 Frame format (see ``firmware/README.md``, all multi-byte fields little endian)::
 
@@ -14,17 +23,14 @@ Frame format (see ``firmware/README.md``, all multi-byte fields little endian)::
 
 with CRC-16/CCITT-FALSE over everything after the sync byte.  Lost, late
 (timeout), corrupt, out-of-sequence or rejected frames and a dying qemu
-raise :class:`PilError`; the session is then shut down.  qemu always runs in
-its own process group and is terminated (then killed) on close, on errors,
-on ``KeyboardInterrupt``, at interpreter exit, on SIGTERM/SIGHUP, and by
-the kernel if this process dies (``PR_SET_PDEATHSIG``).
+raise :class:`PilError`; the transport is then closed.
 """
 
 from __future__ import annotations
 
 import atexit
-import ctypes
 import contextlib
+import ctypes
 import os
 import signal
 import socket
@@ -35,22 +41,30 @@ import tempfile
 import threading
 import time
 import weakref
+from collections import deque
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Iterable, Sequence
+from types import FrameType, TracebackType
+from typing import IO, Callable, Iterable, Iterator, NoReturn, Protocol, Sequence
 
 from ..errors import PilError
 from .firmware import FirmwareImage, require_tools
 
 __all__ = [
     "PilError",
+    "LinkError",
     "PilSession",
+    "PilProtocol",
+    "QemuTransport",
+    "Transport",
     "TargetInfo",
     "FAULTS",
     "crc16_ccitt_false",
+    "encode_frame",
     "encode_step",
     "encode_stop",
     "decode_frame",
+    "max_window",
     "PIL_PROTO_VERSION",
 ]
 
@@ -86,17 +100,6 @@ _EXIT_MEANING = {
     FW_EXIT_UNEXPECTED_IRQ: "unexpected interrupt",
 }
 
-def _describe_exit(rc: int | None) -> str:
-    if rc is None:
-        return "still running"
-    if rc < 0:
-        try:
-            return f"killed by {signal.Signals(-rc).name}"
-        except ValueError:
-            return f"killed by signal {-rc}"
-    return _EXIT_MEANING.get(rc, "qemu error")
-
-
 _ERR_NAMES = {
     PIL_S_ERR_CRC: "CRC mismatch",
     PIL_S_ERR_SEQ: "unexpected sequence number",
@@ -113,7 +116,23 @@ _ERR_NAMES = {
 #: (the host's CRC check must catch it).
 FAULTS = frozenset({"corrupt", "drop", "truncate", "bad_seq", "corrupt_reply"})
 
+#: Bytes asked of the transport per read (a read returns what has arrived).
+_RECV_CHUNK = 4096
 
+
+def _describe_exit(rc: int | None, *, firmware_ran: bool = True) -> str:
+    """What qemu's exit status means (the firmware's, through semihosting)."""
+    if rc is None:
+        return "still running"
+    if rc < 0:
+        try:
+            return f"killed by {signal.Signals(-rc).name}"
+        except ValueError:
+            return f"killed by signal {-rc}"
+    return _EXIT_MEANING.get(rc, "qemu error") if firmware_ran else "qemu error"
+
+
+# ---- codec -----------------------------------------------------------------
 def _crc_table() -> tuple[int, ...]:
     tab = []
     for i in range(256):
@@ -148,7 +167,30 @@ def crc16_ccitt_false(data: bytes | bytearray | memoryview, crc: int = 0xFFFF) -
     return crc
 
 
-def _frame(sync: int, kind: int, seq: int, payload: bytes) -> bytearray:
+def encode_frame(sync: int, kind: int, seq: int, payload: bytes) -> bytearray:
+    """One frame in either direction: ``sync kind seq len payload CRC``.
+
+    Parameters
+    ----------
+    sync : int
+        ``PIL_SYNC_H2T`` (host to target) or ``PIL_SYNC_T2H`` (replies).
+    kind : int
+        Frame type (host) or status (target).
+    seq : int
+        Sequence number (taken modulo 256).
+    payload : bytes
+        At most ``PIL_MAX_PAYLOAD`` bytes.
+
+    Returns
+    -------
+    bytearray
+        The frame, CRC low byte first.
+
+    Raises
+    ------
+    ValueError
+        The payload is too long.
+    """
     if len(payload) > PIL_MAX_PAYLOAD:
         raise ValueError(f"payload of {len(payload)} bytes exceeds {PIL_MAX_PAYLOAD}")
     body = bytes((kind, seq & 0xFF, len(payload))) + payload
@@ -170,17 +212,40 @@ def encode_step(seq: int, x: Sequence[int]) -> bytearray:
     -------
     bytearray
         ``A5 01 SEQ 4*NX x[0..NX-1] CRC``.
+
+    Raises
+    ------
+    ValueError
+        A value does not fit int32.
     """
     try:
         payload = struct.pack(f"<{len(x)}i", *(int(v) for v in x))
     except struct.error as exc:
         raise ValueError(f"state values must fit int32: {list(x)!r}") from exc
-    return _frame(PIL_SYNC_H2T, PIL_T_STEP, seq, payload)
+    return encode_frame(PIL_SYNC_H2T, PIL_T_STEP, seq, payload)
 
 
 def encode_stop(seq: int) -> bytearray:
-    """Host-to-target STOP frame (``A5 02 SEQ 00 CRC``)."""
-    return _frame(PIL_SYNC_H2T, PIL_T_STOP, seq, b"")
+    """Host-to-target STOP frame.
+
+    Parameters
+    ----------
+    seq : int
+        Sequence number (the target accepts any).
+
+    Returns
+    -------
+    bytearray
+        ``A5 02 SEQ 00 CRC``.
+    """
+    return encode_frame(PIL_SYNC_H2T, PIL_T_STOP, seq, b"")
+
+
+def _restamp(frame: bytearray, seq: int) -> bytearray:
+    """Give an encoded frame another sequence number (patches SEQ and the CRC)."""
+    frame[2] = seq & 0xFF
+    frame[-2:] = struct.pack("<H", crc16_ccitt_false(memoryview(frame)[1:-2]))
+    return frame
 
 
 def decode_frame(buf: bytes | bytearray, *, sync: int = PIL_SYNC_T2H) -> tuple[int, int, bytes]:
@@ -217,6 +282,22 @@ def decode_frame(buf: bytes | bytearray, *, sync: int = PIL_SYNC_T2H) -> tuple[i
     return buf[1], buf[2], bytes(buf[4:-2])
 
 
+def max_window(nx: int) -> int:
+    """Most STEP frames of ``nx`` values that fit the target's receive ring at once.
+
+    Parameters
+    ----------
+    nx : int
+        Number of state values per frame.
+
+    Returns
+    -------
+    int
+        ``RX_RING_BYTES // frame_bytes`` (14 for NX = 3).
+    """
+    return RX_RING_BYTES // (PIL_HEADER_BYTES + 4 * nx + PIL_CRC_BYTES)
+
+
 @dataclass(frozen=True)
 class TargetInfo:
     """What the firmware announces in its HELLO frame at boot.
@@ -241,157 +322,182 @@ class TargetInfo:
     sample_period_ns: int
     name: str
 
+    @classmethod
+    def from_payload(cls, payload: bytes) -> "TargetInfo":
+        """Read a HELLO payload (version u8, NX u8, flags u16, period u32, name).
 
-# ---- process safety net ---------------------------------------------------
-_LIVE: "weakref.WeakSet[PilSession]" = weakref.WeakSet()
-_SIGNALS_INSTALLED = False
+        Parameters
+        ----------
+        payload : bytes
+            At least 8 bytes.
 
+        Returns
+        -------
+        TargetInfo
+        """
+        ver, nx, flags, period = struct.unpack_from("<BBHI", payload)
+        return cls(version=ver, nx=nx, host_clocked=bool(flags & 1),
+                   sample_period_ns=period, name=payload[8:].decode("ascii", "replace"))
 
-def _cleanup_all() -> None:
-    for s in list(_LIVE):
-        s._kill()
+    def to_payload(self) -> bytes:
+        """The HELLO payload the firmware sends (the inverse of :meth:`from_payload`).
 
-
-atexit.register(_cleanup_all)
-
-
-def _on_signal(signum, frame):  # pragma: no cover - exercised via subprocess only
-    _cleanup_all()
-    signal.signal(signum, signal.SIG_DFL)
-    os.kill(os.getpid(), signum)
-
-
-def _install_signal_handlers() -> None:
-    global _SIGNALS_INSTALLED
-    if _SIGNALS_INSTALLED or threading.current_thread() is not threading.main_thread():
-        return
-    _SIGNALS_INSTALLED = True
-    for sig in (signal.SIGTERM, getattr(signal, "SIGHUP", None)):
-        if sig is not None and signal.getsignal(sig) in (signal.SIG_DFL, None):
-            signal.signal(sig, _on_signal)
-
-
-if sys.platform.startswith("linux"):
-
-    try:
-        _prctl = ctypes.CDLL(None, use_errno=True).prctl
-    except (OSError, AttributeError):  # pragma: no cover
-        _prctl = None
-else:  # pragma: no cover
-    _prctl = None
+        Returns
+        -------
+        bytes
+        """
+        return (struct.pack("<BBHI", self.version, self.nx, int(self.host_clocked),
+                            self.sample_period_ns)
+                + self.name.encode("ascii")[:PIL_MAX_NAME])
 
 
-def _make_preexec(parent_pid: int):
-    def _preexec() -> None:
-        if _prctl is not None:
-            _prctl(1, int(signal.SIGKILL))  # PR_SET_PDEATHSIG: die with the parent
-            if os.getppid() != parent_pid:
-                os._exit(1)
+def _hello_mismatch(info: TargetInfo, nx: int | None, name: str | None) -> str | None:
+    """Why the firmware's HELLO disagrees with the image (None: it agrees)."""
+    if info.version != PIL_PROTO_VERSION:
+        return f"firmware speaks PIL protocol v{info.version}, host v{PIL_PROTO_VERSION}"
+    if nx is not None and info.nx != nx:
+        return f"firmware expects NX={info.nx}, image says {nx}"
+    if name is not None and info.name != name[:PIL_MAX_NAME]:
+        return f"firmware runs module {info.name!r}, image says {name!r}"
+    return None
 
-    return _preexec
+
+def _reply_problem(seq: int, kind: int, rseq: int, payload: bytes) -> str | None:
+    """What is wrong with a well-formed reply to STEP ``seq`` (None: it is OK)."""
+    if kind in _ERR_NAMES:
+        extra = ""
+        if kind == PIL_S_ERR_SEQ and len(payload) == 4:
+            extra = f", target expected seq {struct.unpack('<I', payload)[0]}"
+        return (f"target rejected frame seq {rseq}: {_ERR_NAMES[kind]} "
+                f"(status 0x{kind:02X}{extra})")
+    if rseq != seq:
+        return f"out-of-sequence reply: expected seq {seq}, got {rseq}"
+    if kind != PIL_S_OK or len(payload) != 4:
+        return (f"unexpected reply status 0x{kind:02X} with {len(payload)} bytes "
+                f"to frame seq {seq}")
+    return None
 
 
-# ---- session ----------------------------------------------------------------
-class PilSession:
-    """A processor-in-the-loop session with the firmware running in qemu.
+def _faulty_step(fault: str | None, seq: int, x: Sequence[int]) -> bytearray:
+    """The STEP frame for ``seq`` with a host-side fault applied (see :data:`FAULTS`)."""
+    if fault == "bad_seq":
+        return encode_step(seq + 1, x)
+    frame = encode_step(seq, x)
+    if fault == "corrupt":
+        frame[PIL_HEADER_BYTES] ^= 0x01
+    elif fault == "truncate":
+        frame = frame[: len(frame) // 2]
+    return frame
+
+
+def _checked(xs: Iterable[Sequence[int]], nx: int) -> list[Sequence[int]]:
+    rows = list(xs)
+    for r in rows:
+        if len(r) != nx:
+            raise ValueError(f"expected {nx} state values, got {len(r)}")
+    return rows
+
+
+# ---- transport interface -------------------------------------------------------
+class LinkError(PilError):
+    """The transport is gone: its connection closed or failed, or the emulator exited.
 
     Parameters
     ----------
-    image : FirmwareImage or path-like
-        Image built with ``hal="pil"``, or the path of its ``.elf`` (the
-        name and NX then come from the firmware's HELLO frame).
+    reason : str
+        What failed (``"UART connection closed"``, ``"send failed (...)"``).
+    exited : str, optional
+        How the emulator ended, when it did (``"qemu exited with status 3
+        (HardFault)"``).
+    log : str
+        The emulator's own last words, ready to append (``"; qemu said: ..."``).
+    """
+
+    def __init__(self, reason: str, *, exited: str | None = None, log: str = "") -> None:
+        self.reason = reason
+        self.exited = exited
+        self.log = log
+        super().__init__(f"{exited}: {reason}{log}" if exited else reason)
+
+
+class Transport(Protocol):
+    """The bytes link :class:`PilProtocol` speaks over (qemu's UART, a serial port, a fake).
+
+    ``send`` and ``recv`` raise :class:`LinkError` when the link is gone.
+    """
+
+    def send(self, data: bytes | bytearray) -> None:
+        """Send all of ``data``.
+
+        Parameters
+        ----------
+        data : bytes-like
+        """
+
+    def recv(self, n: int, deadline: float) -> bytes:
+        """Wait for bytes until ``deadline``.
+
+        Parameters
+        ----------
+        n : int
+            Most bytes to return.
+        deadline : float
+            A ``time.monotonic()`` value.
+
+        Returns
+        -------
+        bytes
+            1 to ``n`` bytes as soon as any have arrived; ``b""`` when the
+            deadline passed first (the protocol checks the clock itself).
+        """
+
+    def close(self) -> None:
+        """Release the link; idempotent, and a closed link raises on use."""
+
+
+# ---- protocol ------------------------------------------------------------------
+class PilProtocol:
+    """The host side of the PIL frame protocol over any :class:`Transport`.
+
+    Every failure -- a lost, late, corrupt, out-of-sequence or rejected
+    frame, a dead link, and any other exception in the middle of an exchange
+    (``KeyboardInterrupt``, a bug) -- closes the transport; a failure of the
+    protocol raises :class:`PilError`, and every later call raises too.
+
+    Parameters
+    ----------
+    transport : Transport
+        The byte link (:class:`QemuTransport`, or any object with its
+        ``send``, ``recv`` and ``close``).
     timeout : float
         Seconds to wait for each reply before declaring the frame lost.
-    startup_timeout : float
-        Seconds to wait for qemu to connect and the firmware to say HELLO.
-    qemu : str
-        qemu executable.
-    machine : str
-        qemu machine (``mps2-an386``: Cortex-M4).
-    extra_args : sequence of str
-        Additional qemu arguments.
 
     Attributes
     ----------
     info : TargetInfo or None
-        The firmware's HELLO, once started.
-    exit_code : int or None
-        The firmware's exit status, reported through semihosting and
-        returned by qemu, once qemu has exited on its own: 0 clean stop,
-        1 frames were rejected, 3 HardFault, 4 unexpected interrupt.  None
-        while running or when the session had to kill qemu.
-    killed : bool
-        True if qemu had to be terminated (error, abort, missing exit).
+        The firmware's HELLO, once :meth:`hello` has read it.
+    failed : str or None
+        Why the link was shut down, after a failure.
+    closed : bool
+        True once :meth:`close` was called.
     bye : tuple of int or None
         ``(steps, rejected)`` counted by the firmware, from its BYE frame.
-
-    Examples
-    --------
-    >>> with PilSession(image, timeout=1.0) as s:       # doctest: +SKIP
-    ...     u = s.step([x0, x1, x2])
-    ...     print(s.steps_per_second)
     """
 
-    def __init__(
-        self,
-        image: FirmwareImage | str | os.PathLike,
-        *,
-        timeout: float = 2.0,
-        startup_timeout: float = 15.0,
-        qemu: str = "qemu-system-arm",
-        machine: str = "mps2-an386",
-        extra_args: Sequence[str] = (),
-    ):
-        if isinstance(image, FirmwareImage):
-            if image.hal != "pil":
-                raise ValueError(f"PIL needs an image built with hal='pil', not {image.hal!r}")
-            self.elf = Path(image.elf)
-            self._want_nx: int | None = image.nx
-            self._want_name: str | None = image.name
-        else:
-            self.elf = Path(image)
-            self._want_nx = self._want_name = None
-        if not self.elf.is_file():
-            raise FileNotFoundError(f"firmware image {self.elf} not found")
-        if timeout <= 0 or startup_timeout <= 0:
+    def __init__(self, transport: Transport, *, timeout: float = 2.0) -> None:
+        if timeout <= 0:
             raise ValueError("timeouts must be positive")
+        self.transport = transport
         self.timeout = float(timeout)
-        self.startup_timeout = float(startup_timeout)
-        self.qemu = qemu
-        self.machine = machine
-        self.extra_args = list(extra_args)
         self.info: TargetInfo | None = None
-        self.exit_code: int | None = None
+        self.failed: str | None = None
+        self.closed = False
         self.bye: tuple[int, int] | None = None
-        self.killed = False
-        self._proc: subprocess.Popen | None = None
-        self._sock: socket.socket | None = None
-        self._log = None
         self._rx = bytearray()
         self._seq = 0
         self._steps = 0
         self._t_steps = 0.0
-        self._failed: str | None = None
-        self._in_step = False
-        self._closed = False
-
-    # -- public properties --------------------------------------------------
-    @property
-    def pid(self) -> int | None:
-        """Process id of qemu (also its process-group id), or None."""
-        return self._proc.pid if self._proc is not None else None
-
-    @property
-    def alive(self) -> bool:
-        """True while qemu is running."""
-        return self._proc is not None and self._proc.poll() is None
-
-    @property
-    def nx(self) -> int:
-        """Number of state inputs of the firmware."""
-        if self.info is None:
-            raise PilError("session not started")
-        return self.info.nx
+        self._busy = False
 
     @property
     def steps(self) -> int:
@@ -403,102 +509,42 @@ class PilSession:
         """Successful steps per second of wall time spent in :meth:`step` / :meth:`run`."""
         return self._steps / self._t_steps if self._t_steps > 0 else 0.0
 
-    # -- lifecycle ------------------------------------------------------------
-    def __enter__(self) -> "PilSession":
-        return self.start()
+    @property
+    def in_sync(self) -> bool:
+        """True when no exchange is under way and none has failed (a STOP can be sent)."""
+        return not self._busy and self.failed is None
 
-    def __exit__(self, exc_type, exc, tb) -> None:
-        if exc_type is None:
-            self.close()
-        elif issubclass(exc_type, Exception) and not self._in_step and self._failed is None:
-            # the link is in sync: a polite stop still collects the exit code
-            self.close(check=False, stop_timeout=min(self.timeout, 1.0))
-        else:
-            self.abort(f"aborted by {exc_type.__name__}")
+    def hello(self, timeout: float, *, nx: int | None = None,
+              name: str | None = None) -> TargetInfo:
+        """Read the firmware's HELLO frame and check it against the image.
 
-    def __del__(self):  # pragma: no cover - best effort
-        try:
-            self._kill()
-        except Exception:
-            pass
-
-    def start(self) -> "PilSession":
-        """Start qemu, accept its UART connection and read the HELLO frame.
+        Parameters
+        ----------
+        timeout : float
+            Seconds to wait for it.
+        nx, name : optional
+            What the image says (None: not checked).
 
         Returns
         -------
-        PilSession
-            ``self``.
+        TargetInfo
+            Also kept as :attr:`info`.
 
         Raises
         ------
-        TargetToolError
-            ``qemu-system-arm`` is missing.
         PilError
-            qemu failed to start, did not connect, or the firmware's HELLO
-            is missing or disagrees with the image (NX, name, version).
+            No HELLO in time, another frame, or a protocol version, NX or
+            module name that disagrees.
         """
-        if self._proc is not None:
-            raise PilError("session already started")
-        require_tools(self.qemu)
-        lsock = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
-        try:
-            lsock.bind(("127.0.0.1", 0))
-            lsock.listen(1)
-            port = lsock.getsockname()[1]
-            cmd = [
-                self.qemu, "-M", self.machine, "-nographic", "-monitor", "none",
-                "-semihosting-config", "enable=on,target=native",
-                "-chardev", f"socket,id=pil,host=127.0.0.1,port={port},nodelay=on,mux=on", "-echr", "256",
-                "-serial", "chardev:pil",
-                *self.extra_args,
-                "-kernel", str(self.elf),
-            ]
-            self._log = tempfile.TemporaryFile(prefix="tpgen-qemu-")
-            self._proc = subprocess.Popen(
-                cmd, stdin=subprocess.DEVNULL, stdout=self._log, stderr=subprocess.STDOUT,
-                start_new_session=True, preexec_fn=_make_preexec(os.getpid()), close_fds=True)
-            _LIVE.add(self)
-            _install_signal_handlers()
-            deadline = time.monotonic() + self.startup_timeout
-            lsock.settimeout(0.05)
-            while True:
-                try:
-                    conn, _ = lsock.accept()
-                    break
-                except socket.timeout:
-                    if self._proc.poll() is not None:
-                        rc = self._proc.returncode
-                        self._fail(f"qemu exited with status {rc} ({_describe_exit(rc)}) "
-                                   f"before connecting UART0{self._log_tail()}")
-                    if time.monotonic() > deadline:
-                        self._fail(f"qemu did not connect UART0 within {self.startup_timeout} s")
-        except BaseException:
-            lsock.close()
-            self._kill()
-            raise
-        lsock.close()
-        conn.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
-        self._sock = conn
-        try:
-            kind, seq, payload = self._read_frame(time.monotonic() + self.startup_timeout, "HELLO")
+        with self._exchange():
+            kind, _, payload = self._read_frame(time.monotonic() + timeout, "HELLO")
             if kind != PIL_S_HELLO or len(payload) < 8:
                 self._fail(f"expected HELLO from the firmware, got status 0x{kind:02X}")
-            ver, nx, flags, period = struct.unpack_from("<BBHI", payload)
-            self.info = TargetInfo(version=ver, nx=nx, host_clocked=bool(flags & 1),
-                                   sample_period_ns=period,
-                                   name=payload[8:].decode("ascii", "replace"))
-            if ver != PIL_PROTO_VERSION:
-                self._fail(f"firmware speaks PIL protocol v{ver}, host v{PIL_PROTO_VERSION}")
-            if self._want_nx is not None and nx != self._want_nx:
-                self._fail(f"firmware expects NX={nx}, image says {self._want_nx}")
-            if self._want_name is not None and self.info.name != self._want_name[:PIL_MAX_NAME]:
-                self._fail(f"firmware runs module {self.info.name!r}, image says "
-                           f"{self._want_name!r}")
-        except BaseException:
-            self._kill()
-            raise
-        return self
+            self.info = TargetInfo.from_payload(payload)
+            problem = _hello_mismatch(self.info, nx, name)
+            if problem is not None:
+                self._fail(problem)
+        return self.info
 
     def step(self, x: Sequence[int], *, fault: str | None = None) -> int:
         """Run one control period on the target.
@@ -509,7 +555,7 @@ class PilSession:
             State in the controller's Q formats (``NX`` int32 values).
         fault : str, optional
             Fault injection for tests, one of :data:`FAULTS`.  Any fault
-            ends in :class:`PilError` and a shut-down session.
+            ends in :class:`PilError` and a closed transport.
 
         Returns
         -------
@@ -520,29 +566,23 @@ class PilSession:
         ------
         PilError
             Lost or late reply (timeout), corrupt reply, out-of-sequence
-            reply, frame rejected by the target, or qemu died.
+            reply, frame rejected by the target, or the link died.
         ValueError
-            ``x`` has the wrong length or a value outside int32.
+            ``x`` has the wrong length or a value outside int32, or
+            ``fault`` is unknown (the link stays up).
         """
-        self._check_open()
-        if len(x) != self.info.nx:
-            raise ValueError(f"expected {self.info.nx} state values, got {len(x)}")
+        info = self._ready()
+        if len(x) != info.nx:
+            raise ValueError(f"expected {info.nx} state values, got {len(x)}")
         if fault is not None and fault not in FAULTS:
             raise ValueError(f"fault must be one of {sorted(FAULTS)}, got {fault!r}")
-        frame = encode_step(self._seq, x)
         seq = self._seq
-        if fault == "corrupt":
-            frame[PIL_HEADER_BYTES] ^= 0x01
-        elif fault == "bad_seq":
-            frame = encode_step(seq + 1, x)
-        elif fault == "truncate":
-            frame = frame[: len(frame) // 2]
+        frame = _faulty_step(fault, seq, x)
         t0 = time.perf_counter()
         with self._exchange():
             if fault != "drop":
                 self._send(frame)
-            u = self._read_reply(seq, time.monotonic() + self.timeout,
-                                 corrupt=(fault == "corrupt_reply"))
+            u = self._read_reply(seq, corrupt=(fault == "corrupt_reply"))
         self._t_steps += time.perf_counter() - t0
         self._steps += 1
         self._seq = (seq + 1) & 0xFF
@@ -560,50 +600,102 @@ class PilSession:
         xs : iterable of sequence of int
             State vectors, one per sample.
         window : int
-            Maximum number of unanswered frames (1 = lock-step).  At most
-            ``RX_RING_BYTES // frame_bytes`` (14 for NX = 3), so frames in
-            flight always fit the target's receive ring, also on a real UART.
+            Maximum number of unanswered frames (1 = lock-step), at most
+            :func:`max_window` (14 for NX = 3), so frames in flight always fit
+            the target's receive ring, also on a real UART.
 
         Returns
         -------
         list of int
             ``u`` for each state vector, in order.
+
+        Raises
+        ------
+        PilError
+            As :meth:`step`.
+        ValueError
+            A vector of the wrong length, or ``window`` out of range.
         """
-        self._check_open()
-        max_window = RX_RING_BYTES // (PIL_HEADER_BYTES + 4 * self.info.nx + PIL_CRC_BYTES)
-        if not 1 <= window <= max_window:
-            raise ValueError(f"window must be in 1..{max_window} for NX={self.info.nx}")
-        frames = [encode_step(0, x) for x in _checked(xs, self.info.nx)]
+        nx = self._ready().nx
+        if not 1 <= window <= max_window(nx):
+            raise ValueError(f"window must be in 1..{max_window(nx)} for NX={nx}")
+        frames = deque(encode_step(0, x) for x in _checked(xs, nx))
         out: list[int] = []
-        pending: list[int] = []
+        pending: deque[int] = deque()
         t0 = time.perf_counter()
         try:
             with self._exchange():
-                i = 0
-                while i < len(frames) or pending:
-                    burst = bytearray()
-                    while i < len(frames) and len(pending) < window:
-                        fr = frames[i]
-                        fr[2] = self._seq  # patch SEQ and CRC
-                        fr[-2:] = struct.pack("<H", crc16_ccitt_false(memoryview(fr)[1:-2]))
-                        burst += fr
-                        pending.append(self._seq)
-                        self._seq = (self._seq + 1) & 0xFF
-                        i += 1
+                while frames or pending:
+                    burst = self._stamp_burst(frames, pending, window)
                     if burst:
                         self._send(burst)
-                    out.append(self._read_reply(pending.pop(0),
-                                                time.monotonic() + self.timeout))
+                    out.append(self._read_reply(pending.popleft()))
                     self._steps += 1
         finally:
             self._t_steps += time.perf_counter() - t0
         return out
 
+    def stop(self, timeout: float) -> tuple[int, int]:
+        """Send STOP and read the firmware's BYE.
+
+        Parameters
+        ----------
+        timeout : float
+            Seconds to wait for BYE.
+
+        Returns
+        -------
+        tuple of int
+            ``(steps, rejected)`` counted by the firmware (also :attr:`bye`).
+
+        Raises
+        ------
+        PilError
+            No BYE in time or the link died (the transport is closed), or
+            another well-formed reply (the link stays up).
+        """
+        self._ready()
+        with self._exchange():
+            self._send(encode_stop(self._seq))
+            kind, _, payload = self._read_frame(time.monotonic() + timeout, "BYE")
+        if kind != PIL_S_BYE or len(payload) != 8:
+            raise PilError(f"expected BYE, got status 0x{kind:02X}")
+        self.bye = struct.unpack("<II", payload)
+        return self.bye
+
+    def close(self) -> None:
+        """Close the transport; later calls raise :class:`PilError`."""
+        self.closed = True
+        self.transport.close()
+
+    def abort(self, reason: str = "aborted") -> None:
+        """Close the transport now, recording ``reason`` as the failure.
+
+        Parameters
+        ----------
+        reason : str
+            Kept as :attr:`failed` (unless an earlier failure is recorded).
+        """
+        if self.failed is None:
+            self.failed = reason
+        self.transport.close()
+
+    # -- internals -----------------------------------------------------------------
+    def _ready(self) -> TargetInfo:
+        """The HELLO, when the link can carry a frame; else PilError saying why not."""
+        if self.failed is not None:
+            raise PilError(f"session is shut down after an earlier error: {self.failed}")
+        if self.closed:
+            raise PilError("session is closed")
+        if self.info is None:
+            raise PilError("no HELLO from the firmware yet: call hello() first")
+        return self.info
+
     @contextlib.contextmanager
-    def _exchange(self):
+    def _exchange(self) -> Iterator[None]:
         """One exchange with the target: anything but a PilError (Ctrl-C, a bug)
-        aborts the session, so qemu never outlives an interrupted exchange."""
-        self._in_step = True
+        aborts, so the transport never outlives an interrupted exchange."""
+        self._busy = True
         try:
             yield
         except BaseException as exc:
@@ -611,7 +703,591 @@ class PilSession:
                 self.abort(f"interrupted by {type(exc).__name__}")
             raise
         finally:
-            self._in_step = False
+            self._busy = False
+
+    def _stamp_burst(self, frames: deque[bytearray], pending: deque[int],
+                     window: int) -> bytearray:
+        """Number the next frames until ``window`` are in flight; their bytes, joined."""
+        burst = bytearray()
+        while frames and len(pending) < window:
+            burst += _restamp(frames.popleft(), self._seq)
+            pending.append(self._seq)
+            self._seq = (self._seq + 1) & 0xFF
+        return burst
+
+    def _fail(self, msg: str) -> NoReturn:
+        """Record the failure, close the transport and raise PilError(msg)."""
+        self.abort(msg)
+        raise PilError(msg)
+
+    def _link_down(self, exc: LinkError, reason: str) -> NoReturn:
+        if exc.exited:
+            self._fail(f"{exc.exited} at step {self._steps}: {reason}{exc.log}")
+        self._fail(f"{reason} at step {self._steps}")
+
+    def _send(self, data: bytes | bytearray) -> None:
+        try:
+            self.transport.send(data)
+        except LinkError as exc:
+            self._link_down(exc, exc.reason)
+
+    def _fill(self, need: int, deadline: float, budget: float, what: str) -> None:
+        """Receive until ``need`` bytes are buffered, or fail at ``deadline``."""
+        while len(self._rx) < need:
+            if time.monotonic() >= deadline:
+                self._fail(f"timeout: no complete {what} within {budget:.3g} s "
+                           f"(frame lost, or target stalled); {len(self._rx)} of {need} "
+                           f"bytes received")
+            try:
+                self._rx += self.transport.recv(_RECV_CHUNK, deadline)
+            except LinkError as exc:
+                self._link_down(exc, f"{exc.reason} while waiting for {what}")
+
+    def _read_frame(self, deadline: float, what: str,
+                    corrupt: bool = False) -> tuple[int, int, bytes]:
+        budget = max(0.0, deadline - time.monotonic())
+        self._fill(PIL_HEADER_BYTES, deadline, budget, what)
+        if self._rx[0] != PIL_SYNC_T2H:
+            self._fail(f"framing error in {what}: expected sync 0x{PIL_SYNC_T2H:02X}, "
+                       f"got 0x{self._rx[0]:02X}")
+        total = PIL_HEADER_BYTES + self._rx[3] + PIL_CRC_BYTES
+        self._fill(total, deadline, budget, what)
+        buf = self._rx[:total]
+        del self._rx[:total]
+        if corrupt:
+            buf[PIL_HEADER_BYTES] ^= 0x01
+        try:
+            return decode_frame(buf)
+        except PilError as exc:
+            self._fail(f"{exc} in {what}")
+
+    def _read_reply(self, seq: int, corrupt: bool = False) -> int:
+        kind, rseq, payload = self._read_frame(time.monotonic() + self.timeout,
+                                               f"reply to frame seq {seq}", corrupt)
+        problem = _reply_problem(seq, kind, rseq, payload)
+        if problem is not None:
+            self._fail(problem)
+        return struct.unpack("<i", payload)[0]
+
+
+# ---- process safety net ----------------------------------------------------------
+_LIVE: "weakref.WeakSet[QemuTransport]" = weakref.WeakSet()
+_SIGNALS_INSTALLED = False
+
+
+def _cleanup_all() -> None:
+    for t in list(_LIVE):
+        t.close()
+
+
+atexit.register(_cleanup_all)
+
+
+def _on_signal(signum: int, frame: FrameType | None) -> None:  # pragma: no cover
+    _cleanup_all()
+    signal.signal(signum, signal.SIG_DFL)
+    os.kill(os.getpid(), signum)
+
+
+def _install_signal_handlers() -> None:
+    global _SIGNALS_INSTALLED
+    if _SIGNALS_INSTALLED or threading.current_thread() is not threading.main_thread():
+        return
+    _SIGNALS_INSTALLED = True
+    for sig in (signal.SIGTERM, getattr(signal, "SIGHUP", None)):
+        if sig is not None and signal.getsignal(sig) in (signal.SIG_DFL, None):
+            signal.signal(sig, _on_signal)
+
+
+if sys.platform.startswith("linux"):
+    try:
+        _prctl = ctypes.CDLL(None, use_errno=True).prctl
+    except (OSError, AttributeError):  # pragma: no cover
+        _prctl = None
+else:  # pragma: no cover
+    _prctl = None
+
+
+def _make_preexec(parent_pid: int) -> Callable[[], None]:
+    def _preexec() -> None:
+        if _prctl is not None:
+            _prctl(1, int(signal.SIGKILL))  # PR_SET_PDEATHSIG: die with the parent
+            if os.getppid() != parent_pid:
+                os._exit(1)
+
+    return _preexec
+
+
+def _terminate_group(proc: subprocess.Popen) -> None:
+    """SIGTERM the process group of ``proc``, then SIGKILL it if it lingers."""
+    for sig, wait in ((signal.SIGTERM, 1.0), (signal.SIGKILL, 5.0)):
+        try:
+            os.killpg(proc.pid, sig)
+        except (ProcessLookupError, PermissionError):
+            return
+        try:
+            proc.wait(timeout=wait)
+            return
+        except subprocess.TimeoutExpired:
+            continue
+
+
+def _first_line_of(log: IO[bytes] | None, n: int = 300) -> str:
+    """qemu's own message (its first line, e.g. 'qemu: fatal: Lockup ...'), ready to append."""
+    try:
+        log.seek(0)
+        data = log.read().decode("utf-8", "replace").strip()
+    except (OSError, ValueError, AttributeError):
+        return ""
+    if not data:
+        return ""
+    lines = data.splitlines()
+    first = lines[0][:n]
+    if len(lines) == 1:
+        return f"; qemu said: {first}"
+    return f"; qemu said: {first} [... {len(lines) - 1} more lines]"
+
+
+# ---- qemu transport ---------------------------------------------------------------
+class QemuTransport:
+    """qemu running a firmware image, with its UART0 carried over a local TCP socket.
+
+    qemu runs in its own process group; :meth:`close` terminates the group
+    (SIGTERM, then SIGKILL), and so do an error while starting, interpreter
+    exit, SIGTERM/SIGHUP and, through ``PR_SET_PDEATHSIG``, the death of
+    this process.
+
+    Parameters
+    ----------
+    elf : path-like
+        Firmware image.
+    qemu : str
+        qemu executable.
+    machine : str
+        qemu machine (``mps2-an386``: Cortex-M4).
+    extra_args : sequence of str
+        Additional qemu arguments.
+
+    Attributes
+    ----------
+    exit_code : int or None
+        qemu's exit status once it exited on its own (the firmware's, through
+        semihosting); None while running or when it had to be terminated.
+    killed : bool
+        True if qemu had to be terminated.
+    """
+
+    def __init__(self, elf: str | os.PathLike[str], *, qemu: str = "qemu-system-arm",
+                 machine: str = "mps2-an386", extra_args: Sequence[str] = ()) -> None:
+        self.elf = Path(elf)
+        self.qemu = qemu
+        self.machine = machine
+        self.extra_args = list(extra_args)
+        self.exit_code: int | None = None
+        self.killed = False
+        self._proc: subprocess.Popen | None = None
+        self._sock: socket.socket | None = None
+        self._log: IO[bytes] | None = None
+
+    @property
+    def pid(self) -> int | None:
+        """Process id of qemu (also its process-group id), or None."""
+        return self._proc.pid if self._proc is not None else None
+
+    @property
+    def alive(self) -> bool:
+        """True while qemu is running."""
+        return self._proc is not None and self._proc.poll() is None
+
+    def command(self, port: int) -> list[str]:
+        """The qemu command line, UART0 connecting to ``127.0.0.1:port``.
+
+        The socket chardev sits in a mux (it buffers received bytes for the
+        UART) whose escape character is disabled (``-echr 256``: frames carry
+        0x01, Ctrl-A); semihosting makes qemu's exit status the firmware's.
+
+        Parameters
+        ----------
+        port : int
+            Local TCP port this process listens on.
+
+        Returns
+        -------
+        list of str
+        """
+        return [
+            self.qemu, "-M", self.machine, "-nographic", "-monitor", "none",
+            "-semihosting-config", "enable=on,target=native",
+            "-chardev", f"socket,id=pil,host=127.0.0.1,port={port},nodelay=on,mux=on",
+            "-echr", "256",
+            "-serial", "chardev:pil",
+            *self.extra_args,
+            "-kernel", str(self.elf),
+        ]
+
+    def open(self, connect_timeout: float) -> "QemuTransport":
+        """Start qemu and accept its UART0 connection.
+
+        Parameters
+        ----------
+        connect_timeout : float
+            Seconds to wait for qemu to connect.
+
+        Returns
+        -------
+        QemuTransport
+            ``self``.
+
+        Raises
+        ------
+        PilError
+            Already started, or qemu exited or did not connect in time (qemu
+            is then gone).
+        """
+        if self._proc is not None:
+            raise PilError("qemu already started")
+        with socket.create_server(("127.0.0.1", 0), backlog=1) as lsock:
+            try:
+                self._spawn(lsock.getsockname()[1])
+                self._sock = self._accept(lsock, connect_timeout)
+            except BaseException:
+                self.close()
+                raise
+        return self
+
+    def send(self, data: bytes | bytearray) -> None:
+        """Send all of ``data`` to UART0.
+
+        Parameters
+        ----------
+        data : bytes-like
+
+        Raises
+        ------
+        LinkError
+            The socket failed or qemu exited.
+        """
+        if self._sock is None:
+            raise LinkError("send failed (link closed)")
+        try:
+            self._sock.sendall(data)
+        except OSError as exc:
+            raise self._link_error(f"send failed ({exc})") from exc
+
+    def recv(self, n: int, deadline: float) -> bytes:
+        """Bytes from UART0 (:meth:`Transport.recv`).
+
+        Parameters
+        ----------
+        n, deadline
+            Most bytes to return; the ``time.monotonic()`` to give up at.
+
+        Returns
+        -------
+        bytes
+            1 to ``n`` bytes, or ``b""`` at the deadline.
+
+        Raises
+        ------
+        LinkError
+            The connection closed or failed (says how qemu exited, if it did).
+        """
+        if self._sock is None:
+            raise LinkError("receive failed (link closed)")
+        left = deadline - time.monotonic()
+        if left <= 0:
+            return b""
+        self._sock.settimeout(left)
+        try:
+            chunk = self._sock.recv(n)
+        except socket.timeout:
+            return b""
+        except OSError as exc:
+            raise self._link_error(f"receive failed ({exc})") from exc
+        if not chunk:
+            raise self._link_error("UART connection closed")
+        return chunk
+
+    def wait(self, timeout: float) -> bool:
+        """Wait for qemu to exit on its own (after the firmware's semihosting exit).
+
+        Parameters
+        ----------
+        timeout : float
+            Seconds.
+
+        Returns
+        -------
+        bool
+            True if qemu is not running (any more).
+        """
+        if self._proc is None:
+            return True
+        try:
+            self._proc.wait(timeout=timeout)
+        except subprocess.TimeoutExpired:
+            return False
+        return True
+
+    def close(self) -> None:
+        """Terminate qemu's process group if it still runs (else keep its exit
+        status in :attr:`exit_code`) and close the socket; idempotent."""
+        self._end_process()
+        if self._sock is not None:
+            with contextlib.suppress(OSError):
+                self._sock.close()
+            self._sock = None
+        if self._log is not None and not self.alive:
+            with contextlib.suppress(OSError):
+                self._log.close()
+            self._log = None
+        _LIVE.discard(self)
+
+    def __del__(self) -> None:  # pragma: no cover - best effort
+        with contextlib.suppress(Exception):
+            self.close()
+
+    # -- internals -----------------------------------------------------------------
+    def _end_process(self) -> None:
+        """Terminate qemu if it runs; if it exited on its own, keep its status."""
+        p = self._proc
+        if p is None:
+            return
+        if p.poll() is None:
+            self.killed = True
+            _terminate_group(p)
+        elif not self.killed:
+            self.exit_code = p.returncode  # the firmware's semihosting status
+
+    def _spawn(self, port: int) -> None:
+        """Start qemu in its own process group, its output into a log file."""
+        self._log = tempfile.TemporaryFile(prefix="tpgen-qemu-")
+        self._proc = subprocess.Popen(
+            self.command(port), stdin=subprocess.DEVNULL, stdout=self._log,
+            stderr=subprocess.STDOUT, start_new_session=True,
+            preexec_fn=_make_preexec(os.getpid()), close_fds=True)
+        _LIVE.add(self)
+        _install_signal_handlers()
+
+    def _accept(self, lsock: socket.socket, timeout: float) -> socket.socket:
+        """qemu's UART0 connection; PilError if qemu exits or does not connect in time."""
+        deadline = time.monotonic() + timeout
+        lsock.settimeout(0.05)
+        while True:
+            try:
+                conn, _ = lsock.accept()
+            except socket.timeout:
+                if self._proc.poll() is not None:
+                    rc = self._proc.returncode
+                    raise PilError(f"qemu exited with status {rc} "
+                                   f"({_describe_exit(rc, firmware_ran=False)}) "
+                                   f"before connecting UART0{_first_line_of(self._log)}")
+                if time.monotonic() > deadline:
+                    raise PilError(f"qemu did not connect UART0 within {timeout} s")
+                continue
+            conn.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+            return conn
+
+    def _link_error(self, reason: str) -> LinkError:
+        """A LinkError for ``reason``, saying how qemu exited if it did (waits 0.5 s)."""
+        if self.wait(0.5) and self._proc is not None:
+            rc = self._proc.returncode
+            return LinkError(reason, exited=f"qemu exited with status {rc} "
+                                            f"({_describe_exit(rc)})",
+                             log=_first_line_of(self._log))
+        return LinkError(reason)
+
+
+# ---- session ------------------------------------------------------------------------
+class PilSession:
+    """A processor-in-the-loop session with the firmware running in qemu.
+
+    A :class:`QemuTransport` (qemu and its UART socket) and a
+    :class:`PilProtocol` (the frames) over it.
+
+    Parameters
+    ----------
+    image : FirmwareImage or path-like
+        Image built with ``hal="pil"``, or the path of its ``.elf`` (the
+        name and NX then come from the firmware's HELLO frame).
+    timeout : float
+        Seconds to wait for each reply before declaring the frame lost.
+    startup_timeout : float
+        Seconds to wait for qemu to connect and the firmware to say HELLO.
+    qemu, machine, extra_args
+        qemu executable, machine and more arguments (:class:`QemuTransport`).
+
+    Attributes
+    ----------
+    info : TargetInfo or None
+        The firmware's HELLO, once started.
+    transport : QemuTransport
+        qemu and its socket (started by :meth:`start`).
+    protocol : PilProtocol
+        The frame protocol over it.
+
+    Examples
+    --------
+    >>> with PilSession(image, timeout=1.0) as s:       # doctest: +SKIP
+    ...     u = s.step([x0, x1, x2])
+    ...     print(s.steps_per_second)
+    """
+
+    def __init__(
+        self,
+        image: FirmwareImage | str | os.PathLike[str],
+        *,
+        timeout: float = 2.0,
+        startup_timeout: float = 15.0,
+        qemu: str = "qemu-system-arm",
+        machine: str = "mps2-an386",
+        extra_args: Sequence[str] = (),
+    ) -> None:
+        if isinstance(image, FirmwareImage):
+            if image.hal != "pil":
+                raise ValueError(f"PIL needs an image built with hal='pil', not {image.hal!r}")
+            self.elf = Path(image.elf)
+            self._want_nx: int | None = image.nx
+            self._want_name: str | None = image.name
+        else:
+            self.elf = Path(image)
+            self._want_nx = self._want_name = None
+        if not self.elf.is_file():
+            raise FileNotFoundError(f"firmware image {self.elf} not found")
+        if timeout <= 0 or startup_timeout <= 0:
+            raise ValueError("timeouts must be positive")
+        self.timeout = float(timeout)
+        self.startup_timeout = float(startup_timeout)
+        self.info: TargetInfo | None = None
+        self.transport = QemuTransport(self.elf, qemu=qemu, machine=machine,
+                                       extra_args=extra_args)
+        self.protocol = PilProtocol(self.transport, timeout=self.timeout)
+        self._closed = False
+
+    # -- public properties --------------------------------------------------
+    @property
+    def pid(self) -> int | None:
+        """Process id of qemu (also its process-group id), or None."""
+        return self.transport.pid
+
+    @property
+    def alive(self) -> bool:
+        """True while qemu is running."""
+        return self.transport.alive
+
+    @property
+    def exit_code(self) -> int | None:
+        """The firmware's exit status, reported through semihosting and returned by
+        qemu, once qemu has exited on its own: 0 clean stop, 1 frames were rejected,
+        3 HardFault, 4 unexpected interrupt.  None while running or when the session
+        had to kill qemu."""
+        return self.transport.exit_code
+
+    @property
+    def killed(self) -> bool:
+        """True if qemu had to be terminated (error, abort, missing exit)."""
+        return self.transport.killed
+
+    @property
+    def bye(self) -> tuple[int, int] | None:
+        """``(steps, rejected)`` counted by the firmware, from its BYE frame."""
+        return self.protocol.bye
+
+    @property
+    def nx(self) -> int:
+        """Number of state inputs of the firmware."""
+        if self.info is None:
+            raise PilError("session not started")
+        return self.info.nx
+
+    @property
+    def steps(self) -> int:
+        """Number of successful steps so far."""
+        return self.protocol.steps
+
+    @property
+    def steps_per_second(self) -> float:
+        """Successful steps per second of wall time spent in :meth:`step` / :meth:`run`."""
+        return self.protocol.steps_per_second
+
+    # -- lifecycle ------------------------------------------------------------
+    def __enter__(self) -> "PilSession":
+        return self.start()
+
+    def __exit__(self, exc_type: type[BaseException] | None, exc: BaseException | None,
+                 tb: TracebackType | None) -> None:
+        if exc_type is None:
+            self.close()
+        elif issubclass(exc_type, Exception) and self.protocol.in_sync:
+            # the link is in sync: a polite stop still collects the exit code
+            self.close(check=False, stop_timeout=min(self.timeout, 1.0))
+        else:
+            self.abort(f"aborted by {exc_type.__name__}")
+
+    def start(self) -> "PilSession":
+        """Start qemu, accept its UART connection and read the HELLO frame.
+
+        Returns
+        -------
+        PilSession
+            ``self``.
+
+        Raises
+        ------
+        TargetToolError
+            ``qemu-system-arm`` is missing.
+        PilError
+            qemu failed to start, did not connect, or the firmware's HELLO
+            is missing or disagrees with the image (NX, name, version).
+        """
+        if self.transport.pid is not None:
+            raise PilError("session already started")
+        require_tools(self.transport.qemu)
+        try:
+            self.transport.open(self.startup_timeout)
+        except BaseException as exc:
+            self.abort(str(exc) if isinstance(exc, PilError)
+                       else f"interrupted by {type(exc).__name__}")
+            raise
+        self.info = self.protocol.hello(self.startup_timeout, nx=self._want_nx,
+                                        name=self._want_name)
+        return self
+
+    def step(self, x: Sequence[int], *, fault: str | None = None) -> int:
+        """Run one control period on the target.
+
+        Parameters
+        ----------
+        x, fault
+            As :meth:`PilProtocol.step`; a fault shuts the session down.
+
+        Returns
+        -------
+        int
+            The controller output ``u`` (Q format of the output).
+
+        Raises
+        ------
+        PilError
+            As :meth:`PilProtocol.step` (also when qemu died, with its
+            status), or the session is not started.
+        """
+        return self._started().step(x, fault=fault)
+
+    def run(self, xs: Iterable[Sequence[int]], *, window: int = 4) -> list[int]:
+        """Run many steps, keeping up to ``window`` frames in flight.
+
+        Parameters
+        ----------
+        xs, window
+            As :meth:`PilProtocol.run`.
+
+        Returns
+        -------
+        list of int
+            ``u`` for each state vector, in order.
+        """
+        return self._started().run(xs, window=window)
 
     def close(self, *, check: bool = True, stop_timeout: float | None = None) -> int | None:
         """Send the STOP frame, wait for the firmware's semihosting exit.
@@ -629,27 +1305,20 @@ class PilSession:
         -------
         int or None
             qemu's exit status (see :attr:`exit_code`).
+
+        Raises
+        ------
+        PilError
+            With ``check``: no BYE, qemu did not exit, or a non-zero status.
         """
-        if self._closed:
+        if self._closed or self.protocol.failed is not None:
+            self._closed = True
+            self.transport.close()
             return self.exit_code
-        problem = None
+        self._closed = True
         t = self.timeout if stop_timeout is None else stop_timeout
-        if self._failed is None and self.alive and self._sock is not None:
-            try:
-                self._send(encode_stop(self._seq))
-                kind, seq, payload = self._read_frame(time.monotonic() + t, "BYE")
-                if kind != PIL_S_BYE or len(payload) != 8:
-                    problem = f"expected BYE, got status 0x{kind:02X}"
-                else:
-                    self.bye = struct.unpack("<II", payload)
-            except PilError as exc:
-                problem = str(exc)
-            if self._proc is not None:
-                try:
-                    self._proc.wait(timeout=max(t, 2.0))
-                except subprocess.TimeoutExpired:
-                    problem = problem or "qemu did not exit after STOP"
-        self._kill()
+        problem = self._stop(t) if self.alive and self.protocol.in_sync else None
+        self.protocol.close()
         if check and problem is None and self.exit_code not in (0, None):
             problem = (f"firmware exited with status {self.exit_code} "
                        f"({_describe_exit(self.exit_code)})")
@@ -658,148 +1327,28 @@ class PilSession:
         return self.exit_code
 
     def abort(self, reason: str = "aborted") -> None:
-        """Kill qemu now without the STOP handshake; the session is failed."""
-        if self._failed is None:
-            self._failed = reason
-        self._kill()
+        """Kill qemu now without the STOP handshake; the session is failed.
+
+        Parameters
+        ----------
+        reason : str
+            Why (repeated by every later call).
+        """
+        self.protocol.abort(reason)
 
     # -- internals -----------------------------------------------------------
-    def _check_open(self) -> None:
-        if self._proc is None or self.info is None:
+    def _started(self) -> PilProtocol:
+        if self.info is None:
             raise PilError("session not started (use `with PilSession(...)` or start())")
-        if self._failed is not None:
-            raise PilError(f"session is shut down after an earlier error: {self._failed}")
-        if self._closed:
-            raise PilError("session is closed")
+        return self.protocol
 
-    def _fail(self, msg: str):
-        """Record the failure, shut qemu down and raise PilError(msg)."""
-        self.abort(msg)
-        raise PilError(msg)
-
-    def _log_tail(self, n: int = 300) -> str:
-        """qemu's own message (its first line, e.g. 'qemu: fatal: Lockup ...') and the end."""
+    def _stop(self, timeout: float) -> str | None:
+        """STOP, BYE and qemu's own exit; what went wrong (None: nothing)."""
+        problem = None
         try:
-            self._log.seek(0)
-            data = self._log.read().decode("utf-8", "replace").strip()
-        except (OSError, ValueError, AttributeError):
-            return ""
-        if not data:
-            return ""
-        lines = data.splitlines()
-        first = lines[0][:n]
-        if len(lines) == 1:
-            return f"; qemu said: {first}"
-        return f"; qemu said: {first} [... {len(lines) - 1} more lines]"
-
-    def _send(self, data: bytes | bytearray) -> None:
-        try:
-            self._sock.sendall(data)
-        except OSError as exc:
-            self._dead_or_fail(f"send failed ({exc})")
-
-    def _dead_or_fail(self, what: str):
-        if self._proc is not None:
-            try:
-                self._proc.wait(timeout=0.5)
-            except subprocess.TimeoutExpired:
-                pass
-        if self._proc is not None and self._proc.poll() is not None:
-            rc = self._proc.returncode
-            self._fail(f"qemu exited with status {rc} ({_describe_exit(rc)}) "
-                       f"at step {self._steps}: "
-                       f"{what}{self._log_tail()}")
-        self._fail(f"{what} at step {self._steps}")
-
-    def _fill(self, need: int, deadline: float, what: str) -> None:
-        while len(self._rx) < need:
-            left = deadline - time.monotonic()
-            if left <= 0:
-                self._fail(f"timeout: no complete {what} within {self._cur_timeout:.3g} s "
-                           f"(frame lost, or target stalled); {len(self._rx)} of {need} "
-                           f"bytes received")
-            self._sock.settimeout(left)
-            try:
-                chunk = self._sock.recv(4096)
-            except socket.timeout:
-                continue
-            except OSError as exc:
-                self._dead_or_fail(f"receive failed ({exc})")
-            if not chunk:
-                self._dead_or_fail(f"UART connection closed while waiting for {what}")
-            self._rx += chunk
-
-    _cur_timeout = 0.0
-
-    def _read_frame(self, deadline: float, what: str, corrupt: bool = False):
-        self._cur_timeout = max(0.0, deadline - time.monotonic())
-        self._fill(PIL_HEADER_BYTES, deadline, what)
-        if self._rx[0] != PIL_SYNC_T2H:
-            self._fail(f"framing error in {what}: expected sync 0x{PIL_SYNC_T2H:02X}, "
-                       f"got 0x{self._rx[0]:02X}")
-        total = PIL_HEADER_BYTES + self._rx[3] + PIL_CRC_BYTES
-        self._fill(total, deadline, what)
-        buf = self._rx[:total]
-        del self._rx[:total]
-        if corrupt:
-            buf[PIL_HEADER_BYTES] ^= 0x01
-        try:
-            return decode_frame(buf)
+            self.protocol.stop(timeout)
         except PilError as exc:
-            self._fail(f"{exc} in {what}")
-
-    def _read_reply(self, seq: int, deadline: float, corrupt: bool = False) -> int:
-        what = f"reply to frame seq {seq}"
-        kind, rseq, payload = self._read_frame(deadline, what, corrupt)
-        if kind in _ERR_NAMES:
-            detail = struct.unpack("<I", payload)[0] if len(payload) == 4 else None
-            extra = f", target expected seq {detail}" if kind == PIL_S_ERR_SEQ else ""
-            self._fail(f"target rejected frame seq {rseq}: {_ERR_NAMES[kind]} "
-                       f"(status 0x{kind:02X}{extra})")
-        if rseq != seq:
-            self._fail(f"out-of-sequence reply: expected seq {seq}, got {rseq}")
-        if kind != PIL_S_OK or len(payload) != 4:
-            self._fail(f"unexpected reply status 0x{kind:02X} with {len(payload)} bytes "
-                       f"to frame seq {seq}")
-        return struct.unpack("<i", payload)[0]
-
-    def _kill(self) -> None:
-        p = self._proc
-        if p is not None:
-            if p.poll() is None:
-                self.killed = True
-                for sig, wait in ((signal.SIGTERM, 1.0), (signal.SIGKILL, 5.0)):
-                    try:
-                        os.killpg(p.pid, sig)
-                    except (ProcessLookupError, PermissionError):
-                        break
-                    try:
-                        p.wait(timeout=wait)
-                        break
-                    except subprocess.TimeoutExpired:
-                        continue
-            elif not self.killed:
-                # exited on its own: this is the firmware's semihosting status
-                self.exit_code = p.returncode
-        if self._sock is not None:
-            try:
-                self._sock.close()
-            except OSError:
-                pass
-            self._sock = None
-        if self._log is not None and (p is None or p.poll() is not None):
-            try:
-                self._log.close()
-            except OSError:
-                pass
-            self._log = None
-        self._closed = p is None or p.poll() is not None
-        _LIVE.discard(self)
-
-
-def _checked(xs: Iterable[Sequence[int]], nx: int) -> list[Sequence[int]]:
-    rows = list(xs)
-    for r in rows:
-        if len(r) != nx:
-            raise ValueError(f"expected {nx} state values, got {len(r)}")
-    return rows
+            problem = str(exc)
+        if not self.transport.wait(max(timeout, 2.0)):
+            problem = problem or "qemu did not exit after STOP"
+        return problem
