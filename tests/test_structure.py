@@ -1,5 +1,6 @@
 """The package reads as the pipeline: no module imports from a later stage, and imports
-sit at the top of a module (optional extras excepted)."""
+sit at the top of a module (optional extras excepted); every public function has type
+hints."""
 
 import ast
 from pathlib import Path
@@ -35,6 +36,13 @@ def _stage(name: str) -> int:
     return best[1]
 
 
+def _is_type_checking(node: ast.AST) -> bool:
+    """``if TYPE_CHECKING:`` (or ``typing.TYPE_CHECKING``), without an else branch."""
+    return (isinstance(node, ast.If) and not node.orelse and (
+        (isinstance(node.test, ast.Name) and node.test.id == "TYPE_CHECKING")
+        or (isinstance(node.test, ast.Attribute) and node.test.attr == "TYPE_CHECKING")))
+
+
 def _imports(path: Path, name: str, is_pkg: bool):
     tree = ast.parse(path.read_text())
     base = name.split(".") if is_pkg else name.split(".")[:-1]
@@ -66,8 +74,12 @@ def test_no_import_from_a_later_stage(path, name, is_pkg):
 
 @pytest.mark.parametrize("path,name,is_pkg", list(_modules()), ids=lambda v: str(v))
 def test_imports_at_the_top(path, name, is_pkg):
+    # an `if TYPE_CHECKING:` block at the top level is the top of the module too: its
+    # imports are for annotations only (never executed). They still obey the stage rule
+    # (test_no_import_from_a_later_stage walks them like any other import).
     tree = ast.parse(path.read_text())
     top = set(id(n) for n in tree.body)
+    top |= {id(n) for blk in tree.body if _is_type_checking(blk) for n in blk.body}
     for node in ast.walk(tree):
         if isinstance(node, (ast.Import, ast.ImportFrom)) and id(node) not in top:
             mods = [a.name for a in node.names] if isinstance(node, ast.Import) else \
@@ -83,3 +95,88 @@ def test_the_stage_table_catches_a_backward_import(tmp_path):
     bad.write_text("from ..verify.sil import run_sil\n")
     (node, target), = list(_imports(bad, "tpgen.codegen.x", False))
     assert target == "tpgen.verify.sil" and _stage(target) > _stage("tpgen.codegen.x")
+
+
+def test_a_type_checking_import_is_at_the_top(tmp_path):
+    # the check itself: imports for annotations only, in a top-level TYPE_CHECKING block
+    src = ("from typing import TYPE_CHECKING\nif TYPE_CHECKING:\n"
+           "    from .fixedpoint import FixedPointPlan\n")
+    tree = ast.parse(src)
+    assert _is_type_checking(tree.body[1])
+    assert not _is_type_checking(ast.parse("if x:\n    import os\n").body[0])
+
+
+# -- type hints ------------------------------------------------------------------------
+
+# Public functions of tpgen/target/ without complete hints yet: annotated by the PIL
+# split (in progress). Entries are "module.qualname"; remove one when it is annotated.
+ANNOTATION_GAPS = {
+    "tpgen.target.pil_loop.representative_inputs",
+    "tpgen.target.pil_loop.target_cost",
+    "tpgen.target.pil_loop.recorded_cost",
+    "tpgen.target.pil_loop.record_cost",
+    "tpgen.target.pil_loop.firmware_for",
+    "tpgen.target.pil_loop.run_pil",
+}
+
+
+def _public_functions(tree: ast.Module):
+    """(qualname, node, is_method) of every public function: module-level functions and
+    methods of classes at any depth (of private classes too), whose name does not start
+    with ``_``. Closures inside functions are not public."""
+    def walk(body, prefix, in_class):
+        for node in body:
+            if isinstance(node, ast.ClassDef):
+                yield from walk(node.body, f"{prefix}{node.name}.", True)
+            elif isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef)):
+                if not node.name.startswith("_"):
+                    yield f"{prefix}{node.name}", node, in_class
+    yield from walk(tree.body, "", False)
+
+
+def _missing_hints(node: ast.FunctionDef, is_method: bool) -> list[str]:
+    """The parameters (and ``return``) of a function without an annotation; the first
+    parameter of a method (self, cls) needs none, unless it is a staticmethod."""
+    a = node.args
+    params = a.posonlyargs + a.args
+    static = any(isinstance(d, ast.Name) and d.id == "staticmethod"
+                 for d in node.decorator_list)
+    if is_method and not static and params:
+        params = params[1:]
+    params = params + ([a.vararg] if a.vararg else []) + a.kwonlyargs + \
+        ([a.kwarg] if a.kwarg else [])
+    missing = [p.arg for p in params if p.annotation is None]
+    return missing + (["return"] if node.returns is None else [])
+
+
+@pytest.mark.parametrize("path,name,is_pkg", list(_modules()), ids=lambda v: str(v))
+def test_public_functions_have_type_hints(path, name, is_pkg):
+    tree = ast.parse(path.read_text())
+    gaps = []
+    for qual, node, is_method in _public_functions(tree):
+        missing = _missing_hints(node, is_method)
+        if missing and f"{name}.{qual}" not in ANNOTATION_GAPS:
+            gaps.append(f"{qual} (line {node.lineno}): {', '.join(missing)}")
+    assert not gaps, f"{name}: public functions without type hints: " + "; ".join(gaps)
+    # hints are never evaluated at import (so TYPE_CHECKING-only names in them are fine)
+    has_hints = any((isinstance(n, ast.arg) and n.annotation is not None)
+                    or (isinstance(n, (ast.FunctionDef, ast.AsyncFunctionDef)) and n.returns)
+                    or isinstance(n, ast.AnnAssign) for n in ast.walk(tree))
+    future = any(isinstance(n, ast.ImportFrom) and n.module == "__future__"
+                 and any(a.name == "annotations" for a in n.names) for n in tree.body)
+    assert future or not has_hints, \
+        f"{name}: type hints without `from __future__ import annotations`"
+
+
+def test_the_hint_check_catches_a_missing_hint():
+    # the check itself: a bare parameter, a missing return, a method's self, a closure
+    tree = ast.parse("def f(a: int, b, *c, d=1, **e) -> int:\n"
+                     "    def inner(x):\n        return x\n"
+                     "    return a\n"
+                     "class _C:\n    def m(self, x: int):\n        pass\n"
+                     "    @staticmethod\n    def s(x: int) -> None:\n        pass\n"
+                     "    @classmethod\n    def k(cls) -> None:\n        pass\n"
+                     "    def _private(self, x):\n        pass\n")
+    found = {q: _missing_hints(n, m) for q, n, m in _public_functions(tree)}
+    assert found == {"f": ["b", "c", "d", "e"], "_C.m": ["return"], "_C.s": [],
+                     "_C.k": []}

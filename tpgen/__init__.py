@@ -4,6 +4,8 @@ Pipeline: config → friction/servo model → TP transform → design → simula
 fixed-point plan → emit → verify.
 """
 
+from __future__ import annotations
+
 __version__ = "0.1.0"
 
 from .tp.transform import TPModel, transform  # noqa: E402

@@ -11,11 +11,14 @@ import json
 import os
 import sys
 from pathlib import Path
+from typing import NoReturn, Sequence
 
 import numpy as np
 
 from . import __version__
 from .model.config import load_config, override_control
+from .control.certify import Certificate
+from .control.design import Designed
 from .errors import InputError
 from .codegen.manifest import Module
 from .target.pil_loop import firmware_for, record_cost, recorded_cost, run_pil, target_cost
@@ -30,7 +33,8 @@ __all__ = ["main"]
 
 
 class _Parser(argparse.ArgumentParser):
-    def error(self, message):  # one line, exit 2 (argparse prints usage + 2 lines)
+    # one line, exit 2 (argparse prints usage + 2 lines)
+    def error(self, message: str) -> NoReturn:
         raise InputError("arguments", message)
 
 
@@ -138,7 +142,7 @@ def _count(text: str) -> int:
     return _parse_number(text, int, lambda v: 1 <= v <= 1_000_000, "between 1 and 1000000")
 
 
-def main(argv=None) -> int:
+def main(argv: Sequence[str] | None = None) -> int:
     try:
         args = _parser().parse_args(argv)
         return _COMMANDS[args.command](args)
@@ -169,7 +173,7 @@ def _poles_json(cl):
             for z in cl]
 
 
-def design_report(d, cert=None) -> dict:
+def design_report(d: Designed, cert: Certificate | None = None) -> dict:
     """The JSON object of ``tpgen design --json``."""
     m, c = d.model, d.ctrl
     k = m.vertices.shape[-2]

@@ -6,6 +6,10 @@ a broken target link) — derives from :class:`InputError`; the CLI turns it int
 line on stderr and exit status 2 in one place.
 """
 
+from __future__ import annotations
+
+from typing import Iterable
+
 __all__ = ["InputError", "ConfigError", "TransformError", "HullError", "DesignError",
            "FixedPointError", "EmitError", "BuildError", "TargetToolError",
            "FirmwareBuildError", "FloatLinkedError", "PilError"]
@@ -14,7 +18,7 @@ __all__ = ["InputError", "ConfigError", "TransformError", "HullError", "DesignEr
 class InputError(ValueError):
     """Bad input that the user can fix. ``key`` names the offending key or argument."""
 
-    def __init__(self, key: str, message: str):
+    def __init__(self, key: str, message: str) -> None:
         self.key = key
         self.message = message
         super().__init__(f"{key}: {message}" if key else message)
@@ -48,7 +52,7 @@ class _StageError(InputError):
     """An error of the user's environment or target whose message names what is wrong
     (a tool, a file, a frame): no separate key."""
 
-    def __init__(self, message: str):
+    def __init__(self, message: str) -> None:
         super().__init__("", message)
 
 
@@ -72,7 +76,7 @@ class FirmwareBuildError(_StageError):
         The command that failed.
     """
 
-    def __init__(self, message: str, log: str = "", command=()):
+    def __init__(self, message: str, log: str = "", command: Iterable[str] = ()) -> None:
         super().__init__(message)
         self.log = log
         self.command = list(command)
@@ -81,7 +85,7 @@ class FirmwareBuildError(_StageError):
 class FloatLinkedError(FirmwareBuildError):
     """The image links floating-point helpers; ``symbols`` lists them."""
 
-    def __init__(self, message: str, symbols=()):
+    def __init__(self, message: str, symbols: Iterable[str] = ()) -> None:
         super().__init__(message)
         self.symbols = list(symbols)
 

@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import dataclasses
 
-from .control.certify import certify
+from .control.certify import Certificate, certify
 from .model.config import Config
 from .control.design import Designed, design, design_lmi, linear_variant
 from .codegen.emit import emit_servo
@@ -57,13 +57,14 @@ def design_servo(cfg: Config) -> Designed:
                     hulls=report)
 
 
-def certify_servo(d: Designed, *, solver: bool = True):
+def certify_servo(d: Designed, *, solver: bool = True) -> Certificate:
     """The stability certificate of a designed servo at its sample time
     (:func:`tpgen.control.certify.certify`)."""
     return certify(d.model, d.ctrl.gains, d.cfg.control.sample_time, solver=solver)
 
 
-def stability_gate(d: Designed, cert, *, require_certificate: bool = False) -> list[str]:
+def stability_gate(d: Designed, cert: Certificate, *,
+                   require_certificate: bool = False) -> list[str]:
     """Refuse a controller known to be unstable; return the warnings for one that is
     stable but not certified.
 

@@ -8,17 +8,23 @@ Vectorised over a batch of input vectors. See :mod:`tpgen.codegen.fixedpoint` fo
 from __future__ import annotations
 
 import math
+from typing import TYPE_CHECKING, Callable, Sequence
 
 import numpy as np
+from numpy.typing import ArrayLike
+
+if TYPE_CHECKING:
+    # fixedpoint imports this module (table_weights): a run-time import would be a cycle
+    from .fixedpoint import FixedPointPlan
 
 __all__ = ["scalar_quantizer", "saturate_inputs", "lut_weights", "table_weights", "vertex_weights", "step", "quantize_state"]
 
 
-def _plan(plan):
+def _plan(plan: FixedPointPlan | dict) -> dict:
     return plan if isinstance(plan, dict) else plan.to_dict()
 
 
-def quantize_state(plan, x) -> np.ndarray:
+def quantize_state(plan: FixedPointPlan | dict, x: ArrayLike) -> np.ndarray:
     """x (…, nx) in SI units → input words: round half up to Q(f_j), saturated to int32."""
     p = _plan(plan)
     x = np.asarray(x, dtype=float)
@@ -27,7 +33,7 @@ def quantize_state(plan, x) -> np.ndarray:
     return np.clip(q, -2.0 ** 31, 2.0 ** 31 - 1).astype(np.int64)
 
 
-def scalar_quantizer(plan):
+def scalar_quantizer(plan: FixedPointPlan | dict) -> Callable[[Sequence[float]], tuple[int, ...]]:
     """:func:`quantize_state` for one state of Python floats, fast enough for a
     per-sample closed loop: ``q((θ, ω, i)) -> (int, int, int)``, the same rounding."""
     p = _plan(plan)
@@ -40,7 +46,7 @@ def scalar_quantizer(plan):
     return q
 
 
-def saturate_inputs(plan, X) -> np.ndarray:
+def saturate_inputs(plan: FixedPointPlan | dict, X: ArrayLike) -> np.ndarray:
     """Saturate input words to their word range (±2^30 LSB)."""
     p = _plan(plan)
     X = np.asarray(X, dtype=np.int64)
@@ -49,14 +55,14 @@ def saturate_inputs(plan, X) -> np.ndarray:
     return np.minimum(np.maximum(X, lo), hi)
 
 
-def lut_weights(plan, w, dim: int = 0) -> np.ndarray:
+def lut_weights(plan: FixedPointPlan | dict, w: ArrayLike, dim: int = 0) -> np.ndarray:
     """Weights (M, I_dim) in Q30 of parameter ``dim`` from its saturated scheduling
     words w (M,); the last is ONE minus the others."""
     p = _plan(plan)
     return table_weights(p["luts"][dim], p["rnd31"], w)
 
 
-def table_weights(lut: dict, rnd31: int, w) -> np.ndarray:
+def table_weights(lut: dict, rnd31: int, w: ArrayLike) -> np.ndarray:
     """The weights (M, I) in Q30 one weight table gives for scheduling words w (M,):
     the C lookup (segment, reciprocal position, linear interpolation with the rounding
     constant ``rnd31``), the last weight ONE minus the others."""
@@ -88,7 +94,7 @@ def table_weights(lut: dict, rnd31: int, w) -> np.ndarray:
     return np.column_stack([ws, last])
 
 
-def vertex_weights(plan, X) -> np.ndarray:
+def vertex_weights(plan: FixedPointPlan | dict, X: np.ndarray) -> np.ndarray:
     """Weights (M, R) of the flattened vertices (C order) from saturated words X (M, nx).
 
     One parameter: the table's weights. N parameters: products in Q30,
@@ -108,7 +114,7 @@ def vertex_weights(plan, X) -> np.ndarray:
     return W
 
 
-def step(plan, X) -> np.ndarray:
+def step(plan: FixedPointPlan | dict, X: ArrayLike) -> np.ndarray:
     """u words (M,) for input words X (M, nx), exactly as ``<name>_step`` computes them."""
     p = _plan(plan)
     X = saturate_inputs(p, np.atleast_2d(X))

@@ -19,7 +19,9 @@ import jinja2
 
 from .. import __version__
 from ..errors import EmitError
-from .fixedpoint import WEIGHT_FRAC, plan_servo
+from .fixedpoint import WEIGHT_FRAC, FixedPointPlan, plan_servo
+from ..control.design import Designed
+from ..model.config import Config
 
 __all__ = ["TARGETS", "TARGET_TEMPLATES", "EmitResult", "template_dir", "jinja_env", "render", "render_plan", "emit_files",
            "emit_servo",
@@ -58,7 +60,7 @@ def jinja_env() -> jinja2.Environment:
                               autoescape=False)
 
 
-def context_for(plan, target: str, model_sha256: str) -> dict:
+def context_for(plan: FixedPointPlan, target: str, model_sha256: str) -> dict:
     """The template context: the plan's numbers plus names and provenance."""
     p = plan.to_dict()
     fixed = target == "dsp"
@@ -106,13 +108,14 @@ def _product_weight(name: str, index) -> str:
     return expr
 
 
-def render(cfg, plan, target: str) -> dict:
+def render(cfg: Config, plan: FixedPointPlan, target: str) -> dict:
     """Render ``<name>.h`` and ``<name>.c`` of a servo config: file name → bytes."""
     return render_plan(plan, target, cfg.sha256())
 
 
-def emit_servo(d, target: str, out_dir, *, force: bool = False, plan=None,
-               certificate: dict | None = None) -> "EmitResult":
+def emit_servo(d: Designed, target: str, out_dir: str | os.PathLike[str], *,
+               force: bool = False, plan: FixedPointPlan | None = None,
+               certificate: dict | None = None) -> EmitResult:
     """Plan (unless ``plan`` is given), render and write the controller module of a
     designed servo (:class:`tpgen.control.design.Designed`) for ``target``.
 
@@ -131,7 +134,7 @@ def emit_servo(d, target: str, out_dir, *, force: bool = False, plan=None,
     return emit_files(out_dir, files, manifest, force=force)
 
 
-def render_plan(plan, target: str, model_sha256: str) -> dict:
+def render_plan(plan: FixedPointPlan, target: str, model_sha256: str) -> dict:
     """Render ``<name>.h`` and ``<name>.c`` of any fixed-point plan."""
     if target not in TARGETS:
         raise EmitError("--target", f"unknown target {target!r}; expected one of "
@@ -142,12 +145,12 @@ def render_plan(plan, target: str, model_sha256: str) -> dict:
             for tpl, out in TARGET_TEMPLATES[target]}
 
 
-def manifest_for(cfg, plan, target: str, files: dict) -> dict:
+def manifest_for(cfg: Config, plan: FixedPointPlan, target: str, files: dict) -> dict:
     """The manifest of a servo module (with the resolved config as ``model``)."""
     return manifest_for_plan(plan, target, files, cfg.sha256(), cfg.to_dict())
 
 
-def manifest_for_plan(plan, target: str, files: dict, model_sha256: str,
+def manifest_for_plan(plan: FixedPointPlan, target: str, files: dict, model_sha256: str,
                       model: dict | None = None) -> dict:
     p = plan.to_dict()
     keys = ("name", "unit", "frac_bits", "word_bits", "min", "max")
@@ -183,7 +186,8 @@ def _owned(out_dir: Path) -> dict:
     return {n: h for n, h in (m.get("files") or {}).items() if isinstance(h, str)}
 
 
-def emit_files(out_dir, files: dict, manifest: dict, *, force: bool = False) -> EmitResult:
+def emit_files(out_dir: str | os.PathLike[str], files: dict, manifest: dict, *,
+               force: bool = False) -> EmitResult:
     """Write the rendered files and the manifest atomically into ``out_dir``.
 
     Raises

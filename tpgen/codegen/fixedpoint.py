@@ -35,13 +35,18 @@ from __future__ import annotations
 import dataclasses
 import math
 from dataclasses import asdict, dataclass, field
+from typing import Sequence
 
 import numpy as np
+from numpy.typing import ArrayLike
 
 from ..errors import FixedPointError
 from .lut import plan_layout
 from ..model.servo import SCHED, STATE_NAMES, STATE_UNITS
-from ..control.simulate import run_case
+from ..control.design import Designed, TPController
+from ..control.simulate import SimResult, run_case
+from ..model.config import Config
+from ..tp.transform import TPModel
 from .bitexact import table_weights
 
 __all__ = ["FixedPointPlan", "make_plan", "default_ranges", "prove", "WEIGHT_FRAC",
@@ -127,7 +132,7 @@ def _frac_for(bound: float, key: str) -> int:
     return f
 
 
-def default_ranges(cfg, sims=None) -> dict:
+def default_ranges(cfg: Config, sims: Sequence[SimResult] | None = None) -> dict:
     """Default declared ranges derived from the model.
 
     ``sims`` are runs of the published closed-loop cases (:func:`tpgen.pipeline.plan_servo`
@@ -152,7 +157,7 @@ def _q(v: float, f: int) -> int:
     return int(np.floor(v * 2.0 ** f + 0.5))
 
 
-def plan_servo(d) -> FixedPointPlan:
+def plan_servo(d: Designed) -> FixedPointPlan:
     """The fixed-point plan of a designed servo (:class:`tpgen.control.design.Designed`), with
     default ranges from the published cases simulated.
 
@@ -169,7 +174,8 @@ def plan_servo(d) -> FixedPointPlan:
     return make_plan(d.cfg, d.model, d.ctrl, default_ranges(d.cfg, sims))
 
 
-def make_plan(cfg, model, ctrl, ranges: dict | None = None) -> FixedPointPlan:
+def make_plan(cfg: Config, model: TPModel, ctrl: TPController,
+              ranges: dict | None = None) -> FixedPointPlan:
     """Decide every format of the controller for a designed servo.
 
     Parameters
@@ -201,9 +207,10 @@ def make_plan(cfg, model, ctrl, ranges: dict | None = None) -> FixedPointPlan:
                            rounding=cfg.fixedpoint.rounding, overflow=cfg.fixedpoint.overflow)
 
 
-def plan_controller(name: str, model, K, *, sched, signals, u_max: float,
-                    sample_time: float, rounding: str = "nearest",
-                    overflow: str = "saturate", key: str = "fixedpoint") -> FixedPointPlan:
+def plan_controller(name: str, model: TPModel, K: ArrayLike, *, sched: Sequence[int],
+                    signals: Sequence[dict], u_max: float, sample_time: float,
+                    rounding: str = "nearest", overflow: str = "saturate",
+                    key: str = "fixedpoint") -> FixedPointPlan:
     """The fixed-point plan of any single-input TP state feedback.
 
     Parameters
@@ -477,7 +484,8 @@ def _du_bound(plan: FixedPointPlan, K: np.ndarray, model) -> float:
     return float(t_in + t_g + t_e + t_b + t_u + t_w)
 
 
-def weight_errors(plan: FixedPointPlan, model, w_pts, dim: int = 0) -> np.ndarray:
+def weight_errors(plan: FixedPointPlan, model: TPModel, w_pts: ArrayLike,
+                  dim: int = 0) -> np.ndarray:
     """|w_table(p) − w_TP(p)| of parameter ``dim`` at the given values, per weight
     (M, I_dim); the table is evaluated bit-exactly at the rounded input word."""
     return _table_error(model, plan.luts[dim], plan.inputs[plan.sched[dim]], plan.rnd31,

@@ -18,6 +18,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from numpy.typing import ArrayLike
 
 __all__ = ["LutSegment", "LutLayout", "plan_layout"]
 
@@ -91,7 +92,7 @@ def _coarse_error(values, m_lo, m_hi, q):
     return float(np.max(np.abs(chord - values[m])))
 
 
-def plan_layout(grid, W, *, max_error: float, max_entries: int,
+def plan_layout(grid: ArrayLike, W: ArrayLike, *, max_error: float, max_entries: int,
                 max_step: int = 128) -> LutLayout:
     """Choose the table breakpoints: fewest entries with coarse error ≤ ``max_error``.
 

@@ -19,6 +19,7 @@ from __future__ import annotations
 import hashlib
 import json
 import math
+import os
 import re
 from dataclasses import dataclass
 from pathlib import Path
@@ -102,7 +103,8 @@ class Module:
     raw: dict
 
     @classmethod
-    def from_dir(cls, path, *, target: str | tuple | None = None) -> "Module":
+    def from_dir(cls, path: str | os.PathLike[str], *,
+                 target: str | tuple | None = None) -> Module:
         """Read and validate ``path/manifest.json`` and the module's files.
 
         Parameters

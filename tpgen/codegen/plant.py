@@ -9,9 +9,11 @@ loads it for the closed loops of SIL and the sweeps.
 from __future__ import annotations
 
 import hashlib
+import os
 
 from .. import __version__
-from .emit import emit_files, jinja_env
+from .emit import EmitResult, emit_files, jinja_env
+from ..model.config import Config
 from ..model.friction import FRICTION_MODELS
 from ..control.simulate import rk4_substeps
 
@@ -20,7 +22,7 @@ __all__ = ["PARAM_NAMES", "plant_params", "render_plant", "emit_plant"]
 PARAM_NAMES = ("J", "Kt", "Ke", "Ra", "La", "Fc", "Fs", "Fv", "ws", "delta", "sign_gain", "Ts")
 
 
-def plant_params(cfg) -> dict:
+def plant_params(cfg: Config) -> dict:
     """The plant's parameter set (SI units) from a config."""
     m, f = cfg.servo.motor, cfg.servo.friction
     return {"J": m.J, "Kt": m.Kt, "Ke": m.Ke, "Ra": m.Ra, "La": m.La, "Fc": f.Fc, "Fs": f.Fs,
@@ -29,7 +31,7 @@ def plant_params(cfg) -> dict:
             "Ts": cfg.control.sample_time}
 
 
-def render_plant(cfg) -> dict:
+def render_plant(cfg: Config) -> dict:
     """``<name>_plant.h`` and ``<name>_plant.c`` as bytes."""
     fr = cfg.servo.friction
     ctx = {"name": cfg.name, "NAME": cfg.name.upper(), "generator_version": __version__,
@@ -43,7 +45,8 @@ def render_plant(cfg) -> dict:
             f"{cfg.name}_plant.c": env.get_template("plant.c.j2").render(ctx).encode()}
 
 
-def emit_plant(cfg, out_dir, *, force: bool = False):
+def emit_plant(cfg: Config, out_dir: str | os.PathLike[str], *,
+               force: bool = False) -> EmitResult:
     """Write the plant module and its manifest (``target = "plant"``)."""
     files = render_plant(cfg)
     manifest = {"name": cfg.name, "target": "plant", "generator": "tpgen",

@@ -1,1 +1,3 @@
 """Control design: pole placement, LMI design, the stability certificate, simulation."""
+
+from __future__ import annotations

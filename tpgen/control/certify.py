@@ -52,10 +52,12 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
+from numpy.typing import ArrayLike
 from scipy.linalg import expm
 
 from .lmi import (MARGIN, SolverMissing, flat_vertices, gen_max_eig, pairs,
                   require_solver, run_solver, state_scaling, sym)
+from ..tp.transform import TPModel
 
 __all__ = ["Certificate", "LyapunovPart", "FrozenView", "certify", "frozen_view",
            "zoh", "cqlf_obstruction", "KIND"]
@@ -157,7 +159,7 @@ class Certificate:
                 "reason": self.continuous.reason or self.sampled.reason}
 
 
-def zoh(A, B, T: float) -> tuple[np.ndarray, np.ndarray]:
+def zoh(A: ArrayLike, B: ArrayLike, T: float) -> tuple[np.ndarray, np.ndarray]:
     """Zero-order-hold discretisation of (A, B) (batched over leading axes)."""
     A = np.asarray(A, dtype=float)
     B = np.asarray(B, dtype=float)
@@ -169,7 +171,7 @@ def zoh(A, B, T: float) -> tuple[np.ndarray, np.ndarray]:
     return E[..., :k, :k], E[..., :k, k:]
 
 
-def cqlf_obstruction(H1, H2, *, discrete: bool = False) -> dict | None:
+def cqlf_obstruction(H1: ArrayLike, H2: ArrayLike, *, discrete: bool = False) -> dict | None:
     """A solver-free proof that H1 and H2 have no common quadratic Lyapunov function.
 
     Scans t > 0 (10⁻¹² … 10¹² times the ratio of norms) for an eigenvalue of
@@ -213,7 +215,7 @@ def _grid_weights(model, max_points: int):
     return W, pts
 
 
-def frozen_view(model, gains, sample_time: float, *,
+def frozen_view(model: TPModel, gains: np.ndarray, sample_time: float, *,
                 max_points: int = _FROZEN_POINTS) -> FrozenView:
     """Worst frozen-parameter eigenvalues of the blended loop over the grid."""
     A, B = flat_vertices(model.vertices)
@@ -359,8 +361,8 @@ def _bisect(solve, ub: float, rel_tol: float = 1e-4):
     return lo, best
 
 
-def certify(model, gains, sample_time: float, *, frozen: FrozenView | None = None,
-            solver: bool = True) -> Certificate:
+def certify(model: TPModel, gains: np.ndarray, sample_time: float, *,
+            frozen: FrozenView | None = None, solver: bool = True) -> Certificate:
     """Search a certificate for the blended loop of ``model`` with vertex ``gains``.
 
     Parameters

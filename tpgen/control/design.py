@@ -15,9 +15,12 @@ import dataclasses
 from dataclasses import dataclass, field
 
 import numpy as np
+from numpy.typing import ArrayLike
 
 from ..errors import DesignError
-from .lmi import flat_vertices, lmi_design, state_scaling
+from .lmi import LMIDesign, flat_vertices, lmi_design, state_scaling
+from ..model.config import Config, LMISpec
+from ..tp.transform import TPModel
 
 __all__ = ["TPController", "Designed", "linear_variant", "place", "design", "design_lmi", "blend_gain", "control_law",
            "control_law_batch"]
@@ -46,7 +49,7 @@ class TPController:
     closed_loop_poles: np.ndarray
     u_max: float
     method: str = "place"
-    lmi: object = None
+    lmi: LMIDesign | None = None
 
     def to_dict(self) -> dict:
         """JSON-serialisable (complex numbers as [re, im]; the LMI solution is not kept)."""
@@ -76,8 +79,8 @@ class Designed:
     "max_decay_rate", "capped"}``; the model is the one on the chosen hull.
     """
 
-    cfg: object
-    model: object
+    cfg: Config
+    model: TPModel
     ctrl: TPController
     hulls: list = field(default_factory=list)
 
@@ -110,7 +113,8 @@ def _controllability_rank(A, B) -> int:
     return min(ranks) if ranks else k
 
 
-def place(A, B, poles, *, label: str = "system") -> np.ndarray:
+def place(A: ArrayLike, B: ArrayLike, poles: ArrayLike, *,
+          label: str = "system") -> np.ndarray:
     """State-feedback gain K with eig(A − BK) = poles.
 
     Parameters
@@ -195,7 +199,7 @@ def _ackermann(A, b, poles) -> np.ndarray:
     return (Kt / d)[None, :]
 
 
-def design(model, poles, u_max: float) -> TPController:
+def design(model: TPModel, poles: ArrayLike, u_max: float) -> TPController:
     """Place ``poles`` on every vertex ``[A_r B_r]`` of a TP model of S = [A B].
 
     Parameters
@@ -230,7 +234,7 @@ def _check_convex(model):
                           "'vertices' are not systems to design for; use snnn, cno, ino or rno")
 
 
-def design_lmi(model, spec, u_max: float) -> TPController:
+def design_lmi(model: TPModel, spec: LMISpec, u_max: float) -> TPController:
     """PDC gains for every vertex from one verified LMI problem (:func:`tpgen.control.lmi.lmi_design`).
 
     Parameters
@@ -251,7 +255,7 @@ def design_lmi(model, spec, u_max: float) -> TPController:
                         u_max=float(u_max), method="lmi", lmi=res)
 
 
-def blend_gain(model, ctrl: TPController, p) -> np.ndarray:
+def blend_gain(model: TPModel, ctrl: TPController, p: ArrayLike) -> np.ndarray:
     """The blended gain K(p) at one point.
 
     Parameters
@@ -278,7 +282,8 @@ def blend_gain(model, ctrl: TPController, p) -> np.ndarray:
     return out
 
 
-def control_law(model, ctrl: TPController, p, x) -> np.ndarray:
+def control_law(model: TPModel, ctrl: TPController, p: ArrayLike,
+                x: ArrayLike) -> np.ndarray:
     """The TP control law at one point: the reference every other form is tested against.
 
     Parameters
@@ -307,7 +312,8 @@ def control_law(model, ctrl: TPController, p, x) -> np.ndarray:
     return np.clip(u, -ctrl.u_max, ctrl.u_max)
 
 
-def control_law_batch(model, ctrl: TPController, P, X) -> np.ndarray:
+def control_law_batch(model: TPModel, ctrl: TPController, P: ArrayLike,
+                      X: ArrayLike) -> np.ndarray:
     """The TP control law (:func:`control_law`) at many points at once.
 
     Parameters

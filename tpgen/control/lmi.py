@@ -37,12 +37,18 @@ import dataclasses
 import math
 import warnings
 from dataclasses import dataclass, field
+from types import ModuleType
+from typing import TYPE_CHECKING
 
 import numpy as np
+from numpy.typing import ArrayLike
 from scipy.linalg import matrix_balance
 
 from ..model.config import LMISpec
 from ..errors import DesignError, InputError
+
+if TYPE_CHECKING:
+    import cvxpy                 # the optional extra: only its types
 
 __all__ = ["LMISpec", "LMIDesign", "SolverMissing", "lmi_design", "max_decay_rate",
            "flat_vertices", "state_scaling", "require_solver", "run_solver", "pairs",
@@ -88,7 +94,7 @@ class LMIDesign:
     info: dict = field(default_factory=dict)
 
 
-def require_solver(key: str = "control.method"):
+def require_solver(key: str = "control.method") -> ModuleType:
     """cvxpy with Clarabel, or :class:`SolverMissing` naming the extra."""
     try:
         import cvxpy as cp
@@ -101,7 +107,7 @@ def require_solver(key: str = "control.method"):
     return cp
 
 
-def flat_vertices(vertices) -> tuple[np.ndarray, np.ndarray]:
+def flat_vertices(vertices: ArrayLike) -> tuple[np.ndarray, np.ndarray]:
     """Vertices (I_1, …, I_N, k, k + m) → A (R, k, k), B (R, k, m), C order."""
     V = np.asarray(vertices, dtype=float)
     k = V.shape[-2]
@@ -111,7 +117,7 @@ def flat_vertices(vertices) -> tuple[np.ndarray, np.ndarray]:
     return V[:, :, :k], V[:, :, k:]
 
 
-def state_scaling(mats) -> tuple[np.ndarray, float]:
+def state_scaling(mats: ArrayLike) -> tuple[np.ndarray, float]:
     """A power-of-two state scaling D and a time scale s for a set of k × k matrices.
 
     D balances Σ|M| (LAPACK gebal, no permutation), so D⁻¹ M D has rows and columns of
@@ -130,7 +136,7 @@ def state_scaling(mats) -> tuple[np.ndarray, float]:
     return d, s
 
 
-def run_solver(cp, prob) -> bool:
+def run_solver(cp: ModuleType, prob: cvxpy.Problem) -> bool:
     """Solve with Clarabel at tight tolerances; False on a solver failure. Its warnings
     ("solution may be inaccurate") are silenced: the caller verifies every answer."""
     try:
@@ -142,12 +148,12 @@ def run_solver(cp, prob) -> bool:
     return True
 
 
-def sym(E):
+def sym(E: cvxpy.Expression) -> cvxpy.Expression:
     """(E + Eᵀ)/2 for a cvxpy expression (cvxpy checks symmetry of PSD constraints)."""
     return (E + E.T) / 2
 
 
-def gen_max_eig(F, E) -> float:
+def gen_max_eig(F: np.ndarray, E: np.ndarray) -> float:
     """Largest generalised eigenvalue of (F, E), E > 0: max xᵀFx / xᵀEx (numpy)."""
     F = (F + F.T) / 2
     E = (E + E.T) / 2
@@ -174,7 +180,7 @@ class _Problem:
     spec: LMISpec
 
 
-def pairs(R):
+def pairs(R: int) -> list[tuple[int, int]]:
     """The condition index pairs of the relaxed PDC conditions: (r, r), then r < s."""
     return [(r, r) for r in range(R)] + [(r, q) for r in range(R) for q in range(r + 1, R)]
 
@@ -303,7 +309,7 @@ def _check(A, B, spec: LMISpec):
             raise DesignError("control.output_matrix", f"must have {A.shape[1]} columns")
 
 
-def lmi_design(vertices, spec: LMISpec) -> LMIDesign:
+def lmi_design(vertices: ArrayLike, spec: LMISpec) -> LMIDesign:
     """Verified PDC gains K_r for the TP model's vertices (see the module docstring).
 
     Parameters
@@ -374,7 +380,7 @@ def _bounds_text(spec: LMISpec) -> str:
     return out
 
 
-def max_decay_rate(vertices, spec: LMISpec, *, rel_tol: float = 1e-3,
+def max_decay_rate(vertices: ArrayLike, spec: LMISpec, *, rel_tol: float = 1e-3,
                    cap: float | None = None) -> tuple[float | None, bool]:
     """The largest decay rate α the PDC LMIs reach with ``spec``'s other constraints.
 

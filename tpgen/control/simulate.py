@@ -26,13 +26,17 @@ from __future__ import annotations
 import itertools
 import math
 from dataclasses import dataclass, field
+from typing import Callable, Sequence
 
 import numpy as np
+from numpy.typing import ArrayLike
 from scipy.integrate import solve_ivp
 
 from .design import TPController
+from ..model.config import Config
 from ..model.friction import Friction
 from ..model.servo import SCHED, STATE_NAMES, Servo
+from ..tp.transform import TPModel
 
 __all__ = ["CASES", "SimResult", "scalar_friction", "plant_function", "lf_controller",
            "tp_controller", "simulate", "run_case", "rk4_substeps", "MAX_SUBSTEP",
@@ -41,6 +45,11 @@ __all__ = ["CASES", "SimResult", "scalar_friction", "plant_function", "lf_contro
 CASES = ("lm-lf", "nm-lf", "nm-tp", "open-loop")
 MAX_SUBSTEP = 25e-6
 OMEGA_SETTLED = 0.1   # rad/s: the floor of the settled-velocity limit of loop_verdict
+
+# the plant on floats, f(x0, x1, x2, u) -> (dx0, dx1, dx2), and a state feedback on
+# floats, u(x0, x1, x2) -> u
+_Plant = Callable[[float, float, float, float], tuple[float, float, float]]
+_Feedback = Callable[[float, float, float], float]
 
 
 @dataclass
@@ -76,7 +85,8 @@ class LoopVerdict:
         return "converged" if self.converged else f"DIVERGED ({self.reason})"
 
 
-def loop_verdict(x, u, x0, u_max: float, duration: float, *,
+def loop_verdict(x: ArrayLike, u: ArrayLike, x0: Sequence[float] | np.ndarray,
+                 u_max: float, duration: float, *,
                  omega_floor: float = OMEGA_SETTLED) -> LoopVerdict:
     """Judge whether a closed-loop run of the servo converged.
 
@@ -140,7 +150,7 @@ def loop_verdict(x, u, x0, u_max: float, duration: float, *,
     return LoopVerdict(True)
 
 
-def scalar_friction(fr: Friction):
+def scalar_friction(fr: Friction) -> Callable[[float], float]:
     """The friction torque τ_f(ω) as a closure on one Python float.
 
     The fast path of :func:`tpgen.model.friction.friction_torque` (the reference) for the
@@ -191,7 +201,8 @@ def scalar_friction(fr: Friction):
     return lambda w: (Fc + (Fs - Fc) / (1.0 + (w / ws) * (w / ws))) * sgn(w) + Fv * w
 
 
-def plant_function(servo: Servo, linear_A=None, linear_B=None):
+def plant_function(servo: Servo, linear_A: ArrayLike | None = None,
+                   linear_B: ArrayLike | None = None) -> _Plant:
     """Plant right-hand side ``f(x0, x1, x2, u) -> (dx0, dx1, dx2)`` on floats.
 
     With ``linear_A``/``linear_B`` the linear plant ẋ = A x + B u, otherwise the nonlinear
@@ -216,7 +227,7 @@ def plant_function(servo: Servo, linear_A=None, linear_B=None):
     return f
 
 
-def lf_controller(K, u_max: float):
+def lf_controller(K: ArrayLike, u_max: float) -> _Feedback:
     """Linear feedback u = sat(−K x)."""
     k0, k1, k2 = (float(v) for v in np.asarray(K).ravel())
 
@@ -226,7 +237,7 @@ def lf_controller(K, u_max: float):
     return u
 
 
-def tp_controller(model, ctrl: TPController):
+def tp_controller(model: TPModel, ctrl: TPController) -> _Feedback:
     """The servo's TP control law as a closure on Python floats.
 
     The fast path of :func:`tpgen.control.design.control_law` (the reference) for the sampled
@@ -290,8 +301,9 @@ def rk4_substeps(Ts: float) -> int:
     return max(1, math.ceil(Ts / MAX_SUBSTEP - 1e-9))
 
 
-def simulate(f, controller, x0, duration: float, *, sampled: bool = False,
-             sample_time: float = 5e-5, output_step: float = 1e-3, input_fn=None,
+def simulate(f: _Plant, controller: _Feedback | None, x0: Sequence[float], duration: float,
+             *, sampled: bool = False, sample_time: float = 5e-5,
+             output_step: float = 1e-3, input_fn: Callable[[float], float] | None = None,
              case: str = "custom") -> SimResult:
     """Integrate the plant f under a state feedback (or an open-loop input).
 
@@ -354,7 +366,8 @@ def _simulate_sampled(f, controller, x0, duration, Ts, case):
                      info={"integrator": f"RK4, {n_sub} substeps of {h:.3g} s"})
 
 
-def rk4(f, a, b, c, u, h, n):
+def rk4(f: _Plant, a: float, b: float, c: float, u: float, h: float,
+        n: int) -> tuple[float, float, float]:
     """n classical RK4 steps of size h with the input held at u."""
     h2, h6 = 0.5 * h, h / 6.0
     for _ in range(n):
@@ -368,8 +381,8 @@ def rk4(f, a, b, c, u, h, n):
     return a, b, c
 
 
-def run_case(cfg, model, ctrl: TPController, case: str, *, duration: float | None = None,
-             sampled: bool = False) -> SimResult:
+def run_case(cfg: Config, model: TPModel, ctrl: TPController, case: str, *,
+             duration: float | None = None, sampled: bool = False) -> SimResult:
     """Run one published case on a designed servo.
 
     The linear cases use vertex 1 (the first vertex, A¹: the high-speed, small-viscosity

@@ -15,6 +15,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import numpy as np
+from numpy.typing import ArrayLike
 
 __all__ = ["FRICTION_MODELS", "FrictionModel", "Friction", "smooth_sign", "friction_torque",
            "equivalent_viscosity"]
@@ -105,7 +106,7 @@ class Friction:
                              f"of {', '.join(FRICTION_MODELS)}")
 
 
-def smooth_sign(w, k: float | None = 500.0):
+def smooth_sign(w: ArrayLike, k: float | None = 500.0) -> np.ndarray | float:
     """Sign of velocity, exact or smooth.
 
     Notes
@@ -153,7 +154,8 @@ def _stribeck_shape(fr: Friction, w):
     return 1.0 / (1.0 + r * r)
 
 
-def friction_torque(fr: Friction, w, applied=None):
+def friction_torque(fr: Friction, w: ArrayLike,
+                    applied: ArrayLike | None = None) -> np.ndarray | float:
     """Friction torque opposing motion, :math:`\\tau_f(\\omega)` [N·m].
 
     Parameters
@@ -196,7 +198,7 @@ def friction_torque(fr: Friction, w, applied=None):
     return (fr.Fc + (fr.Fs - fr.Fc) * _stribeck_shape(fr, w)) * s + fr.Fv * w
 
 
-def equivalent_viscosity(fr: Friction, J: float, w):
+def equivalent_viscosity(fr: Friction, J: float, w: ArrayLike) -> np.ndarray | float:
     """Equivalent viscosity :math:`p(\\omega) = -\\tau_f(\\omega)/(J\\omega)` [1/s] (eq. 17).
 
     Notes

@@ -19,8 +19,10 @@ and its LPV form (eq. 16) with the equivalent viscosity p(ω) = −τ_f(ω)/(Jω
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Callable
 
 import numpy as np
+from numpy.typing import ArrayLike
 
 from .friction import Friction, equivalent_viscosity, friction_torque
 
@@ -32,6 +34,9 @@ STATE_UNITS = ("rad", "rad/s", "A")
 #: The scheduling map: TP parameter n of :func:`servo_lpv` is state ``SCHED[n]``
 #: (the servo has one parameter, ω = state 1), so ``P = X[:, list(SCHED)]``.
 SCHED = (1,)
+
+# a value of the plant equations: a float, or an array of them (evaluated elementwise)
+_Value = float | np.ndarray
 
 
 @dataclass(frozen=True)
@@ -61,12 +66,12 @@ class Servo:
     motor: Motor
     friction: Friction
 
-    def p(self, w):
+    def p(self, w: ArrayLike) -> np.ndarray | float:
         """Equivalent viscosity p(ω) [1/s] (eq. 17)."""
         return equivalent_viscosity(self.friction, self.motor.J, w)
 
 
-def servo_matrices(servo: Servo, w):
+def servo_matrices(servo: Servo, w: ArrayLike) -> tuple[np.ndarray, np.ndarray]:
     """A(ω) and B of eq. (16).
 
     Parameters
@@ -90,7 +95,7 @@ def servo_matrices(servo: Servo, w):
     return A, B
 
 
-def servo_lpv(servo: Servo):
+def servo_lpv(servo: Servo) -> Callable[[ArrayLike], np.ndarray]:
     """The system matrix S(ω) = [A(ω) B] (3 × 4) as a vectorised LPV callable.
 
     Returns
@@ -114,7 +119,8 @@ def servo_lpv(servo: Servo):
     return S
 
 
-def plant_rhs(servo: Servo):
+def plant_rhs(servo: Servo) -> Callable[[_Value, _Value, _Value, _Value],
+                                        tuple[_Value, _Value, _Value]]:
     """The nonlinear plant as ``f(x, u) -> dx/dt`` for scalars (fast) or arrays.
 
     Returns

@@ -1,1 +1,3 @@
 """TP model transformation: sampling, HOSVD, convex hulls (a library for any LPV model)."""
+
+from __future__ import annotations

@@ -28,6 +28,7 @@ from dataclasses import dataclass, field
 from typing import Callable, Sequence
 
 import numpy as np
+from numpy.typing import ArrayLike
 
 from ..errors import TransformError
 from .hull import HULL_KINDS, hull as hull_weights
@@ -100,24 +101,24 @@ class TPModel:
     def n_params(self) -> int:
         return len(self.domain)
 
-    def weight(self, p) -> list[np.ndarray]:
+    def weight(self, p: ArrayLike) -> list[np.ndarray]:
         """Weights at p: one vector per mode, linear interpolation between grid points,
         clamped at the domain ends."""
         p = _as_point(p, self.n_params)
         return [_interp_rows(g, W, np.array([pn]))[0]
                 for g, W, pn in zip(self.grid, self.grid_weights, p)]
 
-    def weights_batch(self, P) -> list[np.ndarray]:
+    def weights_batch(self, P: ArrayLike) -> list[np.ndarray]:
         """Weights at many points P (M, N): per mode an (M, I_n) array."""
         P = np.atleast_2d(np.asarray(P, dtype=float))
         return [_interp_rows(g, W, P[:, n])
                 for n, (g, W) in enumerate(zip(self.grid, self.grid_weights))]
 
-    def evaluate(self, p) -> np.ndarray:
+    def evaluate(self, p: ArrayLike) -> np.ndarray:
         """The TP approximation S_TP(p) = Σ ∏_n w_{n,i_n}(p_n) S_{i_1…i_N}."""
         return self.evaluate_batch(np.asarray(p, dtype=float)[None, :])[0]
 
-    def evaluate_batch(self, P) -> np.ndarray:
+    def evaluate_batch(self, P: ArrayLike) -> np.ndarray:
         """S_TP at many points P (M, N) → (M, rows, cols)."""
         ws = self.weights_batch(P)
         V = self.vertices

@@ -26,9 +26,12 @@ import sysconfig
 import tempfile
 from dataclasses import dataclass
 from pathlib import Path
+from types import ModuleType
+from typing import Callable, Sequence
 
 import cffi
 import numpy as np
+from numpy.typing import ArrayLike
 
 from ..errors import BuildError
 from ..codegen.manifest import Module
@@ -54,13 +57,15 @@ class LoadedModule:
     manifest_dir: Path | None = None
     module: Module | None = None
 
-    def new_state(self):
+    def new_state(self) -> cffi.FFI.CData:
         st = self.ffi.new(f"{self.name}_state_t *")
         getattr(self.lib, f"{self.name}_init")(st)
         return st
 
-    def stepper(self):
-        """A fast ``step(x_words) -> u`` closure over one controller state."""
+    def stepper(self) -> (Callable[[Sequence[int]], int]
+                          | Callable[[Sequence[float]], float]):
+        """A fast ``step(x_words) -> u`` closure over one controller state (int32 words
+        for the dsp target, doubles for the host target)."""
         st = self.new_state()
         ctype = "int32_t[]" if self.target == "dsp" else "double[]"
         buf = self.ffi.new(ctype, self.nx)
@@ -72,7 +77,7 @@ class LoadedModule:
             return fn(st, buf)
         return step
 
-    def step_batch(self, X) -> np.ndarray:
+    def step_batch(self, X: ArrayLike) -> np.ndarray:
         """u for every row of X (M, nx) (int32 words, or doubles for the host target)."""
         dt = np.int32 if self.target == "dsp" else np.float64
         X = np.ascontiguousarray(X, dtype=dt)
@@ -108,7 +113,8 @@ def _compile(cc, args, cwd=None):
     return r
 
 
-def compile_check(module_dir, cc: str = "gcc", extra=("-Wsign-conversion",)) -> None:
+def compile_check(module_dir: str | os.PathLike[str], cc: str = "gcc",
+                  extra: Sequence[str] = ("-Wsign-conversion",)) -> None:
     """Compile the module's source with ``CFLAGS`` (+ ``extra``); raise BuildError."""
     m = Module.from_dir(module_dir, target=("dsp", "host"))
     with tempfile.TemporaryDirectory() as tmp:
@@ -132,7 +138,7 @@ def _batch_source(name: str, target: str) -> str:
             f"    for (k = 0; k < n; ++k) u[k] = {name}_step(&st, x + k * {n_up}_NX);\n}}\n")
 
 
-def load_module(module_dir, *, cc: str = "gcc") -> LoadedModule:
+def load_module(module_dir: str | os.PathLike[str], *, cc: str = "gcc") -> LoadedModule:
     """Compile (or reuse from the cache) and import a generated module through cffi."""
     m = Module.from_dir(module_dir, target=("dsp", "host"))
     target = m.target or "dsp"
@@ -142,8 +148,10 @@ def load_module(module_dir, *, cc: str = "gcc") -> LoadedModule:
                         manifest=m.raw, nx=m.nx, manifest_dir=Path(module_dir), module=m)
 
 
-def load_extension(tag: str, sources, headers, cdef: str, glue: str, *, cc: str = "gcc",
-                   flags=None, libraries=()):
+def load_extension(tag: str, sources: Sequence[str | os.PathLike[str]],
+                   headers: Sequence[str | os.PathLike[str]], cdef: str, glue: str, *,
+                   cc: str = "gcc", flags: Sequence[str] | None = None,
+                   libraries: Sequence[str] = ()) -> ModuleType:
     """Build (or reuse) a cffi API-mode extension from C sources compiled with ``flags``.
 
     Every source is compiled separately with ``flags`` (default ``CFLAGS``) into an
@@ -195,7 +203,8 @@ def _build_extension(modname, so, sources, headers, cdef, glue, flags, cc, libra
 
 # -- stand-alone harness (compiler and sanitizer checks) --------------------------------
 
-def build_harness(module_dir, out_dir, *, cc: str = "gcc", extra=()) -> Path:
+def build_harness(module_dir: str | os.PathLike[str], out_dir: str | os.PathLike[str], *,
+                  cc: str = "gcc", extra: Sequence[str] = ()) -> Path:
     """Build the test harness executable for a dsp module; returns its path."""
 
     m = Module.from_dir(module_dir, target="dsp")
@@ -208,7 +217,7 @@ def build_harness(module_dir, out_dir, *, cc: str = "gcc", extra=()) -> Path:
     return exe
 
 
-def run_harness(exe, X) -> np.ndarray:
+def run_harness(exe: str | os.PathLike[str], X: ArrayLike) -> np.ndarray:
     """Run the harness on input words X (M, nx); returns u (M,) int32."""
     X = np.ascontiguousarray(X, dtype="<i4")
     r = subprocess.run([str(exe)], input=X.tobytes(), capture_output=True, check=False)

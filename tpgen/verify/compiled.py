@@ -9,8 +9,10 @@ whole SIL runs and parameter sweeps execute in C.
 from __future__ import annotations
 
 import hashlib
+import os
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Callable, Iterable, Sequence
 
 import numpy as np
 
@@ -19,11 +21,12 @@ from .build import cache_dir, load_extension
 from ..codegen.emit import jinja_env
 from ..codegen.manifest import Module
 from ..codegen.plant import PARAM_NAMES, emit_plant
+from ..model.config import Config
 
 __all__ = ["plant_module_dir", "CompiledPlant", "CompiledLoop"]
 
 
-def plant_module_dir(cfg) -> Path:
+def plant_module_dir(cfg: Config) -> Path:
     """A plant module for cfg in the build cache (emitted on first use)."""
     out = cache_dir() / "plants" / f"{cfg.name}-{cfg.sha256()[:16]}"
     if not (out / "manifest.json").exists():
@@ -58,14 +61,15 @@ class CompiledPlant:
     lib: object
 
     @classmethod
-    def load(cls, plant_dir, params: dict | None = None):
+    def load(cls, plant_dir: str | os.PathLike[str],
+             params: dict | None = None) -> CompiledPlant:
         m = Module.from_dir(plant_dir, target="plant")
         mod = load_extension(f"{m.name}_plant", [m.c_file], [m.h_file], _plant_decls(m.name),
                              f'#include "{m.name}_plant.h"\n', libraries=("m",))
         return cls(name=m.name, params=dict(params or m.raw["params"]), ffi=mod.ffi,
                    lib=mod.lib)
 
-    def stepper(self):
+    def stepper(self) -> Callable[[Sequence[float], float], tuple[float, float, float]]:
         """A fast closure ``advance(state3, u) -> state3`` (one sample, u held)."""
         ffi, lib, n = self.ffi, self.lib, self.name
         pl = ffi.new(f"{n}_plant_t *")
@@ -86,7 +90,8 @@ class CompiledPlant:
 class CompiledLoop:
     """Controller module + compiled plant + loop driver, in one cffi extension."""
 
-    def __init__(self, module_dir, plant_dir):
+    def __init__(self, module_dir: str | os.PathLike[str],
+                 plant_dir: str | os.PathLike[str]) -> None:
         mod = Module.from_dir(module_dir, target=("dsp", "host"))
         pmod = Module.from_dir(plant_dir, target="plant")
         manifest, src, hdr = mod.raw, mod.c_file, mod.h_file
@@ -122,7 +127,9 @@ class CompiledLoop:
                              f'int32_t *xw_out, int32_t *uw_out);\n', libraries=("m",))
         self.ffi, self.lib = mod.ffi, mod.lib
 
-    def run(self, steps: int, x0, params: dict | None = None, words: bool = True):
+    def run(self, steps: int, x0: Iterable[float], params: dict | None = None,
+            words: bool = True) -> tuple[np.ndarray, np.ndarray, np.ndarray | None,
+                                         np.ndarray | None, int]:
         """Run the closed loop; returns (X (steps+1, 3), U (steps,), XW, UW, n_run)."""
         ffi = self.ffi
         pp = _set_params(ffi, self.pname, params or self.plant_manifest["params"])

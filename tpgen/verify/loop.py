@@ -43,7 +43,8 @@ class LoopRun:
 def closed_loop(step: Callable[[Sequence[int]], int],
                 advance: Callable[[tuple, float], tuple],
                 quantize: Callable[[tuple], Sequence[int]], x0: Sequence[float],
-                steps: int, u_scale: float, *, progress=None,
+                steps: int, u_scale: float, *,
+                progress: Callable[[int, int], None] | None = None,
                 progress_every: int = 2000) -> LoopRun:
     """Run ``steps`` samples of a sampled closed loop (see the module docstring).
 

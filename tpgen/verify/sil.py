@@ -19,14 +19,17 @@ from __future__ import annotations
 
 import hashlib
 import json
+import os
 import time
 from dataclasses import dataclass, field
+from typing import Callable
 
 import numpy as np
+from numpy.typing import ArrayLike
 
 from ..codegen import bitexact
-from .build import cache_dir, load_module
-from ..control.design import control_law_batch, linear_variant
+from .build import LoadedModule, cache_dir, load_module
+from ..control.design import Designed, TPController, control_law_batch, linear_variant
 from ..codegen.emit import emit_servo
 from ..codegen.fixedpoint import FixedPointPlan, make_plan
 from ..codegen.manifest import Module
@@ -35,6 +38,7 @@ from ..control.simulate import loop_verdict, plant_function, rk4, rk4_substeps, 
 from .compiled import CompiledLoop, plant_module_dir
 from .loop import closed_loop
 from ..codegen.plant import plant_params
+from ..tp.transform import TPModel
 
 __all__ = ["SilResult", "SweepResult", "SIL_CASES", "run_sil", "run_sweep", "sil_module",
            "float_control_batch",
@@ -84,7 +88,7 @@ class SilResult:
                 "pass": self.passed, **self.info}
 
 
-def float_control_batch(model, ctrl, X) -> np.ndarray:
+def float_control_batch(model: TPModel, ctrl: TPController, X: ArrayLike) -> np.ndarray:
     """The servo's float TP controller at many states.
 
     Parameters
@@ -111,7 +115,8 @@ def float_control_batch(model, ctrl, X) -> np.ndarray:
     return control_law_batch(model, ctrl, X[:, list(SCHED)], X)[:, 0]
 
 
-def sil_module(module_dir, case: str):
+def sil_module(module_dir: str | os.PathLike[str],
+               case: str) -> tuple[LoadedModule, Designed]:
     """The loaded C module and the designed controller it implements for ``case``."""
     m = Module.from_dir(module_dir, target=("dsp", "host"))
     d = m.designed()
@@ -129,8 +134,9 @@ def sil_module(module_dir, case: str):
     return load_module(out), lf
 
 
-def run_sil(module_dir, *, case: str = "nm-tp", duration: float = 1.0,
-            theta_tol: float | None = None, plant: str = "auto", progress=None) -> SilResult:
+def run_sil(module_dir: str | os.PathLike[str], *, case: str = "nm-tp",
+            duration: float = 1.0, theta_tol: float | None = None, plant: str = "auto",
+            progress: Callable[[int, int], None] | None = None) -> SilResult:
     """Close the loop around an emitted dsp module.
 
     Parameters
@@ -240,8 +246,9 @@ class SweepResult:
                     "reason": self.failures[0][1]}}
 
 
-def run_sweep(module_dir, runs: int, *, duration: float = 1.0, seed: int = 0,
-              progress=None) -> SweepResult:
+def run_sweep(module_dir: str | os.PathLike[str], runs: int, *, duration: float = 1.0,
+              seed: int = 0,
+              progress: Callable[[int, int], None] | None = None) -> SweepResult:
     """N closed loops of the C controller on perturbed compiled plants.
 
     Every run draws, from a seeded generator, a friction factor in [0.7, 1.3] (applied
