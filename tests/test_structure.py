@@ -108,16 +108,8 @@ def test_a_type_checking_import_is_at_the_top(tmp_path):
 
 # -- type hints ------------------------------------------------------------------------
 
-# Public functions of tpgen/target/ without complete hints yet: annotated by the PIL
-# split (in progress). Entries are "module.qualname"; remove one when it is annotated.
-ANNOTATION_GAPS = {
-    "tpgen.target.pil_loop.representative_inputs",
-    "tpgen.target.pil_loop.target_cost",
-    "tpgen.target.pil_loop.recorded_cost",
-    "tpgen.target.pil_loop.record_cost",
-    "tpgen.target.pil_loop.firmware_for",
-    "tpgen.target.pil_loop.run_pil",
-}
+# Public functions allowed to lack complete hints ("module.qualname"): none.
+ANNOTATION_GAPS: set = set()
 
 
 def _public_functions(tree: ast.Module):

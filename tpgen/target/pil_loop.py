@@ -17,7 +17,9 @@ from __future__ import annotations
 
 import itertools
 import json
+import os
 import time
+from typing import Callable
 from pathlib import Path
 
 import numpy as np
@@ -30,7 +32,7 @@ from ..verify.build import cache_dir
 from ..verify.compiled import CompiledPlant, plant_module_dir
 from ..verify.loop import closed_loop
 from ..verify.sil import float_control_batch, sil_module
-from .firmware import build_firmware
+from .firmware import FirmwareImage, build_firmware
 from .pil import PilSession
 from .target_cost import count_step_instructions
 
@@ -41,7 +43,7 @@ __all__ = ["PIL_CASES", "representative_inputs", "target_cost", "recorded_cost",
 PIL_CASES = ("nm-tp", "nm-lf")
 
 
-def representative_inputs(module_dir, *, n_random: int = 200, stride: int = 400,
+def representative_inputs(module_dir: str | os.PathLike, *, n_random: int = 200, stride: int = 400,
                           seed: int = 0) -> np.ndarray:
     """Input words for cost counts: trajectories, random in-range words, extremes."""
     return _representative_inputs(Module.from_dir(module_dir, target="dsp"),
@@ -66,7 +68,7 @@ def _representative_inputs(m: Module, *, n_random: int = 200, stride: int = 400,
     return np.vstack(rows)
 
 
-def target_cost(module_dir) -> dict:
+def target_cost(module_dir: str | os.PathLike) -> dict:
     """Instructions per step (min/mean/max over :func:`representative_inputs`), checked
     against the bit-exact model, plus the step's code and stack size."""
     return _target_cost(Module.from_dir(module_dir, target="dsp"))
@@ -84,7 +86,7 @@ def _target_cost(m: Module) -> dict:
             "mismatches_vs_bit_exact": mism}
 
 
-def recorded_cost(module_dir) -> dict | None:
+def recorded_cost(module_dir: str | os.PathLike) -> dict | None:
     """The ``cortex_m4`` cost in the manifest, if it was counted for the current source."""
     return _recorded_cost(Module.from_dir(module_dir, target="dsp"))
 
@@ -96,7 +98,8 @@ def _recorded_cost(m: Module) -> dict | None:
     return None
 
 
-def record_cost(module_dir, cost: dict, image=None) -> dict:
+def record_cost(module_dir: str | os.PathLike, cost: dict,
+                image: FirmwareImage | None = None) -> dict:
     """Write ``cortex_m4`` (cost and, with an image, its footprint) into the manifest."""
     m = Module.from_dir(module_dir, target="dsp")
     entry = dict(cost, source_sha256=m.files[m.c_file.name])
@@ -108,7 +111,8 @@ def record_cost(module_dir, cost: dict, image=None) -> dict:
     return entry
 
 
-def firmware_for(module_dir, build_dir=None, *, hal: str = "pil"):
+def firmware_for(module_dir: str | os.PathLike, build_dir: str | os.PathLike | None = None,
+                 *, hal: str = "pil") -> FirmwareImage:
     """Build (or rebuild: make is incremental) the firmware image of a module."""
     m = Module.from_dir(module_dir, target="dsp")
     if build_dir is None:
@@ -117,9 +121,10 @@ def firmware_for(module_dir, build_dir=None, *, hal: str = "pil"):
     return build_firmware(m.dir, build_dir, hal=hal)
 
 
-def run_pil(module_dir, *, case: str = "nm-tp", duration: float = 0.5,
-            build_dir=None, timeout: float = 2.0, plant: str = "auto",
-            fault_at: dict | None = None, progress=None) -> dict:
+def run_pil(module_dir: str | os.PathLike, *, case: str = "nm-tp", duration: float = 0.5,
+            build_dir: str | os.PathLike | None = None, timeout: float = 2.0,
+            plant: str = "auto", fault_at: dict | None = None,
+            progress: Callable[[int, int], None] | None = None) -> dict:
     """Closed loop with the controller running on the emulated Cortex-M4.
 
     Parameters
