@@ -130,7 +130,7 @@ def case_sil():
         emit_servo(design_servo(load_config()), "dsp", d)
         load_module(d)                                   # build once, not timed
         t = time.perf_counter()
-        r = run_sil(d, case="nm-tp", duration=1.0)
+        r = run_sil(d, case="nm-tp", duration=1.0, plant="python")
         total = time.perf_counter() - t
     return {"what": "tpgen sil, 1 s of plant time at 20 kHz (Python RK4 plant)",
             "closed_loop_seconds": r.wall_s, "total_seconds_with_references": total,
