@@ -114,8 +114,8 @@ def case_lut():
     from tpgen.model.config import load_config
     from tpgen.pipeline import design_servo, plan_servo
     p = plan_servo(design_servo(load_config()))
-    return {"what": "weight lookup table of the preset", "entries": p.lut["entries"],
-            "bytes": p.lut["bytes"], "max_weight_error": p.lut["max_weight_error"],
+    return {"what": "weight lookup table of the preset", "entries": p.lut.entries,
+            "bytes": p.lut.bytes, "max_weight_error": p.lut.max_weight_error,
             "du_bound_V": p.du_bound}
 
 

@@ -2,6 +2,7 @@
 
 import copy
 import dataclasses
+import json
 
 import numpy as np
 import pytest
@@ -10,16 +11,17 @@ from tpgen.codegen import bitexact
 from tpgen.model.config import PRESETS, config_from_dict
 from tpgen.errors import ConfigError, FixedPointError
 from tpgen.codegen.fixedpoint import I64_MAX, make_plan, prove, weight_errors
+from tpgen.codegen.plan import Bounds, FixedPointPlan, PlanFormatError, Segment
 from tpgen.pipeline import design_servo
 
 
 def test_formats_fit_the_declared_ranges(plan):
     for i in plan.inputs:
-        assert i["min"] <= i["declared_min"] and i["declared_max"] <= i["max"] + 2 ** -i["frac_bits"]
+        assert i.min <= i.declared_min and i.declared_max <= i.max + 2 ** -i.frac_bits
         # one guard bit, and no wasted bit: doubling the scale would not fit
-        assert max(-i["declared_min"], i["declared_max"]) * 2.0 ** (i["frac_bits"] + 1) > 2 ** 30
-    assert plan.output["sat_q"] == int(22.0 * 2 ** plan.output["frac_bits"])
-    assert plan.acc_frac - 32 == plan.output["frac_bits"]
+        assert max(-i.declared_min, i.declared_max) * 2.0 ** (i.frac_bits + 1) > 2 ** 30
+    assert plan.output.sat_q == int(22.0 * 2 ** plan.output.frac_bits)
+    assert plan.acc_frac - 32 == plan.output.frac_bits
 
 
 def test_gains_are_the_quantised_design(plan, preset):
@@ -28,40 +30,58 @@ def test_gains_are_the_quantised_design(plan, preset):
     E = np.array(plan.E[0]) * 2.0 ** -np.array(plan.diff_frac)
     assert G == pytest.approx(-K[1], rel=1e-6)
     assert E == pytest.approx(-(K[0] - K[1]), rel=1e-6, abs=2.0 ** -plan.diff_frac[0])
-    assert plan.E_terms == [[1, 2]]          # K¹ and K² share the θ gain: no θ term
+    assert plan.E_terms == ((1, 2),)          # K¹ and K² share the θ gain: no θ term
+
+
+def test_the_plan_round_trips_through_json(plan):
+    """The manifest's ``plan`` is the plan: typed back, equal field by field, and the
+    bit-exact model gives the same words from either."""
+    d = json.loads(json.dumps(plan.to_dict()))
+    back = FixedPointPlan.from_dict(d)
+    assert back == plan
+    assert isinstance(back.luts[0].segments[0], Segment) and isinstance(back.bounds, Bounds)
+    X = np.random.default_rng(3).integers(-2 ** 31, 2 ** 31, (5000, 3))
+    assert np.array_equal(bitexact.step(back, X), bitexact.step(plan, X))
+    with pytest.raises(PlanFormatError, match="sat_q"):
+        FixedPointPlan.from_dict(dict(d, output={k: v for k, v in d["output"].items()
+                                                 if k != "sat_q"}))
+    with pytest.raises(PlanFormatError):
+        FixedPointPlan.from_dict(dict(d, surprise=1))
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        plan.luts[0].k = 3
 
 
 def test_proof_bounds(plan):
     b = plan.bounds
-    assert b["u_acc"] < I64_MAX - 2 ** 32
-    assert all(a < I64_MAX - 2 ** 32 for a in b["b_acc"])
-    assert len(b["table_step"]) == 1 and 2 * b["table_step"][0] < 2 ** 31
+    assert b.u_acc < I64_MAX - 2 ** 32
+    assert all(a < I64_MAX - 2 ** 32 for a in b.b_acc)
+    assert len(b.table_step) == 1 and 2 * b.table_step[0] < 2 ** 31
 
 
 def test_proof_refuses_overflow(plan):
-    bad = dataclasses.replace(copy.deepcopy(plan), G=[2 ** 31 - 1] * 3,
-                              E=[[2 ** 31 - 1] * 3])
+    bad = dataclasses.replace(plan, G=(2 ** 31 - 1,) * 3, E=((2 ** 31 - 1,) * 3,))
     prove(bad)                       # the guard bit of the saturated inputs saves it
-    for i in bad.inputs:             # without input saturation: 3 · 2^62 > 2^63
-        i["sat_min"], i["sat_max"] = -2 ** 31, 2 ** 31 - 1
+    # without input saturation: 3 · 2^62 > 2^63
+    wide = tuple(dataclasses.replace(i, sat_min=-2 ** 31, sat_max=2 ** 31 - 1)
+                 for i in bad.inputs)
     with pytest.raises(OverflowError):
-        prove(bad)
+        prove(dataclasses.replace(bad, inputs=wide))
 
 
 def test_extreme_words_stay_inside_the_proved_bounds(plan):
     X = np.array([[s1, s2, s3] for s1 in (-2 ** 31, 2 ** 31 - 1) for s2 in (-2 ** 31, 0, 2 ** 31 - 1)
                   for s3 in (-2 ** 31, 2 ** 31 - 1)], dtype=np.int64)
     u = bitexact.step(plan, X)
-    assert np.all(np.abs(u) <= plan.output["sat_q"])
+    assert np.all(np.abs(u) <= plan.output.sat_q)
 
 
 def test_weight_table_size_and_error(plan, preset):
     lut = plan.lut
-    assert lut["bytes"] <= 1024
-    assert lut["max_weight_error"] <= 1e-3
+    assert lut.bytes <= 1024
+    assert lut.max_weight_error <= 1e-3
     # the reported error is what the table does: check at fresh random velocities
     w = np.random.default_rng(7).uniform(-4, 4, 20000)
-    assert np.max(weight_errors(plan, preset.model, w)) <= lut["max_weight_error"] + 1e-9
+    assert np.max(weight_errors(plan, preset.model, w)) <= lut.max_weight_error + 1e-9
     # the sharp change near zero velocity is captured: exact at the first grid points
     g = preset.model.grid[0][680:690]
     assert np.max(weight_errors(plan, preset.model, g)) < 1e-6
@@ -117,10 +137,10 @@ def test_bad_fixedpoint_config(fp, key):
 def test_du_bound_holds_on_random_inputs(plan, preset, dsp_module):
     from tpgen.verify.sil import float_control_batch
     rng = np.random.default_rng(3)
-    lo = np.array([i["min"] for i in plan.inputs])
-    hi = np.array([i["max"] for i in plan.inputs])
+    lo = np.array([i.min for i in plan.inputs])
+    hi = np.array([i.max for i in plan.inputs])
     x = lo + (hi - lo) * rng.random((50000, 3))
-    u_c = dsp_module.step_batch(bitexact.quantize_state(plan, x)) * 2.0 ** -plan.output["frac_bits"]
+    u_c = dsp_module.step_batch(bitexact.quantize_state(plan, x)) * 2.0 ** -plan.output.frac_bits
     u_f = float_control_batch(preset.model, preset.ctrl, x)
     assert np.max(np.abs(u_c - u_f)) <= plan.du_bound
 
@@ -136,8 +156,8 @@ def _assert_ranges_hold_the_peaks(p, peaks):
     for i, peak, margin in zip(p.inputs, peaks, (2.0, 2.0, 2.5)):
         # default_ranges: ±2 × the peak (current ±1.25 × 2 ×), in the declared range and
         # therefore in the format
-        assert i["declared_min"] <= -margin * peak and margin * peak <= i["declared_max"]
-        assert i["min"] <= -peak and peak <= i["max"]
+        assert i.declared_min <= -margin * peak and margin * peak <= i.declared_max
+        assert i.min <= -peak and peak <= i.max
 
 
 def test_default_ranges_of_an_exact_sign_model():

@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 from tpgen.codegen import bitexact
+from tpgen.codegen.plan import FixedPointPlan
 from tpgen.verify.build import build_harness, compile_check, run_harness
 
 STRICT = ("-Wsign-conversion",)
@@ -15,8 +16,8 @@ STRICT = ("-Wsign-conversion",)
 
 def random_words(plan, n, seed):
     rng = np.random.default_rng(seed)
-    lo = np.array([i["sat_min"] for i in plan["inputs"]])
-    hi = np.array([i["sat_max"] for i in plan["inputs"]])
+    lo = np.array([i.sat_min for i in plan.inputs])
+    hi = np.array([i.sat_max for i in plan.inputs])
     return rng.integers(lo, hi + 1, size=(n, 3), dtype=np.int64)
 
 
@@ -25,14 +26,14 @@ def extreme_words(plan):
     edges = [-2 ** 31, -2 ** 31 + 1, -2 ** 30 - 1, -2 ** 30, -1, 0, 1, 2 ** 30 - 1, 2 ** 30,
              2 ** 31 - 1]
     om = set(edges)
-    lut = plan["luts"][0]
-    f = plan["inputs"][plan["sched"][0]]["frac_bits"]
-    for s in lut["segments"]:
-        for k in range(s["count"]):
-            q = int(round((s["start"] + k * s["spacing"]) * 2 ** f))
+    lut = plan.luts[0]
+    f = plan.inputs[plan.sched[0]].frac_bits
+    for s in lut.segments:
+        for k in range(s.count):
+            q = int(round((s.start + k * s.spacing) * 2 ** f))
             for dq in (-2, -1, 0, 1, 2):
                 om.update({q + dq, -(q + dq)})
-        om.update({s["start_q"] - 1, s["start_q"], s["start_q"] + 1})
+        om.update({s.start_q - 1, s.start_q, s.start_q + 1})
     om = sorted(v for v in om if -2 ** 31 <= v < 2 ** 31)
     rows = [[a, w, c] for w in om for a in (edges[0], 0, edges[-1], 12345)
             for c in (edges[0], -7, 0, edges[-1])]
@@ -40,7 +41,7 @@ def extreme_words(plan):
 
 
 def test_random_inputs_match_bit_exact(dsp_module, manifest):
-    plan = manifest["plan"]
+    plan = FixedPointPlan.from_dict(manifest["plan"])
     X = np.vstack([random_words(plan, 100_000, 1),
                    # and words far outside the saturation range
                    np.random.default_rng(2).integers(-2 ** 31, 2 ** 31, (20_000, 3))])
@@ -49,11 +50,12 @@ def test_random_inputs_match_bit_exact(dsp_module, manifest):
 
 
 def test_extreme_inputs_match_bit_exact(dsp_module, manifest):
-    X = extreme_words(manifest["plan"])
+    plan = FixedPointPlan.from_dict(manifest["plan"])
+    X = extreme_words(plan)
     assert len(X) > 10_000
     u = dsp_module.step_batch(X)
-    assert np.array_equal(u, bitexact.step(manifest["plan"], X))
-    assert np.all(np.abs(u) <= manifest["plan"]["output"]["sat_q"])
+    assert np.array_equal(u, bitexact.step(plan, X))
+    assert np.all(np.abs(u) <= plan.output.sat_q)
 
 
 def test_closed_loop_trajectories_match_bit_exact(dsp_dir):
@@ -66,7 +68,7 @@ def test_closed_loop_trajectories_match_bit_exact(dsp_dir):
 
 def r_plan(r, dsp_dir, case):
     from tpgen.verify.sil import sil_module
-    return sil_module(dsp_dir, case)[0].manifest["plan"]
+    return sil_module(dsp_dir, case)[0].module.plan
 
 
 @pytest.mark.parametrize("cc", ["gcc", "clang"])
@@ -94,7 +96,7 @@ def test_host_target_compiles_strict(preset, plan, tmp_path, cc):
 
 
 def test_sanitizers_report_nothing(dsp_dir, manifest, tmp_path):
-    plan = manifest["plan"]
+    plan = FixedPointPlan.from_dict(manifest["plan"])
     exe = build_harness(dsp_dir, tmp_path, extra=STRICT + (
         "-fsanitize=undefined,address", "-fno-sanitize-recover=all", "-g"))
     X = np.vstack([random_words(plan, 100_000, 5), extreme_words(plan),
@@ -144,10 +146,10 @@ def test_user_servo_modules_match_bit_exact(tmp_path, domain):
     d["fixedpoint"]["omega"] = list(domain) if domain[0] < 0 else [-1.0, domain[1]]
     emit_servo(design_servo(config_from_dict(d)), "dsp", tmp_path / "m")
     m = load_module(tmp_path / "m")
-    plan = m.manifest["plan"]
-    lut = plan["luts"][0]
-    assert lut["folded"] == (domain[0] == -domain[1])
-    assert len(lut["segments"]) == (2 if domain[0] == -domain[1] else 3)
-    assert lut["bytes"] <= 1024 and lut["max_weight_error"] <= 1e-3
+    plan = m.module.plan
+    lut = plan.luts[0]
+    assert lut.folded == (domain[0] == -domain[1])
+    assert len(lut.segments) == (2 if domain[0] == -domain[1] else 3)
+    assert lut.bytes <= 1024 and lut.max_weight_error <= 1e-3
     X = np.vstack([random_words(plan, 50_000, 11), extreme_words(plan)])
     assert np.array_equal(m.step_batch(X), bitexact.step(plan, X))

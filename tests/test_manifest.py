@@ -25,7 +25,7 @@ def test_generated_module_is_typed(dsp_dir):
     assert isinstance(m.output, Signal) and m.output.frac_bits == 16
     assert m.inputs[1].frac_bits == 28 and m.inputs[1].declared_max == 4.0
     assert m.q_range(1) == (-(2 ** 30), 2 ** 30 - 1)
-    assert m.plan["name"] == "dc_servo" and m.model["name"] == "dc_servo"
+    assert m.plan.name == "dc_servo" and m.model["name"] == "dc_servo"
     assert set(m.files) == {"dc_servo.c", "dc_servo.h"}
 
 
@@ -54,11 +54,28 @@ def test_an_edited_file_is_refused(copy_of, cli):
     (lambda d: _edit(d, inputs=[]), "inputs"),
     (lambda d: _edit(d, name="dc-servo"), "C identifier"),
     (lambda d: _edit(d, files=["dc_servo.c"]), "'files'"),
+    (lambda d: _edit_plan(d, lambda p: p.pop("G")), "'plan' is malformed"),
+    (lambda d: _edit_plan(d, lambda p: p["luts"][0]["segments"][0].pop("mul")),
+     "'plan' is malformed"),
+    (lambda d: _edit_plan(d, lambda p: p.update(nx=4)), "'plan' is for 'dc_servo' with 4"),
 ])
 def test_malformed_modules_are_one_error(copy_of, damage, match):
     damage(copy_of)
     with pytest.raises(ModuleError, match=match):
         Module.from_dir(copy_of)
+
+
+def _edit_plan(d, change):
+    m = json.loads((d / "manifest.json").read_text())
+    change(m["plan"])
+    (d / "manifest.json").write_text(json.dumps(m))
+
+
+def test_a_malformed_plan_is_one_line_and_exit_2(copy_of, cli):
+    _edit_plan(copy_of, lambda p: p["output"].pop("sat_q"))
+    r = cli("sil", copy_of, "--duration", "0.01")
+    assert r.returncode == 2 and "'plan' is malformed" in r.stderr and "sat_q" in r.stderr
+    assert len(r.stderr.strip().splitlines()) == 1
 
 
 def _edit(d, **changes):

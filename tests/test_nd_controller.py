@@ -53,11 +53,11 @@ def nd(tmp_path_factory):
 
 def test_plan_has_one_table_per_parameter(nd):
     model, K, plan, _ = nd
-    assert model.ranks == (2, 2) and plan.n_vertices == 4 and plan.dims == [2, 2]
-    assert len(plan.luts) == 2 and [t["suffix"] for t in plan.luts] == ["_d0", "_d1"]
+    assert model.ranks == (2, 2) and plan.n_vertices == 4 and plan.dims == (2, 2)
+    assert len(plan.luts) == 2 and [t.suffix for t in plan.luts] == ["_d0", "_d1"]
     s = plan.lut_summary()
     assert s["bytes"] <= 1024 and s["max_weight_error"] <= 1e-3
-    assert plan.vertex_index == [[0, 0], [0, 1], [1, 0], [1, 1]]
+    assert plan.vertex_index == ((0, 0), (0, 1), (1, 0), (1, 1))
 
 
 def test_vertex_weights_are_products_summing_to_one(nd):
@@ -80,8 +80,8 @@ def test_c_equals_bit_exact(nd):
     _, _, plan, out = nd
     m = load_module(out / "dsp")
     rng = np.random.default_rng(1)
-    lo = np.array([i["sat_min"] for i in plan.inputs])
-    hi = np.array([i["sat_max"] for i in plan.inputs])
+    lo = np.array([i.sat_min for i in plan.inputs])
+    hi = np.array([i.sat_max for i in plan.inputs])
     X = np.vstack([rng.integers(lo, hi + 1, size=(50_000, 3)),
                    rng.integers(-2 ** 31, 2 ** 31, size=(10_000, 3)),
                    np.array(np.meshgrid(*[[-2 ** 31, -2 ** 30, -1, 0, 1, 2 ** 30 - 1, 2 ** 31 - 1]]
@@ -94,7 +94,7 @@ def test_c_against_the_float_tp_law(nd):
     m = load_module(out / "dsp")
     rng = np.random.default_rng(2)
     x = np.column_stack([rng.uniform(*r, 20_000) for r in RANGES])
-    uc = m.step_batch(bitexact.quantize_state(plan, x)) * 2.0 ** -plan.output["frac_bits"]
+    uc = m.step_batch(bitexact.quantize_state(plan, x)) * 2.0 ** -plan.output.frac_bits
     w = model.weights_batch(x[:, :2])
     W = (w[0][:, :, None] * w[1][:, None, :]).reshape(len(x), -1)
     uf = np.clip(-np.einsum("mr,rj,mj->m", W, K, x), -10, 10)

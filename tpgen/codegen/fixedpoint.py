@@ -34,7 +34,6 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from dataclasses import asdict, dataclass, field
 from typing import Sequence
 
 import numpy as np
@@ -48,6 +47,7 @@ from ..control.simulate import SimResult, run_case
 from ..model.config import Config
 from ..tp.transform import TPModel
 from .bitexact import table_weights
+from .plan import Bounds, FixedPointPlan, InputFormat, OutputFormat, Segment, WeightTable
 
 __all__ = ["FixedPointPlan", "make_plan", "default_ranges", "prove", "WEIGHT_FRAC",
            "INPUT_WORD_BITS", "LUT_MAX_BYTES", "LUT_TARGET_ERROR"]
@@ -60,58 +60,6 @@ MIN_GAIN_BITS = 16           # the gains of a state keep more than this many bit
 I64_MAX = (1 << 63) - 1
 I32_MAX = (1 << 31) - 1
 I32_MIN = -(1 << 31)
-
-
-@dataclass(frozen=True)
-class FixedPointPlan:
-    """Everything the generator and the bit-exact model need (JSON-serialisable)."""
-
-    name: str
-    nx: int
-    n_vertices: int
-    sched: list                      # per TP parameter, the index of its scheduling state
-    dims: list                       # weights per TP parameter (I_1, ..., I_N)
-    rounding: str
-    overflow: str
-    sample_time: float
-    inputs: list                     # dicts: name, unit, frac_bits, word_bits, min, max, ...
-    output: dict
-    acc_frac: int                    # F
-    b_frac: int                      # F − 30
-    G: list                          # nx ints, Q(F − f_j)
-    G_terms: list                    # indices j with G_j != 0 (the C code skips zeros)
-    E_terms: list                    # per r, indices j with E_rj != 0
-    E: list                          # (R−1) × nx ints, Q(F + 2 − f_j)
-    gain_frac: list
-    diff_frac: list
-    rnd32: int
-    rnd31: int
-    luts: list                       # one weight table per TP parameter
-    vertex_index: list = field(default_factory=list)   # (i_1..i_N) of each flat vertex
-    u_max: float = 0.0
-    bounds: dict = field(default_factory=dict)
-    du_bound: float = 0.0
-    float_gains: list = field(default_factory=list)   # K_r (for the host target)
-
-    def to_dict(self) -> dict:
-        return asdict(self)
-
-    @classmethod
-    def from_dict(cls, d: dict) -> "FixedPointPlan":
-        """The plan of :meth:`to_dict` (a manifest's ``plan``)."""
-        return cls(**d)
-
-    @property
-    def lut(self) -> dict:
-        """The table of the first (for the servo: the only) scheduling parameter."""
-        return self.luts[0]
-
-    def lut_summary(self) -> dict:
-        """``{points, bytes, max_weight_error}`` over all tables."""
-        return {"points": sum(t.get("entries", 0) for t in self.luts),
-                "bytes": sum(t.get("bytes", 0) for t in self.luts),
-                "max_weight_error": max((t.get("max_weight_error", 0.0) for t in self.luts),
-                                        default=0.0)}
 
 
 def _frac_for(bound: float, key: str) -> int:
@@ -242,89 +190,113 @@ def plan_controller(name: str, model: TPModel, K: ArrayLike, *, sched: Sequence[
                               "(snnn, cno, ino or rno), not the orthonormal HOSVD basis")
     K = np.asarray(K, dtype=float)
     R, nx = K.shape
-    dims = list(model.vertices.shape[:-2])
+    dims = tuple(int(n) for n in model.vertices.shape[:-2])
     if int(np.prod(dims)) != R or len(sched) != model.n_params or len(signals) != nx:
         raise ValueError("K, sched and signals do not match the TP model")
+    inputs = _input_formats(signals, key)
+    rnd32 = 1 << 31 if rounding == "nearest" else 0
+    rnd31 = 1 << 30 if rounding == "nearest" else 0
+    luts = _weight_tables(model, inputs, sched, dims, rnd31, key)
+    cand, bounds = _accumulator_format(
+        K, inputs, u_max, rnd32, key,
+        dict(name=name, nx=nx, n_vertices=R, sched=tuple(int(j) for j in sched), dims=dims,
+             rounding=rounding, overflow=overflow, sample_time=float(sample_time),
+             inputs=inputs, rnd32=rnd32, rnd31=rnd31, luts=luts, u_max=float(u_max),
+             vertex_index=tuple(tuple(int(i) for i in ix) for ix in np.ndindex(*dims)),
+             float_gains=tuple(tuple(float(v) for v in row) for row in K)))
+    _check_gain_bits(K, inputs, cand.acc_frac, key)
+    return dataclasses.replace(cand, bounds=bounds,
+                               du_bound=_du_bound(cand, bounds, K, model))
+
+
+def _input_formats(signals: Sequence[dict], key: str) -> tuple[InputFormat, ...]:
+    """Per state, the Q format that holds its declared range in a 31-bit word."""
     inputs = []
-    fx = []
     for sig in signals:
-        nm, unit = sig["name"], sig["unit"]
         lo, hi = sig["range"]
-        k = f"{key}.{nm}"
+        k = f"{key}.{sig['name']}"
         if not lo <= 0.0 <= hi:
             raise FixedPointError(k, f"range [{lo}, {hi}] must contain 0")
         f = _frac_for(max(abs(lo), abs(hi)), k)
-        fx.append(f)
         lsb = 2.0 ** -f
-        inputs.append({"name": nm, "unit": unit, "frac_bits": f,
-                       "word_bits": INPUT_WORD_BITS,
-                       "min": -(2 ** 30) * lsb, "max": (2 ** 30 - 1) * lsb,
-                       "declared_min": lo, "declared_max": hi,
-                       "sat_min": -(2 ** 30), "sat_max": 2 ** 30 - 1})
-    rnd32 = 1 << 31 if rounding == "nearest" else 0
-    rnd31 = 1 << 30 if rounding == "nearest" else 0
-    KR = K[-1]
-    Dr = K[:-1] - KR
+        inputs.append(InputFormat(name=sig["name"], unit=sig["unit"], frac_bits=f,
+                                  word_bits=INPUT_WORD_BITS, min=-(2 ** 30) * lsb,
+                                  max=(2 ** 30 - 1) * lsb, declared_min=lo, declared_max=hi,
+                                  sat_min=-(2 ** 30), sat_max=2 ** 30 - 1))
+    return tuple(inputs)
+
+
+def _weight_tables(model: TPModel, inputs: Sequence[InputFormat], sched: Sequence[int],
+                   dims: Sequence[int], rnd31: int, key: str) -> tuple[WeightTable, ...]:
+    """One weight table per TP parameter (a constant one for a single weight)."""
     n_dims = model.n_params
     luts = []
     for n, j in enumerate(sched):
+        suffix = "" if n_dims == 1 else f"_d{n}"
         if dims[n] > 1:
-            lut = _plan_lut(model, inputs[j], fx[j], dims[n], rnd31=rnd31, dim=n,
-                            max_bytes=LUT_MAX_BYTES // n_dims, key=f"{key}.{signals[j]['name']}")
-            lut["suffix"] = "" if n_dims == 1 else f"_d{n}"
+            luts.append(_plan_lut(model, inputs[j], dims[n], rnd31=rnd31, dim=n,
+                                  max_bytes=LUT_MAX_BYTES // n_dims,
+                                  key=f"{key}.{inputs[j].name}", suffix=suffix))
         else:
-            lut = {"entries": 0, "bytes": 0, "max_weight_error": 0.0, "segments": [],
-                   "suffix": "" if n_dims == 1 else f"_d{n}"}
-        luts.append(lut)
+            luts.append(WeightTable(suffix=suffix))
+    return tuple(luts)
 
-    plan = None
+
+def _accumulator_format(K: np.ndarray, inputs: Sequence[InputFormat], u_max: float,
+                        rnd32: int, key: str, fields: dict) -> tuple[FixedPointPlan, Bounds]:
+    """The finest accumulator format F whose gains fit int32 and whose every
+    intermediate :func:`prove` keeps inside int64: the plan (without bounds) and its
+    bounds."""
+    R, nx = K.shape
+    fx = [i.frac_bits for i in inputs]
+    KR = K[-1]
+    Dr = K[:-1] - KR
     for F in range(100, -1, -1):
         fu = F - 32
         if fu < 0 or u_max * 2.0 ** fu > I32_MAX:
             continue
-        G = [_q(-KR[j], F - fx[j]) for j in range(nx)]
-        E = [[_q(-Dr[r, j], F + 2 - fx[j]) for j in range(nx)] for r in range(R - 1)]
+        G = tuple(_q(-KR[j], F - fx[j]) for j in range(nx))
+        E = tuple(tuple(_q(-Dr[r, j], F + 2 - fx[j]) for j in range(nx))
+                  for r in range(R - 1))
         if any(abs(v) > I32_MAX for v in G) or any(abs(v) > I32_MAX for row in E for v in row):
             continue
         Uq = int(math.floor(u_max * 2.0 ** fu))
         cand = FixedPointPlan(
-            name=name, nx=nx, n_vertices=R, sched=list(sched), dims=dims, rounding=rounding,
-            overflow=overflow, sample_time=sample_time, inputs=inputs,
-            output={"name": "u", "unit": "V", "frac_bits": fu, "word_bits": 32,
-                    "min": -Uq * 2.0 ** -fu, "max": Uq * 2.0 ** -fu, "sat_q": Uq},
-            acc_frac=F, b_frac=F - 30, G=G, E=E,
-            G_terms=[j for j in range(nx) if G[j]],
-            E_terms=[[j for j in range(nx) if row[j]] for row in E],
-            gain_frac=[F - f for f in fx], diff_frac=[F + 2 - f for f in fx],
-            rnd32=rnd32, rnd31=rnd31, luts=luts, u_max=float(u_max),
-            vertex_index=[list(ix) for ix in np.ndindex(*dims)],
-            float_gains=K.tolist())
+            **fields, acc_frac=F, b_frac=F - 30, G=G, E=E,
+            output=OutputFormat(name="u", unit="V", frac_bits=fu, word_bits=32,
+                                min=-Uq * 2.0 ** -fu, max=Uq * 2.0 ** -fu, sat_q=Uq),
+            G_terms=tuple(j for j in range(nx) if G[j]),
+            E_terms=tuple(tuple(j for j in range(nx) if row[j]) for row in E),
+            gain_frac=tuple(F - f for f in fx), diff_frac=tuple(F + 2 - f for f in fx))
         try:
-            plan = dataclasses.replace(cand, bounds=prove(cand))
+            return cand, prove(cand)
         except OverflowError:
             continue
-        break
-    if plan is None:
-        raise FixedPointError(key, "no accumulator format keeps every intermediate"
-                              " inside int64 for the declared ranges")
-    # precision: the gains of every state keep MIN_GAIN_BITS significant bits in the
-    # gain format Q(F − f_j). The differences E_r are held 4× finer (Q(F + 2 − f_j)), so
-    # a small difference between vertices loses nothing the blended gain needs.
-    for j in range(nx):
-        top = int(np.max(np.abs(np.rint(K[:, j] * 2.0 ** (plan.acc_frac - fx[j])))))
+    raise FixedPointError(key, "no accumulator format keeps every intermediate"
+                          " inside int64 for the declared ranges")
+
+
+def _check_gain_bits(K: np.ndarray, inputs: Sequence[InputFormat], acc_frac: int,
+                     key: str) -> None:
+    """Precision: the gains of every state keep MIN_GAIN_BITS significant bits in the
+    gain format Q(F − f_j). The differences E_r are held 4× finer (Q(F + 2 − f_j)), so
+    a small difference between vertices loses nothing the blended gain needs."""
+    for j, inp in enumerate(inputs):
+        top = int(np.max(np.abs(np.rint(K[:, j] * 2.0 ** (acc_frac - inp.frac_bits)))))
         if top != 0 and top < 2 ** MIN_GAIN_BITS:
-            raise FixedPointError(f"{key}.{signals[j]['name']}",
+            raise FixedPointError(f"{key}.{inp.name}",
                                   f"range too wide for the gains: the gains of state "
-                                  f"{signals[j]['name']} keep only {top.bit_length()} "
+                                  f"{inp.name} keep only {top.bit_length()} "
                                   f"bits (< {MIN_GAIN_BITS + 1})")
-    return dataclasses.replace(plan, du_bound=_du_bound(plan, K, model))
 
 
-def _plan_lut(model, inp, f_w: int, R: int, *, rnd31: int, dim: int = 0,
-              max_bytes: int = LUT_MAX_BYTES, key: str = "fixedpoint.omega") -> dict:
+def _plan_lut(model: TPModel, inp: InputFormat, R: int, *, rnd31: int, dim: int = 0,
+              max_bytes: int = LUT_MAX_BYTES, key: str = "fixedpoint.omega",
+              suffix: str = "") -> WeightTable:
     """Quantised table layout over one scheduling state (in Q(f_w)); R weights; with its
     max weight error against the TP model, measured bit-exactly at every grid point and
     100 001 points more."""
+    f_w = inp.frac_bits
     grid = model.grid[dim]
     W = model.grid_weights[dim]
     bytes_per_row = 4 * max(R - 1, 1)
@@ -334,19 +306,15 @@ def _plan_lut(model, inp, f_w: int, R: int, *, rnd31: int, dim: int = 0,
     except ValueError as exc:
         raise FixedPointError("tp.points", f"weighting-function table: {exc}") from None
     bp = layout.breakpoint_indices
-    table = []
-    for i in bp:
-        table.append([int(np.clip(_q(layout.values[i, r], WEIGHT_FRAC), 0, 1 << WEIGHT_FRAC))
-                      for r in range(R - 1)])
-    table.append(list(table[-1]))                                  # sentinel row
+    table = [tuple(int(np.clip(_q(layout.values[i, r], WEIGHT_FRAC), 0, 1 << WEIGHT_FRAC))
+                   for r in range(R - 1)) for i in bp]
+    table.append(table[-1])                                        # sentinel row
     lsb = 2.0 ** -f_w
     rows = len(table)
     # one Q(k) position format for all segments: mul_s = 2^(32+k)/h_s < 2^31 and
     # rows·2^k < 2^31
-    hs = []
-    for s in layout.segments:
-        h = (layout.axis[s.m0 + s.step] - layout.axis[s.m0]) if s.count > 1 else 1.0
-        hs.append(h)
+    hs = [(layout.axis[s.m0 + s.step] - layout.axis[s.m0]) if s.count > 1 else 1.0
+          for s in layout.segments]
     k = min(math.floor(math.log2(I32_MAX * h / lsb)) - 32 for h in hs)
     k = min(k, 30 - rows.bit_length())
     if k < 0:
@@ -359,80 +327,78 @@ def _plan_lut(model, inp, f_w: int, R: int, *, rnd31: int, dim: int = 0,
         mul = int(round(2.0 ** (32 + k) / (h / lsb)))
         first = int(np.searchsorted(bp, s.m0))
         base = (first << k) - ((start_q * mul) >> 32)
-        segs.append({"start_q": start_q, "mul": mul, "base": base, "offset": first,
-                     "count": s.count, "start": start, "spacing": float(h),
-                     "inv_spacing": float(1.0 / h)})
-    end_val = layout.axis[-1]
-    end_q = int(math.floor(end_val / lsb))
+        segs.append(Segment(start_q=start_q, mul=mul, base=base, offset=first,
+                            count=int(s.count), start=start, spacing=float(h),
+                            inv_spacing=float(1.0 / h)))
+    end_q = int(math.floor(layout.axis[-1] / lsb))
     center_q = _q(layout.center, f_w)
-    a_max = inp["sat_max"] + (abs(center_q) if layout.folded else 0)
-    float_table = [[float(layout.values[i, r]) for r in range(max(R - 1, 1))] for i in bp]
-    float_table.append(list(float_table[-1]))
-    lut = {"folded": layout.folded, "center_q": center_q, "end_q": end_q, "k": k,
-            "frac_shift": 32 - k,
-            "center": float(layout.center), "float_table": float_table,
-            "size": len(table) * max(R - 1, 1),
-            "clamp_end": bool(a_max > end_q), "segments": segs, "table": table,
-            "rows": len(table), "cols": max(R - 1, 1), "entries": len(bp), "n_weights": R,
-            "weight_frac": WEIGHT_FRAC,
-            "bytes": 4 * len(table) * max(R - 1, 1) + 16 * len(segs),
-            "grid": [float(grid[0]), float(grid[-1]), int(len(grid))]}
+    a_max = inp.sat_max + (abs(center_q) if layout.folded else 0)
+    cols = max(R - 1, 1)
+    float_table = [tuple(float(layout.values[i, r]) for r in range(cols)) for i in bp]
+    float_table.append(float_table[-1])
+    lut = WeightTable(
+        suffix=suffix, folded=bool(layout.folded), center_q=center_q, end_q=end_q, k=k,
+        frac_shift=32 - k, center=float(layout.center), float_table=tuple(float_table),
+        size=rows * cols, clamp_end=bool(a_max > end_q), segments=tuple(segs),
+        table=tuple(table), rows=rows, cols=cols, entries=len(bp), n_weights=R,
+        weight_frac=WEIGHT_FRAC, bytes=4 * rows * cols + 16 * len(segs),
+        grid=(float(grid[0]), float(grid[-1]), int(len(grid))))
     lo, hi = model.domain[dim]
     pts = np.union1d(np.linspace(lo, hi, 100_001), grid)
     err = _table_error(model, lut, inp, rnd31, dim, pts)
-    return dict(lut, max_weight_error=float(np.max(err)))
+    return dataclasses.replace(lut, max_weight_error=float(np.max(err)))
 
 
-def prove(plan: FixedPointPlan) -> dict:
+def prove(plan: FixedPointPlan) -> Bounds:
     """Interval bounds of every intermediate over all saturated input words.
 
     Returns the bounds (absolute values, in LSB). Raises OverflowError when one
     would leave its container.
     """
-    X = [max(-i["sat_min"], i["sat_max"]) for i in plan.inputs]
+    X = tuple(max(-i.sat_min, i.sat_max) for i in plan.inputs)
     lim = I64_MAX - plan.rnd32 - (1 << 31)
-    accb = [sum(abs(e) * x for e, x in zip(row, X)) for row in plan.E]
+    accb = tuple(sum(abs(e) * x for e, x in zip(row, X)) for row in plan.E)
     if any(a > lim for a in accb):
         raise OverflowError("b accumulator")
-    bmax = [(a + (1 << 31)) >> 32 for a in accb]
+    bmax = tuple((a + (1 << 31)) >> 32 for a in accb)
     wmax = 1 << WEIGHT_FRAC
     acc_g = sum(abs(g) * x for g, x in zip(plan.G, X))
     acc = acc_g + sum(wmax * b for b in bmax)
     if acc > lim:
         raise OverflowError("u accumulator")
     umax = (acc + (1 << 31)) >> 32
-    out = {"input_words": X, "b_acc": accb, "b": bmax, "u_acc": acc, "u_pre_sat": umax,
-           "int64_limit": lim, "table_step": []}
+    steps = []
     for lut, j in zip(plan.luts, plan.sched):
-        if not lut.get("segments"):
-            out["table_step"].append(0)
+        if lut.is_constant:
+            steps.append(0)
             continue
-        a_max = plan.inputs[j]["sat_max"] + (abs(lut["center_q"]) if lut["folded"] else 0)
-        if lut["clamp_end"]:
-            a_max = lut["end_q"]
+        a_max = plan.inputs[j].sat_max + (abs(lut.center_q) if lut.folded else 0)
+        if lut.clamp_end:
+            a_max = lut.end_q
         if a_max >= 1 << 31:
             raise OverflowError("table input")
-        last = lut["segments"][-1]
-        pos = ((a_max * last["mul"]) >> 32) + last["base"]
-        if pos >= 1 << 31 or (pos >> lut["k"]) > lut["rows"] - 2:
+        last = lut.segments[-1]
+        pos = ((a_max * last.mul) >> 32) + last.base
+        if pos >= 1 << 31 or (pos >> lut.k) > lut.rows - 2:
             raise OverflowError("table index")
-        diff = max((abs(a - b) for r0, r1 in zip(lut["table"], lut["table"][1:])
+        diff = max((abs(a - b) for r0, r1 in zip(lut.table, lut.table[1:])
                     for a, b in zip(r0, r1)), default=0)
         if 2 * diff > I32_MAX:                     # 2·(t1 − t0) is an int32 operand
             raise OverflowError("interpolation")
-        out["table_step"].append(diff)
-    return out
+        steps.append(diff)
+    return Bounds(input_words=X, b_acc=accb, b=bmax, u_acc=acc, u_pre_sat=umax,
+                  int64_limit=lim, table_step=tuple(steps))
 
 
-def _du_bound(plan: FixedPointPlan, K: np.ndarray, model) -> float:
+def _du_bound(plan: FixedPointPlan, bounds: Bounds, K: np.ndarray, model: TPModel) -> float:
     """Guaranteed |u_C − u_float| over the saturated input words [V].
 
     Sum of: input quantisation (½ LSB each, the caller rounds), gain quantisation, the
     rounding of b_r and of u, and the table's weight error times |E_r x| (bounded per
     table interval using the interval's largest |ω|).
     """
-    X = [max(-i["min"], i["max"]) for i in plan.inputs]
-    fx = [i["frac_bits"] for i in plan.inputs]
+    X = [max(-i.min, i.max) for i in plan.inputs]
+    fx = [i.frac_bits for i in plan.inputs]
     R = plan.n_vertices
     KR = K[-1]
     Dr = K[:-1] - KR
@@ -444,12 +410,12 @@ def _du_bound(plan: FixedPointPlan, K: np.ndarray, model) -> float:
     t_e = sum(abs(plan.E[r][j] * 2.0 ** -(plan.diff_frac[j]) + Dr[r, j]) * X[j]
               for r in range(R - 1) for j in range(plan.nx))
     t_b = (R - 1) * step * 2.0 ** -plan.b_frac
-    t_u = step * 2.0 ** -plan.output["frac_bits"]
+    t_u = step * 2.0 ** -plan.output.frac_bits
     t_w = 0.0
     n_dims = len(plan.sched)
     slack, errmax = [], []
     for n, (lut, j) in enumerate(zip(plan.luts, plan.sched)):
-        if not lut.get("segments"):
+        if lut.is_constant:
             slack.append(0.0)
             errmax.append(0.0)
             continue
@@ -459,10 +425,10 @@ def _du_bound(plan: FixedPointPlan, K: np.ndarray, model) -> float:
         # interpolation rounding (2^-30).
         W, g = model.grid_weights[n], model.grid[n]
         slope = float(np.max(np.abs(np.diff(W, axis=0)) / np.diff(g)[:, None]))
-        step_row = plan.bounds["table_step"][n] / 2.0 ** WEIGHT_FRAC
-        slack.append(slope * 2.0 ** -fx[j] + step_row * 2.0 ** -lut["k"]
+        step_row = bounds.table_step[n] / 2.0 ** WEIGHT_FRAC
+        slack.append(slope * 2.0 ** -fx[j] + step_row * 2.0 ** -lut.k
                      + 2.0 ** -WEIGHT_FRAC)
-        errmax.append(lut.get("max_weight_error", 0.0))
+        errmax.append(lut.max_weight_error)
     if R > 1 and n_dims == 1:
         # one parameter: bound interval by interval, |E_r x| ≤ |E_r,ω| |ω| + Σ_{j≠ω} ...
         j = plan.sched[0]
@@ -492,9 +458,10 @@ def weight_errors(plan: FixedPointPlan, model: TPModel, w_pts: ArrayLike,
                         dim, w_pts)
 
 
-def _table_error(model, lut: dict, inp: dict, rnd31: int, dim: int, w_pts) -> np.ndarray:
-    q = np.clip(np.floor(np.asarray(w_pts) * 2.0 ** inp["frac_bits"] + 0.5), inp["sat_min"],
-                inp["sat_max"]).astype(np.int64)
+def _table_error(model: TPModel, lut: WeightTable, inp: InputFormat, rnd31: int, dim: int,
+                 w_pts: ArrayLike) -> np.ndarray:
+    q = np.clip(np.floor(np.asarray(w_pts) * 2.0 ** inp.frac_bits + 0.5), inp.sat_min,
+                inp.sat_max).astype(np.int64)
     wq = table_weights(lut, rnd31, q) / float(1 << WEIGHT_FRAC)
     P = np.zeros((len(q), model.n_params))
     P[:, dim] = np.asarray(w_pts)

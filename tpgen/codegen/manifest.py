@@ -22,12 +22,14 @@ import math
 import os
 import re
 from dataclasses import dataclass
+from functools import cached_property
 from pathlib import Path
 
 from ..model.config import config_from_dict
 from ..control.design import Designed, TPController
 from ..errors import InputError
 from ..tp.transform import TPModel
+from .plan import FixedPointPlan, PlanFormatError
 
 __all__ = ["Signal", "Module", "ModuleError", "TARGETS"]
 
@@ -162,6 +164,11 @@ class Module:
         mod = cls(dir=d, name=name, target=tgt, sample_time_s=float(ts), inputs=inputs,
                   output=output, files=dict(files), raw=data)
         mod._check_files()
+        if "plan" in data:                # parsed and validated once, here
+            plan = mod.plan
+            if plan.name != name or plan.nx != len(inputs):
+                raise ModuleError(str(mpath), f"'plan' is for {plan.name!r} with {plan.nx} "
+                                  f"inputs, the manifest for {name!r} with {len(inputs)}")
         return mod
 
     # -- derived ------------------------------------------------------------------------
@@ -185,10 +192,14 @@ class Module:
         """The sample time rounded to whole nanoseconds."""
         return int(round(self.sample_time_s * 1e9))
 
-    @property
-    def plan(self) -> dict:
+    @cached_property
+    def plan(self) -> FixedPointPlan:
         """The fixed-point plan the module was rendered from (generated dsp/host)."""
-        return self._required("plan")
+        try:
+            return FixedPointPlan.from_dict(self._required("plan"))
+        except PlanFormatError as exc:
+            raise ModuleError(str(self.dir / "manifest.json"),
+                              f"'plan' is malformed ({exc})") from None
 
     @property
     def model(self) -> dict:

@@ -104,9 +104,9 @@ class CompiledLoop:
         ctx = {"name": name, "plant_name": pname, "target": self.target, "fixed": fixed,
                "generator_version": __version__}
         if fixed:
-            plan = manifest["plan"]
-            ctx["scales"] = [repr(2.0 ** i["frac_bits"]) for i in plan["inputs"]]
-            ctx["u_scale"] = repr(2.0 ** -plan["output"]["frac_bits"])
+            plan = mod.plan
+            ctx["scales"] = [repr(2.0 ** i.frac_bits) for i in plan.inputs]
+            ctx["u_scale"] = repr(2.0 ** -plan.output.frac_bits)
         loop_c = jinja_env().get_template("sil_loop.c.j2").render(ctx)
         cdef = (_plant_decls(pname) +
                 f"long {name}_loop_run(const {pname}_plant_params_t *pp, const double x0[3], "

@@ -31,7 +31,7 @@ from ..codegen import bitexact
 from .build import LoadedModule, cache_dir, load_module
 from ..control.design import Designed, TPController, control_law_batch, linear_variant
 from ..codegen.emit import emit_servo
-from ..codegen.fixedpoint import FixedPointPlan, make_plan
+from ..codegen.fixedpoint import make_plan
 from ..codegen.manifest import Module
 from ..model.servo import SCHED
 from ..control.simulate import loop_verdict, plant_function, rk4, rk4_substeps, run_case
@@ -125,7 +125,7 @@ def sil_module(module_dir: str | os.PathLike[str],
     lf = linear_variant(d)
     # keyed by what the variant derives from (not the whole manifest, which
     # `tpgen firmware` annotates)
-    key = hashlib.sha256(json.dumps([m.files, m.raw["model_sha256"], m.plan],
+    key = hashlib.sha256(json.dumps([m.files, m.raw["model_sha256"], m.raw["plan"]],
                                     sort_keys=True).encode()).hexdigest()[:16]
     out = cache_dir() / "variants" / f"{lf.cfg.name}-{key}"
     if not (out / "manifest.json").exists():     # the formats of the module under test
@@ -163,7 +163,7 @@ def run_sil(module_dir: str | os.PathLike[str], *, case: str = "nm-tp",
         raise ValueError(f"case: unknown SIL case {case!r}")
     module, d = sil_module(module_dir, case)
     manifest = module.manifest
-    plan = manifest["plan"]
+    plan = module.module.plan
     cfg = d.cfg
     Ts = cfg.control.sample_time
     steps = int(round(duration / Ts))
@@ -181,7 +181,7 @@ def run_sil(module_dir: str | os.PathLike[str], *, case: str = "nm-tp",
     if plant == "compiled" and case == "lm-lf":
         raise ValueError("plant: the compiled plant is the nonlinear servo; lm-lf needs "
                          "the Python (linear) plant")
-    fu = 2.0 ** -plan["output"]["frac_bits"]
+    fu = 2.0 ** -plan.output.frac_bits
     t0 = time.perf_counter()
     if plant == "compiled":
         loop = CompiledLoop(module.manifest_dir, plant_module_dir(cfg))
@@ -209,7 +209,7 @@ def run_sil(module_dir: str | os.PathLike[str], *, case: str = "nm-tp",
                      x_words=XW, x_float=ref.x, mismatches=mism,
                      max_du_lsb=float(np.max(du, initial=0.0) / fu),
                      max_du_v=float(np.max(du, initial=0.0)),
-                     du_bound=float(manifest["du_bound"]),
+                     du_bound=plan.du_bound,
                      max_dtheta=float(np.max(np.abs(X[:n_ok, 0] - ref.x[:n_ok, 0]))),
                      theta_tol=theta_tol, wall_s=wall,
                      plant="compiled" if plant == "compiled" else "python-rk4",
@@ -268,7 +268,7 @@ def run_sweep(module_dir: str | os.PathLike[str], runs: int, *, duration: float 
     cfg = d.cfg
     hdir = cache_dir() / "variants" / f"{cfg.name}-host-{m.files[m.c_file.name][:16]}"
     if not (hdir / "manifest.json").exists():     # the same plan, in double precision
-        emit_servo(d, "host", hdir, force=True, plan=FixedPointPlan.from_dict(m.plan))
+        emit_servo(d, "host", hdir, force=True, plan=m.plan)
     pdir = plant_module_dir(cfg)
     c_loop, h_loop = CompiledLoop(mdir, pdir), CompiledLoop(hdir, pdir)
     plan = m.plan
