@@ -161,12 +161,56 @@ def run_sil(module_dir: str | os.PathLike[str], *, case: str = "nm-tp",
     """
     if case not in SIL_CASES:
         raise ValueError(f"case: unknown SIL case {case!r}")
+    if plant == "auto":
+        plant = "python" if case == "lm-lf" else "compiled"
+    if plant == "compiled" and case == "lm-lf":
+        raise ValueError("plant: the compiled plant is the nonlinear servo; lm-lf needs "
+                         "the Python (linear) plant")
     module, d = sil_module(module_dir, case)
-    manifest = module.manifest
     plan = module.module.plan
     cfg = d.cfg
+    steps = int(round(duration / cfg.control.sample_time))
+    if theta_tol is None:
+        theta_tol = THETA_TOL_REL * max(abs(cfg.simulation.x0[0]), 1e-3)
+    run, wall = _run_c_loop(module, d, case, plant, steps, progress)
+    X, XW, UW, n_run = run
+    info = {}
+    if n_run < steps:           # the state became non-finite at sample n_run: stopped
+        X[n_run + 1:] = np.nan
+        XW, UW = XW[:n_run], UW[:n_run]
+        info["steps_run"] = n_run
+    fu = 2.0 ** -plan.output.frac_bits
+    verdict = loop_verdict(X[:n_run + 1], UW * fu, cfg.simulation.x0, cfg.control.u_max,
+                           steps * cfg.control.sample_time)
+    n_ok = n_run + 1 if n_run == steps else n_run        # finite states
+    ref = run_case(cfg, d.model, d.ctrl, case, duration=duration, sampled=True)
+    du = np.abs(UW * fu - float_control_batch(d.model, d.ctrl, X[:n_run]))
+    return SilResult(case=case, steps=steps,
+                     t=np.arange(steps + 1) * cfg.control.sample_time, x=X, u_words=UW,
+                     x_words=XW, x_float=ref.x,
+                     mismatches=int(np.sum(bitexact.step(plan, XW) != UW)),
+                     max_du_lsb=float(np.max(du, initial=0.0) / fu),
+                     max_du_v=float(np.max(du, initial=0.0)), du_bound=plan.du_bound,
+                     max_dtheta=float(np.max(np.abs(X[:n_ok, 0] - ref.x[:n_ok, 0]))),
+                     theta_tol=theta_tol, wall_s=wall,
+                     plant="compiled" if plant == "compiled" else "python-rk4",
+                     module=plan.name, converged=verdict.converged,
+                     convergence=verdict.reason, info=info)
+
+
+def _run_c_loop(module: LoadedModule, d: Designed, case: str, plant: str, steps: int,
+                progress: Callable[[int, int], None] | None
+                ) -> tuple[tuple[np.ndarray, np.ndarray, np.ndarray, int], float]:
+    """``((X, XW, UW, samples run), loop wall time)`` of the C controller in closed loop:
+    the whole loop compiled, or the Python RK4 plant (the linear plant for lm-lf)
+    around the loaded module."""
+    cfg = d.cfg
+    if plant == "compiled":
+        loop = CompiledLoop(module.manifest_dir, plant_module_dir(cfg))
+        t0 = time.perf_counter()
+        X, _, XW, UW, n_run = loop.run(steps, cfg.simulation.x0)
+        return (X, XW.astype(np.int64), UW.astype(np.int64), n_run), time.perf_counter() - t0
     Ts = cfg.control.sample_time
-    steps = int(round(duration / Ts))
     n_sub = rk4_substeps(Ts)
     h = Ts / n_sub
     if case == "lm-lf":
@@ -174,47 +218,12 @@ def run_sil(module_dir: str | os.PathLike[str], *, case: str = "nm-tp",
         f = plant_function(cfg.servo, V1[:, :3], V1[:, 3:])
     else:
         f = plant_function(cfg.servo)
-    if theta_tol is None:
-        theta_tol = THETA_TOL_REL * max(abs(cfg.simulation.x0[0]), 1e-3)
-    if plant == "auto":
-        plant = "python" if case == "lm-lf" else "compiled"
-    if plant == "compiled" and case == "lm-lf":
-        raise ValueError("plant: the compiled plant is the nonlinear servo; lm-lf needs "
-                         "the Python (linear) plant")
-    fu = 2.0 ** -plan.output.frac_bits
+    plan = module.module.plan
     t0 = time.perf_counter()
-    if plant == "compiled":
-        loop = CompiledLoop(module.manifest_dir, plant_module_dir(cfg))
-        t0 = time.perf_counter()
-        X, _, XW, UW, n_run = loop.run(steps, cfg.simulation.x0)
-        XW, UW = XW.astype(np.int64), UW.astype(np.int64)
-    else:
-        run = closed_loop(module.stepper(), lambda x, u: rk4(f, *x, u, h, n_sub),
-                          bitexact.scalar_quantizer(plan), cfg.simulation.x0, steps, fu,
-                          progress=progress)
-        X, XW, UW, n_run = run.x, run.x_words, run.u_words, run.samples
-    wall = time.perf_counter() - t0
-    info = {}
-    if n_run < steps:           # the state became non-finite at sample n_run: stopped
-        X[n_run + 1:] = np.nan
-        XW, UW = XW[:n_run], UW[:n_run]
-        info["steps_run"] = n_run
-    verdict = loop_verdict(X[:n_run + 1], UW * fu, cfg.simulation.x0, cfg.control.u_max,
-                           steps * Ts)
-    n_ok = n_run + 1 if n_run == steps else n_run        # finite states
-    ref = run_case(cfg, d.model, d.ctrl, case, duration=duration, sampled=True)
-    mism = int(np.sum(bitexact.step(plan, XW) != UW))
-    du = np.abs(UW * fu - float_control_batch(d.model, d.ctrl, X[:n_run]))
-    return SilResult(case=case, steps=steps, t=np.arange(steps + 1) * Ts, x=X, u_words=UW,
-                     x_words=XW, x_float=ref.x, mismatches=mism,
-                     max_du_lsb=float(np.max(du, initial=0.0) / fu),
-                     max_du_v=float(np.max(du, initial=0.0)),
-                     du_bound=plan.du_bound,
-                     max_dtheta=float(np.max(np.abs(X[:n_ok, 0] - ref.x[:n_ok, 0]))),
-                     theta_tol=theta_tol, wall_s=wall,
-                     plant="compiled" if plant == "compiled" else "python-rk4",
-                     module=manifest["name"], converged=verdict.converged,
-                     convergence=verdict.reason, info=info)
+    run = closed_loop(module.stepper(), lambda x, u: rk4(f, *x, u, h, n_sub),
+                      bitexact.scalar_quantizer(plan), cfg.simulation.x0, steps,
+                      2.0 ** -plan.output.frac_bits, progress=progress)
+    return (run.x, run.x_words, run.u_words, run.samples), time.perf_counter() - t0
 
 
 @dataclass
