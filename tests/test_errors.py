@@ -10,7 +10,7 @@ def test_every_user_error_is_an_input_error():
     from tpgen.verify.build import BuildError
     from tpgen.target.firmware import FirmwareBuildError, FloatLinkedError, TargetToolError
     from tpgen.tp.hull import HullError
-    from tpgen.target.pil import PilError
+    from tpgen.target.protocol import PilError
     for cls in (BuildError, FirmwareBuildError, FloatLinkedError, TargetToolError,
                 HullError, PilError):
         assert issubclass(cls, errors.InputError)

@@ -19,20 +19,19 @@ from pathlib import Path
 
 import pytest
 
-from tpgen.target import pil
+from tpgen.target import protocol
 from tpgen.target.firmware import (
     FirmwareImage,
     build_firmware,
     firmware_source_dir,
     missing_tools,
 )
-from tpgen.target.pil import (
+from tpgen.target.links import QemuTransport
+from tpgen.target.protocol import (
     FAULTS,
     LinkError,
     PilError,
     PilProtocol,
-    PilSession,
-    QemuTransport,
     TargetInfo,
     crc16_ccitt_false,
     decode_frame,
@@ -40,6 +39,7 @@ from tpgen.target.pil import (
     encode_step,
     encode_stop,
 )
+from tpgen.target.session import PilSession
 
 FIXTURE = Path(__file__).parent / "fixtures" / "pilmod"
 _spec = importlib.util.spec_from_file_location("pilmod_ref", FIXTURE / "pilmod_ref.py")
@@ -104,7 +104,7 @@ def test_decode_detects_corruption_sync_and_length():
 def test_protocol_constants_match_firmware_headers():
     src = firmware_source_dir()
     ring = re.search(r"#define RX_SIZE (\d+)u", (src / "hal_pil_uart.c").read_text())
-    assert int(ring.group(1)) == pil.RX_RING_BYTES
+    assert int(ring.group(1)) == protocol.RX_RING_BYTES
     defs = {}
     for h in ("pil_protocol.h", "fw.h"):
         for m in re.finditer(r"#define\s+((?:PIL|FW_EXIT)_\w+)\s+(0x[0-9A-Fa-f]+|\d+)u?\b",
@@ -112,7 +112,7 @@ def test_protocol_constants_match_firmware_headers():
             defs[m.group(1)] = int(m.group(2), 0)
     assert len(defs) >= 20
     for name, value in defs.items():
-        assert getattr(pil, name) == value, name
+        assert getattr(protocol, name) == value, name
 
 
 # ----------------------------------------------- the protocol over a fake firmware
@@ -151,7 +151,7 @@ class FakeFirmware:
         self._sent = self._delivered = 0
         self._reply_ends: deque[int] = deque()
         if hello:
-            self.say(pil.PIL_S_HELLO, 0, self.info.to_payload())
+            self.say(protocol.PIL_S_HELLO, 0, self.info.to_payload())
 
     # -- the transport interface
     def send(self, data: bytes | bytearray) -> None:
@@ -192,10 +192,10 @@ class FakeFirmware:
     # -- the firmware
     def say(self, status: int, seq: int, payload: bytes) -> None:
         """Send one frame to the host."""
-        self._put(encode_frame(pil.PIL_SYNC_T2H, status, seq, payload))
+        self._put(encode_frame(protocol.PIL_SYNC_T2H, status, seq, payload))
 
     def _next_frame(self) -> bytes | None:
-        while self.rx and self.rx[0] != pil.PIL_SYNC_H2T:
+        while self.rx and self.rx[0] != protocol.PIL_SYNC_H2T:
             del self.rx[0]
         if len(self.rx) < 4 or len(self.rx) < 6 + self.rx[3]:
             return None
@@ -207,15 +207,15 @@ class FakeFirmware:
         kind, seq, n, payload = frame[1], frame[2], frame[3], frame[4:-2]
         crc = frame[-2] | frame[-1] << 8
         if crc != crc16_ccitt_false(frame[1:-2]):
-            return self._reject(pil.PIL_S_ERR_CRC, seq, crc)
-        if kind == pil.PIL_T_STOP:
-            return self.say(pil.PIL_S_BYE, seq, struct.pack("<II", self.steps, self.rejected))
-        if kind != pil.PIL_T_STEP:
-            return self._reject(pil.PIL_S_ERR_TYPE, seq, kind)
+            return self._reject(protocol.PIL_S_ERR_CRC, seq, crc)
+        if kind == protocol.PIL_T_STOP:
+            return self.say(protocol.PIL_S_BYE, seq, struct.pack("<II", self.steps, self.rejected))
+        if kind != protocol.PIL_T_STEP:
+            return self._reject(protocol.PIL_S_ERR_TYPE, seq, kind)
         if n != 4 * self.info.nx:
-            return self._reject(pil.PIL_S_ERR_LEN, seq, 4 * self.info.nx)
+            return self._reject(protocol.PIL_S_ERR_LEN, seq, 4 * self.info.nx)
         if seq != self.expected_seq:
-            return self._reject(pil.PIL_S_ERR_SEQ, seq, self.expected_seq)
+            return self._reject(protocol.PIL_S_ERR_SEQ, seq, self.expected_seq)
         self.expected_seq = (seq + 1) & 0xFF
         u = self.model.step(struct.unpack(f"<{self.info.nx}i", payload))
         how = self.misbehave.get(self.steps)
@@ -223,7 +223,7 @@ class FakeFirmware:
         self._answer(seq, u, how)
 
     def _answer(self, seq: int, u: int, how: str | None) -> None:
-        reply = encode_frame(pil.PIL_SYNC_T2H, pil.PIL_S_OK, seq - (how == "wrong_seq"),
+        reply = encode_frame(protocol.PIL_SYNC_T2H, protocol.PIL_S_OK, seq - (how == "wrong_seq"),
                              struct.pack("<i", u))
         if how == "corrupt":
             reply[4] ^= 0x04
@@ -296,7 +296,7 @@ def test_hello_missing_or_not_a_hello():
         PilProtocol(fw).hello(0.05)
     assert fw.closed
     fw = FakeFirmware(hello=False)
-    fw.say(pil.PIL_S_OK, 0, b"1234")
+    fw.say(protocol.PIL_S_OK, 0, b"1234")
     with pytest.raises(PilError, match="expected HELLO from the firmware, got status 0x00"):
         PilProtocol(fw).hello(1.0)
 
@@ -390,7 +390,7 @@ def test_bad_arguments_leave_the_link_up():
         p.step([2**31, 0, 0])
     with pytest.raises(ValueError, match="window must be in 1..14 for NX=3"):
         p.run([[0, 0, 0]], window=15)   # 15 x 18 bytes would overrun the 256-byte RX ring
-    assert pil.max_window(3) == 14
+    assert protocol.max_window(3) == 14
     with pytest.raises(ValueError, match="expected 3 state values"):
         p.run([[0, 0, 0], [0]])
     assert p.in_sync and not fw.closed and p.step([1, 2, 3]) == \
@@ -402,7 +402,7 @@ def test_bad_arguments_leave_the_link_up():
 def test_a_reply_other_than_bye_to_stop():
     fw = FakeFirmware()
     p = started(fw)
-    fw.say(pil.PIL_S_OK, 0, b"1234")        # a stale reply sits before the BYE
+    fw.say(protocol.PIL_S_OK, 0, b"1234")        # a stale reply sits before the BYE
     with pytest.raises(PilError, match="expected BYE, got status 0x00"):
         p.stop(1.0)
     assert not fw.closed and p.failed is None  # well framed: the link is still in sync
@@ -525,7 +525,7 @@ def test_qemu_dies_with_its_parent(image, ending):
         import atexit, sys
         # atexit runs last-registered first: this reports after tpgen's handler has run
         atexit.register(lambda: print("alive" if s.alive else "stopped", flush=True))
-        from tpgen.target.pil import PilSession
+        from tpgen.target.session import PilSession
         s = PilSession({str(image.elf)!r}).start()
         print(s.pid, flush=True)
         sys.stdin.readline()
@@ -567,13 +567,13 @@ def test_qemu_transport_carries_bytes(image):
         deadline = time.monotonic() + 15
         while len(rx) < 6 or len(rx) < 6 + rx[3]:
             rx += t.recv(4096, deadline)
-        assert decode_frame(rx)[0] == pil.PIL_S_HELLO
+        assert decode_frame(rx)[0] == protocol.PIL_S_HELLO
         assert t.recv(4096, time.monotonic() + 0.05) == b""       # nothing more: timeout
         t.send(encode_stop(0))
         rx = bytearray()
         while len(rx) < 14:
             rx += t.recv(4096, deadline)
-        assert decode_frame(rx)[0] == pil.PIL_S_BYE
+        assert decode_frame(rx)[0] == protocol.PIL_S_BYE
         assert t.wait(5.0)
         with pytest.raises(LinkError, match=r"qemu exited with status 0 \(clean stop\): "
                                             r"UART connection closed"):

@@ -76,7 +76,7 @@ def test_firmware_cli(cli, module_copy, tmp_path):
 @needs_target
 @pytest.mark.parametrize("fault", ["corrupt", "drop"])
 def test_pil_detects_faults_and_cleans_up(module_copy, fault):
-    from tpgen.target.pil import PilError
+    from tpgen.target.protocol import PilError
     from tpgen.target.pil_loop import run_pil
     before = _qemu_pids()
     with pytest.raises(PilError) as e:

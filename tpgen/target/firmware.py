@@ -339,7 +339,7 @@ def build_firmware(
         files and ``<name>_fw.{elf,bin,hex,map}``.
     hal : {"pil", "skeleton"}
         ``"pil"``: processor-in-the-loop over UART0, host-clocked (for
-        :class:`tpgen.target.pil.PilSession`).  ``"skeleton"``: SysTick-clocked
+        :class:`tpgen.target.session.PilSession`).  ``"skeleton"``: SysTick-clocked
         loop with the driver skeleton, for a real board.
     tick_limit : int, optional
         Skeleton self-test: exit (status 0) after this many SysTick periods.

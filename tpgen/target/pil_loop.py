@@ -1,7 +1,7 @@
 """Verify stage: processor-in-the-loop closed loop and the controller's cost on the target.
 
 :func:`run_pil` builds the firmware for an emitted dsp module, starts it in
-``qemu-system-arm -M mps2-an386`` (:class:`tpgen.target.pil.PilSession`) and closes the loop:
+``qemu-system-arm -M mps2-an386`` (:class:`tpgen.target.session.PilSession`) and closes the loop:
 the host integrates the nonlinear plant (the compiled plant when a C compiler is there,
 else Python RK4 — the same integrator), sends the quantised state every sample and
 applies the u the Cortex-M4 computed. Every u is compared with the bit-exact model.
@@ -33,7 +33,7 @@ from ..verify.compiled import CompiledPlant, plant_module_dir
 from ..verify.loop import closed_loop
 from ..verify.sil import float_control_batch, sil_module
 from .firmware import FirmwareImage, build_firmware
-from .pil import PilSession
+from .session import PilSession
 from .target_cost import count_step_instructions
 
 __all__ = ["PIL_CASES", "representative_inputs", "target_cost", "recorded_cost",
@@ -133,7 +133,7 @@ def run_pil(module_dir: str | os.PathLike, *, case: str = "nm-tp", duration: flo
         Emitted dsp module (``nm-lf`` runs its linear variant, as ``tpgen sil`` does).
     fault_at : dict, optional
         ``{step_index: fault}`` frames to corrupt or drop (tests); see
-        :data:`tpgen.target.pil.FAULTS`.
+        :data:`tpgen.target.protocol.FAULTS`.
 
     Returns
     -------

@@ -1,61 +1,41 @@
-"""target stage: processor-in-the-loop (PIL) run of the firmware in qemu.
+"""target stage: the PIL wire format and the host side of the frame protocol.
 
-:class:`PilSession` runs a firmware image built with ``hal="pil"``
-(:func:`tpgen.target.firmware.build_firmware`) and exchanges frames with it:
-every :meth:`PilSession.step` sends the state ``x`` (the controller's Q-format
-integers) and returns the command ``u`` computed by the real Cortex-M4 code.
-The host is the clock: one frame is one sample.  A session is two parts:
-
-* :class:`QemuTransport` moves bytes: it starts ``qemu-system-arm -M
-  mps2-an386`` and carries the emulated UART0 over a TCP socket on
-  127.0.0.1.  qemu always runs in its own process group and is terminated
-  (then killed) on close, on errors, on ``KeyboardInterrupt``, at
-  interpreter exit, on SIGTERM/SIGHUP, and by the kernel if this process
-  dies (``PR_SET_PDEATHSIG``).
-* :class:`PilProtocol` speaks the frame protocol over any :class:`Transport`
-  (``send``, ``recv``, ``close``): frames, CRC, sequence numbers, the checks
-  of every reply, the pipelining window and fault injection for tests.
+The firmware built with ``hal="pil"`` (:func:`tpgen.target.firmware.build_firmware`)
+speaks frames over its UART: every STEP carries the state ``x`` (the controller's
+Q-format integers) and its reply the command ``u`` computed by the real Cortex-M4
+code.  The host is the clock: one frame is one sample.
 
 Frame format (see ``firmware/README.md``, all multi-byte fields little endian)::
 
     host -> target : A5 TYPE SEQ LEN payload[LEN] CRC16
     target -> host : 5A STAT SEQ LEN payload[LEN] CRC16
 
-with CRC-16/CCITT-FALSE over everything after the sync byte.  Lost, late
-(timeout), corrupt, out-of-sequence or rejected frames and a dying qemu
-raise :class:`PilError`; the transport is then closed.
+with CRC-16/CCITT-FALSE over everything after the sync byte.  The constants mirror
+``firmware/pil_protocol.h`` and ``firmware/fw.h``.
+
+:class:`PilProtocol` speaks the frame protocol over any :class:`Transport`
+(``send``, ``recv``, ``close``; :class:`tpgen.target.links.QemuTransport` is
+the emulator's): frames, CRC, sequence numbers, the checks of every reply, the
+pipelining window and fault injection for tests.  Lost, late (timeout), corrupt,
+out-of-sequence or rejected frames and a dead link (:class:`LinkError`) raise
+:class:`PilError`; the transport is then closed.
 """
 
 from __future__ import annotations
 
-import atexit
 import contextlib
-import ctypes
-import os
-import signal
-import socket
 import struct
-import subprocess
-import sys
-import tempfile
-import threading
 import time
-import weakref
 from collections import deque
 from dataclasses import dataclass
-from pathlib import Path
-from types import FrameType, TracebackType
-from typing import IO, Callable, Iterable, Iterator, NoReturn, Protocol, Sequence
+from typing import Iterable, Iterator, NoReturn, Protocol, Sequence
 
 from ..errors import PilError
-from .firmware import FirmwareImage, require_tools
 
 __all__ = [
     "PilError",
     "LinkError",
-    "PilSession",
     "PilProtocol",
-    "QemuTransport",
     "Transport",
     "TargetInfo",
     "FAULTS",
@@ -93,12 +73,6 @@ FW_EXIT_OK = 0
 FW_EXIT_PROTOCOL_ERRORS = 1
 FW_EXIT_HARDFAULT = 3
 FW_EXIT_UNEXPECTED_IRQ = 4
-_EXIT_MEANING = {
-    FW_EXIT_OK: "clean stop",
-    FW_EXIT_PROTOCOL_ERRORS: "stopped after rejecting frames",
-    FW_EXIT_HARDFAULT: "HardFault",
-    FW_EXIT_UNEXPECTED_IRQ: "unexpected interrupt",
-}
 
 _ERR_NAMES = {
     PIL_S_ERR_CRC: "CRC mismatch",
@@ -107,7 +81,8 @@ _ERR_NAMES = {
     PIL_S_ERR_TYPE: "unknown frame type",
 }
 
-#: Fault-injection modes of :meth:`PilSession.step` (for tests):
+#: Fault-injection modes of :meth:`PilProtocol.step` (and
+#: :meth:`tpgen.target.session.PilSession.step`), for tests:
 #: ``"corrupt"``: flip a payload bit after the CRC is computed (the target
 #: must reject it); ``"drop"``: do not send the frame (the reply must time
 #: out); ``"truncate"``: send only the first half of the frame (timeout);
@@ -118,18 +93,6 @@ FAULTS = frozenset({"corrupt", "drop", "truncate", "bad_seq", "corrupt_reply"})
 
 #: Bytes asked of the transport per read (a read returns what has arrived).
 _RECV_CHUNK = 4096
-
-
-def _describe_exit(rc: int | None, *, firmware_ran: bool = True) -> str:
-    """What qemu's exit status means (the firmware's, through semihosting)."""
-    if rc is None:
-        return "still running"
-    if rc < 0:
-        try:
-            return f"killed by {signal.Signals(-rc).name}"
-        except ValueError:
-            return f"killed by signal {-rc}"
-    return _EXIT_MEANING.get(rc, "qemu error") if firmware_ran else "qemu error"
 
 
 # ---- codec -----------------------------------------------------------------
@@ -390,6 +353,14 @@ def _faulty_step(fault: str | None, seq: int, x: Sequence[int]) -> bytearray:
     return frame
 
 
+def _check_step(x: Sequence[int], nx: int, fault: str | None) -> None:
+    """ValueError for a state of the wrong length or an unknown fault (see :data:`FAULTS`)."""
+    if len(x) != nx:
+        raise ValueError(f"expected {nx} state values, got {len(x)}")
+    if fault is not None and fault not in FAULTS:
+        raise ValueError(f"fault must be one of {sorted(FAULTS)}, got {fault!r}")
+
+
 def _checked(xs: Iterable[Sequence[int]], nx: int) -> list[Sequence[int]]:
     rows = list(xs)
     for r in rows:
@@ -467,7 +438,7 @@ class PilProtocol:
     Parameters
     ----------
     transport : Transport
-        The byte link (:class:`QemuTransport`, or any object with its
+        The byte link (:class:`tpgen.target.links.QemuTransport`, or any object with its
         ``send``, ``recv`` and ``close``).
     timeout : float
         Seconds to wait for each reply before declaring the frame lost.
@@ -571,11 +542,7 @@ class PilProtocol:
             ``x`` has the wrong length or a value outside int32, or
             ``fault`` is unknown (the link stays up).
         """
-        info = self._ready()
-        if len(x) != info.nx:
-            raise ValueError(f"expected {info.nx} state values, got {len(x)}")
-        if fault is not None and fault not in FAULTS:
-            raise ValueError(f"fault must be one of {sorted(FAULTS)}, got {fault!r}")
+        _check_step(x, self._ready().nx, fault)
         seq = self._seq
         frame = _faulty_step(fault, seq, x)
         t0 = time.perf_counter()
@@ -768,587 +735,3 @@ class PilProtocol:
         if problem is not None:
             self._fail(problem)
         return struct.unpack("<i", payload)[0]
-
-
-# ---- process safety net ----------------------------------------------------------
-_LIVE: "weakref.WeakSet[QemuTransport]" = weakref.WeakSet()
-_SIGNALS_INSTALLED = False
-
-
-def _cleanup_all() -> None:
-    for t in list(_LIVE):
-        t.close()
-
-
-atexit.register(_cleanup_all)
-
-
-def _on_signal(signum: int, frame: FrameType | None) -> None:  # pragma: no cover
-    _cleanup_all()
-    signal.signal(signum, signal.SIG_DFL)
-    os.kill(os.getpid(), signum)
-
-
-def _install_signal_handlers() -> None:
-    global _SIGNALS_INSTALLED
-    if _SIGNALS_INSTALLED or threading.current_thread() is not threading.main_thread():
-        return
-    _SIGNALS_INSTALLED = True
-    for sig in (signal.SIGTERM, getattr(signal, "SIGHUP", None)):
-        if sig is not None and signal.getsignal(sig) in (signal.SIG_DFL, None):
-            signal.signal(sig, _on_signal)
-
-
-if sys.platform.startswith("linux"):
-    try:
-        _prctl = ctypes.CDLL(None, use_errno=True).prctl
-    except (OSError, AttributeError):  # pragma: no cover
-        _prctl = None
-else:  # pragma: no cover
-    _prctl = None
-
-
-def _make_preexec(parent_pid: int) -> Callable[[], None]:
-    def _preexec() -> None:
-        if _prctl is not None:
-            _prctl(1, int(signal.SIGKILL))  # PR_SET_PDEATHSIG: die with the parent
-            if os.getppid() != parent_pid:
-                os._exit(1)
-
-    return _preexec
-
-
-def _terminate_group(proc: subprocess.Popen) -> None:
-    """SIGTERM the process group of ``proc``, then SIGKILL it if it lingers."""
-    for sig, wait in ((signal.SIGTERM, 1.0), (signal.SIGKILL, 5.0)):
-        try:
-            os.killpg(proc.pid, sig)
-        except (ProcessLookupError, PermissionError):
-            return
-        try:
-            proc.wait(timeout=wait)
-            return
-        except subprocess.TimeoutExpired:
-            continue
-
-
-def _first_line_of(log: IO[bytes] | None, n: int = 300) -> str:
-    """qemu's own message (its first line, e.g. 'qemu: fatal: Lockup ...'), ready to append."""
-    try:
-        log.seek(0)
-        data = log.read().decode("utf-8", "replace").strip()
-    except (OSError, ValueError, AttributeError):
-        return ""
-    if not data:
-        return ""
-    lines = data.splitlines()
-    first = lines[0][:n]
-    if len(lines) == 1:
-        return f"; qemu said: {first}"
-    return f"; qemu said: {first} [... {len(lines) - 1} more lines]"
-
-
-# ---- qemu transport ---------------------------------------------------------------
-class QemuTransport:
-    """qemu running a firmware image, with its UART0 carried over a local TCP socket.
-
-    qemu runs in its own process group; :meth:`close` terminates the group
-    (SIGTERM, then SIGKILL), and so do an error while starting, interpreter
-    exit, SIGTERM/SIGHUP and, through ``PR_SET_PDEATHSIG``, the death of
-    this process.
-
-    Parameters
-    ----------
-    elf : path-like
-        Firmware image.
-    qemu : str
-        qemu executable.
-    machine : str
-        qemu machine (``mps2-an386``: Cortex-M4).
-    extra_args : sequence of str
-        Additional qemu arguments.
-
-    Attributes
-    ----------
-    exit_code : int or None
-        qemu's exit status once it exited on its own (the firmware's, through
-        semihosting); None while running or when it had to be terminated.
-    killed : bool
-        True if qemu had to be terminated.
-    """
-
-    def __init__(self, elf: str | os.PathLike[str], *, qemu: str = "qemu-system-arm",
-                 machine: str = "mps2-an386", extra_args: Sequence[str] = ()) -> None:
-        self.elf = Path(elf)
-        self.qemu = qemu
-        self.machine = machine
-        self.extra_args = list(extra_args)
-        self.exit_code: int | None = None
-        self.killed = False
-        self._proc: subprocess.Popen | None = None
-        self._sock: socket.socket | None = None
-        self._log: IO[bytes] | None = None
-
-    @property
-    def pid(self) -> int | None:
-        """Process id of qemu (also its process-group id), or None."""
-        return self._proc.pid if self._proc is not None else None
-
-    @property
-    def alive(self) -> bool:
-        """True while qemu is running."""
-        return self._proc is not None and self._proc.poll() is None
-
-    def command(self, port: int) -> list[str]:
-        """The qemu command line, UART0 connecting to ``127.0.0.1:port``.
-
-        The socket chardev sits in a mux (it buffers received bytes for the
-        UART) whose escape character is disabled (``-echr 256``: frames carry
-        0x01, Ctrl-A); semihosting makes qemu's exit status the firmware's.
-
-        Parameters
-        ----------
-        port : int
-            Local TCP port this process listens on.
-
-        Returns
-        -------
-        list of str
-        """
-        return [
-            self.qemu, "-M", self.machine, "-nographic", "-monitor", "none",
-            "-semihosting-config", "enable=on,target=native",
-            "-chardev", f"socket,id=pil,host=127.0.0.1,port={port},nodelay=on,mux=on",
-            "-echr", "256",
-            "-serial", "chardev:pil",
-            *self.extra_args,
-            "-kernel", str(self.elf),
-        ]
-
-    def open(self, connect_timeout: float) -> "QemuTransport":
-        """Start qemu and accept its UART0 connection.
-
-        Parameters
-        ----------
-        connect_timeout : float
-            Seconds to wait for qemu to connect.
-
-        Returns
-        -------
-        QemuTransport
-            ``self``.
-
-        Raises
-        ------
-        PilError
-            Already started, or qemu exited or did not connect in time (qemu
-            is then gone).
-        """
-        if self._proc is not None:
-            raise PilError("qemu already started")
-        with socket.create_server(("127.0.0.1", 0), backlog=1) as lsock:
-            try:
-                self._spawn(lsock.getsockname()[1])
-                self._sock = self._accept(lsock, connect_timeout)
-            except BaseException:
-                self.close()
-                raise
-        return self
-
-    def send(self, data: bytes | bytearray) -> None:
-        """Send all of ``data`` to UART0.
-
-        Parameters
-        ----------
-        data : bytes-like
-
-        Raises
-        ------
-        LinkError
-            The socket failed or qemu exited.
-        """
-        if self._sock is None:
-            raise LinkError("send failed (link closed)")
-        try:
-            self._sock.sendall(data)
-        except OSError as exc:
-            raise self._link_error(f"send failed ({exc})") from exc
-
-    def recv(self, n: int, deadline: float) -> bytes:
-        """Bytes from UART0 (:meth:`Transport.recv`).
-
-        Parameters
-        ----------
-        n, deadline
-            Most bytes to return; the ``time.monotonic()`` to give up at.
-
-        Returns
-        -------
-        bytes
-            1 to ``n`` bytes, or ``b""`` at the deadline.
-
-        Raises
-        ------
-        LinkError
-            The connection closed or failed (says how qemu exited, if it did).
-        """
-        if self._sock is None:
-            raise LinkError("receive failed (link closed)")
-        left = deadline - time.monotonic()
-        if left <= 0:
-            return b""
-        self._sock.settimeout(left)
-        try:
-            chunk = self._sock.recv(n)
-        except socket.timeout:
-            return b""
-        except OSError as exc:
-            raise self._link_error(f"receive failed ({exc})") from exc
-        if not chunk:
-            raise self._link_error("UART connection closed")
-        return chunk
-
-    def wait(self, timeout: float) -> bool:
-        """Wait for qemu to exit on its own (after the firmware's semihosting exit).
-
-        Parameters
-        ----------
-        timeout : float
-            Seconds.
-
-        Returns
-        -------
-        bool
-            True if qemu is not running (any more).
-        """
-        if self._proc is None:
-            return True
-        try:
-            self._proc.wait(timeout=timeout)
-        except subprocess.TimeoutExpired:
-            return False
-        return True
-
-    def close(self) -> None:
-        """Terminate qemu's process group if it still runs (else keep its exit
-        status in :attr:`exit_code`) and close the socket; idempotent."""
-        self._end_process()
-        if self._sock is not None:
-            with contextlib.suppress(OSError):
-                self._sock.close()
-            self._sock = None
-        if self._log is not None and not self.alive:
-            with contextlib.suppress(OSError):
-                self._log.close()
-            self._log = None
-        _LIVE.discard(self)
-
-    def __del__(self) -> None:  # pragma: no cover - best effort
-        with contextlib.suppress(Exception):
-            self.close()
-
-    # -- internals -----------------------------------------------------------------
-    def _end_process(self) -> None:
-        """Terminate qemu if it runs; if it exited on its own, keep its status."""
-        p = self._proc
-        if p is None:
-            return
-        if p.poll() is None:
-            self.killed = True
-            _terminate_group(p)
-        elif not self.killed:
-            self.exit_code = p.returncode  # the firmware's semihosting status
-
-    def _spawn(self, port: int) -> None:
-        """Start qemu in its own process group, its output into a log file."""
-        self._log = tempfile.TemporaryFile(prefix="tpgen-qemu-")
-        self._proc = subprocess.Popen(
-            self.command(port), stdin=subprocess.DEVNULL, stdout=self._log,
-            stderr=subprocess.STDOUT, start_new_session=True,
-            preexec_fn=_make_preexec(os.getpid()), close_fds=True)
-        _LIVE.add(self)
-        _install_signal_handlers()
-
-    def _accept(self, lsock: socket.socket, timeout: float) -> socket.socket:
-        """qemu's UART0 connection; PilError if qemu exits or does not connect in time."""
-        deadline = time.monotonic() + timeout
-        lsock.settimeout(0.05)
-        while True:
-            try:
-                conn, _ = lsock.accept()
-            except socket.timeout:
-                if self._proc.poll() is not None:
-                    rc = self._proc.returncode
-                    raise PilError(f"qemu exited with status {rc} "
-                                   f"({_describe_exit(rc, firmware_ran=False)}) "
-                                   f"before connecting UART0{_first_line_of(self._log)}")
-                if time.monotonic() > deadline:
-                    raise PilError(f"qemu did not connect UART0 within {timeout} s")
-                continue
-            conn.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
-            return conn
-
-    def _link_error(self, reason: str) -> LinkError:
-        """A LinkError for ``reason``, saying how qemu exited if it did (waits 0.5 s)."""
-        if self.wait(0.5) and self._proc is not None:
-            rc = self._proc.returncode
-            return LinkError(reason, exited=f"qemu exited with status {rc} "
-                                            f"({_describe_exit(rc)})",
-                             log=_first_line_of(self._log))
-        return LinkError(reason)
-
-
-# ---- session ------------------------------------------------------------------------
-class PilSession:
-    """A processor-in-the-loop session with the firmware running in qemu.
-
-    A :class:`QemuTransport` (qemu and its UART socket) and a
-    :class:`PilProtocol` (the frames) over it.
-
-    Parameters
-    ----------
-    image : FirmwareImage or path-like
-        Image built with ``hal="pil"``, or the path of its ``.elf`` (the
-        name and NX then come from the firmware's HELLO frame).
-    timeout : float
-        Seconds to wait for each reply before declaring the frame lost.
-    startup_timeout : float
-        Seconds to wait for qemu to connect and the firmware to say HELLO.
-    qemu, machine, extra_args
-        qemu executable, machine and more arguments (:class:`QemuTransport`).
-
-    Attributes
-    ----------
-    info : TargetInfo or None
-        The firmware's HELLO, once started.
-    transport : QemuTransport
-        qemu and its socket (started by :meth:`start`).
-    protocol : PilProtocol
-        The frame protocol over it.
-
-    Examples
-    --------
-    >>> with PilSession(image, timeout=1.0) as s:       # doctest: +SKIP
-    ...     u = s.step([x0, x1, x2])
-    ...     print(s.steps_per_second)
-    """
-
-    def __init__(
-        self,
-        image: FirmwareImage | str | os.PathLike[str],
-        *,
-        timeout: float = 2.0,
-        startup_timeout: float = 15.0,
-        qemu: str = "qemu-system-arm",
-        machine: str = "mps2-an386",
-        extra_args: Sequence[str] = (),
-    ) -> None:
-        if isinstance(image, FirmwareImage):
-            if image.hal != "pil":
-                raise ValueError(f"PIL needs an image built with hal='pil', not {image.hal!r}")
-            self.elf = Path(image.elf)
-            self._want_nx: int | None = image.nx
-            self._want_name: str | None = image.name
-        else:
-            self.elf = Path(image)
-            self._want_nx = self._want_name = None
-        if not self.elf.is_file():
-            raise FileNotFoundError(f"firmware image {self.elf} not found")
-        if timeout <= 0 or startup_timeout <= 0:
-            raise ValueError("timeouts must be positive")
-        self.timeout = float(timeout)
-        self.startup_timeout = float(startup_timeout)
-        self.info: TargetInfo | None = None
-        self.transport = QemuTransport(self.elf, qemu=qemu, machine=machine,
-                                       extra_args=extra_args)
-        self.protocol = PilProtocol(self.transport, timeout=self.timeout)
-        self._closed = False
-
-    # -- public properties --------------------------------------------------
-    @property
-    def pid(self) -> int | None:
-        """Process id of qemu (also its process-group id), or None."""
-        return self.transport.pid
-
-    @property
-    def alive(self) -> bool:
-        """True while qemu is running."""
-        return self.transport.alive
-
-    @property
-    def exit_code(self) -> int | None:
-        """The firmware's exit status, reported through semihosting and returned by
-        qemu, once qemu has exited on its own: 0 clean stop, 1 frames were rejected,
-        3 HardFault, 4 unexpected interrupt.  None while running or when the session
-        had to kill qemu."""
-        return self.transport.exit_code
-
-    @property
-    def killed(self) -> bool:
-        """True if qemu had to be terminated (error, abort, missing exit)."""
-        return self.transport.killed
-
-    @property
-    def bye(self) -> tuple[int, int] | None:
-        """``(steps, rejected)`` counted by the firmware, from its BYE frame."""
-        return self.protocol.bye
-
-    @property
-    def nx(self) -> int:
-        """Number of state inputs of the firmware."""
-        if self.info is None:
-            raise PilError("session not started")
-        return self.info.nx
-
-    @property
-    def steps(self) -> int:
-        """Number of successful steps so far."""
-        return self.protocol.steps
-
-    @property
-    def steps_per_second(self) -> float:
-        """Successful steps per second of wall time spent in :meth:`step` / :meth:`run`."""
-        return self.protocol.steps_per_second
-
-    # -- lifecycle ------------------------------------------------------------
-    def __enter__(self) -> "PilSession":
-        return self.start()
-
-    def __exit__(self, exc_type: type[BaseException] | None, exc: BaseException | None,
-                 tb: TracebackType | None) -> None:
-        if exc_type is None:
-            self.close()
-        elif issubclass(exc_type, Exception) and self.protocol.in_sync:
-            # the link is in sync: a polite stop still collects the exit code
-            self.close(check=False, stop_timeout=min(self.timeout, 1.0))
-        else:
-            self.abort(f"aborted by {exc_type.__name__}")
-
-    def start(self) -> "PilSession":
-        """Start qemu, accept its UART connection and read the HELLO frame.
-
-        Returns
-        -------
-        PilSession
-            ``self``.
-
-        Raises
-        ------
-        TargetToolError
-            ``qemu-system-arm`` is missing.
-        PilError
-            qemu failed to start, did not connect, or the firmware's HELLO
-            is missing or disagrees with the image (NX, name, version).
-        """
-        if self.transport.pid is not None:
-            raise PilError("session already started")
-        require_tools(self.transport.qemu)
-        try:
-            self.transport.open(self.startup_timeout)
-        except BaseException as exc:
-            self.abort(str(exc) if isinstance(exc, PilError)
-                       else f"interrupted by {type(exc).__name__}")
-            raise
-        self.info = self.protocol.hello(self.startup_timeout, nx=self._want_nx,
-                                        name=self._want_name)
-        return self
-
-    def step(self, x: Sequence[int], *, fault: str | None = None) -> int:
-        """Run one control period on the target.
-
-        Parameters
-        ----------
-        x, fault
-            As :meth:`PilProtocol.step`; a fault shuts the session down.
-
-        Returns
-        -------
-        int
-            The controller output ``u`` (Q format of the output).
-
-        Raises
-        ------
-        PilError
-            As :meth:`PilProtocol.step` (also when qemu died, with its
-            status), or the session is not started.
-        """
-        return self._started().step(x, fault=fault)
-
-    def run(self, xs: Iterable[Sequence[int]], *, window: int = 4) -> list[int]:
-        """Run many steps, keeping up to ``window`` frames in flight.
-
-        Parameters
-        ----------
-        xs, window
-            As :meth:`PilProtocol.run`.
-
-        Returns
-        -------
-        list of int
-            ``u`` for each state vector, in order.
-        """
-        return self._started().run(xs, window=window)
-
-    def close(self, *, check: bool = True, stop_timeout: float | None = None) -> int | None:
-        """Send the STOP frame, wait for the firmware's semihosting exit.
-
-        Parameters
-        ----------
-        check : bool
-            Raise :class:`PilError` if the firmware did not stop cleanly
-            (BYE missing or a non-zero exit status).
-        stop_timeout : float, optional
-            Seconds to wait for BYE and for qemu to exit (default: the
-            step timeout, at least 2 s for the exit).
-
-        Returns
-        -------
-        int or None
-            qemu's exit status (see :attr:`exit_code`).
-
-        Raises
-        ------
-        PilError
-            With ``check``: no BYE, qemu did not exit, or a non-zero status.
-        """
-        if self._closed or self.protocol.failed is not None:
-            self._closed = True
-            self.transport.close()
-            return self.exit_code
-        self._closed = True
-        t = self.timeout if stop_timeout is None else stop_timeout
-        problem = self._stop(t) if self.alive and self.protocol.in_sync else None
-        self.protocol.close()
-        if check and problem is None and self.exit_code not in (0, None):
-            problem = (f"firmware exited with status {self.exit_code} "
-                       f"({_describe_exit(self.exit_code)})")
-        if check and problem is not None:
-            raise PilError(f"PIL close: {problem}")
-        return self.exit_code
-
-    def abort(self, reason: str = "aborted") -> None:
-        """Kill qemu now without the STOP handshake; the session is failed.
-
-        Parameters
-        ----------
-        reason : str
-            Why (repeated by every later call).
-        """
-        self.protocol.abort(reason)
-
-    # -- internals -----------------------------------------------------------
-    def _started(self) -> PilProtocol:
-        if self.info is None:
-            raise PilError("session not started (use `with PilSession(...)` or start())")
-        return self.protocol
-
-    def _stop(self, timeout: float) -> str | None:
-        """STOP, BYE and qemu's own exit; what went wrong (None: nothing)."""
-        problem = None
-        try:
-            self.protocol.stop(timeout)
-        except PilError as exc:
-            problem = str(exc)
-        if not self.transport.wait(max(timeout, 2.0)):
-            problem = problem or "qemu did not exit after STOP"
-        return problem

@@ -1,0 +1,409 @@
+"""target stage: the links (transports) that carry the PIL frames' bytes.
+
+:class:`QemuTransport` starts ``qemu-system-arm -M mps2-an386`` with a firmware
+image and carries the emulated UART0 over a TCP socket on 127.0.0.1.  qemu always
+runs in its own process group and is terminated (then killed) on close, on errors,
+on ``KeyboardInterrupt``, at interpreter exit, on SIGTERM/SIGHUP, and by the kernel
+if this process dies (``PR_SET_PDEATHSIG``).  :func:`describe_exit` says what
+qemu's exit status (the firmware's, through semihosting) means.
+
+A link implements :class:`tpgen.target.protocol.Transport` (``send``,
+``recv(n, deadline)``, ``close``) and raises
+:class:`tpgen.target.protocol.LinkError` when it is gone.
+"""
+
+from __future__ import annotations
+
+import atexit
+import contextlib
+import ctypes
+import os
+import signal
+import socket
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+import weakref
+from pathlib import Path
+from types import FrameType
+from typing import IO, Callable, Sequence
+
+from .protocol import (
+    FW_EXIT_HARDFAULT,
+    FW_EXIT_OK,
+    FW_EXIT_PROTOCOL_ERRORS,
+    FW_EXIT_UNEXPECTED_IRQ,
+    LinkError,
+    PilError,
+)
+
+__all__ = ["QemuTransport", "describe_exit"]
+
+# ---- qemu's exit status ------------------------------------------------------------
+_EXIT_MEANING = {
+    FW_EXIT_OK: "clean stop",
+    FW_EXIT_PROTOCOL_ERRORS: "stopped after rejecting frames",
+    FW_EXIT_HARDFAULT: "HardFault",
+    FW_EXIT_UNEXPECTED_IRQ: "unexpected interrupt",
+}
+
+
+def describe_exit(rc: int | None, *, firmware_ran: bool = True) -> str:
+    """What qemu's exit status means (the firmware's, through semihosting).
+
+    Parameters
+    ----------
+    rc : int or None
+        qemu's exit status (negative: killed by that signal; None: still running).
+    firmware_ran : bool
+        False when qemu ended before the firmware could run (its status is then
+        qemu's own, not a firmware exit code).
+
+    Returns
+    -------
+    str
+        ``"clean stop"``, ``"HardFault"``, ``"killed by SIGKILL"``, ``"qemu error"``, ...
+    """
+    if rc is None:
+        return "still running"
+    if rc < 0:
+        try:
+            return f"killed by {signal.Signals(-rc).name}"
+        except ValueError:
+            return f"killed by signal {-rc}"
+    return _EXIT_MEANING.get(rc, "qemu error") if firmware_ran else "qemu error"
+
+
+# ---- process safety net ----------------------------------------------------------
+_LIVE: "weakref.WeakSet[QemuTransport]" = weakref.WeakSet()
+_SIGNALS_INSTALLED = False
+
+
+def _cleanup_all() -> None:
+    for t in list(_LIVE):
+        t.close()
+
+
+atexit.register(_cleanup_all)
+
+
+def _on_signal(signum: int, frame: FrameType | None) -> None:  # pragma: no cover
+    _cleanup_all()
+    signal.signal(signum, signal.SIG_DFL)
+    os.kill(os.getpid(), signum)
+
+
+def _install_signal_handlers() -> None:
+    global _SIGNALS_INSTALLED
+    if _SIGNALS_INSTALLED or threading.current_thread() is not threading.main_thread():
+        return
+    _SIGNALS_INSTALLED = True
+    for sig in (signal.SIGTERM, getattr(signal, "SIGHUP", None)):
+        if sig is not None and signal.getsignal(sig) in (signal.SIG_DFL, None):
+            signal.signal(sig, _on_signal)
+
+
+if sys.platform.startswith("linux"):
+    try:
+        _prctl = ctypes.CDLL(None, use_errno=True).prctl
+    except (OSError, AttributeError):  # pragma: no cover
+        _prctl = None
+else:  # pragma: no cover
+    _prctl = None
+
+
+def _make_preexec(parent_pid: int) -> Callable[[], None]:
+    def _preexec() -> None:
+        if _prctl is not None:
+            _prctl(1, int(signal.SIGKILL))  # PR_SET_PDEATHSIG: die with the parent
+            if os.getppid() != parent_pid:
+                os._exit(1)
+
+    return _preexec
+
+
+def _terminate_group(proc: subprocess.Popen) -> None:
+    """SIGTERM the process group of ``proc``, then SIGKILL it if it lingers."""
+    for sig, wait in ((signal.SIGTERM, 1.0), (signal.SIGKILL, 5.0)):
+        try:
+            os.killpg(proc.pid, sig)
+        except (ProcessLookupError, PermissionError):
+            return
+        try:
+            proc.wait(timeout=wait)
+            return
+        except subprocess.TimeoutExpired:
+            continue
+
+
+def _first_line_of(log: IO[bytes] | None, n: int = 300) -> str:
+    """qemu's own message (its first line, e.g. 'qemu: fatal: Lockup ...'), ready to append."""
+    try:
+        log.seek(0)
+        data = log.read().decode("utf-8", "replace").strip()
+    except (OSError, ValueError, AttributeError):
+        return ""
+    if not data:
+        return ""
+    lines = data.splitlines()
+    first = lines[0][:n]
+    if len(lines) == 1:
+        return f"; qemu said: {first}"
+    return f"; qemu said: {first} [... {len(lines) - 1} more lines]"
+
+
+# ---- qemu transport ---------------------------------------------------------------
+class QemuTransport:
+    """qemu running a firmware image, with its UART0 carried over a local TCP socket.
+
+    qemu runs in its own process group; :meth:`close` terminates the group
+    (SIGTERM, then SIGKILL), and so do an error while starting, interpreter
+    exit, SIGTERM/SIGHUP and, through ``PR_SET_PDEATHSIG``, the death of
+    this process.
+
+    Parameters
+    ----------
+    elf : path-like
+        Firmware image.
+    qemu : str
+        qemu executable.
+    machine : str
+        qemu machine (``mps2-an386``: Cortex-M4).
+    extra_args : sequence of str
+        Additional qemu arguments.
+
+    Attributes
+    ----------
+    exit_code : int or None
+        qemu's exit status once it exited on its own (the firmware's, through
+        semihosting); None while running or when it had to be terminated.
+    killed : bool
+        True if qemu had to be terminated.
+    """
+
+    def __init__(self, elf: str | os.PathLike[str], *, qemu: str = "qemu-system-arm",
+                 machine: str = "mps2-an386", extra_args: Sequence[str] = ()) -> None:
+        self.elf = Path(elf)
+        self.qemu = qemu
+        self.machine = machine
+        self.extra_args = list(extra_args)
+        self.exit_code: int | None = None
+        self.killed = False
+        self._proc: subprocess.Popen | None = None
+        self._sock: socket.socket | None = None
+        self._log: IO[bytes] | None = None
+
+    @property
+    def pid(self) -> int | None:
+        """Process id of qemu (also its process-group id), or None."""
+        return self._proc.pid if self._proc is not None else None
+
+    @property
+    def alive(self) -> bool:
+        """True while qemu is running."""
+        return self._proc is not None and self._proc.poll() is None
+
+    def command(self, port: int) -> list[str]:
+        """The qemu command line, UART0 connecting to ``127.0.0.1:port``.
+
+        The socket chardev sits in a mux (it buffers received bytes for the
+        UART) whose escape character is disabled (``-echr 256``: frames carry
+        0x01, Ctrl-A); semihosting makes qemu's exit status the firmware's.
+
+        Parameters
+        ----------
+        port : int
+            Local TCP port this process listens on.
+
+        Returns
+        -------
+        list of str
+        """
+        return [
+            self.qemu, "-M", self.machine, "-nographic", "-monitor", "none",
+            "-semihosting-config", "enable=on,target=native",
+            "-chardev", f"socket,id=pil,host=127.0.0.1,port={port},nodelay=on,mux=on",
+            "-echr", "256",
+            "-serial", "chardev:pil",
+            *self.extra_args,
+            "-kernel", str(self.elf),
+        ]
+
+    def open(self, connect_timeout: float) -> "QemuTransport":
+        """Start qemu and accept its UART0 connection.
+
+        Parameters
+        ----------
+        connect_timeout : float
+            Seconds to wait for qemu to connect.
+
+        Returns
+        -------
+        QemuTransport
+            ``self``.
+
+        Raises
+        ------
+        PilError
+            Already started, or qemu exited or did not connect in time (qemu
+            is then gone).
+        """
+        if self._proc is not None:
+            raise PilError("qemu already started")
+        with socket.create_server(("127.0.0.1", 0), backlog=1) as lsock:
+            try:
+                self._spawn(lsock.getsockname()[1])
+                self._sock = self._accept(lsock, connect_timeout)
+            except BaseException:
+                self.close()
+                raise
+        return self
+
+    def send(self, data: bytes | bytearray) -> None:
+        """Send all of ``data`` to UART0.
+
+        Parameters
+        ----------
+        data : bytes-like
+
+        Raises
+        ------
+        LinkError
+            The socket failed or qemu exited.
+        """
+        if self._sock is None:
+            raise LinkError("send failed (link closed)")
+        try:
+            self._sock.sendall(data)
+        except OSError as exc:
+            raise self._link_error(f"send failed ({exc})") from exc
+
+    def recv(self, n: int, deadline: float) -> bytes:
+        """Bytes from UART0 (:meth:`tpgen.target.protocol.Transport.recv`).
+
+        Parameters
+        ----------
+        n, deadline
+            Most bytes to return; the ``time.monotonic()`` to give up at.
+
+        Returns
+        -------
+        bytes
+            1 to ``n`` bytes, or ``b""`` at the deadline.
+
+        Raises
+        ------
+        LinkError
+            The connection closed or failed (says how qemu exited, if it did).
+        """
+        if self._sock is None:
+            raise LinkError("receive failed (link closed)")
+        left = deadline - time.monotonic()
+        if left <= 0:
+            return b""
+        self._sock.settimeout(left)
+        try:
+            chunk = self._sock.recv(n)
+        except socket.timeout:
+            return b""
+        except OSError as exc:
+            raise self._link_error(f"receive failed ({exc})") from exc
+        if not chunk:
+            raise self._link_error("UART connection closed")
+        return chunk
+
+    def wait(self, timeout: float) -> bool:
+        """Wait for qemu to exit on its own (after the firmware's semihosting exit).
+
+        Parameters
+        ----------
+        timeout : float
+            Seconds.
+
+        Returns
+        -------
+        bool
+            True if qemu is not running (any more).
+        """
+        if self._proc is None:
+            return True
+        try:
+            self._proc.wait(timeout=timeout)
+        except subprocess.TimeoutExpired:
+            return False
+        return True
+
+    def close(self) -> None:
+        """Terminate qemu's process group if it still runs (else keep its exit
+        status in :attr:`exit_code`) and close the socket; idempotent."""
+        self._end_process()
+        if self._sock is not None:
+            with contextlib.suppress(OSError):
+                self._sock.close()
+            self._sock = None
+        if self._log is not None and not self.alive:
+            with contextlib.suppress(OSError):
+                self._log.close()
+            self._log = None
+        _LIVE.discard(self)
+
+    def __del__(self) -> None:  # pragma: no cover - best effort
+        with contextlib.suppress(Exception):
+            self.close()
+
+    # -- internals -----------------------------------------------------------------
+    def _end_process(self) -> None:
+        """Terminate qemu if it runs; if it exited on its own, keep its status."""
+        p = self._proc
+        if p is None:
+            return
+        if p.poll() is None:
+            self.killed = True
+            _terminate_group(p)
+        elif not self.killed:
+            self.exit_code = p.returncode  # the firmware's semihosting status
+
+    def _spawn(self, port: int) -> None:
+        """Start qemu in its own process group, its output into a log file."""
+        self._log = tempfile.TemporaryFile(prefix="tpgen-qemu-")
+        self._proc = subprocess.Popen(
+            self.command(port), stdin=subprocess.DEVNULL, stdout=self._log,
+            stderr=subprocess.STDOUT, start_new_session=True,
+            preexec_fn=_make_preexec(os.getpid()), close_fds=True)
+        _LIVE.add(self)
+        _install_signal_handlers()
+
+    def _accept(self, lsock: socket.socket, timeout: float) -> socket.socket:
+        """qemu's UART0 connection; PilError if qemu exits or does not connect in time."""
+        deadline = time.monotonic() + timeout
+        lsock.settimeout(0.05)
+        while True:
+            try:
+                conn, _ = lsock.accept()
+            except socket.timeout:
+                if self._proc.poll() is not None:
+                    raise self._exited_before_connecting()
+                if time.monotonic() > deadline:
+                    raise PilError(f"qemu did not connect UART0 within {timeout} s")
+                continue
+            conn.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+            return conn
+
+    def _exited_before_connecting(self) -> PilError:
+        """The PilError for a qemu that exited before it connected UART0 (its status
+        is qemu's own: the firmware never ran)."""
+        rc = self._proc.returncode
+        return PilError(f"qemu exited with status {rc} "
+                        f"({describe_exit(rc, firmware_ran=False)}) "
+                        f"before connecting UART0{_first_line_of(self._log)}")
+
+    def _link_error(self, reason: str) -> LinkError:
+        """A LinkError for ``reason``, saying how qemu exited if it did (waits 0.5 s)."""
+        if self.wait(0.5) and self._proc is not None:
+            rc = self._proc.returncode
+            return LinkError(reason, exited=f"qemu exited with status {rc} "
+                                            f"({describe_exit(rc)})",
+                             log=_first_line_of(self._log))
+        return LinkError(reason)
