@@ -370,27 +370,63 @@ def build_firmware(
     ValueError, FileNotFoundError
         Bad arguments or module directory.
     """
+    spec = _checked_module(module_dir, hal, tick_limit)
+    _require_arm_build_tools()
+    src = firmware_source_dir()
+    bdir = _prepare_build_dir(build_dir, spec, src)
+    _write_glue_header(bdir, spec)
+    if semihosting is None:
+        semihosting = hal == "pil" or tick_limit is not None
+    cmd = _make_command(src, bdir, spec, hal=hal, tick_limit=tick_limit,
+                        semihosting=semihosting, extra_cflags=extra_cflags, jobs=jobs)
+    outs = _run_make(cmd, bdir / f"{spec.name}_fw")
+    floats = _float_link_check(outs["elf"], allow_float)
+    return _firmware_image(spec, hal, outs, bdir, floats)
+
+
+def _checked_module(module_dir: str | os.PathLike, hal: str,
+                    tick_limit: int | None) -> Module:
+    """The controller module to build, once the build arguments are valid.
+
+    Raises ValueError for an unknown ``hal`` or a ``tick_limit`` that is not a
+    positive integer, and whatever :meth:`Module.from_dir` raises for the module.
+    """
     if hal not in HALS:
         raise ValueError(f"hal must be one of {sorted(HALS)}, got {hal!r}")
     if tick_limit is not None and (int(tick_limit) != tick_limit or tick_limit < 1):
         raise ValueError(f"tick_limit must be a positive integer, got {tick_limit!r}")
-    spec = Module.from_dir(module_dir)
-    _require_arm_build_tools()
-    src = firmware_source_dir()
+    return Module.from_dir(module_dir)
+
+
+def _prepare_build_dir(build_dir: str | os.PathLike, spec: Module, src: Path) -> Path:
+    """The build directory, resolved and created; FirmwareBuildError when it, the
+    module's or the firmware sources' path holds whitespace (make cannot take it)."""
     bdir = Path(build_dir).resolve()
     bdir.mkdir(parents=True, exist_ok=True)
     for p in (bdir, spec.dir, src):
         if any(ch.isspace() for ch in str(p)):
             raise FirmwareBuildError(f"path with whitespace not supported by make: {p}")
+    return bdir
 
+
+def _write_glue_header(bdir: Path, spec: Module) -> None:
+    """Render ``tpgen_glue.h`` into ``bdir``; rewrite it only when its text changed
+    (an unchanged file keeps its time stamp, so make rebuilds nothing)."""
     glue = bdir / "tpgen_glue.h"
     text = render_glue_header(spec)
     if not glue.is_file() or glue.read_text() != text:
         glue.write_text(text)
 
-    if semihosting is None:
-        semihosting = hal == "pil" or tick_limit is not None
-    cmd = [
+
+def _make_command(src: Path, bdir: Path, spec: Module, *, hal: str, tick_limit: int | None,
+                  semihosting: bool, extra_cflags: Iterable[str],
+                  jobs: int | None) -> list[str]:
+    """The ``make`` command line that compiles and links the image in ``bdir``.
+
+    ``ALLOW_FLOAT=1``: the Makefile's float check only reports; the image is refused
+    afterwards, by :func:`_float_link_check`, which names the symbols.
+    """
+    return [
         "make", "--no-print-directory", "-f", str(src / "Makefile"), "-C", str(bdir),
         f"-j{jobs or os.cpu_count() or 1}",
         f"NAME={spec.name}", f"MODULE_DIR={spec.dir}", f"GLUE_DIR={bdir}",
@@ -399,25 +435,44 @@ def build_firmware(
         f"CPU_FLAGS={' '.join(TARGET_CPU_FLAGS)}", f"OPT={TARGET_OPT}",
         f"EXTRA_CFLAGS={' '.join(extra_cflags)}", "ALLOW_FLOAT=1", "all",
     ]
+
+
+def _run_make(cmd: list[str], stem: Path) -> dict[str, Path]:
+    """Run the build; the outputs ``stem.{elf,bin,hex,map}`` by extension.
+
+    Raises FirmwareBuildError (the compiler's first error, the log and the command)
+    when make fails or an output is missing.
+    """
     proc = subprocess.run(cmd, capture_output=True, text=True)
     log = proc.stdout + proc.stderr
     if proc.returncode != 0:
         raise FirmwareBuildError(f"firmware build failed: {_first_error_line(proc.stderr or log)}",
                                  log=log, command=cmd)
-    stem = bdir / f"{spec.name}_fw"
     outs = {ext: stem.with_suffix(f".{ext}") for ext in ("elf", "bin", "hex", "map")}
     for p in outs.values():
         if not p.is_file():
             raise FirmwareBuildError(f"firmware build produced no {p.name}", log=log, command=cmd)
+    return outs
 
-    floats = check_no_float(outs["elf"])
+
+def _float_link_check(elf: Path, allow_float: bool) -> list[str]:
+    """The floating-point symbols linked into ``elf``; FloatLinkedError if there are
+    any and ``allow_float`` is false."""
+    floats = check_no_float(elf)
     if floats and not allow_float:
         raise FloatLinkedError(
-            f"floating point linked into {outs['elf'].name}: {', '.join(floats)}", floats)
-    sizes = image_size(outs["elf"])
-    sstack, estack = _symbol_value(outs["elf"], "_sstack"), _symbol_value(outs["elf"], "_estack")
+            f"floating point linked into {elf.name}: {', '.join(floats)}", floats)
+    return floats
+
+
+def _firmware_image(spec: Module, hal: str, outs: dict[str, Path], bdir: Path,
+                    floats: list[str]) -> FirmwareImage:
+    """The built image's record: its outputs, footprint and reserved stack."""
+    elf = outs["elf"]
+    sizes = image_size(elf)
+    sstack, estack = _symbol_value(elf, "_sstack"), _symbol_value(elf, "_estack")
     return FirmwareImage(
-        name=spec.name, nx=spec.nx, hal=hal, elf=outs["elf"], bin=outs["bin"], hex=outs["hex"],
+        name=spec.name, nx=spec.nx, hal=hal, elf=elf, bin=outs["bin"], hex=outs["hex"],
         map=outs["map"], flash_bytes=sizes["flash"], ram_bytes=sizes["ram"],
         stack_bytes=(estack - sstack) if sstack is not None and estack is not None else 0,
         sample_time_s=spec.sample_time_s, build_dir=bdir, module_dir=spec.dir,
