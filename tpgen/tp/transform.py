@@ -169,6 +169,26 @@ def transform(S: Callable, domain: Sequence, grid: Sequence[int] | int, *,
     TransformError
         On a bad argument (names it) or when S returns non-finite values.
     """
+    dom, sizes, keeps, tol = _check_args(domain, grid, keep, tol, hull)
+    if vectorized is None:
+        vectorized = bool(getattr(S, "vectorized", False))
+    grids = [np.linspace(a, b, I) for (a, b), I in zip(dom, sizes)]
+    sampler = _Sampler(S, grids, vectorized)
+    blocks, shape = _sample(sampler, sizes, depends, seed)
+    sv, bases = _hosvd(blocks, sizes, shape, keeps, tol)
+    Ws, vertices = _hull_vertices(_core(blocks, bases, sizes, shape), bases, hull)
+    model = TPModel(domain=[tuple(d) for d in dom], grid=grids, singular_values=sv,
+                    ranks=tuple(b.shape[1] for b in bases), hull=hull, vertices=vertices,
+                    grid_weights=Ws, bases=bases, evaluations=sampler.count)
+    model.error = _error(S, model, vectorized, error_points, seed)
+    return model
+
+
+def _check_args(domain: Sequence, grid: Sequence[int] | int,
+                keep: int | Sequence[int] | None, tol: float | None,
+                hull: str) -> tuple[list, list[int], list[int] | None, float]:
+    """The checked domain, points per mode, ranks to keep (None: by ``tol``) and ``tol``
+    (default 1e-10); TransformError naming the first bad argument."""
     dom = _check_domain(domain)
     N = len(dom)
     sizes = _check_grid(grid, N)
@@ -182,24 +202,39 @@ def transform(S: Callable, domain: Sequence, grid: Sequence[int] | int, *,
     if hull not in HULL_KINDS:
         raise TransformError("hull", f"unknown hull {hull!r}; expected one of "
                              f"{', '.join(HULL_KINDS)}")
-    if vectorized is None:
-        vectorized = bool(getattr(S, "vectorized", False))
-    grids = [np.linspace(a, b, I) for (a, b), I in zip(dom, sizes)]
+    return dom, sizes, keeps, tol
 
-    sampler = _Sampler(S, grids, vectorized)
-    base = tuple(0 for _ in range(N))
+
+def _sample(sampler: _Sampler, sizes: list[int], depends: dict | None,
+            seed: int) -> tuple[list, tuple[int, int]]:
+    """Step 1, sampling: S at the first grid point (its shape), the parameters each
+    element depends on (``depends``, else ``S.depends``, else probed), and the
+    element samples grouped by dependency (:func:`_sample_blocks`).
+
+    Returns ``(blocks, shape)``.
+    """
+    base = tuple(0 for _ in range(len(sizes)))
     S0 = sampler.eval_indices(np.array([base]))[0]
     if S0.ndim != 2:
         raise TransformError("S", f"must return a 2-D array, got shape {S0.shape}")
     shape = S0.shape
     if depends is None:
-        depends = getattr(S, "depends", None)
-    deps = (_check_depends(depends, shape, N) if depends is not None
+        depends = getattr(sampler.S, "depends", None)
+    deps = (_check_depends(depends, shape, len(sizes)) if depends is not None
             else _probe_depends(sampler, sizes, shape, seed))
+    return _sample_blocks(sampler, deps, sizes, shape, S0), shape
 
-    blocks = _sample_blocks(sampler, deps, sizes, shape, S0)
+
+def _hosvd(blocks: list, sizes: list[int], shape: tuple[int, int],
+           keeps: list[int] | None, tol: float) -> tuple[list[np.ndarray], list[np.ndarray]]:
+    """Step 2, HOSVD: per mode n the singular values of the mode-n unfolding (padded
+    with the structural zeros to its full count) and the kept left singular vectors
+    :math:`U_n`, signs fixed.
+
+    Returns ``(singular_values, bases)``.
+    """
     sv, bases = [], []
-    for n in range(N):
+    for n in range(len(sizes)):
         F = _mode_factor(blocks, n, sizes)
         U, s, _ = np.linalg.svd(F, full_matrices=False)
         full_len = min(sizes[n], math.prod(sizes) // sizes[n] * shape[0] * shape[1])
@@ -208,20 +243,24 @@ def transform(S: Callable, domain: Sequence, grid: Sequence[int] | int, *,
         sv.append(s_full)
         r = _rank(s, keeps[n] if keeps else None, tol, n)
         bases.append(_fix_signs(U[:, :r]))
-    ranks = tuple(b.shape[1] for b in bases)
+    return sv, bases
 
-    core = _core(blocks, bases, sizes, shape)
+
+def _hull_vertices(core: np.ndarray, bases: list[np.ndarray],
+                   hull: str) -> tuple[list[np.ndarray], np.ndarray]:
+    """Step 3, hull: the convex weights :math:`W_n` of every basis and, with
+    :math:`U_n = W_n T_n`, the vertices :math:`\\mathcal{C} \\times_1 T_1 \\cdots
+    \\times_N T_N`.
+
+    Returns ``(weights, vertices)``.
+    """
     Ws, vertices = [], core
     for n, U in enumerate(bases):
         W = hull_weights(U, hull)
         T = np.linalg.lstsq(W, U, rcond=None)[0]            # U = W T
         vertices = np.moveaxis(np.tensordot(T, vertices, axes=([1], [n])), 0, n)
         Ws.append(W)
-    model = TPModel(domain=[tuple(d) for d in dom], grid=grids, singular_values=sv,
-                    ranks=ranks, hull=hull, vertices=vertices, grid_weights=Ws,
-                    bases=bases, evaluations=sampler.count)
-    model.error = _error(S, model, vectorized, error_points, seed)
-    return model
+    return Ws, vertices
 
 
 # -- sampling --------------------------------------------------------------------------
