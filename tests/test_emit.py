@@ -41,7 +41,9 @@ def test_emit_writes_module_and_manifest(cli, tmp_path):
 def test_default_output_dir(cli, tmp_path):
     r = cli("emit", "--target", "host", cwd=tmp_path)
     assert r.returncode == 0, r.stderr
-    assert (tmp_path / "build" / "dc_servo" / "dc_servo.c").is_file()
+    # the host variant has its own folder: it cannot land on the dsp module's
+    assert (tmp_path / "build" / "dc_servo_host" / "dc_servo.c").is_file()
+    assert not (tmp_path / "build" / "dc_servo").exists()
 
 
 def test_byte_identical_across_processes_and_folders(cli, tmp_path):
@@ -94,24 +96,16 @@ def test_non_convex_hull_is_refused_for_design_and_emit(cli, tmp_path):
 
 
 def test_write_failure_midway_leaves_old_files(tmp_path, monkeypatch):
+    """A full disk while staging the second file (injected ENOSPC): the old module
+    stays, nothing staged is left."""
     out = tmp_path / "m"
-    files = {"a.c": b"new a", "a.h": b"new h"}
-    emit_files(out, {"a.c": b"old a", "a.h": b"old h"},
-               {"generator": "tpgen", "files": {"a.c": hashlib.sha256(b"old a").hexdigest(),
-                                                "a.h": hashlib.sha256(b"old h").hexdigest()}})
-    import builtins
-    real_open = builtins.open
-    calls = {"n": 0}
-
-    def failing_open(path, *a, **k):
-        if str(path).endswith(".tpgen-tmp"):
-            calls["n"] += 1
-            if calls["n"] == 2:
-                raise OSError(28, "No space left on device")
-        return real_open(path, *a, **k)
-    monkeypatch.setattr(builtins, "open", failing_open)
+    old = {"a.c": b"old a", "a.h": b"old h"}
+    emit_files(out, old, {"generator": "tpgen", "name": "a", "target": "dsp",
+                          "files": {n: hashlib.sha256(b).hexdigest() for n, b in old.items()}})
+    monkeypatch.setenv("TPGEN_FAILPOINTS", "emit.write#2=enospc")
     with pytest.raises(EmitError, match="No space"):
-        emit_files(out, files, {"generator": "tpgen", "files": {}})
-    monkeypatch.setattr(builtins, "open", real_open)
+        emit_files(out, {"a.c": b"new a", "a.h": b"new h"},
+                   {"generator": "tpgen", "name": "a", "target": "dsp", "files": {}})
+    monkeypatch.delenv("TPGEN_FAILPOINTS")
     assert (out / "a.c").read_bytes() == b"old a" and (out / "a.h").read_bytes() == b"old h"
     assert sorted(p.name for p in out.iterdir()) == ["a.c", "a.h", "manifest.json"]

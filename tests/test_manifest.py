@@ -6,7 +6,7 @@ from pathlib import Path
 
 import pytest
 
-from tpgen.codegen.manifest import Module, ModuleError, Signal
+from tpgen.codegen.manifest import Module, ModuleError, Signal, seal
 
 FIXTURE = Path(__file__).parent / "fixtures" / "pilmod"
 
@@ -54,6 +54,7 @@ def test_an_edited_file_is_refused(copy_of, cli):
     (lambda d: _edit(d, inputs=[]), "inputs"),
     (lambda d: _edit(d, name="dc-servo"), "C identifier"),
     (lambda d: _edit(d, files=["dc_servo.c"]), "'files'"),
+    (lambda d: _edit(d, files={"../x/dc_servo.c": "0" * 64}), "own folder"),
     (lambda d: _edit_plan(d, lambda p: p.pop("G")), "'plan' is malformed"),
     (lambda d: _edit_plan(d, lambda p: p["luts"][0]["segments"][0].pop("mul")),
      "'plan' is malformed"),
@@ -68,7 +69,7 @@ def test_malformed_modules_are_one_error(copy_of, damage, match):
 def _edit_plan(d, change):
     m = json.loads((d / "manifest.json").read_text())
     change(m["plan"])
-    (d / "manifest.json").write_text(json.dumps(m))
+    (d / "manifest.json").write_text(json.dumps(seal(m)))
 
 
 def test_a_malformed_plan_is_one_line_and_exit_2(copy_of, cli):
@@ -79,9 +80,28 @@ def test_a_malformed_plan_is_one_line_and_exit_2(copy_of, cli):
 
 
 def _edit(d, **changes):
+    """Change keys and reseal: what the field checks see (the seal is tested apart)."""
     m = json.loads((d / "manifest.json").read_text())
     m.update(changes)
-    (d / "manifest.json").write_text(json.dumps(m))
+    (d / "manifest.json").write_text(json.dumps(seal(m)))
+
+
+@pytest.mark.parametrize("change", [
+    lambda m: m["files"].update({"dc_servo.c": "0" * 64}),      # a wrong hash
+    lambda m: m.update(du_bound=1.0),                          # a loosened claim
+    lambda m: m["plan"]["luts"][0]["table"][3].__setitem__(0, 0),
+])
+def test_a_hand_edited_manifest_is_refused(copy_of, cli, change):
+    m = json.loads((copy_of / "manifest.json").read_text())
+    change(m)
+    (copy_of / "manifest.json").write_text(json.dumps(m))
+    with pytest.raises(ModuleError, match="manifest_sha256 does not match"):
+        Module.from_dir(copy_of)
+    for cmd in (("sil", copy_of, "--duration", "0.01"), ("pil", copy_of),
+                ("firmware", copy_of, "-o", copy_of.parent / "fw")):
+        r = cli(*cmd)
+        assert r.returncode == 2 and "does not match" in r.stderr, cmd
+        assert len(r.stderr.strip().splitlines()) == 1
 
 
 def test_target_is_checked(cli, tmp_path):

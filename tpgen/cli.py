@@ -79,9 +79,11 @@ def _parser() -> argparse.ArgumentParser:
                    help="dsp: fixed-point controller; host: the same in double; plant: "
                         "the nonlinear servo for HIL")
     p.add_argument("-o", "--output", metavar="DIR",
-                   help="output folder (default: build/<name>)")
+                   help="output folder (default: build/<name> for dsp, build/<name>_host, "
+                        "build/<name>_plant)")
     p.add_argument("--force", action="store_true",
-                   help="overwrite files tpgen did not write")
+                   help="overwrite files tpgen did not write, a hand-edited manifest, or "
+                        "another model's or target's module (whose files are removed)")
     p.add_argument("--require-certificate", action="store_true",
                    help="refuse a controller whose stability is not certified")
     p.add_argument("--json", action="store_true", help="print the manifest")
@@ -255,7 +257,7 @@ def _cmd_simulate(args) -> int:
         lines += [",".join(repr(float(v)) for v in (t, *x, u))
                   for t, x, u in zip(res.t, res.x, res.u)]
         try:
-            atomic_write_text(args.csv, "\n".join(lines) + "\n")
+            atomic_write_text(args.csv, "\n".join(lines) + "\n", key="--csv")
         except OSError as exc:
             raise InputError("--csv", f"cannot write {args.csv}: {exc.strerror}") from None
     s = res.summary()
@@ -283,7 +285,8 @@ def _cmd_emit(args) -> int:
                   f", manifest.json; RK4, {m['substeps']} substeps per "
                   f"{m['sample_time_s']:g} s sample")
         return 0
-    out = Path(args.output) if args.output else Path("build") / cfg.name
+    default = cfg.name if args.target == "dsp" else f"{cfg.name}_{args.target}"
+    out = Path(args.output) if args.output else Path("build") / default
     d = design_servo(cfg)
     cert = certify_servo(d)
     warnings = stability_gate(d, cert, require_certificate=args.require_certificate)

@@ -11,7 +11,7 @@ from __future__ import annotations
 from typing import Iterable
 
 __all__ = ["InputError", "ConfigError", "TransformError", "HullError", "DesignError",
-           "FixedPointError", "EmitError", "BuildError", "TargetToolError",
+           "FixedPointError", "OutputError", "EmitError", "BuildError", "TargetToolError",
            "FirmwareBuildError", "FloatLinkedError", "PilError"]
 
 
@@ -40,7 +40,12 @@ class FixedPointError(InputError):
     """The declared signal ranges admit no safe fixed-point plan."""
 
 
-class EmitError(InputError):
+class OutputError(InputError):
+    """An output cannot be written (a read-only or full file system, a folder where a
+    file goes, a lock held too long); the key is the option or path that names it."""
+
+
+class EmitError(OutputError):
     """Generated files cannot be written (foreign file in the way, bad directory)."""
 
 

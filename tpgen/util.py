@@ -1,29 +1,320 @@
-"""Shared helpers: atomic file writes (no half-written outputs)."""
+"""Shared helpers: the one way tpgen writes an output, so nothing is half-written.
+
+Every output goes through this module:
+
+* :func:`write_output` — one file (a CSV, a manifest annotation, a cache record): a
+  unique temporary name in the same folder, fsync, an atomic rename, fsync of the
+  folder. An existing symlink is written *through* (its target is replaced, the link
+  kept); a special file (a pipe, ``/dev/stdout``, ``/dev/null``, ``/dev/full``) is
+  written through, never replaced; a folder is refused.
+* :func:`publish_files` — several files of one folder that must change together (an
+  emitted module): under an exclusive lock on the folder, every file is staged under a
+  unique name and fsynced and the old files kept under a second name, then a journal
+  naming the renames is written atomically, the renames are done and the journal
+  removed. A run killed before the journal leaves the old files (its staged files are
+  removed by the next run); a run killed after it is rolled forward by the next writer
+  or reader (:func:`recover_folder`); a rename that fails puts the old files back.
+* :func:`folder_lock` — the lock (``flock`` on the folder itself: no lock file is left).
+
+Fault injection for the tests: ``TPGEN_FAILPOINTS="emit.rename#2=kill,write#1=enospc"``
+makes the n-th passage through a named point (:func:`failpoint`) kill the process
+(SIGKILL, as ``kill -9``) or raise the OSError of that name (enospc, erofs, eio).
+Unset, a failpoint costs one dictionary lookup.
+"""
 
 from __future__ import annotations
 
+import contextlib
+import errno
+import fcntl
+import json
 import os
+import shutil
+import signal
+import stat
 import tempfile
+import time
 from pathlib import Path
+from typing import Callable, Iterable, Iterator, Mapping
 
-__all__ = ["atomic_write_bytes", "atomic_write_text"]
+from .errors import OutputError
+
+__all__ = ["write_output", "atomic_write_bytes", "atomic_write_text", "publish_files",
+           "recover_folder", "interrupted", "folder_lock", "failpoint", "JOURNAL", "STAGED_SUFFIX"]
+
+JOURNAL = ".tpgen-switch.json"      # the renames of a module switch in progress
+STAGED_SUFFIX = ".tpgen-tmp"        # staged files: .<name>.<token>.tpgen-tmp
+LOCK_TIMEOUT_S = 120.0
+
+_ERRNO = {"enospc": errno.ENOSPC, "erofs": errno.EROFS, "eio": errno.EIO,
+          "eacces": errno.EACCES}
+_counts: dict[str, object] = {}
 
 
-def atomic_write_bytes(path: str | os.PathLike[str], data: bytes) -> None:
-    """Write through a temporary file in the same folder and rename over ``path``."""
-    path = Path(path)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+def failpoint(name: str) -> None:
+    """Fault injection point ``name`` (see the module docstring); no-op unless
+    ``TPGEN_FAILPOINTS`` names it."""
+    spec = os.environ.get("TPGEN_FAILPOINTS")
+    if not spec:
+        return
+    if _counts.get("\0spec") != spec:       # a new spec counts from zero
+        _counts.clear()
+        _counts["\0spec"] = spec
+    n = _counts[name] = _counts.get(name, 0) + 1
+    for item in spec.split(","):
+        where, _, action = item.strip().partition("=")
+        point, _, nth = where.partition("#")
+        if point != name or (nth and int(nth) != n):
+            continue
+        if action == "kill":
+            os.kill(os.getpid(), signal.SIGKILL)
+        code = _ERRNO.get(action, errno.EIO)
+        raise OSError(code, f"{os.strerror(code)} (injected at {name}#{n})")
+
+
+# -- one file ---------------------------------------------------------------------------
+
+def write_output(path: str | os.PathLike[str], data: bytes, *, key: str = "-o") -> None:
+    """Write ``data`` to ``path`` so that it is either the old or the new content.
+
+    Raises
+    ------
+    OutputError
+        ``path`` is a folder, or cannot be written (read-only, full, no permission):
+        one line naming ``key`` and the path.
+    """
+    p = Path(path)
+    if str(path) == "":
+        raise OutputError(key, "the output path is empty")
+    try:
+        st = os.stat(p)                    # follows symlinks: the target decides
+    except FileNotFoundError:
+        st = None
+    except OSError as exc:
+        raise OutputError(key, f"cannot write {p}: {exc.strerror}") from None
+    if st is not None and stat.S_ISDIR(st.st_mode):
+        raise OutputError(key, f"{p} is a folder, not a file")
+    try:
+        if st is not None and not stat.S_ISREG(st.st_mode):
+            _write_through(p, data)        # a pipe, a terminal, /dev/null, /dev/full
+        else:
+            _replace_atomically(p.resolve() if p.is_symlink() else p, data)
+    except OSError as exc:
+        raise OutputError(key, f"cannot write {p}: {exc.strerror or exc}") from None
+
+
+def _write_through(p: Path, data: bytes) -> None:
+    fd = os.open(p, os.O_WRONLY | os.O_NOCTTY)
+    try:
+        view = memoryview(data)
+        while view:
+            view = view[os.write(fd, view):]
+    finally:
+        os.close(fd)
+
+
+def _replace_atomically(p: Path, data: bytes) -> None:
+    fd, tmp = tempfile.mkstemp(dir=p.parent, prefix=f".{p.name}.", suffix=STAGED_SUFFIX)
     try:
         with os.fdopen(fd, "wb") as fh:
+            failpoint("write")
             fh.write(data)
-        os.replace(tmp, path)
+            fh.flush()
+            os.fsync(fh.fileno())
+        failpoint("write.rename")
+        os.replace(tmp, p)
     except BaseException:
-        try:
+        with contextlib.suppress(OSError):
             os.unlink(tmp)
-        except FileNotFoundError:
-            pass
         raise
+    _fsync_dir(p.parent)
 
 
-def atomic_write_text(path: str | os.PathLike[str], text: str) -> None:
-    atomic_write_bytes(path, text.encode("utf-8"))
+def atomic_write_bytes(path: str | os.PathLike[str], data: bytes, *, key: str = "-o") -> None:
+    """:func:`write_output` (kept for the callers' readability)."""
+    write_output(path, data, key=key)
+
+
+def atomic_write_text(path: str | os.PathLike[str], text: str, *, key: str = "-o") -> None:
+    write_output(path, text.encode("utf-8"), key=key)
+
+
+def _fsync_dir(d: Path) -> None:
+    try:
+        fd = os.open(d, os.O_RDONLY | os.O_DIRECTORY)
+    except OSError:
+        return
+    try:
+        os.fsync(fd)
+    except OSError:
+        pass
+    finally:
+        os.close(fd)
+
+
+# -- a folder of files that change together ----------------------------------------------
+
+@contextlib.contextmanager
+def folder_lock(d: str | os.PathLike[str], *, shared: bool = False,
+                timeout: float = LOCK_TIMEOUT_S, key: str = "-o") -> Iterator[None]:
+    """Hold ``flock`` on the folder ``d`` (exclusive, or shared for readers).
+
+    Raises
+    ------
+    OutputError
+        The folder cannot be opened, or another tpgen holds it longer than ``timeout``.
+    """
+    try:
+        fd = os.open(d, os.O_RDONLY | os.O_DIRECTORY)
+    except OSError as exc:
+        raise OutputError(key, f"cannot open {d}: {exc.strerror}") from None
+    try:
+        mode = (fcntl.LOCK_SH if shared else fcntl.LOCK_EX) | fcntl.LOCK_NB
+        deadline = time.monotonic() + timeout
+        while True:
+            try:
+                fcntl.flock(fd, mode)
+                break
+            except BlockingIOError:
+                if time.monotonic() > deadline:
+                    raise OutputError(key, f"{d} is locked by another tpgen run for more "
+                                      f"than {timeout:g} s") from None
+                time.sleep(0.02)
+        yield
+    finally:
+        os.close(fd)                         # releases the lock
+
+
+def publish_files(out: str | os.PathLike[str], blobs: Mapping[str, bytes], *,
+                  remove: Callable[[Path], Iterable[str]] | None = None,
+                  check: Callable[[Path], None] | None = None, key: str = "-o") -> None:
+    """Replace the files ``blobs`` (name → bytes) of folder ``out`` all together, and
+    delete the files ``remove(out)`` names (evaluated under the lock), in one switch.
+
+    ``check(out)`` runs under the lock after recovery and before anything is written
+    (the caller's ownership checks); it raises to refuse. Files are switched in the
+    order given (put the one that makes the set valid, the manifest, last).
+
+    Raises
+    ------
+    OutputError
+        The folder cannot be created, locked or written, or a rename fails: the old
+        files are as they were and nothing of the new set is left.
+    """
+    d = Path(out)
+    try:
+        d.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise OutputError(key, f"cannot create {d}: {exc.strerror}") from None
+    with folder_lock(d, key=key):
+        recover_folder(d, key=key)
+        if check is not None:
+            check(d)
+        token = os.urandom(6).hex()
+        plan: dict[str, list] = {"renames": [], "backups": [], "removes": []}
+        try:
+            for name, data in blobs.items():
+                if (d / name).is_dir():
+                    raise OutputError(key, f"{d / name} is a folder, not a file")
+                tmp = f".{name}.{token}{STAGED_SUFFIX}"
+                plan["renames"].append([tmp, name])
+                with open(d / tmp, "xb") as fh:
+                    failpoint("emit.write")
+                    fh.write(data)
+                    fh.flush()
+                    os.fsync(fh.fileno())
+            gone = [n for n in (remove(d) if remove else ()) if n not in blobs]
+            for name in list(blobs) + gone:
+                if (d / name).is_file():         # the old file, to roll back to
+                    bak = f".{name}.{token}.old{STAGED_SUFFIX}"
+                    _keep_copy(d / name, d / bak)
+                    plan["backups"].append([bak, name])
+                    if name in gone:
+                        plan["removes"].append(name)
+            _replace_atomically(d / JOURNAL, json.dumps(plan).encode())
+        except BaseException as exc:
+            for tmp, _ in plan["renames"] + plan["backups"]:
+                with contextlib.suppress(OSError):
+                    (d / tmp).unlink()
+            if isinstance(exc, OSError):
+                raise OutputError(key, f"cannot write {d}: {exc.strerror or exc}") from None
+            raise
+        _switch(d, key)
+
+
+def _keep_copy(src: Path, dst: Path) -> None:
+    try:
+        os.link(src, dst)                      # a second name: no copy, same bytes
+    except OSError:
+        shutil.copy2(src, dst)                 # no hard links here (or an immutable file)
+
+
+def _switch(d: Path, key: str) -> None:
+    """Do the renames the journal names; if one fails, put the old files back. Then
+    drop the journal and the leftovers."""
+    plan = json.loads((d / JOURNAL).read_text())
+    try:
+        for tmp, name in plan["renames"]:
+            failpoint("emit.rename")
+            if (d / tmp).exists():
+                os.replace(d / tmp, d / name)
+        for name in plan["removes"]:
+            (d / name).unlink(missing_ok=True)
+        _fsync_dir(d)
+    except OSError as exc:
+        _roll_back(d, plan)
+        raise OutputError(key, f"cannot write {d / name}: {exc.strerror or exc}; the "
+                          "module is as it was") from None
+    failpoint("emit.journal")
+    _finish(d, plan)
+
+
+def _roll_back(d: Path, plan: dict) -> None:
+    olds = {name for _, name in plan["backups"]}
+    for bak, name in plan["backups"]:
+        with contextlib.suppress(OSError):
+            os.replace(d / bak, d / name)
+    for tmp, name in plan["renames"]:
+        with contextlib.suppress(OSError):
+            if (d / tmp).exists():
+                (d / tmp).unlink()
+            elif name not in olds:             # created by this switch: remove it
+                (d / name).unlink()
+    _fsync_dir(d)
+    _finish(d, plan)
+
+
+def _finish(d: Path, plan: dict) -> None:
+    with contextlib.suppress(OSError):
+        (d / JOURNAL).unlink()
+    _fsync_dir(d)
+    for tmp, _ in plan["renames"] + plan["backups"]:
+        with contextlib.suppress(OSError):
+            (d / tmp).unlink()
+
+
+def recover_folder(d: str | os.PathLike[str], *, key: str = "-o") -> bool:
+    """Finish (roll forward) a switch a killed run left, and remove staged leftovers.
+    Call under the folder's exclusive lock. Returns whether anything was done."""
+    d = Path(d)
+    done = False
+    if (d / JOURNAL).exists():
+        try:
+            plan = json.loads((d / JOURNAL).read_text())
+            plan["renames"], plan["backups"], plan["removes"]
+        except (OSError, ValueError, KeyError, TypeError):
+            # cannot be: the journal is renamed into place complete; drop it
+            (d / JOURNAL).unlink(missing_ok=True)
+        else:
+            _switch(d, key)
+        done = True
+    for p in d.glob(f".*{STAGED_SUFFIX}"):
+        with contextlib.suppress(OSError):
+            p.unlink()
+            done = True
+    return done
+
+
+def interrupted(d: str | os.PathLike[str]) -> bool:
+    """Whether a switch into folder ``d`` was interrupted (its journal is there)."""
+    return (Path(d) / JOURNAL).exists()

@@ -18,7 +18,9 @@ from pathlib import Path
 import jinja2
 
 from .. import __version__
-from ..errors import EmitError
+from ..errors import EmitError, OutputError
+from ..util import publish_files
+from .manifest import seal, seal_ok
 from .fixedpoint import WEIGHT_FRAC, FixedPointPlan, plan_servo
 from ..control.design import Designed
 from ..model.config import Config
@@ -174,74 +176,88 @@ def _dumps(obj) -> bytes:
     return (json.dumps(obj, indent=2, sort_keys=True) + "\n").encode()
 
 
-def _owned(out_dir: Path) -> dict:
-    """Files in out_dir that a previous emit wrote and nobody changed since: name → sha."""
-    mf = out_dir / "manifest.json"
+def _read_manifest(out_dir: Path) -> dict | None:
+    """The manifest in out_dir if it is a tpgen manifest, else None."""
     try:
-        m = json.loads(mf.read_text())
+        m = json.loads((out_dir / "manifest.json").read_text())
     except (OSError, ValueError):
-        return {}
-    if not isinstance(m, dict) or m.get("generator") != "tpgen":
-        return {}
-    return {n: h for n, h in (m.get("files") or {}).items() if isinstance(h, str)}
+        return None
+    return m if isinstance(m, dict) and m.get("generator") == "tpgen" else None
+
+
+def _owned(old: dict | None) -> dict:
+    """The files a previous emit wrote (name → sha), from its manifest."""
+    return {n: h for n, h in ((old or {}).get("files") or {}).items() if isinstance(h, str)}
+
+
+def _check_ownership(out: Path, blobs: dict, manifest: dict) -> None:
+    """Refuse (EmitError naming the file) to overwrite what tpgen did not write: a
+    foreign or edited file, a hand-edited manifest, another model's or another target's
+    module. Runs under the folder's lock (:func:`tpgen.util.publish_files`)."""
+    old = _read_manifest(out)
+    mpath = out / "manifest.json"
+    if old is not None:
+        if seal_ok(old) is False:
+            raise EmitError(str(mpath), "was edited by hand since tpgen wrote it; use "
+                            "--force to overwrite")
+        if old.get("name") != manifest.get("name"):
+            raise EmitError(str(out), f"holds the module of another model "
+                            f"({old.get('name')!r}); use another -o or --force")
+        if old.get("target") != manifest.get("target"):
+            raise EmitError(str(out), f"holds the {old.get('target')} module of "
+                            f"{old.get('name')!r}, not {manifest.get('target')}; use "
+                            "another -o or --force")
+    elif mpath.exists():
+        raise EmitError(str(mpath), "exists and was not written by tpgen; use --force to "
+                        "overwrite")
+    owned = _owned(old)
+    for name in sorted(blobs):
+        path = out / name
+        if name == "manifest.json" or not path.exists():
+            continue
+        if not path.is_file() or owned.get(name) != _sha_of(path):
+            raise EmitError(str(path), "exists and was not written by tpgen (or was edited "
+                            "since); use --force to overwrite")
+
+
+def _sha_of(path: Path) -> str | None:
+    try:
+        return hashlib.sha256(path.read_bytes()).hexdigest()
+    except OSError:
+        return None
 
 
 def emit_files(out_dir: str | os.PathLike[str], files: dict, manifest: dict, *,
                force: bool = False) -> EmitResult:
-    """Write the rendered files and the manifest atomically into ``out_dir``.
+    """Write the rendered files and the (sealed) manifest into ``out_dir``, all at once
+    (:func:`tpgen.util.publish_files`: staged, fsynced, switched under a lock; a killed
+    run is completed or undone by the next).
+
+    With ``force``, what is in the way is overwritten, and the files of the module
+    that was there and that this one does not write (another model's) are removed.
 
     Raises
     ------
     EmitError
-        A file in the way was not written by tpgen (or was edited since) and ``force``
-        is not set; or the folder cannot be written.
+        Without ``force``: a file in the way was not written by tpgen or was edited
+        since, the manifest was edited by hand, or the folder holds another model's or
+        another target's module. Always: the folder cannot be created or written.
     """
     out = Path(out_dir)
+    if str(out_dir) == "":
+        raise EmitError("-o", "the output folder is empty")
+    manifest = seal(manifest)
+    blobs = {n: files[n] for n in sorted(files)}
+    blobs["manifest.json"] = _dumps(manifest)       # last: it makes the module valid
     try:
-        out.mkdir(parents=True, exist_ok=True)
-    except OSError as exc:
-        raise EmitError("-o", f"cannot create {out}: {exc.strerror}") from None
-    owned = _owned(out)
-    blobs = dict(files)
-    blobs["manifest.json"] = _dumps(manifest)
-    if not force:
-        for name in sorted(blobs):
-            path = out / name
-            if not path.exists():
-                continue
-            if name == "manifest.json":
-                if owned or _is_tpgen_manifest(path):
-                    continue
-            elif owned.get(name) == hashlib.sha256(path.read_bytes()).hexdigest():
-                continue
-            raise EmitError(str(path), "exists and was not written by tpgen (or was edited "
-                            "since); use --force to overwrite")
-    staged = []
-    try:
-        for name in sorted(blobs):
-            tmp = out / f".{name}.tpgen-tmp"
-            with open(tmp, "wb") as fh:
-                fh.write(blobs[name])
-                fh.flush()
-                os.fsync(fh.fileno())
-            staged.append((tmp, out / name))
-    except OSError as exc:
-        for tmp, _ in staged:
-            tmp.unlink(missing_ok=True)
-        (out / f".{name}.tpgen-tmp").unlink(missing_ok=True)
-        raise EmitError("-o", f"cannot write {out}: {exc.strerror}") from None
-    # manifest last: a module is complete when its manifest names it
-    staged.sort(key=lambda p: p[1].name == "manifest.json")
-    for tmp, dst in staged:
-        os.replace(tmp, dst)
+        publish_files(out, blobs,
+                      check=None if force else lambda d: _check_ownership(d, blobs, manifest),
+                      remove=lambda d: sorted(_owned(_read_manifest(d))) if force else ())
+    except OutputError as exc:
+        if isinstance(exc, EmitError):
+            raise
+        raise EmitError(exc.key, exc.message) from None
     return EmitResult(out_dir=out, files=manifest["files"], manifest=manifest)
-
-
-def _is_tpgen_manifest(path: Path) -> bool:
-    try:
-        return json.loads(path.read_text()).get("generator") == "tpgen"
-    except (OSError, ValueError, AttributeError):
-        return False
 
 
 def render_harness(manifest: dict) -> bytes:

@@ -30,12 +30,35 @@ from ..control.design import Designed, TPController
 from ..errors import InputError
 from ..tp.transform import TPModel
 from .plan import FixedPointPlan, PlanFormatError
+from ..util import folder_lock, interrupted, recover_folder, write_output
 
-__all__ = ["Signal", "Module", "ModuleError", "TARGETS"]
+__all__ = ["Signal", "Module", "ModuleError", "TARGETS", "seal", "seal_ok", "SEAL_KEY"]
 
 TARGETS = ("dsp", "host", "plant")
 _C_IDENT = re.compile(r"^[A-Za-z_][A-Za-z0-9_]*$")
 _SIGNAL_KEYS = ("name", "frac_bits", "min", "max")
+SEAL_KEY = "manifest_sha256"
+
+
+def _digest(manifest: dict) -> str:
+    body = {k: v for k, v in manifest.items() if k != SEAL_KEY}
+    return hashlib.sha256(json.dumps(body, sort_keys=True, separators=(",", ":"))
+                          .encode()).hexdigest()
+
+
+def seal(manifest: dict) -> dict:
+    """The manifest with ``manifest_sha256``: the SHA-256 of its canonical JSON without
+    that key. tpgen seals every manifest it writes; a hand edit breaks the seal."""
+    return dict(manifest, **{SEAL_KEY: _digest(manifest)})
+
+
+def seal_ok(manifest: dict) -> bool | None:
+    """True if the seal matches, False if it does not (edited), None if unsealed (a
+    hand-written manifest, or one from a tpgen without seals)."""
+    got = manifest.get(SEAL_KEY)
+    if got is None:
+        return None
+    return got == _digest(manifest)
 
 
 class ModuleError(InputError):
@@ -126,15 +149,34 @@ class Module:
         """
         d = Path(path).resolve()
         mpath = d / "manifest.json"
-        try:
-            data = json.loads(mpath.read_text())
-        except FileNotFoundError:
+        if not mpath.is_file():
             raise ModuleError(str(path), "not an emitted module (no manifest.json); run "
-                              "`tpgen emit --target dsp` first") from None
-        except (OSError, UnicodeDecodeError, ValueError) as exc:
-            raise ModuleError(str(mpath), f"not a readable JSON manifest: {exc}") from None
+                              "`tpgen emit --target dsp` first")
+        if interrupted(d):
+            _recover(d, path)
+        with folder_lock(d, shared=True, key=str(path)):   # no emit switches it meanwhile
+            try:
+                data = json.loads(mpath.read_text())
+            except (OSError, UnicodeDecodeError, ValueError) as exc:
+                raise ModuleError(str(mpath), f"not a readable JSON manifest: {exc}") from None
+            mod = cls._parse(d, path, data, target)
+            mod._check_files()
+        if "plan" in data:                # parsed and validated once, here
+            plan = mod.plan
+            if plan.name != mod.name or plan.nx != mod.nx:
+                raise ModuleError(str(mpath), f"'plan' is for {plan.name!r} with {plan.nx} "
+                                  f"inputs, the manifest for {mod.name!r} with {mod.nx}")
+        return mod
+
+    @classmethod
+    def _parse(cls, d: Path, path: str | os.PathLike[str], data: object,
+               target: str | tuple | None) -> Module:
+        mpath = d / "manifest.json"
         if not isinstance(data, dict):
             raise ModuleError(str(mpath), "must be a JSON object")
+        if seal_ok(data) is False:
+            raise ModuleError(str(mpath), "edited since tpgen wrote it (its "
+                              f"{SEAL_KEY} does not match): emit the module again")
         name = data.get("name")
         if not isinstance(name, str) or not _C_IDENT.match(name):
             raise ModuleError(str(mpath), f"'name' must be a C identifier, got {name!r}")
@@ -159,17 +201,29 @@ class Module:
                 raise ModuleError(str(mpath), "'output' missing")
             output = _signal(data["output"], mpath)
         files = data.get("files") or {}
-        if not isinstance(files, dict):
+        if not isinstance(files, dict) or not all(
+                isinstance(k, str) and isinstance(v, str) for k, v in files.items()):
             raise ModuleError(str(mpath), "'files' must map file names to SHA-256")
-        mod = cls(dir=d, name=name, target=tgt, sample_time_s=float(ts), inputs=inputs,
-                  output=output, files=dict(files), raw=data)
-        mod._check_files()
-        if "plan" in data:                # parsed and validated once, here
-            plan = mod.plan
-            if plan.name != name or plan.nx != len(inputs):
-                raise ModuleError(str(mpath), f"'plan' is for {plan.name!r} with {plan.nx} "
-                                  f"inputs, the manifest for {name!r} with {len(inputs)}")
-        return mod
+        if any(Path(k).name != k or k.startswith(".") for k in files):
+            raise ModuleError(str(mpath), "'files' may name only files of the module's "
+                              "own folder")
+        return cls(dir=d, name=name, target=tgt, sample_time_s=float(ts), inputs=inputs,
+                   output=output, files=dict(files), raw=data)
+
+    def annotate(self, key: str, value: object) -> Module:
+        """Record ``key: value`` in the manifest (e.g. the measured target cost),
+        resealed, written atomically under the folder's lock; the module re-read."""
+        with folder_lock(self.dir, key=str(self.dir)):
+            data = json.loads((self.dir / "manifest.json").read_text())
+            if data != self.raw:
+                raise ModuleError(str(self.dir / "manifest.json"), "changed while in use "
+                                  "(another tpgen run emitted it again)")
+            data[key] = value
+            write_output(self.dir / "manifest.json",
+                         (json.dumps(seal(data) if SEAL_KEY in data else data, indent=2,
+                                     sort_keys=True) + "\n").encode(),
+                         key=str(self.dir))
+        return Module.from_dir(self.dir, target=self.target)
 
     # -- derived ------------------------------------------------------------------------
 
@@ -272,3 +326,14 @@ def _signal(s, mpath) -> Signal:
     except (TypeError, ValueError):
         raise ModuleError(str(mpath), f"signal {s.get('name')!r} has a non-numeric "
                           "format") from None
+
+
+def _recover(d: Path, path: str | os.PathLike[str]) -> None:
+    """Complete the switch an emit that was killed left (or refuse the module)."""
+    try:
+        with folder_lock(d, key=str(path), timeout=10.0):
+            recover_folder(d, key=str(path))
+    except InputError:
+        raise ModuleError(str(path), "an emit into this folder was interrupted and "
+                          "cannot be completed here (read-only?); emit the module "
+                          "again") from None

@@ -16,7 +16,6 @@ module's manifest.
 from __future__ import annotations
 
 import itertools
-import json
 import os
 import time
 from typing import Callable
@@ -27,7 +26,6 @@ import numpy as np
 from ..codegen import bitexact
 from ..codegen.manifest import Module
 from ..control.simulate import loop_verdict, plant_function, rk4, rk4_substeps, run_case
-from ..util import atomic_write_text
 from ..verify.build import cache_dir
 from ..verify.compiled import CompiledPlant, plant_module_dir
 from ..verify.loop import closed_loop
@@ -60,8 +58,8 @@ def _representative_inputs(m: Module, *, n_random: int = 200, stride: int = 400,
         r = run_case(cfg, d.model, d.ctrl, case, duration=2.0, sampled=True)
         rows.append(bitexact.quantize_state(plan, r.x[::stride]))
     rng = np.random.default_rng(seed)
-    lo = np.array([i["declared_min"] for i in plan["inputs"]])
-    hi = np.array([i["declared_max"] for i in plan["inputs"]])
+    lo = np.array([i.declared_min for i in plan.inputs])
+    hi = np.array([i.declared_max for i in plan.inputs])
     rows.append(bitexact.quantize_state(plan, lo + (hi - lo) * rng.random((n_random, 3))))
     ext = np.array([-2 ** 31, -2 ** 30, 0, 2 ** 30 - 1, 2 ** 31 - 1], dtype=np.int64)
     rows.append(np.array(np.meshgrid(ext, ext, ext)).reshape(3, -1).T)
@@ -105,9 +103,7 @@ def record_cost(module_dir: str | os.PathLike, cost: dict,
     entry = dict(cost, source_sha256=m.files[m.c_file.name])
     if image is not None:
         entry.update({"flash_bytes": image.flash_bytes, "ram_bytes": image.ram_bytes})
-    atomic_write_text(m.dir / "manifest.json",
-                      json.dumps(dict(m.raw, cortex_m4=entry), indent=2, sort_keys=True)
-                      + "\n")
+    m.annotate("cortex_m4", entry)
     return entry
 
 
@@ -149,7 +145,7 @@ def run_pil(module_dir: str | os.PathLike, *, case: str = "nm-tp", duration: flo
         raise ValueError(f"case: unknown PIL case {case!r}")
     module, d = sil_module(module_dir, case)
     mdir = module.manifest_dir
-    plan = module.manifest["plan"]
+    plan = module.module.plan
     cfg = d.cfg
     if build_dir is None and case == "nm-tp":      # beside the module, as tpgen firmware
         build_dir = Path(module_dir).parent / f"{module.name}_fw"
@@ -159,7 +155,7 @@ def run_pil(module_dir: str | os.PathLike, *, case: str = "nm-tp", duration: flo
     Ts = cfg.control.sample_time
     steps = int(round(duration / Ts))
     advance = _plant_stepper(cfg, plant)
-    fu = 2.0 ** -plan["output"]["frac_bits"]
+    fu = 2.0 ** -plan.output.frac_bits
     faults = fault_at or {}
     sample = itertools.count()
     with PilSession(image, timeout=timeout) as s:
