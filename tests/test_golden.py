@@ -8,6 +8,7 @@ import re
 import pytest
 
 from .conftest import GOLDEN, GOLDEN_CONFIGS, emit_golden
+from tpgen.codegen.manifest import seal_ok
 
 _VERSION = re.compile(rb"tpgen \d+\.\d+\.\d+\S*")
 
@@ -40,8 +41,10 @@ def test_generated_files_match_the_golden_copies(tmp_path, which):
         a, b = (old / rel).read_bytes(), (new / rel).read_bytes()
         if rel.name == "manifest.json":
             ma, mb = json.loads(a), json.loads(b)
+            assert seal_ok(mb) is True, rel          # sealed (golden copies predate it)
             for m in (ma, mb):
                 m.pop("generator_version")
+                m.pop("manifest_sha256", None)       # a hash of the version, too
             _same(ma, mb, str(rel))
         else:
             assert _VERSION.sub(b"tpgen V", a) == _VERSION.sub(b"tpgen V", b), rel
