@@ -9,7 +9,7 @@
 /*
  * Exit status reported through ARM semihosting (SYS_EXIT_EXTENDED), which
  * qemu (-semihosting-config enable=on,target=native) turns into its own
- * process exit status.  Keep in sync with tpgen/target/pil.py (FW_EXIT_*).
+ * process exit status.  Keep in sync with tpgen/target/protocol.py (FW_EXIT_*).
  */
 #define FW_EXIT_OK               0 /* host sent STOP, no frame was rejected   */
 #define FW_EXIT_PROTOCOL_ERRORS  1 /* host sent STOP, >= 1 frame was rejected */

@@ -1,7 +1,7 @@
 /*
  * pil_protocol.h - processor-in-the-loop frame protocol constants.
  *
- * Mirrored by tpgen/target/pil.py; tests/test_pil.py checks that both agree.
+ * Mirrored by tpgen/target/protocol.py; tests/test_pil.py checks that both agree.
  * See firmware/README.md ("Frame protocol") for the byte layout.
  *
  * host -> target:  SYNC_H2T TYPE SEQ LEN payload[LEN] CRC_LO CRC_HI

@@ -242,7 +242,7 @@ def _servo_states(model, seed):
 
 def test_servo_is_scheduled_by_omega(plan):
     assert SCHED == (1,) and STATE_NAMES[SCHED[0]] == "omega"
-    assert plan.sched == list(SCHED)
+    assert plan.sched == tuple(SCHED)
 
 
 def test_control_law_batch_is_the_reference_row_by_row(preset):

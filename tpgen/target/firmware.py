@@ -47,6 +47,8 @@ __all__ = [
     "build_firmware",
     "check_no_float",
     "image_size",
+    "first_error_line",
+    "require_arm_build_tools",
 ]
 
 #: CPU flags of every target compilation (firmware and instruction counting).
@@ -192,7 +194,7 @@ def _newlib_present(gcc: str) -> bool:
     return os.path.isabs(out) and os.path.isfile(out)
 
 
-def _require_arm_build_tools() -> None:
+def require_arm_build_tools() -> None:
     require_tools("make", f"{ARM_PREFIX}gcc", f"{ARM_PREFIX}objcopy", f"{ARM_PREFIX}size",
                   f"{ARM_PREFIX}nm")
     gcc = shutil.which(f"{ARM_PREFIX}gcc") or f"{ARM_PREFIX}gcc"
@@ -277,7 +279,7 @@ def render_glue_header(spec: Module) -> str:
 # build
 # --------------------------------------------------------------------------
 
-def _first_error_line(log: str) -> str:
+def first_error_line(log: str) -> str:
     lines = log.splitlines()
     for pat in (r"\berror:", r"\*\*\*", r"\berror\b", r"undefined reference"):
         for ln in lines:
@@ -371,7 +373,7 @@ def build_firmware(
         Bad arguments or module directory.
     """
     spec = _checked_module(module_dir, hal, tick_limit)
-    _require_arm_build_tools()
+    require_arm_build_tools()
     src = firmware_source_dir()
     bdir = _prepare_build_dir(build_dir, spec, src)
     _write_glue_header(bdir, spec)
@@ -446,7 +448,7 @@ def _run_make(cmd: list[str], stem: Path) -> dict[str, Path]:
     proc = subprocess.run(cmd, capture_output=True, text=True)
     log = proc.stdout + proc.stderr
     if proc.returncode != 0:
-        raise FirmwareBuildError(f"firmware build failed: {_first_error_line(proc.stderr or log)}",
+        raise FirmwareBuildError(f"firmware build failed: {first_error_line(proc.stderr or log)}",
                                  log=log, command=cmd)
     outs = {ext: stem.with_suffix(f".{ext}") for ext in ("elf", "bin", "hex", "map")}
     for p in outs.values():

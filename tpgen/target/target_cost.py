@@ -31,8 +31,8 @@ from .firmware import (
     TARGET_CFLAGS,
     FirmwareBuildError,
     TargetToolError,
-    _first_error_line,
-    _require_arm_build_tools,
+    first_error_line,
+    require_arm_build_tools,
 )
 from ..codegen.manifest import Module
 
@@ -110,7 +110,7 @@ def _run(cmd: Sequence[str], what: str) -> str:
     proc = subprocess.run(list(cmd), capture_output=True, text=True)
     if proc.returncode != 0:
         log = proc.stdout + proc.stderr
-        raise FirmwareBuildError(f"{what} failed: {_first_error_line(log)}", log=log,
+        raise FirmwareBuildError(f"{what} failed: {first_error_line(log)}", log=log,
                                  command=list(cmd))
     return proc.stdout
 
@@ -149,7 +149,7 @@ def build_cost_image(module_dir: str | os.PathLike, work_dir: str | os.PathLike)
         The module does not compile or link on its own.
     """
     spec = Module.from_dir(module_dir)
-    _require_arm_build_tools()
+    require_arm_build_tools()
     wdir = Path(work_dir).resolve()
     wdir.mkdir(parents=True, exist_ok=True)
     gcc = f"{ARM_PREFIX}gcc"
