@@ -29,7 +29,7 @@ from ..model.config import config_from_dict
 from ..control.design import Designed, TPController
 from ..errors import InputError
 from ..tp.transform import TPModel
-from .plan import FixedPointPlan, PlanFormatError
+from .plan import FixedPointPlan, Format, PlanFormatError
 from ..util import folder_lock, interrupted, recover_folder, write_output
 
 __all__ = ["Signal", "Module", "ModuleError", "TARGETS", "seal", "seal_ok", "SEAL_KEY"]
@@ -66,20 +66,12 @@ class ModuleError(InputError):
 
 
 @dataclass(frozen=True)
-class Signal:
-    """One signal of a module: a state input x[j] or the output u.
-
-    ``frac_bits`` is the Q format's fraction (value = word · 2^−frac_bits); ``min`` and
-    ``max`` the representable range, ``declared_min``/``declared_max`` the range the
-    config declared (generated modules).
+class Signal(Format):
+    """One signal of a module: a state input x[j] or the output u (a :class:`Format`);
+    ``declared_min``/``declared_max`` the range the config declared (generated modules;
+    None in a hand-written manifest).
     """
 
-    name: str
-    unit: str
-    frac_bits: int
-    word_bits: int
-    min: float
-    max: float
     declared_min: float | None = None
     declared_max: float | None = None
 

@@ -18,7 +18,7 @@ import dataclasses
 from dataclasses import asdict, dataclass
 from typing import Any
 
-__all__ = ["InputFormat", "OutputFormat", "Segment", "WeightTable", "Bounds",
+__all__ = ["Format", "InputFormat", "OutputFormat", "Segment", "WeightTable", "Bounds",
            "FixedPointPlan", "PlanFormatError"]
 
 
@@ -27,12 +27,9 @@ class PlanFormatError(ValueError):
 
 
 @dataclass(frozen=True)
-class InputFormat:
-    """State input x[j]: a 31-bit word in Q(frac_bits), saturated to [sat_min, sat_max].
-
-    ``min``/``max`` are the representable values, ``declared_min``/``declared_max`` the
-    range the config declared (or the default derived from simulations).
-    """
+class Format:
+    """A signal's word: value = word · 2^−frac_bits in a ``word_bits`` word; ``min`` and
+    ``max`` the representable values [unit]."""
 
     name: str
     unit: str
@@ -40,6 +37,14 @@ class InputFormat:
     word_bits: int
     min: float
     max: float
+
+
+@dataclass(frozen=True)
+class InputFormat(Format):
+    """State input x[j]: a 31-bit word in Q(frac_bits), saturated to [sat_min, sat_max];
+    ``declared_min``/``declared_max`` the range the config declared (or the default
+    derived from simulations)."""
+
     declared_min: float
     declared_max: float
     sat_min: int
@@ -47,15 +52,9 @@ class InputFormat:
 
 
 @dataclass(frozen=True)
-class OutputFormat:
+class OutputFormat(Format):
     """The command u: an int32 in Q(frac_bits), saturated to ±sat_q (= u_max)."""
 
-    name: str
-    unit: str
-    frac_bits: int
-    word_bits: int
-    min: float
-    max: float
     sat_q: int
 
 
