@@ -3,6 +3,7 @@
 import copy
 import dataclasses
 import json
+import tomllib
 
 import numpy as np
 import pytest
@@ -10,9 +11,11 @@ import pytest
 from tpgen.codegen import bitexact
 from tpgen.model.config import PRESETS, config_from_dict
 from tpgen.errors import ConfigError, FixedPointError
-from tpgen.codegen.fixedpoint import I64_MAX, make_plan, prove, weight_errors
+from tpgen.codegen.fixedpoint import I64_MAX, make_plan, plan_controller, prove, weight_errors
 from tpgen.codegen.plan import Bounds, FixedPointPlan, PlanFormatError, Segment
-from tpgen.pipeline import design_servo
+from tpgen.pipeline import design_servo, plan_servo
+from tpgen.tp.transform import uniform_grid
+from tests.conftest import ROOT
 
 
 def test_formats_fit_the_declared_ranges(plan):
@@ -188,3 +191,96 @@ def test_default_ranges_hold_every_sample_of_the_loop():
     peaks = _sampled_peaks(d)
     assert 2.0 * peaks[2] > d.cfg.control.u_max / d.cfg.servo.motor.Ra   # the peak decides
     _assert_ranges_hold_the_peaks(p, peaks)
+
+
+def _small_servo(**fixedpoint):
+    raw = tomllib.loads((ROOT / "examples" / "small_servo.toml").read_text())
+    raw["fixedpoint"].update(fixedpoint)
+    for k, v in list(raw["fixedpoint"].items()):
+        if v is None:
+            del raw["fixedpoint"][k]
+    return raw
+
+
+def test_a_refusal_names_the_state_that_sets_the_format():
+    """θ's gains lose bits because ω's gain × range fills the accumulator: the error
+    names fixedpoint.omega and the fixes, not the θ range (which narrowed, is worse)."""
+    raw = _small_servo(omega=[-20000.0, 20000.0], theta=[-0.1, 0.1])
+    with pytest.raises(FixedPointError) as e:
+        plan_servo(design_servo(config_from_dict(raw)))
+    assert e.value.key == "fixedpoint.omega"
+    msg = e.value.message
+    assert "gains of state theta keep only" in msg and "set by state omega" in msg
+    assert "±2e+04 rad/s" in msg and "widen fixedpoint.theta" in msg
+    assert "derived" not in msg                       # the user wrote that range
+    # the same plan with the ω range not written: says how to declare it
+    d = design_servo(config_from_dict(_small_servo(omega=None, theta=[-0.1, 0.1])))
+    signals = [{"name": n, "unit": u, "range": r, "declared": n != "omega"}
+               for n, u, r in zip(("theta", "omega", "current"), ("rad", "rad/s", "A"),
+                                  ([-0.1, 0.1], [-20000.0, 20000.0], [-10.0, 10.0]))]
+    with pytest.raises(FixedPointError, match=r"derived from the simulated cases: declare "
+                       r"fixedpoint.omega = \[min, max\]"):
+        plan_controller("s", d.model, d.ctrl.gains[:, 0, :], sched=[1], signals=signals,
+                        u_max=12.0, sample_time=1e-4)
+
+
+def test_a_too_coarse_grid_names_tp_points():
+    """Four points: a weight jumps 0 → 1 between table rows and 2·(t1 − t0) = 2^31 does
+    not fit the int32 operand; the cause is the grid, not the accumulator."""
+    raw = copy.deepcopy(PRESETS["dc-servo"])
+    raw["tp"]["points"] = 4
+    with pytest.raises(FixedPointError) as e:
+        plan_servo(design_servo(config_from_dict(raw)))
+    assert e.value.key == "tp.points" and "from 0 to 1" in e.value.message
+
+
+def test_exact_sign_with_a_grid_point_at_zero_names_tp_points():
+    """An odd count on a symmetric domain samples ω = 0 exactly (linspace gives
+    −4.4e-16): the exact sign's infinite equivalent viscosity is named, not a vertex."""
+    raw = copy.deepcopy(PRESETS["dc-servo"])
+    raw["friction"]["sign"] = "exact"
+    raw["friction"].pop("sign_gain")
+    raw["tp"]["points"] = 1001
+    with pytest.raises(ConfigError) as e:
+        design_servo(config_from_dict(raw))
+    assert e.value.key == "tp.points" and "infinite at ω = 0" in e.value.message
+    assert uniform_grid(-4.0, 4.0, 1001)[500] == 0.0
+
+
+def _scan_error(plan, model, lo, hi, n, seed):
+    """Max |table − TP| over n random reachable words in [lo, hi] and every word
+    within 40 LSB of each table breakpoint and TP grid point."""
+    inp, lut = plan.inputs[1], plan.lut
+    lsb = 2.0 ** -inp.frac_bits
+    rng = np.random.default_rng(seed)
+    knots = np.concatenate([model.grid[0], [s.start + k * s.spacing for s in lut.segments
+                                            for k in range(s.count)]])
+    knots = np.concatenate([knots, -knots])
+    near = (np.round(knots / lsb)[:, None] + np.arange(-40, 41)[None, :]).ravel() * lsb
+    w = np.concatenate([rng.uniform(lo, hi, n), near])
+    w = w[(w >= lo) & (w <= hi)]
+    return float(np.max(weight_errors(plan, model, w)))
+
+
+def test_the_reported_weight_error_is_the_maximum(plan, preset):
+    """Both the table and the TP weights are piecewise linear: the maximum is at a knot
+    up to rounding, and the plan measures every knot's neighbourhood. A dense scan
+    finds nothing larger, and the maximum is attained (not a loose bound)."""
+    got = _scan_error(plan, preset.model, -4.0, 4.0, 2_000_000, 11)
+    lut = plan.lut
+    assert lut.max_weight_error - 1e-15 <= got <= lut.max_weight_error + lut.rounding_slack
+    assert lut.rounding_slack < 0.05 * lut.max_weight_error      # "up to rounding"
+
+
+def test_the_weight_error_is_measured_over_reachable_words_only(preset):
+    """An ω range narrower than the TP domain: words beyond it are saturated away, so
+    the error there cannot occur and is not reported."""
+    p = make_plan(preset.cfg, preset.model, preset.ctrl,
+                  {"theta": [-0.25, 0.25], "omega": [-0.5, 0.5], "current": [-16.0, 16.0]})
+    reach = (p.inputs[1].min, p.inputs[1].max)
+    assert reach[1] < 1.1                          # Q1.30 words: |ω| < 1 rad/s
+    inside = _scan_error(p, preset.model, *reach, 500_000, 12)
+    lut = p.lut
+    assert lut.max_weight_error - 1e-15 <= inside <= lut.max_weight_error + lut.rounding_slack
+    everywhere = float(np.max(weight_errors(p, preset.model, np.linspace(-4, 4, 200_001))))
+    assert everywhere > p.lut.max_weight_error     # the unreachable error is left out

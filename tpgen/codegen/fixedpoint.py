@@ -149,7 +149,9 @@ def make_plan(cfg: Config, model: TPModel, ctrl: TPController,
     rng = default_ranges(cfg)
     rng.update({k: list(v) for k, v in (ranges or {}).items()})
     rng.update({k: list(v) for k, v in cfg.fixedpoint.ranges.items()})
-    signals = [{"name": n, "unit": u, "range": rng[n]} for n, u in zip(STATE_NAMES, STATE_UNITS)]
+    signals = [{"name": n, "unit": u, "range": rng[n],
+                "declared": n in cfg.fixedpoint.ranges}
+               for n, u in zip(STATE_NAMES, STATE_UNITS)]
     return plan_controller(cfg.name, model, K[:, 0, :], sched=list(SCHED), signals=signals,
                            u_max=cfg.control.u_max, sample_time=cfg.control.sample_time,
                            rounding=cfg.fixedpoint.rounding, overflow=cfg.fixedpoint.overflow)
@@ -173,6 +175,8 @@ def plan_controller(name: str, model: TPModel, K: ArrayLike, *, sched: Sequence[
         For each TP parameter, the index of the state that schedules it.
     signals : list of dict
         Per state ``{"name", "unit", "range": (min, max)}``; the range must contain 0.
+        ``"declared": False`` marks a range derived rather than written (errors then
+        say how to declare it).
     u_max : float
         Output saturation.
     key : str
@@ -204,7 +208,8 @@ def plan_controller(name: str, model: TPModel, K: ArrayLike, *, sched: Sequence[
              inputs=inputs, rnd32=rnd32, rnd31=rnd31, luts=luts, u_max=float(u_max),
              vertex_index=tuple(tuple(int(i) for i in ix) for ix in np.ndindex(*dims)),
              float_gains=tuple(tuple(float(v) for v in row) for row in K)))
-    _check_gain_bits(K, inputs, cand.acc_frac, key)
+    _check_gain_bits(K, inputs, cand.acc_frac, key,
+                     _binding(K, inputs, u_max, rnd32, cand.acc_frac + 1), signals)
     return dataclasses.replace(cand, bounds=bounds,
                                du_bound=_du_bound(cand, bounds, K, model))
 
@@ -276,18 +281,57 @@ def _accumulator_format(K: np.ndarray, inputs: Sequence[InputFormat], u_max: flo
                           " inside int64 for the declared ranges")
 
 
+def _binding(K: np.ndarray, inputs: Sequence[InputFormat], u_max: float, rnd32: int,
+             F: int) -> tuple[int | None, str]:
+    """What stops the accumulator format at Q(F) (one finer than the plan's): the state
+    whose term overflows (its index, a description), or (None, the output's reason)."""
+    fx = [i.frac_bits for i in inputs]
+    X = [max(-i.sat_min, i.sat_max) for i in inputs]
+    if u_max * 2.0 ** (F - 32) > I32_MAX:
+        return None, f"the output u (±{u_max:g} V) filling its int32 word"
+    KR, Dr = K[-1], K[:-1] - K[-1]
+    lim = I64_MAX - rnd32 - (1 << 31)
+    terms = []                               # (size relative to its limit, state)
+    for j in range(len(inputs)):
+        terms.append((abs(KR[j]) * 2.0 ** (F - fx[j]) / I32_MAX, j))
+        if len(Dr):
+            terms.append((float(np.max(np.abs(Dr[:, j]))) * 2.0 ** (F + 2 - fx[j]) / I32_MAX,
+                          j))
+        # the state's share of the u accumulator, whose sum must stay below int64
+        terms.append((float(np.max(np.abs(K[:, j]))) * 2.0 ** (F - fx[j]) * X[j] / lim, j))
+    _, j = max(terms)
+    gain = float(np.max(np.abs(K[:, j])))
+    rng = max(abs(inputs[j].declared_min), abs(inputs[j].declared_max))
+    return j, (f"state {inputs[j].name} (|gain| up to {gain:.4g} V per {inputs[j].unit} "
+               f"over ±{rng:.4g} {inputs[j].unit}: {gain * rng:.4g} V)")
+
+
 def _check_gain_bits(K: np.ndarray, inputs: Sequence[InputFormat], acc_frac: int,
-                     key: str) -> None:
+                     key: str, binding: tuple[int | None, str],
+                     signals: Sequence[dict]) -> None:
     """Precision: the gains of every state keep MIN_GAIN_BITS significant bits in the
     gain format Q(F − f_j). The differences E_r are held 4× finer (Q(F + 2 − f_j)), so
-    a small difference between vertices loses nothing the blended gain needs."""
+    a small difference between vertices loses nothing the blended gain needs.
+
+    A refusal names what sets F (``binding``, :func:`_binding`) — the state whose
+    gain × range fills the accumulator, or the output — and the changes that fix it."""
     for j, inp in enumerate(inputs):
         top = int(np.max(np.abs(np.rint(K[:, j] * 2.0 ** (acc_frac - inp.frac_bits)))))
-        if top != 0 and top < 2 ** MIN_GAIN_BITS:
-            raise FixedPointError(f"{key}.{inp.name}",
-                                  f"range too wide for the gains: the gains of state "
-                                  f"{inp.name} keep only {top.bit_length()} "
-                                  f"bits (< {MIN_GAIN_BITS + 1})")
+        if top == 0 or top >= 2 ** MIN_GAIN_BITS:
+            continue
+        b, why = binding
+        head = (f"the gains of state {inp.name} keep only {top.bit_length()} bits "
+                f"(< {MIN_GAIN_BITS + 1}): the accumulator format Q{acc_frac} is set by ")
+        if b is None or b == j:
+            raise FixedPointError(f"{key}.{inp.name}", head + why + "; use a wider range "
+                                  f"of {inp.name} or lower gains (slower poles)")
+        other = signals[b]["name"]
+        derived = ("" if signals[b].get("declared", True) else
+                   f" (the range ±{max(abs(v) for v in signals[b]['range']):.4g} was derived "
+                   f"from the simulated cases: declare {key}.{other} = [min, max])")
+        raise FixedPointError(f"{key}.{other}", head + why + f"; narrow {key}.{other}"
+                              f"{derived}, lower the {other} gain (slower poles) or widen "
+                              f"{key}.{inp.name}")
 
 
 def _plan_lut(model: TPModel, inp: InputFormat, R: int, *, rnd31: int, dim: int = 0,
@@ -336,17 +380,50 @@ def _plan_lut(model: TPModel, inp: InputFormat, R: int, *, rnd31: int, dim: int 
     cols = max(R - 1, 1)
     float_table = [tuple(float(layout.values[i, r]) for r in range(cols)) for i in bp]
     float_table.append(float_table[-1])
+    steps = [max(abs(a - b) for a, b in zip(r0, r1)) for r0, r1 in zip(table, table[1:])]
+    # Between the TP grid points (the breakpoints are among them) both the TP weights
+    # and the table's interpolant are linear in ω; what is not is bounded by this slack:
+    # the input rounding (slope × LSB), the truncated row position (row step × 2^-k)
+    # and the interpolation rounding (2^-30).
+    slope = float(np.max(np.abs(np.diff(W, axis=0)) / np.diff(grid)[:, None]))
+    slack = slope * lsb + max(steps) / 2.0 ** WEIGHT_FRAC * 2.0 ** -k + 2.0 ** -WEIGHT_FRAC
+    if 2 * max(steps) > I32_MAX:             # 2·(t1 − t0) is an int32 operand
+        i = int(np.argmax(steps))
+        raise FixedPointError("tp.points", f"a weight steps from {table[i][0] / 2 ** 30:g} "
+                              f"to {table[i + 1][0] / 2 ** 30:g} between neighbouring table "
+                              f"points (ω {layout.axis[bp[i]]:.4g} to "
+                              f"{layout.axis[bp[min(i + 1, len(bp) - 1)]]:.4g}): the grid is "
+                              "too coarse for the weighting functions; use more tp.points")
     lut = WeightTable(
         suffix=suffix, folded=bool(layout.folded), center_q=center_q, end_q=end_q, k=k,
         frac_shift=32 - k, center=float(layout.center), float_table=tuple(float_table),
         size=rows * cols, clamp_end=bool(a_max > end_q), segments=tuple(segs),
         table=tuple(table), rows=rows, cols=cols, entries=len(bp), n_weights=R,
         weight_frac=WEIGHT_FRAC, bytes=4 * rows * cols + 16 * len(segs),
+        rounding_slack=slack,
         grid=(float(grid[0]), float(grid[-1]), int(len(grid))))
-    lo, hi = model.domain[dim]
-    pts = np.union1d(np.linspace(lo, hi, 100_001), grid)
+    knots = layout.axis[bp] + (0.0 if layout.folded else layout.center)
+    if layout.folded:
+        knots = np.concatenate([layout.center - knots, layout.center + knots])
+    pts = _error_points(model.domain[dim], np.concatenate([grid, knots]), inp)
     err = _table_error(model, lut, inp, rnd31, dim, pts)
     return dataclasses.replace(lut, max_weight_error=float(np.max(err)))
+
+
+def _error_points(domain: tuple[float, float], knots: np.ndarray,
+                  inp: InputFormat) -> np.ndarray:
+    """Where the weight error is measured: the reachable values only (the saturated
+    input words' range), at every knot of the two piecewise-linear functions (the TP
+    grid points, the table's breakpoints) and the words ±3 LSB around it — the maximum
+    of |table − TP| is at a knot up to the rounding — plus 100 001 uniform points."""
+    lsb = 2.0 ** -inp.frac_bits
+    rmin, rmax = inp.min, inp.max
+    lo, hi = max(domain[0], rmin), min(domain[1], rmax)
+    ends = [v for v in (rmin, rmax, domain[0], domain[1]) if rmin <= v <= rmax]
+    near = (np.round(np.concatenate([knots, ends]) / lsb)[:, None]
+            + np.arange(-3, 4)[None, :]).ravel() * lsb
+    pts = np.concatenate([np.linspace(lo, hi, 100_001), near])
+    return np.unique(pts[(pts >= rmin) & (pts <= rmax)])
 
 
 def prove(plan: FixedPointPlan) -> Bounds:
@@ -419,15 +496,7 @@ def _du_bound(plan: FixedPointPlan, bounds: Bounds, K: np.ndarray, model: TPMode
             slack.append(0.0)
             errmax.append(0.0)
             continue
-        # Between the TP grid points and the breakpoints both the TP weights and the
-        # table's interpolant are linear; what is not is bounded by a slack: the input
-        # rounding (slope × LSB), the truncated row position (row step × 2^-k) and the
-        # interpolation rounding (2^-30).
-        W, g = model.grid_weights[n], model.grid[n]
-        slope = float(np.max(np.abs(np.diff(W, axis=0)) / np.diff(g)[:, None]))
-        step_row = bounds.table_step[n] / 2.0 ** WEIGHT_FRAC
-        slack.append(slope * 2.0 ** -fx[j] + step_row * 2.0 ** -lut.k
-                     + 2.0 ** -WEIGHT_FRAC)
+        slack.append(lut.rounding_slack)
         errmax.append(lut.max_weight_error)
     if R > 1 and n_dims == 1:
         # one parameter: bound interval by interval, |E_r x| ≤ |E_r,ω| |ω| + Σ_{j≠ω} ...

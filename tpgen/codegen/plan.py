@@ -86,6 +86,12 @@ class WeightTable:
     segments (``is_constant``): its weight is ONE everywhere.
     ``frac_shift`` = 32 − k turns the Q(k) position's fraction into Q32;
     ``clamp_end``: words beyond ``end_q`` are clamped to it.
+
+    ``max_weight_error`` is max |table − TP weight| over the reachable input words,
+    measured bit-exactly at every knot of the two piecewise-linear functions (TP grid
+    points, breakpoints) and ±3 LSB around it: exact up to rounding. Between knots the
+    error exceeds it by at most ``rounding_slack`` (input LSB × slope, the truncated row
+    position, the interpolation rounding), which ``du_bound`` adds.
     """
 
     suffix: str
@@ -108,6 +114,7 @@ class WeightTable:
     n_weights: int = 1
     weight_frac: int = 30
     grid: tuple[float, ...] = ()
+    rounding_slack: float = 0.0
 
     @property
     def is_constant(self) -> bool:

@@ -33,7 +33,7 @@ from numpy.typing import ArrayLike
 from ..errors import TransformError
 from .hull import HULL_KINDS, hull as hull_weights
 
-__all__ = ["TPModel", "transform", "MAX_GRID_POINTS"]
+__all__ = ["TPModel", "transform", "uniform_grid", "MAX_GRID_POINTS"]
 
 MAX_GRID_POINTS = 100_000          # per mode
 _PROBES = 8                        # probe evaluations per parameter and base point
@@ -130,6 +130,15 @@ class TPModel:
         return out
 
 
+def uniform_grid(a: float, b: float, n: int) -> np.ndarray:
+    """``n`` equally spaced points from a to b; a point that is zero but for rounding
+    (the middle of a symmetric domain with an odd count: ``linspace`` gives ±4e-16) is
+    exactly 0.0, so a model that is singular at 0 is sampled at 0, not beside it."""
+    g = np.linspace(a, b, n)
+    g[np.abs(g) <= 8 * np.finfo(float).eps * max(abs(a), abs(b))] = 0.0
+    return g
+
+
 def transform(S: Callable, domain: Sequence, grid: Sequence[int] | int, *,
               keep: int | Sequence[int] | None = None, tol: float | None = None,
               hull: str = "cno", vectorized: bool | None = None,
@@ -172,7 +181,7 @@ def transform(S: Callable, domain: Sequence, grid: Sequence[int] | int, *,
     dom, sizes, keeps, tol = _check_args(domain, grid, keep, tol, hull)
     if vectorized is None:
         vectorized = bool(getattr(S, "vectorized", False))
-    grids = [np.linspace(a, b, I) for (a, b), I in zip(dom, sizes)]
+    grids = [uniform_grid(a, b, I) for (a, b), I in zip(dom, sizes)]
     sampler = _Sampler(S, grids, vectorized)
     blocks, shape = _sample(sampler, sizes, depends, seed)
     sv, bases = _hosvd(blocks, sizes, shape, keeps, tol)
