@@ -21,6 +21,7 @@
 #include "board.h"
 #include "fw.h"
 #include "hal.h"
+#include "pwm.h"
 
 /* Fractional bits of each state input, in x order (from the manifest). */
 static const int8_t x_frac_bits[CTRL_NX] = CTRL_X_FRAC_BITS_INIT;
@@ -50,8 +51,9 @@ static int32_t read_sensor(uint32_t j)
 
 /*
  * Example: a voltage command u in Q(CTRL_U_FRAC_BITS) volts on an H bridge
- * with PWM period ARR counts and bus voltage VBUS:
- *     compare = ARR/2 + ((int64_t)u * ARR_HALF_OVER_VBUS) >> CTRL_U_FRAC_BITS
+ * with PWM period ARR counts and bus voltage VBUS (pwm.h, saturated to [0, ARR]):
+ *     compare = pwm_compare(u, CTRL_U_FRAC_BITS, ARR, ARR_HALF_OVER_VBUS)
+ *             = ARR/2 + (((int64_t)u * ARR_HALF_OVER_VBUS) >> CTRL_U_FRAC_BITS)
  * written to the timer's compare registers (centre-aligned PWM).
  */
 static void pwm_apply(int32_t u)

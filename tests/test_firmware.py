@@ -93,7 +93,7 @@ def test_glue_header_has_only_names_from_the_manifest():
 
 def test_firmware_sources_located():
     src = firmware_source_dir()
-    for f in ("Makefile", "main.c", "startup.c", "hal.h", "hal_pil_uart.c", "hal_skeleton.c",
+    for f in ("Makefile", "main.c", "startup.c", "hal.h", "hal_pil_uart.c", "hal_skeleton.c", "pwm.h",
               "mps2_an386.ld", "README.md"):
         assert (src / f).is_file(), f
 
@@ -198,3 +198,37 @@ def test_skeleton_systick_loop_runs_in_qemu(tmp_path):
                         "-kernel", str(img.elf)],
                        stdin=subprocess.DEVNULL, capture_output=True, timeout=60)
     assert r.returncode == 0, r.stderr
+
+
+PWM_PROBE = r"""
+#include <stdio.h>
+#include <stdlib.h>
+#include "pwm.h"
+int main(int argc, char **argv) {
+    int i;
+    for (i = 1; i < argc; i++)
+        printf("%lu\n", (unsigned long)pwm_compare((int32_t)strtol(argv[i], 0, 10), 16u,
+                                                   4200u, 87));
+    return 0;
+}
+"""
+
+
+def test_pwm_compare_is_centred_scaled_and_saturated(tmp_path):
+    """firmware/pwm.h (the H-bridge example of hal_skeleton.c): ARR = 4200, VBUS 24 V,
+    half_over_vbus = 4200/48 ≈ 87 counts per volt, u in Q16. The sum is not shifted
+    (the old comment's `ARR/2 + (u*K) >> F` shifted it), and beyond the bus voltage
+    the compare value saturates instead of wrapping."""
+    src = tmp_path / "probe.c"
+    src.write_text(PWM_PROBE)
+    exe = tmp_path / "probe"
+    subprocess.run(["gcc", "-std=c99", "-Wall", "-Wextra", "-Wconversion", "-Wpedantic",
+                    "-Werror", "-fsanitize=undefined", "-fno-sanitize-recover=all",
+                    "-I", str(firmware_source_dir()), str(src), "-o", str(exe)], check=True)
+    us = [0, 1 << 16, -(1 << 16), 12 << 16, -(12 << 16), 24 << 16, -(24 << 16),
+          100 << 16, -(2 ** 31), 2 ** 31 - 1, -1]
+    out = subprocess.run([str(exe), *map(str, us)], capture_output=True, text=True,
+                         check=True).stdout.split()
+    expect = [min(max(2100 + (u * 87 >> 16), 0), 4200) for u in us]   # Python >>: floor
+    assert list(map(int, out)) == expect
+    assert expect[:5] == [2100, 2187, 2013, 3144, 1056] and expect[7] == 4200
