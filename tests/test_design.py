@@ -97,3 +97,29 @@ def test_blended_gain_and_saturation(preset):
     assert blend_gain(m, c, [0.5])[0] == pytest.approx(w[0] * c.gains[0, 0] + w[1] * c.gains[1, 0])
     assert control_law(m, c, [0.0], [-10.0, 0.0, 0.0]) == pytest.approx([22.0])
     assert control_law(m, c, [0.0], [10.0, 0.0, 0.0]) == pytest.approx([-22.0])
+
+
+def test_integral_design_places_the_augmented_poles(preset):
+    """With integral action the gains act on (e, ω, i, z), ż = e: every vertex of the
+    augmented model gets the four requested poles, and the certificate machinery works
+    on that model unchanged."""
+    from tpgen.control.design import Designed, design, integral_model
+    from tpgen.pipeline import certify_servo
+    m = integral_model(preset.model)
+    assert m.vertices.shape[-2:] == (4, 5)
+    V = m.vertices.reshape(-1, 4, 5)
+    assert np.array_equal(V[:, :3, :3], preset.model.vertices.reshape(-1, 3, 4)[:, :, :3])
+    assert np.all(V[:, 3, :] == [1, 0, 0, 0, 0]) and np.all(V[:, :3, 3] == 0)
+    poles = [-3.0, -5.0, -1750.0, -2500.0]
+    c = design(preset.model, poles, 22.0, integral=True)
+    assert c.integral and c.gains.shape == (2, 1, 4)
+    for (A, B), K in zip(((v[:, :4], v[:, 4:]) for v in V), c.gains.reshape(-1, 1, 4)):
+        assert np.sort(np.linalg.eigvals(A - B @ K).real) == pytest.approx(sorted(poles),
+                                                                            rel=1e-6)
+    d = Designed(cfg=preset.cfg, model=preset.model, ctrl=c)
+    assert d.design_model.vertices.shape[-2:] == (4, 5)
+    cert = certify_servo(d)
+    assert cert.frozen.continuous_stable and cert.frozen.sampled_stable
+    back = type(c).from_dict(c.to_dict())
+    assert back.integral and np.array_equal(back.gains, c.gains)
+    assert "integral" not in preset.ctrl.to_dict()       # regulation manifests unchanged

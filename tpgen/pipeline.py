@@ -60,7 +60,7 @@ def design_servo(cfg: Config) -> Designed:
 def certify_servo(d: Designed, *, solver: bool = True) -> Certificate:
     """The stability certificate of a designed servo at its sample time
     (:func:`tpgen.control.certify.certify`)."""
-    return certify(d.model, d.ctrl.gains, d.cfg.control.sample_time, solver=solver)
+    return certify(d.design_model, d.ctrl.gains, d.cfg.control.sample_time, solver=solver)
 
 
 def stability_gate(d: Designed, cert: Certificate, *,

@@ -22,7 +22,7 @@ from .lmi import LMIDesign, flat_vertices, lmi_design, state_scaling
 from ..model.config import Config, LMISpec
 from ..tp.transform import TPModel
 
-__all__ = ["TPController", "Designed", "linear_variant", "place", "design", "design_lmi", "blend_gain", "control_law",
+__all__ = ["TPController", "Designed", "integral_model", "linear_variant", "place", "design", "design_lmi", "blend_gain", "control_law",
            "control_law_batch"]
 
 
@@ -42,6 +42,9 @@ class TPController:
     method : {"place", "lmi"}
     lmi : LMIDesign or None
         The verified LMI solution (X, decay rate, margins) of an LMI design.
+    integral : bool
+        The gains act on the state with an integrator of the position error,
+        (e, ω, i, z) with e = θ − θ_ref and ż = e (:func:`integral_model`): k + 1 columns.
     """
 
     gains: np.ndarray
@@ -50,6 +53,7 @@ class TPController:
     u_max: float
     method: str = "place"
     lmi: LMIDesign | None = None
+    integral: bool = False
 
     def to_dict(self) -> dict:
         """JSON-serialisable (complex numbers as [re, im]; the LMI solution is not kept)."""
@@ -57,9 +61,12 @@ class TPController:
             a = np.asarray(a, dtype=complex)
             return {"shape": list(a.shape), "re": a.real.ravel().tolist(),
                     "im": a.imag.ravel().tolist()}
-        return {"gain_shape": list(self.gains.shape), "gains": self.gains.ravel().tolist(),
-                "poles": cplx(self.poles), "closed_loop_poles": cplx(self.closed_loop_poles),
-                "u_max": self.u_max, "method": self.method}
+        d = {"gain_shape": list(self.gains.shape), "gains": self.gains.ravel().tolist(),
+             "poles": cplx(self.poles), "closed_loop_poles": cplx(self.closed_loop_poles),
+             "u_max": self.u_max, "method": self.method}
+        if self.integral:
+            d["integral"] = True
+        return d
 
     @classmethod
     def from_dict(cls, d: dict) -> "TPController":
@@ -68,7 +75,8 @@ class TPController:
                     ).reshape(c["shape"])
         return cls(gains=np.asarray(d["gains"], dtype=float).reshape(d["gain_shape"]),
                    poles=cplx(d["poles"]), closed_loop_poles=cplx(d["closed_loop_poles"]),
-                   u_max=float(d["u_max"]), method=d["method"])
+                   u_max=float(d["u_max"]), method=d["method"],
+                   integral=bool(d.get("integral", False)))
 
 
 @dataclass
@@ -83,6 +91,33 @@ class Designed:
     model: TPModel
     ctrl: TPController
     hulls: list = field(default_factory=list)
+
+    @property
+    def design_model(self) -> TPModel:
+        """The TP model the gains were designed on (and are certified on): the servo's,
+        augmented by the integrator when the controller has integral action."""
+        return integral_model(self.model) if self.ctrl.integral else self.model
+
+
+def integral_model(model: TPModel) -> TPModel:
+    """The TP model with an integrator of the tracking error of state 0 appended.
+
+    With e = x_0 − r (a constant reference; the servo's dynamics do not depend on θ, so
+    shifting it is exact) and ż = e, every vertex [A_r B_r] becomes
+
+    .. math:: A_r^a = \begin{bmatrix} A_r & 0 \\ e_1^\top & 0 \end{bmatrix},\qquad
+              B_r^a = \begin{bmatrix} B_r \\ 0 \end{bmatrix}
+
+    on the same weighting functions, so the TP structure (and the LMI and certificate
+    machinery) carries over unchanged.
+    """
+    V = model.vertices
+    k = V.shape[-2]
+    Va = np.zeros(V.shape[:-2] + (k + 1, V.shape[-1] + 1))
+    Va[..., :k, :k] = V[..., :, :k]
+    Va[..., :k, k + 1:] = V[..., :, k:]
+    Va[..., k, 0] = 1.0
+    return dataclasses.replace(model, vertices=Va)
 
 
 def linear_variant(d: Designed) -> Designed:
@@ -199,7 +234,8 @@ def _ackermann(A, b, poles) -> np.ndarray:
     return (Kt / d)[None, :]
 
 
-def design(model: TPModel, poles: ArrayLike, u_max: float) -> TPController:
+def design(model: TPModel, poles: ArrayLike, u_max: float, *,
+           integral: bool = False) -> TPController:
     """Place ``poles`` on every vertex ``[A_r B_r]`` of a TP model of S = [A B].
 
     Parameters
@@ -207,11 +243,14 @@ def design(model: TPModel, poles: ArrayLike, u_max: float) -> TPController:
     model : TPModel
         Vertices of shape (I_1, ..., I_N, k, k + m).
     poles : sequence of complex
+        k poles, k + 1 with ``integral``.
     u_max : float
         Actuator limit used by :func:`control_law`.
+    integral : bool
+        Design on :func:`integral_model` (the gains then have k + 1 columns).
     """
     _check_convex(model)
-    V = model.vertices
+    V = (integral_model(model) if integral else model).vertices
     k = V.shape[-2]
     grid_shape = V.shape[:-2]
     m = V.shape[-1] - k
@@ -225,7 +264,7 @@ def design(model: TPModel, poles: ArrayLike, u_max: float) -> TPController:
         gains[idx] = K
         cl[idx] = np.sort_complex(np.linalg.eigvals(A - B @ K))
     return TPController(gains=gains, poles=np.asarray(poles, dtype=complex),
-                        closed_loop_poles=cl, u_max=float(u_max))
+                        closed_loop_poles=cl, u_max=float(u_max), integral=integral)
 
 
 def _check_convex(model):
@@ -234,7 +273,8 @@ def _check_convex(model):
                           "'vertices' are not systems to design for; use snnn, cno, ino or rno")
 
 
-def design_lmi(model: TPModel, spec: LMISpec, u_max: float) -> TPController:
+def design_lmi(model: TPModel, spec: LMISpec, u_max: float, *,
+               integral: bool = False) -> TPController:
     """PDC gains for every vertex from one verified LMI problem (:func:`tpgen.control.lmi.lmi_design`).
 
     Parameters
@@ -242,8 +282,16 @@ def design_lmi(model: TPModel, spec: LMISpec, u_max: float) -> TPController:
     model : TPModel
     spec : tpgen.control.lmi.LMISpec
     u_max : float
+    integral : bool
+        Design on :func:`integral_model`; the initial-state ball and an output matrix
+        then include the integrator (a zero column is appended to C).
     """
     _check_convex(model)
+    if integral:
+        model = integral_model(model)
+        if spec.output_matrix is not None:
+            C = np.asarray(spec.output_matrix, dtype=float)
+            spec = dataclasses.replace(spec, output_matrix=np.hstack([C, np.zeros((len(C), 1))]))
     res = lmi_design(model.vertices, spec)
     A, B = flat_vertices(model.vertices)
     grid_shape = model.vertices.shape[:-2]
@@ -252,7 +300,7 @@ def design_lmi(model: TPModel, spec: LMISpec, u_max: float) -> TPController:
     return TPController(gains=res.gains.reshape(grid_shape + res.gains.shape[1:]),
                         poles=np.zeros(0, dtype=complex),
                         closed_loop_poles=cl.reshape(grid_shape + cl.shape[1:]),
-                        u_max=float(u_max), method="lmi", lmi=res)
+                        u_max=float(u_max), method="lmi", lmi=res, integral=integral)
 
 
 def blend_gain(model: TPModel, ctrl: TPController, p: ArrayLike) -> np.ndarray:

@@ -33,6 +33,7 @@ from numpy.typing import ArrayLike
 from scipy.integrate import solve_ivp
 
 from .design import TPController
+from ..errors import InputError
 from ..model.config import Config
 from ..model.friction import Friction
 from ..model.servo import SCHED, STATE_NAMES, Servo
@@ -40,11 +41,22 @@ from ..tp.transform import TPModel
 
 __all__ = ["CASES", "SimResult", "scalar_friction", "plant_function", "lf_controller",
            "tp_controller", "simulate", "run_case", "rk4_substeps", "MAX_SUBSTEP",
-           "LoopVerdict", "loop_verdict", "OMEGA_SETTLED"]
+           "LoopVerdict", "loop_verdict", "OMEGA_SETTLED", "MAX_RHS_EVALS"]
 
 CASES = ("lm-lf", "nm-lf", "nm-tp", "open-loop")
 MAX_SUBSTEP = 25e-6
 OMEGA_SETTLED = 0.1   # rad/s: the floor of the settled-velocity limit of loop_verdict
+# The continuous (LSODA) run's work budget: plant evaluations, ~5 us each (~50 s). The
+# preset's 200 s nm-tp run takes 0.4 M; a stiff smooth sign (sign_gain 1e4) chatters at
+# omega = 0 and takes ~0.7 M per simulated second: beyond the budget the run stops with
+# an error instead of running for hours.
+MAX_RHS_EVALS = 10_000_000
+
+
+class _Stalled(Exception):
+    def __init__(self, t: float) -> None:
+        super().__init__(t)
+        self.t = t
 
 # the plant on floats, f(x0, x1, x2, u) -> (dx0, dx1, dx2), and a state feedback on
 # floats, u(x0, x1, x2) -> u
@@ -237,6 +249,46 @@ def lf_controller(K: ArrayLike, u_max: float) -> _Feedback:
     return u
 
 
+def blended_gains(model: TPModel, ctrl: TPController) -> Callable[[float], tuple[float, ...]]:
+    """K(ω) of a single-input servo controller as a closure on floats: the gains
+    blended at every grid point, linearly interpolated (exact: the weights are linear
+    between grid points), clamped outside the domain. NaN ω gives the first row (the
+    law then gives NaN through the state). One column per controller state (k, or
+    k + 1 with the integrator)."""
+    if model.n_params != len(SCHED):
+        raise ValueError("the servo controller is scheduled by one parameter (ω)")
+    g = model.grid[0]
+    # the grid spacing as TPModel.weight computes it: g[1] - g[0] differs in the last
+    # bits, which moves the position mid-grid by 2e-11 of a cell for the preset
+    n = len(g)
+    a, h = float(g[0]), float((g[-1] - g[0]) / (n - 1))
+    Kg = np.einsum("gi,imk->gmk", model.grid_weights[0], ctrl.gains)[:, 0, :]
+    Kl = [tuple(float(v) for v in row) for row in Kg]
+    # per cell (p, q − p): one multiply-add per gain (the form the reference rounds as)
+    cells = [(p, tuple(y - x for x, y in zip(p, q))) for p, q in zip(Kl, Kl[1:])]
+    first, last, top = Kl[0], Kl[-1], n - 1
+
+    if Kg.shape[1] == 3:                          # unrolled: called every sample
+        def K(om):
+            pos = (om - a) / h
+            if 0.0 < pos < top:
+                j = int(pos)
+                t = pos - j
+                (p0, p1, p2), (d0, d1, d2) = cells[j]
+                return p0 + t * d0, p1 + t * d1, p2 + t * d2
+            return last if pos >= top else first
+    else:
+        def K(om):
+            pos = (om - a) / h
+            if 0.0 < pos < top:
+                j = int(pos)
+                t = pos - j
+                p, d = cells[j]
+                return tuple(x + t * dx for x, dx in zip(p, d))
+            return last if pos >= top else first
+    return K
+
+
 def tp_controller(model: TPModel, ctrl: TPController) -> _Feedback:
     """The servo's TP control law as a closure on Python floats.
 
@@ -265,32 +317,11 @@ def tp_controller(model: TPModel, ctrl: TPController) -> _Feedback:
     ``tests/test_law.py`` compares it with the reference (inside and outside the domain
     and on the grid points). A NaN ω gives NaN, as the reference does.
     """
-    if model.n_params != len(SCHED):
-        raise ValueError("the servo controller is scheduled by one parameter (ω)")
-    g = model.grid[0]
-    # the grid spacing as TPModel.weight computes it: g[1] - g[0] differs in the last
-    # bits, which moves the position mid-grid by 2e-11 of a cell for the preset
-    n = len(g)
-    a, h = float(g[0]), float((g[-1] - g[0]) / (n - 1))
-    # gains blended at every grid point: the weights are linear between grid points, so
-    # K(ω) is too and interpolating the blended gains is exact
-    Kg = np.einsum("gi,imk->gmk", model.grid_weights[0], ctrl.gains)[:, 0, :]
-    Kl = [tuple(float(v) for v in row) for row in Kg]
+    K = blended_gains(model, ctrl)
     u_max = ctrl.u_max
 
     def u(th, om, cu):
-        pos = (om - a) / h
-        if 0.0 < pos < n - 1:
-            j = int(pos)
-            t = pos - j
-            p, q = Kl[j], Kl[j + 1]
-            K0 = p[0] + t * (q[0] - p[0])
-            K1 = p[1] + t * (q[1] - p[1])
-            K2 = p[2] + t * (q[2] - p[2])
-        elif pos >= n - 1:
-            K0, K1, K2 = Kl[-1]
-        else:                                  # pos <= 0, or NaN (u is NaN then)
-            K0, K1, K2 = Kl[0]
+        K0, K1, K2 = K(om)
         v = -(K0 * th + K1 * om + K2 * cu)
         return u_max if v > u_max else (-u_max if v < -u_max else v)
     return u
@@ -332,15 +363,29 @@ def simulate(f: _Plant, controller: _Feedback | None, x0: Sequence[float], durat
     def uof(t, y):
         return input_fn(t) if controller is None else controller(y[0], y[1], y[2])
 
+    evals = 0
+
     def rhs(t, y):
+        nonlocal evals
+        evals += 1
+        if evals > MAX_RHS_EVALS:
+            raise _Stalled(t)
         return f(y[0], y[1], y[2], uof(t, y))
 
     n_out = int(round(duration / output_step)) + 1
     t_eval = np.linspace(0.0, duration, n_out)
-    sol = solve_ivp(rhs, (0.0, duration), x0, method="LSODA", t_eval=t_eval,
-                    rtol=1e-9, atol=1e-12, max_step=max(duration / 200, 1e-4))
+    try:
+        sol = solve_ivp(rhs, (0.0, duration), x0, method="LSODA", t_eval=t_eval,
+                        rtol=1e-9, atol=1e-12, max_step=max(duration / 200, 1e-4))
+    except _Stalled as exc:
+        raise InputError("simulation", f"the continuous run stalled at t = {exc.t:.4g} s "
+                         f"of {duration:g} s ({MAX_RHS_EVALS} plant evaluations: stiff "
+                         "friction at zero velocity); run it sampled (--sampled) or "
+                         "shorter") from None
     if not sol.success:
-        raise RuntimeError(f"integration failed: {sol.message}")
+        raise InputError("simulation", f"the continuous run failed at t = "
+                         f"{float(sol.t[-1]) if sol.t.size else 0.0:.4g} s of {duration:g}"
+                         f" s: {sol.message}")
     x = sol.y.T
     u = np.array([uof(t, y) for t, y in zip(sol.t, x)])
     return SimResult(case=case, t=sol.t, x=x, u=u, sampled=False,
