@@ -40,7 +40,8 @@ from typing import Callable, Iterable, Iterator, Mapping
 from .errors import OutputError
 
 __all__ = ["write_output", "atomic_write_bytes", "atomic_write_text", "publish_files",
-           "recover_folder", "interrupted", "folder_lock", "failpoint", "JOURNAL", "STAGED_SUFFIX"]
+           "recover_folder", "interrupted", "folder_lock", "failpoint", "JOURNAL", "STAGED_SUFFIX",
+           "private_folder", "remove_abandoned", "install_file"]
 
 JOURNAL = ".tpgen-switch.json"      # the renames of a module switch in progress
 STAGED_SUFFIX = ".tpgen-tmp"        # staged files: .<name>.<token>.tpgen-tmp
@@ -318,3 +319,60 @@ def recover_folder(d: str | os.PathLike[str], *, key: str = "-o") -> bool:
 def interrupted(d: str | os.PathLike[str]) -> bool:
     """Whether a switch into folder ``d`` was interrupted (its journal is there)."""
     return (Path(d) / JOURNAL).exists()
+
+
+# -- private work folders (build caches) ----------------------------------------------------
+
+@contextlib.contextmanager
+def private_folder(parent: str | os.PathLike[str], prefix: str) -> Iterator[Path]:
+    """A new folder ``parent/<prefix><random>``, ``flock``-ed by this process while the
+    block runs and removed after it. A process killed inside the block leaves the
+    folder, unlocked: :func:`remove_abandoned` removes it on a later run."""
+    while True:
+        p = Path(tempfile.mkdtemp(dir=parent, prefix=prefix))
+        try:
+            fd = os.open(p, os.O_RDONLY | os.O_DIRECTORY)
+        except FileNotFoundError:            # a cleaner took it before the lock
+            continue
+        fcntl.flock(fd, fcntl.LOCK_EX)       # a cleaner that got it first removes it
+        if os.fstat(fd).st_nlink > 0:
+            break
+        os.close(fd)                         # removed meanwhile: take another
+    try:
+        yield p
+    finally:
+        shutil.rmtree(p, ignore_errors=True)
+        os.close(fd)
+
+
+def remove_abandoned(parent: str | os.PathLike[str], prefix: str) -> list[Path]:
+    """Remove the folders ``parent/<prefix>*`` of :func:`private_folder` whose process
+    is gone (their ``flock`` can be taken); returns them. Never waits."""
+    removed = []
+    for p in sorted(Path(parent).glob(f"{prefix}*")):
+        try:
+            fd = os.open(p, os.O_RDONLY | os.O_DIRECTORY | os.O_NOFOLLOW)
+        except OSError:
+            continue
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError:
+            os.close(fd)                     # in use
+            continue
+        try:
+            shutil.rmtree(p, ignore_errors=True)
+            removed.append(p)
+        finally:
+            os.close(fd)
+    return removed
+
+
+def install_file(src: str | os.PathLike[str], dst: str | os.PathLike[str]) -> None:
+    """Move the finished file ``src`` to ``dst`` (same file system) so that ``dst`` is
+    the old or the complete new file: fsync of the file, rename, fsync of the folder.
+    Raises OSError."""
+    with open(src, "rb") as fh:
+        os.fsync(fh.fileno())
+    failpoint("install")
+    os.replace(src, dst)
+    _fsync_dir(Path(dst).parent)

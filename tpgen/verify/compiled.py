@@ -1,14 +1,16 @@
 """Verify stage: the compiled plant and the compiled closed loop (cffi).
 
-:func:`plant_module_dir` emits the plant of a config into the build cache;
+:func:`plant_module_dir` emits the plant of a config into the build cache (again when
+the cached copy is missing or damaged: :func:`tpgen.verify.build.cached_module`);
 :class:`CompiledPlant` steps it from Python; :class:`CompiledLoop` links it with a
 generated controller and a closed-loop driver (``templates/sil_loop.c.j2``) so that
-whole SIL runs and parameter sweeps execute in C.
+whole SIL runs and parameter sweeps execute in C. Every module file is read once and
+checked against its manifest (:func:`tpgen.verify.build.module_files`); the driver's
+source goes to the compiler from memory.
 """
 
 from __future__ import annotations
 
-import hashlib
 import os
 from dataclasses import dataclass
 from pathlib import Path
@@ -17,7 +19,7 @@ from typing import Callable, Iterable, Sequence
 import numpy as np
 
 from .. import __version__
-from .build import cache_dir, load_extension
+from .build import cache_dir, cached_module, load_extension, module_files
 from ..codegen.emit import jinja_env
 from ..codegen.manifest import Module
 from ..codegen.plant import PARAM_NAMES, emit_plant
@@ -27,11 +29,12 @@ __all__ = ["plant_module_dir", "CompiledPlant", "CompiledLoop"]
 
 
 def plant_module_dir(cfg: Config) -> Path:
-    """A plant module for cfg in the build cache (emitted on first use)."""
-    out = cache_dir() / "plants" / f"{cfg.name}-{cfg.sha256()[:16]}"
-    if not (out / "manifest.json").exists():
-        emit_plant(cfg, out, force=True)
-    return out
+    """A plant module for cfg in the build cache (emitted on first use, and again when
+    the cached one is damaged)."""
+    sha = cfg.sha256()
+    out = cache_dir() / "plants" / f"{cfg.name}-{sha[:16]}"
+    return cached_module(out, "plant", lambda d: emit_plant(cfg, d, force=True),
+                         accept=lambda m: m.raw.get("model_sha256") == sha).dir
 
 
 def _plant_decls(name: str) -> str:
@@ -64,7 +67,9 @@ class CompiledPlant:
     def load(cls, plant_dir: str | os.PathLike[str],
              params: dict | None = None) -> CompiledPlant:
         m = Module.from_dir(plant_dir, target="plant")
-        mod = load_extension(f"{m.name}_plant", [m.c_file], [m.h_file], _plant_decls(m.name),
+        files = module_files(m)
+        mod = load_extension(f"{m.name}_plant", [(m.c_file.name, files[m.c_file.name])],
+                             [(m.h_file.name, files[m.h_file.name])], _plant_decls(m.name),
                              f'#include "{m.name}_plant.h"\n', libraries=("m",))
         return cls(name=m.name, params=dict(params or m.raw["params"]), ffi=mod.ffi,
                    lib=mod.lib)
@@ -94,8 +99,10 @@ class CompiledLoop:
                  plant_dir: str | os.PathLike[str]) -> None:
         mod = Module.from_dir(module_dir, target=("dsp", "host"))
         pmod = Module.from_dir(plant_dir, target="plant")
-        manifest, src, hdr = mod.raw, mod.c_file, mod.h_file
-        psrc, phdr = pmod.c_file, pmod.h_file
+        manifest = mod.raw
+        src, hdr = (mod.c_file.name, mod.h_file.name)
+        psrc, phdr = (pmod.c_file.name, pmod.h_file.name)
+        files, pfiles = module_files(mod), module_files(pmod)
         self.manifest, self.plant_manifest = manifest, pmod.raw
         name, pname = mod.name, pmod.name
         self.name, self.pname = name, pname
@@ -107,20 +114,16 @@ class CompiledLoop:
             plan = mod.plan
             ctx["scales"] = [repr(2.0 ** i.frac_bits) for i in plan.inputs]
             ctx["u_scale"] = repr(2.0 ** -plan.output.frac_bits)
-        loop_c = jinja_env().get_template("sil_loop.c.j2").render(ctx)
+        loop_c = jinja_env().get_template("sil_loop.c.j2").render(ctx).encode()
         cdef = (_plant_decls(pname) +
                 f"long {name}_loop_run(const {pname}_plant_params_t *pp, const double x0[3], "
                 f"long steps, double *x_out, double *u_out, int32_t *xw_out, "
                 f"int32_t *uw_out);\n")
-        tmpdir = cache_dir() / "loops"
-        tmpdir.mkdir(parents=True, exist_ok=True)
-        loop_file = tmpdir / f"{name}_loop_{hashlib.sha256(loop_c.encode()).hexdigest()[:12]}.c"
-        if not loop_file.exists():
-            part = loop_file.with_suffix(".tmp")
-            part.write_text(loop_c)
-            part.replace(loop_file)
         # the controller keeps the strict flags; the plant and driver use libm
-        mod = load_extension(f"{name}_{self.target}_loop", [src, psrc, loop_file], [hdr, phdr],
+        mod = load_extension(f"{name}_{self.target}_loop",
+                             [(src, files[src]), (psrc, pfiles[psrc]),
+                              (f"{name}_sil_loop.c", loop_c)],
+                             [(hdr, files[hdr]), (phdr, pfiles[phdr])],
                              cdef, f'#include "{pname}_plant.h"\n#include <stdint.h>\n'
                              f'long {name}_loop_run(const {pname}_plant_params_t *pp, '
                              f'const double x0[3], long steps, double *x_out, double *u_out, '

@@ -28,7 +28,7 @@ import numpy as np
 from numpy.typing import ArrayLike
 
 from ..codegen import bitexact
-from .build import LoadedModule, cache_dir, load_module
+from .build import LoadedModule, cache_dir, cached_module, load_module
 from ..control.design import Designed, TPController, control_law_batch, linear_variant
 from ..codegen.emit import emit_servo
 from ..codegen.fixedpoint import make_plan
@@ -117,21 +117,29 @@ def float_control_batch(model: TPModel, ctrl: TPController, X: ArrayLike) -> np.
 
 def sil_module(module_dir: str | os.PathLike[str],
                case: str) -> tuple[LoadedModule, Designed]:
-    """The loaded C module and the designed controller it implements for ``case``."""
+    """The loaded C module and the designed controller it implements for ``case``.
+
+    The linear variant (nm-lf, lm-lf) is emitted into the build cache on first use and
+    again when the cached copy is damaged (:func:`tpgen.verify.build.cached_module`)."""
     m = Module.from_dir(module_dir, target=("dsp", "host"))
     d = m.designed()
     if case == "nm-tp":
-        return load_module(m.dir), d
+        return load_module(m), d
     lf = linear_variant(d)
+    target = m.target or "dsp"
     # keyed by what the variant derives from (not the whole manifest, which
     # `tpgen firmware` annotates)
     key = hashlib.sha256(json.dumps([m.files, m.raw["model_sha256"], m.raw["plan"]],
                                     sort_keys=True).encode()).hexdigest()[:16]
     out = cache_dir() / "variants" / f"{lf.cfg.name}-{key}"
-    if not (out / "manifest.json").exists():     # the formats of the module under test
+    sha = lf.cfg.sha256()
+
+    def emit(folder):                    # the formats of the module under test
         plan = make_plan(lf.cfg, lf.model, lf.ctrl, m.declared_ranges())
-        emit_servo(lf, m.target or "dsp", out, force=True, plan=plan)
-    return load_module(out), lf
+        emit_servo(lf, target, folder, force=True, plan=plan)
+    variant = cached_module(out, target, emit,
+                            accept=lambda v: v.raw.get("model_sha256") == sha)
+    return load_module(variant), lf
 
 
 def run_sil(module_dir: str | os.PathLike[str], *, case: str = "nm-tp",
@@ -276,8 +284,10 @@ def run_sweep(module_dir: str | os.PathLike[str], runs: int, *, duration: float 
     d = m.designed()
     cfg = d.cfg
     hdir = cache_dir() / "variants" / f"{cfg.name}-host-{m.files[m.c_file.name][:16]}"
-    if not (hdir / "manifest.json").exists():     # the same plan, in double precision
-        emit_servo(d, "host", hdir, force=True, plan=m.plan)
+    sha = cfg.sha256()
+    hdir = cached_module(hdir, "host",                # the same plan, in double precision
+                         lambda out: emit_servo(d, "host", out, force=True, plan=m.plan),
+                         accept=lambda h: h.raw.get("model_sha256") == sha).dir
     pdir = plant_module_dir(cfg)
     c_loop, h_loop = CompiledLoop(mdir, pdir), CompiledLoop(hdir, pdir)
     plan = m.plan
