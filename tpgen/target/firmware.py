@@ -27,9 +27,10 @@ from pathlib import Path
 from typing import Any, Iterable
 
 
-from ..errors import FirmwareBuildError, FloatLinkedError, TargetToolError
+from ..errors import FirmwareBuildError, FloatLinkedError, OutputError, TargetToolError
 from ..codegen.manifest import Module
 from ..codegen.emit import jinja_env
+from ..util import folder_lock, write_output
 
 __all__ = [
     "TARGET_CPU_FLAGS",
@@ -329,8 +330,15 @@ def build_firmware(
     allow_float: bool = False,
     extra_cflags: Iterable[str] = (),
     jobs: int | None = None,
+    key: str = "build_dir",
+    elf_copy: str | os.PathLike | None = None,
 ) -> FirmwareImage:
     """Build the firmware image for a generated controller module.
+
+    The build holds an exclusive lock on ``build_dir``
+    (:func:`tpgen.util.folder_lock`) from the glue header to the image's checks, so
+    concurrent builds into one folder (two ``tpgen pil`` runs on one module) take
+    turns instead of linking over each other.
 
     Parameters
     ----------
@@ -356,6 +364,12 @@ def build_firmware(
         Additional compiler flags (e.g. ``-DFOO``).
     jobs : int, optional
         ``make -j`` value (default: number of CPUs).
+    key : str
+        What an :class:`~tpgen.errors.OutputError` about ``build_dir`` names (``-o``
+        for ``tpgen firmware``).
+    elf_copy : path-like, optional
+        Also copy the ELF there before the lock is released: a private image (for a
+        PIL session) that a later build into the same folder cannot change.
 
     Returns
     -------
@@ -365,6 +379,8 @@ def build_firmware(
     ------
     TargetToolError
         ``make`` or the Arm toolchain (or newlib) is missing.
+    OutputError
+        ``build_dir`` is not a folder or cannot be created, written or locked.
     FirmwareBuildError
         Compilation or linking failed (message: the compiler's first error).
     FloatLinkedError
@@ -375,15 +391,23 @@ def build_firmware(
     spec = _checked_module(module_dir, hal, tick_limit)
     require_arm_build_tools()
     src = firmware_source_dir()
-    bdir = _prepare_build_dir(build_dir, spec, src)
-    _write_glue_header(bdir, spec)
+    bdir = _prepare_build_dir(build_dir, spec, src, key)
     if semihosting is None:
         semihosting = hal == "pil" or tick_limit is not None
     cmd = _make_command(src, bdir, spec, hal=hal, tick_limit=tick_limit,
                         semihosting=semihosting, extra_cflags=extra_cflags, jobs=jobs)
-    outs = _run_make(cmd, bdir / f"{spec.name}_fw")
-    floats = _float_link_check(outs["elf"], allow_float)
-    return _firmware_image(spec, hal, outs, bdir, floats)
+    with folder_lock(bdir, key=key):
+        _write_glue_header(bdir, spec, key)
+        outs = _run_make(cmd, bdir / f"{spec.name}_fw")
+        floats = _float_link_check(outs["elf"], allow_float)
+        image = _firmware_image(spec, hal, outs, bdir, floats)
+        if elf_copy is not None:
+            try:
+                shutil.copyfile(image.elf, elf_copy)
+            except OSError as exc:
+                raise OutputError(str(elf_copy), f"cannot copy the image "
+                                  f"{image.elf.name}: {exc.strerror or exc}") from None
+    return image
 
 
 def _checked_module(module_dir: str | os.PathLike, hal: str,
@@ -400,24 +424,37 @@ def _checked_module(module_dir: str | os.PathLike, hal: str,
     return Module.from_dir(module_dir)
 
 
-def _prepare_build_dir(build_dir: str | os.PathLike, spec: Module, src: Path) -> Path:
-    """The build directory, resolved and created; FirmwareBuildError when it, the
-    module's or the firmware sources' path holds whitespace (make cannot take it)."""
+def _prepare_build_dir(build_dir: str | os.PathLike, spec: Module, src: Path,
+                       key: str = "build_dir") -> Path:
+    """The build directory, resolved and created; OutputError (naming ``key``) when it
+    is not a folder or cannot be created; FirmwareBuildError when it, the module's or
+    the firmware sources' path holds whitespace (make cannot take it)."""
+    if str(build_dir) == "":
+        raise OutputError(key, "the firmware build folder is empty")
     bdir = Path(build_dir).resolve()
-    bdir.mkdir(parents=True, exist_ok=True)
+    if bdir.exists() and not bdir.is_dir():
+        raise OutputError(key, f"{bdir} is a file, not a folder")
+    try:
+        bdir.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise OutputError(key, f"cannot create {bdir}: {exc.strerror or exc}") from None
     for p in (bdir, spec.dir, src):
         if any(ch.isspace() for ch in str(p)):
             raise FirmwareBuildError(f"path with whitespace not supported by make: {p}")
     return bdir
 
 
-def _write_glue_header(bdir: Path, spec: Module) -> None:
-    """Render ``tpgen_glue.h`` into ``bdir``; rewrite it only when its text changed
-    (an unchanged file keeps its time stamp, so make rebuilds nothing)."""
+def _write_glue_header(bdir: Path, spec: Module, key: str = "build_dir") -> None:
+    """Render ``tpgen_glue.h`` into ``bdir`` (atomically); rewrite it only when its text
+    changed (an unchanged file keeps its time stamp, so make rebuilds nothing)."""
     glue = bdir / "tpgen_glue.h"
     text = render_glue_header(spec)
-    if not glue.is_file() or glue.read_text() != text:
-        glue.write_text(text)
+    try:
+        same = glue.is_file() and glue.read_text() == text
+    except (OSError, UnicodeDecodeError):
+        same = False
+    if not same:
+        write_output(glue, text.encode(), key=key)
 
 
 def _make_command(src: Path, bdir: Path, spec: Module, *, hal: str, tick_limit: int | None,

@@ -15,8 +15,12 @@ module's manifest.
 
 from __future__ import annotations
 
+import dataclasses
+import hashlib
 import itertools
 import os
+import sys
+import tempfile
 import time
 from typing import Callable
 from pathlib import Path
@@ -24,9 +28,11 @@ from pathlib import Path
 import numpy as np
 
 from ..codegen import bitexact
-from ..codegen.manifest import Module
+from ..codegen.manifest import Module, ModuleError
 from ..control.simulate import loop_verdict, plant_function, rk4, rk4_substeps, run_case
-from ..verify.build import cache_dir
+from ..errors import BuildError, OutputError
+from ..util import failpoint
+from ..verify.build import CACHE_KEY, cache_dir, cache_errors
 from ..verify.compiled import CompiledPlant, plant_module_dir
 from ..verify.loop import closed_loop
 from ..verify.sil import float_control_batch, sil_module
@@ -35,7 +41,7 @@ from .session import PilSession
 from .target_cost import count_step_instructions
 
 __all__ = ["PIL_CASES", "representative_inputs", "target_cost", "recorded_cost",
-           "record_cost",
+           "record_cost", "source_sha256",
            "firmware_for", "run_pil"]
 
 PIL_CASES = ("nm-tp", "nm-lf")
@@ -73,15 +79,33 @@ def target_cost(module_dir: str | os.PathLike) -> dict:
 
 
 def _target_cost(m: Module) -> dict:
+    sha = source_sha256(m)
     X = _representative_inputs(m)
     r = count_step_instructions(m.dir, X.tolist())
+    if source_sha256(m) != sha:
+        raise ModuleError(str(m.c_file), "changed while its cost was counted (emitted "
+                          "again meanwhile): run again")
     ref = bitexact.step(m.plan, X)
     mism = int(np.sum(np.asarray(r["outputs"], dtype=np.int64) != ref))
     return {"instructions_per_step": {"min": r["min"], "mean": r["mean"], "max": r["max"],
                                       "n": r["n"]},
             "step_bytes": r.get("step_bytes"), "stack_bytes": r.get("stack_bytes"),
             "state_bytes": r.get("state_bytes"), "cflags": r.get("cflags"),
-            "mismatches_vs_bit_exact": mism}
+            "mismatches_vs_bit_exact": mism, "source_sha256": sha}
+
+
+def source_sha256(m: Module) -> str:
+    """The SHA-256 of the module's ``.c`` as it is now; ModuleError when it differs from
+    the manifest's (edited since :meth:`Module.from_dir` checked it)."""
+    try:
+        sha = hashlib.sha256(m.c_file.read_bytes()).hexdigest()
+    except OSError:
+        raise ModuleError(str(m.c_file), "missing: the module is incomplete") from None
+    want = m.files.get(m.c_file.name)
+    if want is not None and sha != want:
+        raise ModuleError(str(m.c_file), "edited since tpgen wrote it (its SHA-256 "
+                          "differs from the manifest's): emit the module again")
+    return sha
 
 
 def recorded_cost(module_dir: str | os.PathLike) -> dict | None:
@@ -90,31 +114,71 @@ def recorded_cost(module_dir: str | os.PathLike) -> dict | None:
 
 
 def _recorded_cost(m: Module) -> dict | None:
+    """The recorded cost, only if its ``source_sha256`` is the SHA-256 of the ``.c``
+    (read now, and equal to the manifest's, which :meth:`Module.from_dir` verified)."""
     c = m.raw.get("cortex_m4")
-    if c and c.get("source_sha256") == m.files.get(m.c_file.name):
+    if (isinstance(c, dict) and isinstance(c.get("instructions_per_step"), dict)
+            and c.get("source_sha256") == source_sha256(m)):
         return {k: v for k, v in c.items() if k not in ("flash_bytes", "ram_bytes")}
     return None
 
 
+def _warn(message: str) -> None:
+    print(f"tpgen: warning: {' '.join(message.split())}", file=sys.stderr)
+
+
 def record_cost(module_dir: str | os.PathLike, cost: dict,
                 image: FirmwareImage | None = None) -> dict:
-    """Write ``cortex_m4`` (cost and, with an image, its footprint) into the manifest."""
+    """Write ``cortex_m4`` (cost and, with an image, its footprint) into the manifest;
+    returns the entry.
+
+    The entry names the ``.c`` it was counted for (``source_sha256``: the cost's own,
+    else the file's now). The record is a cache of the count: when it cannot be
+    written — a read-only module folder, a module emitted again since the count, a
+    manifest changed by other runs each time — it is skipped with one
+    ``tpgen: warning:`` line on stderr, and the next run counts again.
+    """
     m = Module.from_dir(module_dir, target="dsp")
-    entry = dict(cost, source_sha256=m.files[m.c_file.name])
+    entry = dict(cost, source_sha256=cost.get("source_sha256") or source_sha256(m))
     if image is not None:
         entry.update({"flash_bytes": image.flash_bytes, "ram_bytes": image.ram_bytes})
-    m.annotate("cortex_m4", entry)
+    where = m.dir / "manifest.json"
+    for attempt in range(5):
+        if entry["source_sha256"] != source_sha256(m):
+            _warn(f"the Cortex-M4 cost was not recorded in {where}: it was counted for "
+                  f"another version of {m.c_file.name} (emitted again meanwhile)")
+            return entry
+        if m.raw.get("cortex_m4") == entry:          # recorded by a concurrent run
+            return entry
+        try:
+            failpoint("cost.record")
+            m.annotate("cortex_m4", entry)
+            return entry
+        except ModuleError:                     # changed while in use: read it again
+            m = Module.from_dir(module_dir, target="dsp")
+        except (OutputError, OSError) as exc:
+            reason = exc.message if isinstance(exc, OutputError) else (exc.strerror or exc)
+            _warn(f"the Cortex-M4 cost was not recorded in {where} ({reason}); it is "
+                  "counted again next time")
+            return entry
+    _warn(f"the Cortex-M4 cost was not recorded in {where}: the manifest kept changing "
+          "(other tpgen runs)")
     return entry
 
 
 def firmware_for(module_dir: str | os.PathLike, build_dir: str | os.PathLike | None = None,
-                 *, hal: str = "pil") -> FirmwareImage:
-    """Build (or rebuild: make is incremental) the firmware image of a module."""
+                 *, hal: str = "pil", key: str = "-o",
+                 elf_copy: str | os.PathLike | None = None) -> FirmwareImage:
+    """Build (or rebuild: make is incremental) the firmware image of a module, in
+    ``build_dir`` (errors about it name ``key``) or in the build cache.
+    ``elf_copy``: see :func:`tpgen.target.firmware.build_firmware`."""
     m = Module.from_dir(module_dir, target="dsp")
     if build_dir is None:
-        key = m.files[m.c_file.name][:16]
-        build_dir = cache_dir() / "firmware" / f"{m.name}-{hal}-{key}"
-    return build_firmware(m.dir, build_dir, hal=hal)
+        key = CACHE_KEY
+        with cache_errors() as cdir:
+            build_dir = cdir / "firmware" / f"{m.name}-{hal}-{source_sha256(m)[:16]}"
+            build_dir.mkdir(parents=True, exist_ok=True)
+    return build_firmware(m.dir, build_dir, hal=hal, key=key, elf_copy=elf_copy)
 
 
 def run_pil(module_dir: str | os.PathLike, *, case: str = "nm-tp", duration: float = 0.5,
@@ -147,24 +211,30 @@ def run_pil(module_dir: str | os.PathLike, *, case: str = "nm-tp", duration: flo
     mdir = module.manifest_dir
     plan = module.module.plan
     cfg = d.cfg
+    key = "build_dir"
     if build_dir is None and case == "nm-tp":      # beside the module, as tpgen firmware
         build_dir = Path(module_dir).parent / f"{module.name}_fw"
-    image = firmware_for(mdir, build_dir)
-    cost = _recorded_cost(module.module) or _target_cost(module.module)
-    record_cost(mdir, cost, image)
+        key = "firmware build folder"
     Ts = cfg.control.sample_time
     steps = int(round(duration / Ts))
-    advance = _plant_stepper(cfg, plant)
     fu = 2.0 ** -plan.output.frac_bits
     faults = fault_at or {}
     sample = itertools.count()
-    with PilSession(image, timeout=timeout) as s:
-        t0 = time.perf_counter()
-        run = closed_loop(lambda w: s.step(w, fault=faults.get(next(sample))), advance,
-                          bitexact.scalar_quantizer(plan), cfg.simulation.x0, steps, fu,
-                          progress=progress, progress_every=500)
-        wall = time.perf_counter() - t0
-        sps = s.steps_per_second
+    with tempfile.TemporaryDirectory(prefix="tpgen-pil-") as tmp:
+        # the session runs a private copy, taken under the build folder's lock: a
+        # concurrent build into that folder cannot change the image under qemu
+        private = Path(tmp) / f"{module.name}_fw.elf"
+        image = firmware_for(mdir, build_dir, key=key, elf_copy=private)
+        cost = _recorded_cost(module.module) or _target_cost(module.module)
+        record_cost(mdir, cost, image)
+        advance = _plant_stepper(cfg, plant)
+        with PilSession(dataclasses.replace(image, elf=private), timeout=timeout) as s:
+            t0 = time.perf_counter()
+            run = closed_loop(lambda w: s.step(w, fault=faults.get(next(sample))), advance,
+                              bitexact.scalar_quantizer(plan), cfg.simulation.x0, steps, fu,
+                              progress=progress, progress_every=500)
+            wall = time.perf_counter() - t0
+            sps = s.steps_per_second
     X, XW, UW = run.x, run.x_words, run.u_words
     x = tuple(X[run.samples])
     ref = bitexact.step(plan, XW)
@@ -194,7 +264,7 @@ def _plant_stepper(cfg, plant: str):
             adv = CompiledPlant.load(plant_module_dir(cfg)).stepper()
             adv.compiled = True
             return adv
-        except Exception:                      # no C compiler: fall back unless forced
+        except BuildError:                     # no C compiler: fall back unless forced
             if plant == "compiled":
                 raise
     f = plant_function(cfg.servo)
