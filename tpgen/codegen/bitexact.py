@@ -15,7 +15,9 @@ from numpy.typing import ArrayLike
 
 from .plan import FixedPointPlan, WeightTable
 
-__all__ = ["scalar_quantizer", "saturate_inputs", "lut_weights", "table_weights", "vertex_weights", "step", "quantize_state"]
+__all__ = ["scalar_quantizer", "saturate_inputs", "lut_weights", "table_weights",
+           "vertex_weights", "step", "step_unsaturated", "quantize_state", "error_words",
+           "integrate", "run"]
 
 
 def quantize_state(plan: FixedPointPlan, x: ArrayLike) -> np.ndarray:
@@ -104,7 +106,17 @@ def vertex_weights(plan: FixedPointPlan, X: np.ndarray) -> np.ndarray:
 
 
 def step(plan: FixedPointPlan, X: ArrayLike) -> np.ndarray:
-    """u words (M,) for input words X (M, nx), exactly as ``<name>_step`` computes them."""
+    """u words (M,) for input words X (M, nx), exactly as ``<name>_step`` computes them.
+
+    With integral action X holds the law's inputs: the error words e (see
+    :func:`error_words`), the other measured words and the integrator z last."""
+    u_pre = step_unsaturated(plan, X)
+    U = plan.output.sat_q
+    return np.clip(u_pre, -U, U)
+
+
+def step_unsaturated(plan: FixedPointPlan, X: ArrayLike) -> np.ndarray:
+    """The output words before the saturation: ``(acc + RND32) >> 32``."""
     X = saturate_inputs(plan, np.atleast_2d(X))
     R = plan.n_vertices
     G = np.asarray(plan.G, dtype=np.int64)
@@ -120,6 +132,45 @@ def step(plan: FixedPointPlan, X: ArrayLike) -> np.ndarray:
                 b = b + E[r, j] * X[:, j]
             b = (b + plan.rnd32) >> 32
             acc = acc + W[:, r] * b
-    u = (acc + plan.rnd32) >> 32
-    U = plan.output.sat_q
-    return np.clip(u, -U, U)
+    return (acc + plan.rnd32) >> 32
+
+
+def error_words(plan: FixedPointPlan, x: ArrayLike, r: ArrayLike) -> np.ndarray:
+    """The tracking error e = sat31(x − r) of integral action (int64 difference)."""
+    d = np.asarray(x, dtype=np.int64) - np.asarray(r, dtype=np.int64)
+    i = plan.inputs[plan.integral.error_of]
+    return np.clip(d, i.sat_min, i.sat_max)
+
+
+def integrate(plan: FixedPointPlan, z: ArrayLike, e: ArrayLike,
+              saturated: ArrayLike) -> np.ndarray:
+    """The integrator after a sample: z + ((e · dz_mul + dz_rnd) >> dz_shift),
+    saturated to its word range, or z unchanged where u was saturated (no windup)."""
+    g = plan.integral
+    z = np.asarray(z, dtype=np.int64)
+    dz = (np.asarray(e, dtype=np.int64) * g.dz_mul + g.dz_rnd) >> g.dz_shift
+    zi = plan.inputs[-1]
+    return np.where(np.asarray(saturated, dtype=bool), z,
+                    np.clip(z + dz, zi.sat_min, zi.sat_max))
+
+
+def run(plan: FixedPointPlan, X: ArrayLike, R: ArrayLike,
+        z0: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    """A controller with integral action over a sequence: measured words X (M, n_measured)
+    and reference words R (M,) → (u words (M,), integrator before each sample (M,)),
+    exactly as successive ``<name>_step`` calls from ``z0``."""
+    X = np.atleast_2d(np.asarray(X, dtype=np.int64))
+    R = np.asarray(R, dtype=np.int64)
+    j = plan.integral.error_of
+    E = error_words(plan, X[:, j], R)
+    U = np.empty(len(X), dtype=np.int64)
+    Z = np.empty(len(X), dtype=np.int64)
+    z = np.int64(z0)
+    for k in range(len(X)):
+        row = X[k:k + 1].copy()
+        row[0, j] = E[k]
+        u_pre = step_unsaturated(plan, np.column_stack([row, [[z]]]))
+        u = np.clip(u_pre, -plan.output.sat_q, plan.output.sat_q)
+        U[k], Z[k] = u[0], z
+        z = integrate(plan, [z], E[k:k + 1], u != u_pre)[0]
+    return U, Z

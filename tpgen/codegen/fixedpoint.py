@@ -47,13 +47,17 @@ from ..control.simulate import SimResult, run_case
 from ..model.config import Config
 from ..tp.transform import TPModel
 from .bitexact import table_weights
-from .plan import Bounds, FixedPointPlan, InputFormat, OutputFormat, Segment, WeightTable
+from .plan import (Bounds, FixedPointPlan, InputFormat, IntegralFormat, OutputFormat, Segment,
+                   WeightTable)
 
-__all__ = ["FixedPointPlan", "make_plan", "default_ranges", "prove", "WEIGHT_FRAC",
+__all__ = ["FixedPointPlan", "make_plan", "default_ranges", "integral_range", "prove",
+           "INTEGRAL_NAME", "INTEGRAL_UNIT", "WEIGHT_FRAC",
            "INPUT_WORD_BITS", "LUT_MAX_BYTES", "LUT_TARGET_ERROR"]
 
 WEIGHT_FRAC = 30             # weights in Q30, ONE = 2^30
 INPUT_WORD_BITS = 31         # inputs saturate to ±2^30 LSB: one guard bit
+INTEGRAL_NAME = "integral"   # the integrator's signal (integral action)
+INTEGRAL_UNIT = "rad s"
 LUT_MAX_BYTES = 1024
 LUT_TARGET_ERROR = 2.5e-4    # max |w_table − w_TP| the layout aims for (report ≤ 1e-3)
 MIN_GAIN_BITS = 16           # the gains of a state keep more than this many bits
@@ -149,18 +153,36 @@ def make_plan(cfg: Config, model: TPModel, ctrl: TPController,
     rng = default_ranges(cfg)
     rng.update({k: list(v) for k, v in (ranges or {}).items()})
     rng.update({k: list(v) for k, v in cfg.fixedpoint.ranges.items()})
+    names, units = list(STATE_NAMES), list(STATE_UNITS)
+    if ctrl.integral:
+        names.append(INTEGRAL_NAME)
+        units.append(INTEGRAL_UNIT)
+        if INTEGRAL_NAME not in rng:
+            rng[INTEGRAL_NAME] = integral_range(K[:, 0, -1], cfg.control.u_max)
     signals = [{"name": n, "unit": u, "range": rng[n],
                 "declared": n in cfg.fixedpoint.ranges}
-               for n, u in zip(STATE_NAMES, STATE_UNITS)]
+               for n, u in zip(names, units)]
     return plan_controller(cfg.name, model, K[:, 0, :], sched=list(SCHED), signals=signals,
                            u_max=cfg.control.u_max, sample_time=cfg.control.sample_time,
-                           rounding=cfg.fixedpoint.rounding, overflow=cfg.fixedpoint.overflow)
+                           rounding=cfg.fixedpoint.rounding, overflow=cfg.fixedpoint.overflow,
+                           integral_of=0 if ctrl.integral else None)
+
+
+def integral_range(kz: ArrayLike, u_max: float) -> list[float]:
+    """The default range of the integrator z: ±1.5 u_max / min_r |K_r,z| — beyond it the
+    integral term alone saturates u at every vertex, so a larger z is never needed."""
+    kz = np.abs(np.asarray(kz, dtype=float))
+    if not np.all(kz > 0):
+        raise FixedPointError("control", "a vertex gain of the integrator is zero: the "
+                              "integral action is not used there")
+    z = 1.5 * u_max / float(np.min(kz))
+    return [-z, z]
 
 
 def plan_controller(name: str, model: TPModel, K: ArrayLike, *, sched: Sequence[int],
                     signals: Sequence[dict], u_max: float, sample_time: float,
                     rounding: str = "nearest", overflow: str = "saturate",
-                    key: str = "fixedpoint") -> FixedPointPlan:
+                    key: str = "fixedpoint", integral_of: int | None = None) -> FixedPointPlan:
     """The fixed-point plan of any single-input TP state feedback.
 
     Parameters
@@ -181,6 +203,9 @@ def plan_controller(name: str, model: TPModel, K: ArrayLike, *, sched: Sequence[
         Output saturation.
     key : str
         Prefix of the keys named in errors (``fixedpoint.<state>``).
+    integral_of : int, optional
+        Integral action: the last signal is the integrator z of the tracking error of
+        measured state ``integral_of`` (:class:`tpgen.codegen.plan.IntegralFormat`).
 
     Notes
     -----
@@ -201,13 +226,16 @@ def plan_controller(name: str, model: TPModel, K: ArrayLike, *, sched: Sequence[
     rnd32 = 1 << 31 if rounding == "nearest" else 0
     rnd31 = 1 << 30 if rounding == "nearest" else 0
     luts = _weight_tables(model, inputs, sched, dims, rnd31, key)
+    integral = (None if integral_of is None else
+                _integral_format(inputs, integral_of, sample_time, rounding, key))
     cand, bounds = _accumulator_format(
         K, inputs, u_max, rnd32, key,
         dict(name=name, nx=nx, n_vertices=R, sched=tuple(int(j) for j in sched), dims=dims,
              rounding=rounding, overflow=overflow, sample_time=float(sample_time),
              inputs=inputs, rnd32=rnd32, rnd31=rnd31, luts=luts, u_max=float(u_max),
              vertex_index=tuple(tuple(int(i) for i in ix) for ix in np.ndindex(*dims)),
-             float_gains=tuple(tuple(float(v) for v in row) for row in K)))
+             float_gains=tuple(tuple(float(v) for v in row) for row in K),
+             integral=integral))
     _check_gain_bits(K, inputs, cand.acc_frac, key,
                      _binding(K, inputs, u_max, rnd32, cand.acc_frac + 1), signals)
     return dataclasses.replace(cand, bounds=bounds,
@@ -229,6 +257,28 @@ def _input_formats(signals: Sequence[dict], key: str) -> tuple[InputFormat, ...]
                                   max=(2 ** 30 - 1) * lsb, declared_min=lo, declared_max=hi,
                                   sat_min=-(2 ** 30), sat_max=2 ** 30 - 1))
     return tuple(inputs)
+
+
+def _integral_format(inputs: Sequence[InputFormat], error_of: int, sample_time: float,
+                     rounding: str, key: str) -> IntegralFormat:
+    """z += Ts·e as one multiply and one rounding shift: dz_mul · 2^−s = Ts · 2^(f_z − f_e)
+    with dz_mul in [2^30, 2^31)."""
+    scale = sample_time * 2.0 ** (inputs[-1].frac_bits - inputs[error_of].frac_bits)
+    s = 30 - math.floor(math.log2(scale))
+    while round(scale * 2.0 ** s) >= 2 ** 31:
+        s -= 1
+    while round(scale * 2.0 ** s) < 2 ** 30:
+        s += 1
+    if s > 62:
+        raise FixedPointError(f"{key}.{inputs[-1].name}", f"range too wide: a sample of "
+                              f"the largest {inputs[error_of].name} error moves the "
+                              "integrator by less than one LSB")
+    if s < 1:
+        raise FixedPointError(f"{key}.{inputs[-1].name}", f"range too narrow: one LSB of "
+                              f"the {inputs[error_of].name} error moves the integrator by "
+                              "more than 2^30 LSB per sample")
+    return IntegralFormat(error_of=error_of, dz_mul=int(round(scale * 2.0 ** s)), dz_shift=s,
+                          dz_rnd=(1 << (s - 1)) if rounding == "nearest" else 0)
 
 
 def _weight_tables(model: TPModel, inputs: Sequence[InputFormat], sched: Sequence[int],

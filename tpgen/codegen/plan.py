@@ -19,6 +19,7 @@ from dataclasses import asdict, dataclass
 from typing import Any
 
 __all__ = ["Format", "InputFormat", "OutputFormat", "Segment", "WeightTable", "Bounds",
+           "IntegralFormat",
            "FixedPointPlan", "PlanFormatError"]
 
 
@@ -143,6 +144,24 @@ class Bounds:
 
 
 @dataclass(frozen=True)
+class IntegralFormat:
+    """The integrator of the tracking error of measured state ``error_of`` (integral
+    action). The law's last input is the integrator z; per sample, with
+    e = sat31(x[error_of] − r) (int64 difference, in the state's format),
+
+        z ← sat31(z + ((e · dz_mul + dz_rnd) >> dz_shift))   when u was not saturated
+
+    so that z ≈ Σ Ts·e in Q(z's frac_bits): dz_mul · 2^−dz_shift = Ts · 2^(f_z − f_e),
+    dz_mul in [2^30, 2^31). |e · dz_mul| < 2^61 and |z + dz| < 2^62: int64 throughout.
+    """
+
+    error_of: int
+    dz_mul: int
+    dz_shift: int
+    dz_rnd: int
+
+
+@dataclass(frozen=True)
 class FixedPointPlan:
     """Everything the generator and the bit-exact model need.
 
@@ -177,6 +196,12 @@ class FixedPointPlan:
     bounds: Bounds | None = None
     du_bound: float = 0.0
     float_gains: tuple[tuple[float, ...], ...] = ()  # K_r (for the host target)
+    integral: IntegralFormat | None = None   # integral action: z is the last input
+
+    @property
+    def n_measured(self) -> int:
+        """The measured state inputs x[] (the law's inputs but the integrator)."""
+        return self.nx - (1 if self.integral is not None else 0)
 
     @property
     def lut(self) -> WeightTable:
@@ -197,6 +222,10 @@ class FixedPointPlan:
         d["output"] = asdict(self.output)
         d["luts"] = [t.to_dict() for t in self.luts]
         d["bounds"] = {} if self.bounds is None else asdict(self.bounds)
+        if self.integral is None:
+            del d["integral"]                # regulation plans: as before integral action
+        else:
+            d["integral"] = asdict(self.integral)
         return _plain(d)
 
     @classmethod
@@ -216,6 +245,7 @@ class FixedPointPlan:
             kw["output"] = OutputFormat(**d["output"])
             kw["luts"] = tuple(_table(t) for t in d["luts"])
             kw["bounds"] = Bounds(**_tuples(d["bounds"])) if d.get("bounds") else None
+            kw["integral"] = IntegralFormat(**d["integral"]) if d.get("integral") else None
             return cls(**kw)
         except (KeyError, TypeError, AttributeError) as exc:
             raise PlanFormatError(f"{type(exc).__name__}: {exc}") from None
