@@ -105,8 +105,8 @@ def integral_model(model: TPModel) -> TPModel:
     With e = x_0 − r (a constant reference; the servo's dynamics do not depend on θ, so
     shifting it is exact) and ż = e, every vertex [A_r B_r] becomes
 
-    .. math:: A_r^a = \begin{bmatrix} A_r & 0 \\ e_1^\top & 0 \end{bmatrix},\qquad
-              B_r^a = \begin{bmatrix} B_r \\ 0 \end{bmatrix}
+    .. math:: A_r^a = \\begin{bmatrix} A_r & 0 \\\\ e_1^\\top & 0 \\end{bmatrix},\\qquad
+              B_r^a = \\begin{bmatrix} B_r \\\\ 0 \\end{bmatrix}
 
     on the same weighting functions, so the TP structure (and the LMI and certificate
     machinery) carries over unchanged.
