@@ -107,7 +107,10 @@ BAD = [
     ("p infinite at a grid point", dict(friction__model="coulomb", friction__Fv=DELETE,
                                         friction__ws=DELETE, friction__sign="exact",
                                         tp__points=3), "tp.points"),
-    ("uncontrollable", dict(motor__La=1.0, motor__Kt=1e-300, motor__Ke=1e-300), "vertex"),
+    # within the accepted ranges, friction that overwhelms the motor: the design refuses
+    # the vertex (Kt = 1e-300 is now refused by its range, below)
+    ("uncontrollable", dict(friction__Fv=1e6), "vertex"),
+    ("Kt out of range", dict(motor__La=1.0, motor__Kt=1e-300, motor__Ke=1e-300), "motor.Kt"),
 ]
 
 

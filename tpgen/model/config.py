@@ -16,6 +16,12 @@ The file format::
                  sample_time, u_max
     [fixedpoint] theta, omega, current = [min, max]; rounding; overflow   (optional)
     [simulation] x0, duration, amplitude, offset, frequency              (optional)
+
+Limits before work: a config file is read only if it is a regular file of at most
+:data:`MAX_CONFIG_BYTES`; every number lies in the range of :data:`LIMITS` (wide enough
+for any servo from a micro-motor to a large drive, narrow enough that no computation on
+them overflows); a run (``simulation.duration`` here, ``--duration`` in the CLI) passes
+:func:`check_run`.
 """
 
 from __future__ import annotations
@@ -24,7 +30,9 @@ import copy
 import hashlib
 import json
 import math
+import os
 import re
+import stat
 import tomllib
 from dataclasses import dataclass
 from pathlib import Path
@@ -38,7 +46,8 @@ from .servo import STATE_NAMES, Motor, Servo
 
 __all__ = ["LMISpec", "Config", "TPConfig", "ControlConfig", "FixedPointConfig", "SimulationConfig",
            "PRESETS", "load_config", "config_from_dict", "override_control", "C_KEYWORDS",
-           "CONTROL_METHODS"]
+           "CONTROL_METHODS", "LIMITS", "MAX_CONFIG_BYTES", "MAX_DURATION", "MAX_SAMPLES",
+           "MAX_RK4_STEPS", "check_run"]
 
 C_KEYWORDS = frozenset("""auto break case char const continue default do double else enum
 extern float for goto if inline int long register restrict return short signed sizeof
@@ -48,6 +57,53 @@ _Alignas _Alignof _Atomic _Generic _Noreturn _Static_assert _Thread_local""".spl
 MAX_POINTS = 100_000
 ROUNDING_MODES = ("nearest", "floor")
 OVERFLOW_MODES = ("saturate",)
+
+MAX_CONFIG_BYTES = 1 << 20   # a config file is at most 1 MiB (the preset's TOML: 0.6 KiB)
+
+#: The accepted range [min, max] of every number of a config, and its unit (SI). Wide:
+#: from a micro-motor (J = 1e-9 kg m^2) to a large drive; narrow enough that no product
+#: or quotient of them overflows a double and every run ends (a stiffer smooth sign
+#: than 1e6 s/rad, a Stribeck velocity below 1e-6 rad/s or a pole beyond 1e8 1/s is not
+#: a servo this tool can integrate or a DSP can run). Friction torques and coefficients
+#: may be 0 (the term is absent). A fixed-point range's max(|min|, |max|) within
+#: [1e-30, 1e30] can be scaled without overflow; the fixed-point plan then refuses, with
+#: its own message, what an int32 word cannot hold (above 2^30, or below 2^-31: more
+#: than 60 fractional bits).
+LIMITS: dict[str, tuple[float, float, str]] = {
+    "motor.J": (1e-9, 1e4, "kg m^2"),
+    "motor.Kt": (1e-6, 1e3, "N m/A"),
+    "motor.Ke": (1e-6, 1e3, "V s/rad"),
+    "motor.Ra": (1e-6, 1e6, "ohm"),
+    "motor.La": (1e-9, 1e3, "H"),
+    "friction.Fc": (0.0, 1e6, "N m"),
+    "friction.Fs": (0.0, 1e6, "N m"),
+    "friction.Fv": (0.0, 1e6, "N m s/rad"),
+    "friction.ws": (1e-6, 1e6, "rad/s"),
+    "friction.delta": (0.01, 10.0, ""),
+    "friction.sign_gain": (1e-3, 1e6, "s/rad"),
+    "tp.domain": (-1e6, 1e6, "rad/s"),             # each end; the width at least 1e-6
+    "tp.keep": (1, 100, ""),
+    "tp.tol": (1e-15, 1.0, ""),                     # and < 1
+    "control.poles": (1e-6, 1e8, "1/s"),            # |Re(p)| >= min, |p| <= max
+    "control.sample_time": (1e-7, 1.0, "s"),
+    "control.u_max": (1e-6, 1e6, "V"),
+    "control.decay_rate": (0.0, 1e8, "1/s"),
+    "control.input_bound": (1e-9, 1e9, "V"),
+    "control.initial_radius": (1e-9, 1e9, ""),
+    "control.output_bound": (1e-9, 1e9, ""),
+    "control.output_matrix": (-1e9, 1e9, ""),
+    "fixedpoint.range": (1e-30, 1e30, ""),          # max(|min|, |max|) of a state's range
+    "simulation.x0": (-1e6, 1e6, ""),
+    "simulation.duration": (1e-7, 1e4, "s"),        # and check_run
+    "simulation.amplitude": (-1e6, 1e6, "V"),
+    "simulation.offset": (-1e6, 1e6, "V"),
+    "simulation.frequency": (1e-6, 1e6, "Hz"),
+}
+MIN_DOMAIN_WIDTH = 1e-6
+MAX_DURATION = LIMITS["simulation.duration"][1]    # s: the longest run
+MAX_SAMPLES = 4_000_000      # samples of a run: one (samples, 3) float64 array is 96 MB
+MAX_RK4_STEPS = 20_000_000   # RK4 steps of <= 25 us per run (~1 min of the Python loop)
+_RK4_STEP = 25e-6            # tpgen.control.simulate.MAX_SUBSTEP (a later stage)
 
 # The published servo (paper section 4, model-notes.md). Electrical entries of eq. (16):
 # Kt/J = 42, Ke/La = 4600, Ra/La = 2450, 1/La = 1100; with Kt = Ke (SI) this gives
@@ -175,21 +231,106 @@ def load_config(source: str | Path | None = None) -> Config:
     """
     if source is None:
         source = "dc-servo"
+    if str(source) == "":
+        raise ConfigError("config", "the config path is empty: give a TOML file or a "
+                          f"preset name ({', '.join(PRESETS)})")
     path = Path(source)
     if str(source) in PRESETS and not path.exists():
         return config_from_dict(copy.deepcopy(PRESETS[str(source)]))
-    try:
-        text = path.read_bytes().decode("utf-8")
-    except FileNotFoundError:
-        raise ConfigError(str(source), "no such file (and not a preset: "
-                          f"{', '.join(PRESETS)})") from None
-    except (OSError, UnicodeDecodeError) as exc:
-        raise ConfigError(str(source), f"cannot read: {exc}") from None
+    text = _read_config_file(str(source))
     try:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(str(source), f"not valid TOML: {exc}") from None
+    except RecursionError:
+        raise ConfigError(str(source), "not valid TOML: arrays or tables nested too "
+                          "deeply") from None
     return config_from_dict(data)
+
+
+def _read_config_file(name: str) -> str:
+    """The text of a config file: opened without blocking (a FIFO without a writer),
+    only a regular file, at most MAX_CONFIG_BYTES, UTF-8."""
+    flags = os.O_RDONLY | os.O_NONBLOCK | getattr(os, "O_NOCTTY", 0) | getattr(os, "O_CLOEXEC", 0)
+    try:
+        fd = os.open(name, flags)
+    except FileNotFoundError:
+        raise ConfigError(name, "no such file (and not a preset: "
+                          f"{', '.join(PRESETS)})") from None
+    except OSError as exc:
+        raise ConfigError(name, f"cannot read: {exc.strerror or exc}") from None
+    try:
+        st = os.fstat(fd)
+        if not stat.S_ISREG(st.st_mode):
+            raise ConfigError(name, f"not a regular file ({_file_kind(st.st_mode)}): a "
+                              "config must be a TOML file")
+        if st.st_size > MAX_CONFIG_BYTES:
+            raise ConfigError(name, f"{st.st_size} bytes: larger than a config may be "
+                              f"({MAX_CONFIG_BYTES} bytes)")
+        chunks, size = [], 0
+        while size <= MAX_CONFIG_BYTES:          # the file may grow while it is read
+            chunk = os.read(fd, MAX_CONFIG_BYTES + 1 - size)
+            if not chunk:
+                break
+            chunks.append(chunk)
+            size += len(chunk)
+        if size > MAX_CONFIG_BYTES:
+            raise ConfigError(name, f"larger than a config may be ({MAX_CONFIG_BYTES} "
+                              "bytes)")
+    except OSError as exc:
+        raise ConfigError(name, f"cannot read: {exc.strerror or exc}") from None
+    finally:
+        os.close(fd)
+    try:
+        return b"".join(chunks).decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise ConfigError(name, f"cannot read: {exc}") from None
+
+
+def _file_kind(mode: int) -> str:
+    for test, kind in ((stat.S_ISDIR, "a folder"), (stat.S_ISFIFO, "a FIFO"),
+                       (stat.S_ISCHR, "a character device"), (stat.S_ISBLK, "a block device"),
+                       (stat.S_ISSOCK, "a socket")):
+        if test(mode):
+            return kind
+    return "not a file"
+
+
+def check_run(duration: float, sample_time: float, key: str = "simulation.duration") -> int:
+    """Check a run of ``duration`` seconds at ``sample_time`` before any work and return
+    its number of samples.
+
+    A run lasts 1e-7..MAX_DURATION s and at least one sample, has at most MAX_SAMPLES
+    samples (memory: every recorded (samples, 3) float64 array is at most 96 MB) and
+    at most MAX_RK4_STEPS plant integration steps (time: the sampled loop integrates
+    with RK4 substeps of at most 25 us).
+
+    Raises
+    ------
+    ConfigError
+        Naming ``key`` (``simulation.duration``, ``--duration``).
+    """
+    if isinstance(duration, bool) or not isinstance(duration, (int, float)):
+        raise ConfigError(key, f"must be a number, got {_tname(duration)}")
+    if not (math.isfinite(duration) and duration > 0):
+        raise ConfigError(key, f"must be a finite number > 0, got {duration!r}")
+    if duration > MAX_DURATION:
+        raise ConfigError(key, f"{duration:g} s is longer than a run may be "
+                          f"({MAX_DURATION:g} s)")
+    if duration < sample_time:
+        raise ConfigError(key, f"{duration:g} s is shorter than one sample "
+                          f"(control.sample_time = {sample_time:g} s)")
+    steps = int(round(duration / sample_time))
+    if steps > MAX_SAMPLES:
+        raise ConfigError(key, f"{duration:g} s at control.sample_time = {sample_time:g} s"
+                          f" is {steps} samples, more than a run may have ({MAX_SAMPLES}:"
+                          f" at most {MAX_SAMPLES * sample_time:g} s)")
+    n_sub = max(1, math.ceil(sample_time / _RK4_STEP - 1e-9))
+    if steps * n_sub > MAX_RK4_STEPS:
+        raise ConfigError(key, f"{duration:g} s needs {steps * n_sub} plant integration "
+                          f"steps of <= 25 us, more than a run may take ({MAX_RK4_STEPS}:"
+                          f" at most {MAX_RK4_STEPS // n_sub * sample_time:g} s)")
+    return steps
 
 
 def override_control(cfg: Config, *, method: str | None = None,
@@ -241,6 +382,7 @@ def config_from_dict(data: dict) -> Config:
     raw["fixedpoint"] = fp
     sim = _simulation(_table(data, "simulation", optional=True))
     raw["simulation"] = sim
+    check_run(sim["duration"], raw["control"]["sample_time"], "simulation.duration")
 
     f = raw["friction"]
     friction = Friction(model=f["model"], Fc=f.get("Fc", 0.0), Fs=f.get("Fs", f.get("Fc", 0.0)),
@@ -327,7 +469,17 @@ def _number(table: dict, section: str, key: str, *, positive=False, nonneg=False
         raise ConfigError(name, f"must be > 0, got {value!r}")
     if nonneg and value < 0:
         raise ConfigError(name, f"must be >= 0, got {value!r}")
+    if name in LIMITS:
+        _within(name, value)
     return int(value) if integer else float(value)
+
+
+def _within(name: str, value: float, limits: str | None = None) -> None:
+    """``value`` inside LIMITS[limits or name] (inclusive), else ConfigError(name)."""
+    lo, hi, unit = LIMITS[limits or name]
+    if not lo <= value <= hi:
+        raise ConfigError(name, f"{value!r} is outside the accepted range [{lo:g}, {hi:g}]"
+                          f"{' ' + unit if unit else ''}")
 
 
 def _interval(table: dict, section: str, key: str) -> list[float]:
@@ -379,6 +531,11 @@ def _tp(t: dict) -> dict:
     _only(t, "tp", ("domain", "points", "hull", "keep", "tol"), required=("domain", "points"))
     out: dict = {"domain": _interval(t, "tp", "domain"),
                  "points": _number(t, "tp", "points", integer=True)}
+    for v in out["domain"]:
+        _within("tp.domain", v)
+    if out["domain"][1] - out["domain"][0] < MIN_DOMAIN_WIDTH:
+        raise ConfigError("tp.domain", f"{out['domain']} is narrower than "
+                          f"{MIN_DOMAIN_WIDTH:g} rad/s")
     if not 2 <= out["points"] <= MAX_POINTS:
         raise ConfigError("tp.points", f"must be between 2 and {MAX_POINTS}, got "
                           f"{out['points']}")
@@ -412,11 +569,13 @@ def _control(t: dict) -> dict:
         out["poles"] = _poles(t["poles"])
     else:
         out.update(_lmi(t))
+    ts = t["sample_time"]
+    if (not isinstance(ts, bool) and isinstance(ts, (int, float)) and math.isfinite(ts)
+            and ts > 1.0):
+        raise ConfigError("control.sample_time", f"{ts} s is not a control"
+                          " sample time (must be <= 1 s)")
     out["sample_time"] = _number(t, "control", "sample_time", positive=True)
     out["u_max"] = _number(t, "control", "u_max", positive=True)
-    if out["sample_time"] > 1.0:
-        raise ConfigError("control.sample_time", f"{out['sample_time']} s is not a control"
-                          " sample time (must be <= 1 s)")
     return out
 
 
@@ -440,6 +599,18 @@ def _poles(poles) -> list:
             raise ConfigError(f"control.poles[{j}]", f"must be a finite number or [re, im], "
                               f"got {p!r}")
         out_poles.append(val)
+    lo, hi, _ = LIMITS["control.poles"]
+    for j, p in enumerate(out_poles):
+        re_, im = (p[0], p[1]) if isinstance(p, list) else (p, 0.0)
+        # an unstable pole (Re > 0) is accepted: `tpgen design` reports the loop, and
+        # emit's stability gate refuses it naming control.poles
+        if abs(re_) < lo:
+            raise ConfigError(f"control.poles[{j}]", f"{poles[j]!r}: the real part must be"
+                              f" at least {lo:g} 1/s away from 0 (a pole on the imaginary "
+                              "axis never settles, and the state's gains vanish)")
+        if math.hypot(re_, im) > hi:
+            raise ConfigError(f"control.poles[{j}]", f"{poles[j]!r}: |p| must be <= {hi:g}"
+                              " 1/s")
     cplx = sorted(((p[0], p[1]) for p in out_poles if isinstance(p, list) and p[1] != 0))
     conj = sorted((re, -im) for re, im in cplx)
     if cplx != conj:
@@ -465,6 +636,9 @@ def _lmi(t: dict) -> dict:
                               or not math.isfinite(v) for v in row) for row in C)):
             raise ConfigError("control.output_matrix", f"must be a list of rows of "
                               f"{len(STATE_NAMES)} finite numbers (y = C x)")
+        for row in C:
+            for v in row:
+                _within("control.output_matrix", v)
         out["output_matrix"] = [[float(v) for v in row] for row in C]
     bounded = "input_bound" in out or "output_bound" in out
     if bounded and "initial_radius" not in out:
@@ -485,6 +659,16 @@ def _fixedpoint(t: dict, raw: dict) -> dict:
             if not lo <= 0.0 <= hi:
                 raise ConfigError(f"fixedpoint.{k}", f"range [{lo}, {hi}] must contain 0 "
                                   "(the equilibrium the controller regulates to)")
+            rlo, rhi, _ = LIMITS["fixedpoint.range"]
+            m = max(abs(lo), abs(hi))
+            if m < rlo:
+                raise ConfigError(f"fixedpoint.{k}", f"range [{lo:g}, {hi:g}] is too small "
+                                  f"to scale into an int32 word (max(|min|, |max|) must be "
+                                  f">= {rlo:g})")
+            if m > rhi:
+                raise ConfigError(f"fixedpoint.{k}", f"range [{lo:g}, {hi:g}] is too large "
+                                  f"to scale into an int32 word (max(|min|, |max|) must be "
+                                  f"<= {rhi:g})")
             out[k] = [lo, hi]
     out["rounding"] = _choice(t, "fixedpoint", "rounding", ROUNDING_MODES, default="nearest")
     out["overflow"] = _choice(t, "fixedpoint", "overflow", OVERFLOW_MODES, default="saturate")
@@ -502,6 +686,8 @@ def _simulation(t: dict) -> dict:
                 or any(isinstance(v, bool) or not isinstance(v, (int, float))
                        or not math.isfinite(v) for v in x0)):
             raise ConfigError("simulation.x0", f"must be {len(STATE_NAMES)} finite numbers")
+        for v in x0:
+            _within("simulation.x0", v)
         out["x0"] = [float(v) for v in x0]
     for k in ("duration", "frequency"):
         if k in t:
