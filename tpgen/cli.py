@@ -7,16 +7,20 @@ names the key and what is wrong; nothing is written to stdout in that case.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
+import signal
 import sys
+import threading
+import warnings
 from pathlib import Path
 from typing import NoReturn, Sequence
 
 import numpy as np
 
 from . import __version__
-from .model.config import load_config, override_control
+from .model.config import LIMITS, MAX_DURATION, check_run, load_config, override_control
 from .control.certify import Certificate
 from .control.design import Designed
 from .errors import InputError
@@ -39,7 +43,7 @@ class _Parser(argparse.ArgumentParser):
 
 
 def _add_module_dir(p):
-    p.add_argument("dir", nargs="?", default=None, metavar="DIR",
+    p.add_argument("dir", nargs="?", default=None, metavar="DIR", type=_path,
                    help="emitted dsp module (default: build/dc_servo)")
 
 
@@ -49,7 +53,7 @@ def _add_config(p):
     p.add_argument("--method", choices=["place", "lmi"], default=None,
                    help="override control.method (place: per-vertex pole placement; lmi: "
                         "PDC design with a common Lyapunov function)")
-    p.add_argument("--decay-rate", type=_nonneg, default=None, metavar="ALPHA",
+    p.add_argument("--decay-rate", type=_decay_rate, default=None, metavar="ALPHA",
                    help="override control.decay_rate of the LMI design [1/s]")
 
 
@@ -67,7 +71,7 @@ def _parser() -> argparse.ArgumentParser:
     _add_config(p)
     p.add_argument("--case", required=True, choices=["lm-lf", "nm-lf", "nm-tp",
                                                      "open-loop"])
-    p.add_argument("--duration", type=_positive, default=None, metavar="S")
+    p.add_argument("--duration", type=_duration, default=None, metavar="S")
     p.add_argument("--sampled", action="store_true",
                    help="zero-order-hold control at the config's sample time")
     p.add_argument("--csv", metavar="FILE", help="write t, states and u to FILE")
@@ -78,7 +82,7 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--target", required=True, choices=["dsp", "host", "plant"],
                    help="dsp: fixed-point controller; host: the same in double; plant: "
                         "the nonlinear servo for HIL")
-    p.add_argument("-o", "--output", metavar="DIR",
+    p.add_argument("-o", "--output", metavar="DIR", type=_path,
                    help="output folder (default: build/<name> for dsp, build/<name>_host, "
                         "build/<name>_plant)")
     p.add_argument("--force", action="store_true",
@@ -91,19 +95,19 @@ def _parser() -> argparse.ArgumentParser:
     p = sub.add_parser("sil", help="software-in-the-loop: C controller in closed loop")
     _add_module_dir(p)
     p.add_argument("--case", default="nm-tp", choices=["nm-tp", "nm-lf", "lm-lf"])
-    p.add_argument("--duration", type=_positive, default=1.0, metavar="S")
+    p.add_argument("--duration", type=_duration, default=1.0, metavar="S")
     p.add_argument("--theta-tol", type=_positive, default=None, metavar="RAD",
                    help="pass limit for |theta_C - theta_float| (default 1e-3 |theta0|)")
     p.add_argument("--plant", default="auto", choices=["auto", "compiled", "python"],
                    help="plant integrator (default: compiled C plant when the case allows)")
     p.add_argument("--sweep", type=_count, default=None, metavar="N",
                    help="run N loops with friction ±30 %% and inertia ±20 %% variations")
-    p.add_argument("--seed", type=int, default=0, help="seed of the sweep's variations")
+    p.add_argument("--seed", type=_seed, default=0, help="seed of the sweep's variations")
     p.add_argument("--json", action="store_true")
 
     p = sub.add_parser("firmware", help="build the Cortex-M4 firmware around a module")
     _add_module_dir(p)
-    p.add_argument("-o", "--output", metavar="BUILD",
+    p.add_argument("-o", "--output", metavar="BUILD", type=_path,
                    help="build folder (default: <name>_fw beside DIR)")
     p.add_argument("--hal", default="pil", choices=["pil", "skeleton"],
                    help="pil: UART link to tpgen pil; skeleton: a real board's drivers")
@@ -112,8 +116,8 @@ def _parser() -> argparse.ArgumentParser:
     p = sub.add_parser("pil", help="processor-in-the-loop on the emulated Cortex-M4")
     _add_module_dir(p)
     p.add_argument("--case", default="nm-tp", choices=["nm-tp", "nm-lf"])
-    p.add_argument("--duration", type=_positive, default=0.5, metavar="S")
-    p.add_argument("--timeout", type=_positive, default=2.0, metavar="S",
+    p.add_argument("--duration", type=_duration, default=0.5, metavar="S")
+    p.add_argument("--timeout", type=_timeout, default=2.0, metavar="S",
                    help="seconds to wait for each reply from the target")
     p.add_argument("--json", action="store_true")
     return ap
@@ -140,17 +144,120 @@ def _nonneg(text: str) -> float:
                          "a finite number >= 0")
 
 
+MAX_SWEEP_RUNS = 100_000
+MAX_SWEEP_STEPS = 2_000_000_000   # runs x samples of a sweep (~30 min at 1.1 M steps/s)
+MAX_TIMEOUT = 3600.0              # s: the longest wait for one PIL reply
+MAX_SEED = 2 ** 63 - 1
+
+
 def _count(text: str) -> int:
-    return _parse_number(text, int, lambda v: 1 <= v <= 1_000_000, "between 1 and 1000000")
+    return _parse_number(text, int, lambda v: 1 <= v <= MAX_SWEEP_RUNS,
+                         f"between 1 and {MAX_SWEEP_RUNS}")
+
+
+def _duration(text: str) -> float:
+    # the bounds of any run; check_run adds those of the sample time (one sample at
+    # least, MAX_SAMPLES, MAX_RK4_STEPS) once the sample time is known
+    lo = LIMITS["simulation.duration"][0]
+    return _parse_number(text, float, lambda v: np.isfinite(v) and lo <= v <= MAX_DURATION,
+                         f"a finite number of seconds in [{lo:g}, {MAX_DURATION:g}]")
+
+
+def _timeout(text: str) -> float:
+    return _parse_number(text, float, lambda v: np.isfinite(v) and 0 < v <= MAX_TIMEOUT,
+                         f"a finite number of seconds in (0, {MAX_TIMEOUT:g}]")
+
+
+def _seed(text: str) -> int:
+    return _parse_number(text, int, lambda v: 0 <= v <= MAX_SEED,
+                         f"an integer between 0 and {MAX_SEED}")
+
+
+def _decay_rate(text: str) -> float:
+    hi = LIMITS["control.decay_rate"][1]
+    return _parse_number(text, float, lambda v: np.isfinite(v) and 0 <= v <= hi,
+                         f"a finite number in [0, {hi:g}] 1/s")
+
+
+def _path(text: str) -> str:
+    if not text:
+        raise argparse.ArgumentTypeError("the path is empty")
+    return text
+
+
+class Terminated(KeyboardInterrupt):
+    """SIGTERM or SIGHUP, raised in the main thread where Ctrl-C raises
+    KeyboardInterrupt, so every finally block and context manager runs on the way out
+    (a PIL session stops qemu, a build removes its temporary folder)."""
+
+    def __init__(self, signum: int) -> None:
+        super().__init__(signum)
+        self.signum = signum
+
+
+_END_SIGNALS = tuple(getattr(signal, n) for n in ("SIGTERM", "SIGHUP") if hasattr(signal, n))
+
+
+@contextlib.contextmanager
+def _signals_end_like_ctrl_c():
+    """While a command runs, SIGTERM and SIGHUP raise :class:`Terminated` (the first
+    one: a second signal during the cleanup is ignored); the previous handlers are
+    restored afterwards. Nothing is installed off the main thread (Python allows signal
+    handlers only there) or over SIG_IGN (``nohup`` keeps ignoring SIGHUP)."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    fired: list[int] = []
+
+    def handler(signum, frame):
+        if not fired:
+            fired.append(signum)
+            raise Terminated(signum)
+
+    old = {}
+    try:
+        for s in _END_SIGNALS:
+            prev = signal.getsignal(s)
+            if prev is not signal.SIG_IGN:
+                old[s] = signal.signal(s, handler)
+        yield
+    finally:
+        for s, prev in old.items():
+            signal.signal(s, signal.SIG_DFL if prev is None else prev)
+
+
+@contextlib.contextmanager
+def _numerics_raise():
+    """numpy floating-point errors (overflow, invalid, division by zero) and runtime
+    warnings raise instead of printing lines on stderr; main reports them as one line."""
+    with np.errstate(over="raise", divide="raise", invalid="raise"), \
+            warnings.catch_warnings():
+        warnings.simplefilter("error", RuntimeWarning)
+        yield
+
+
+def _one_line(text: str) -> str:
+    return ' '.join(str(text).split())[:500]
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    command = "arguments"
     try:
-        args = _parser().parse_args(argv)
-        return _COMMANDS[args.command](args)
+        with _signals_end_like_ctrl_c(), _numerics_raise():
+            args = _parser().parse_args(argv)
+            command = args.command
+            try:
+                return _COMMANDS[args.command](args)
+            except (FloatingPointError, OverflowError, RuntimeWarning) as exc:
+                raise InputError(f"numerical failure in {command}",
+                                 f"{exc} ({type(exc).__name__}; a value of the config "
+                                 "or the arguments is out of range)") from None
     except InputError as exc:             # every error a user can cause: one line
-        print(f"tpgen: error: {' '.join(str(exc).split())[:500]}", file=sys.stderr)
+        print(f"tpgen: error: {_one_line(exc)}", file=sys.stderr)
         return 2
+    except Terminated as exc:             # SIGTERM, SIGHUP: as Ctrl-C, named
+        print(f"tpgen: terminated by {signal.Signals(exc.signum).name}", file=sys.stderr)
+        return 128 + exc.signum
     except KeyboardInterrupt:
         print("tpgen: interrupted", file=sys.stderr)
         return 130
@@ -249,7 +356,10 @@ def _print_certificate(cert) -> None:
 
 
 def _cmd_simulate(args) -> int:
-    d = _designed(args)
+    cfg = _config(args)
+    if args.duration is not None:       # before the design: the run is checked first
+        check_run(args.duration, cfg.control.sample_time, "--duration")
+    d = design_servo(cfg)
     res = run_case(d.cfg, d.model, d.ctrl, args.case, duration=args.duration,
                    sampled=args.sampled)
     if args.csv:
@@ -317,7 +427,13 @@ def _dsp_module(arg):
 
 
 def _cmd_sil(args) -> int:
-    d = str(_dsp_module(args.dir).dir)
+    m = _dsp_module(args.dir)
+    d = str(m.dir)
+    steps = check_run(args.duration, m.sample_time_s, "--duration")
+    if args.sweep and args.sweep * steps > MAX_SWEEP_STEPS:
+        raise InputError("--sweep", f"{args.sweep} runs of {steps} samples are "
+                         f"{args.sweep * steps} loop steps, more than a sweep may take "
+                         f"({MAX_SWEEP_STEPS}): fewer runs or a shorter --duration")
     if args.sweep:
         return _sweep(args, d)
     if args.plant == "compiled" and args.case == "lm-lf":
@@ -402,7 +518,9 @@ def _cmd_firmware(args) -> int:
 
 
 def _cmd_pil(args) -> int:
-    d = str(_dsp_module(args.dir).dir)
+    m = _dsp_module(args.dir)
+    d = str(m.dir)
+    check_run(args.duration, m.sample_time_s, "--duration")
     r = run_pil(d, case=args.case, duration=args.duration, timeout=args.timeout,
                 progress=_progress("pil"))
     ok = r["pass"]
