@@ -86,6 +86,14 @@ def context_for(plan: FixedPointPlan, target: str, model_sha256: str) -> dict:
     ctx["lut"] = ctx["luts"][0]                # the one table of a 1-parameter model
     ctx["vertex_weight_expr"] = [_product_weight(p["name"], ix) for ix in
                                  p["vertex_index"][:p["n_vertices"] - 1]]
+    # the inputs the fixed-point step reads nowhere (every gain of the state quantised
+    # to 0, and no weight table over it): the template consumes them with (void), or
+    # the -Werror build stops at an unused variable
+    read = set(p["G_terms"]) | {j for row in p["E_terms"] for j in row}
+    if p["n_vertices"] > 1:
+        read |= ({p["sched"][0]} if len(p["luts"]) == 1 else
+                 {j for t, j in zip(p["luts"], p["sched"]) if t["segments"]})
+    ctx["unused_inputs"] = [j for j in range(p["nx"]) if j not in read]
     ctx.update({
         "name": p["name"], "NAME": p["name"].upper(), "target": target,
         "target_title": _TITLES[target], "fixed": fixed,
