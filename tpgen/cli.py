@@ -29,8 +29,8 @@ from .target.pil_loop import firmware_for, record_cost, recorded_cost, run_pil, 
 from .pipeline import certify_servo, design_servo, emit_servo, stability_gate
 from .codegen.plant import emit_plant
 from .model.servo import STATE_NAMES
-from .verify.sil import run_sil, run_sweep
-from .control.simulate import run_case
+from .verify.sil import SIL_CASES, run_sil, run_sweep
+from .control.simulate import CASES, REFERENCE_CASES, run_case
 from .util import atomic_write_text
 
 __all__ = ["main"]
@@ -69,8 +69,8 @@ def _parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("simulate", help="simulate a published case")
     _add_config(p)
-    p.add_argument("--case", required=True, choices=["lm-lf", "nm-lf", "nm-tp",
-                                                     "open-loop"])
+    p.add_argument("--case", required=True, choices=list(CASES),
+                   help="the published cases, open-loop, or step/ramp (tracking from rest)")
     p.add_argument("--duration", type=_duration, default=None, metavar="S")
     p.add_argument("--sampled", action="store_true",
                    help="zero-order-hold control at the config's sample time")
@@ -94,11 +94,12 @@ def _parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("sil", help="software-in-the-loop: C controller in closed loop")
     _add_module_dir(p)
-    p.add_argument("--case", default="nm-tp", choices=["nm-tp", "nm-lf", "lm-lf"])
+    p.add_argument("--case", default=None, choices=list(SIL_CASES),
+                   help="default nm-tp; step/ramp: tracking from rest (not with --sweep)")
     p.add_argument("--duration", type=_duration, default=1.0, metavar="S")
     p.add_argument("--theta-tol", type=_positive, default=None, metavar="RAD",
                    help="pass limit for |theta_C - theta_float| (default 1e-3 |theta0|)")
-    p.add_argument("--plant", default="auto", choices=["auto", "compiled", "python"],
+    p.add_argument("--plant", default=None, choices=["auto", "compiled", "python"],
                    help="plant integrator (default: compiled C plant when the case allows)")
     p.add_argument("--sweep", type=_count, default=None, metavar="N",
                    help="run N loops with friction ±30 %% and inertia ±20 %% variations")
@@ -410,7 +411,8 @@ def _cmd_emit(args) -> int:
         return 0
     print(f"wrote {out}/ ({args.target}): " + ", ".join(sorted(m["files"])) + ", manifest.json")
     print(f"{'signal':<10} {'unit':<6} {'Q':>7} {'range':>28}")
-    for s in m["inputs"] + [m["output"]]:
+    extra = m.get("references", []) + ([m["integrator"]] if "integrator" in m else [])
+    for s in m["inputs"] + extra + [m["output"]]:
         q = f"Q{31 - s['frac_bits']}.{s['frac_bits']}"
         print(f"{s['name']:<10} {s['unit']:<6} {q:>7} [{s['min']:.6g}, {s['max']:.6g}]")
     lut = m["lut"]
@@ -435,7 +437,13 @@ def _cmd_sil(args) -> int:
                          f"{args.sweep * steps} loop steps, more than a sweep may take "
                          f"({MAX_SWEEP_STEPS}): fewer runs or a shorter --duration")
     if args.sweep:
+        for opt, v in (("--case", args.case), ("--plant", args.plant)):
+            if v is not None:
+                raise InputError(opt, "not used with --sweep (every sweep run is nm-tp on "
+                                 "the compiled plant, beside its host double build)")
         return _sweep(args, d)
+    args.case = args.case or "nm-tp"
+    args.plant = args.plant or "auto"
     if args.plant == "compiled" and args.case == "lm-lf":
         raise InputError("--plant", "lm-lf runs the linear plant: use --plant python/auto")
     res = run_sil(d, case=args.case, duration=args.duration, theta_tol=args.theta_tol,
@@ -452,8 +460,13 @@ def _cmd_sil(args) -> int:
         print(f"  max |dtheta|:          {s['max_abs_dtheta']:.3g} rad (limit "
               f"{s['theta_tol']:.3g})")
         print(f"  final theta: C {s['final_theta_c']:.6g}, float {s['final_theta_float']:.6g}")
-        print("  loop: converged" if s["converged"] else
-              f"  loop: DIVERGED ({s['convergence']})")
+        tracking = s["case"] in REFERENCE_CASES
+        if tracking:
+            print(f"  reference: theta_ref(T) {s['final_theta_ref']:.6g} rad, |error(T)| "
+                  f"{s['final_abs_error']:.3g} rad")
+        print(("  loop: tracked" if tracking else "  loop: converged") if s["converged"] else
+              (f"  loop: NOT TRACKED ({s['convergence']})" if tracking else
+               f"  loop: DIVERGED ({s['convergence']})"))
         print("  PASS" if s["pass"] else "  FAIL")
     return 0 if s["pass"] else 1
 

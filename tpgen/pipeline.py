@@ -7,7 +7,7 @@ import dataclasses
 
 from .control.certify import Certificate, certify
 from .model.config import Config
-from .control.design import Designed, design, design_lmi, linear_variant
+from .control.design import Designed, design, design_lmi, integral_model, linear_variant
 from .codegen.emit import emit_servo
 from .errors import ConfigError, DesignError, TransformError
 from .codegen.fixedpoint import plan_servo
@@ -31,15 +31,17 @@ def design_servo(cfg: Config) -> Designed:
     c = cfg.control
     if c.method == "place":
         model = _transform(cfg, cfg.tp.hull)
-        return Designed(cfg=cfg, model=model, ctrl=design(model, c.poles, c.u_max))
+        return Designed(cfg=cfg, model=model, ctrl=design(model, c.poles, c.u_max,
+                                                          integral=c.integral))
     if cfg.tp.hull != "auto":
         model = _transform(cfg, cfg.tp.hull)
-        return Designed(cfg=cfg, model=model, ctrl=design_lmi(model, c.lmi, c.u_max))
+        return Designed(cfg=cfg, model=model, ctrl=design_lmi(model, c.lmi, c.u_max,
+                                                              integral=c.integral))
     report, models = [], {}
     for h in AUTO_HULLS:
         model = _transform(cfg, h)
-        alpha, capped = max_decay_rate(model.vertices, dataclasses.replace(c.lmi,
-                                                                           decay_rate=0.0))
+        V = (integral_model(model) if c.integral else model).vertices
+        alpha, capped = max_decay_rate(V, dataclasses.replace(c.lmi, decay_rate=0.0))
         feasible = alpha is not None and alpha >= c.lmi.decay_rate
         report.append({"hull": h, "feasible": feasible, "max_decay_rate": alpha,
                        "capped": capped})
@@ -53,7 +55,8 @@ def design_servo(cfg: Config) -> Designed:
                           f"decay rate {c.lmi.decay_rate:g} 1/s (largest reachable: {reach})")
     best = max(ok, key=lambda r: r["max_decay_rate"])        # first of equals: AUTO order
     model = models[best["hull"]]
-    return Designed(cfg=cfg, model=model, ctrl=design_lmi(model, c.lmi, c.u_max),
+    return Designed(cfg=cfg, model=model, ctrl=design_lmi(model, c.lmi, c.u_max,
+                                                          integral=c.integral),
                     hulls=report)
 
 

@@ -17,7 +17,7 @@ from .plan import FixedPointPlan, WeightTable
 
 __all__ = ["scalar_quantizer", "saturate_inputs", "lut_weights", "table_weights",
            "vertex_weights", "step", "step_unsaturated", "quantize_state", "error_words",
-           "integrate", "run"]
+           "integrate", "run", "bumpless", "BUMPLESS_PROBE"]
 
 
 def quantize_state(plan: FixedPointPlan, x: ArrayLike) -> np.ndarray:
@@ -152,6 +152,27 @@ def integrate(plan: FixedPointPlan, z: ArrayLike, e: ArrayLike,
     zi = plan.inputs[-1]
     return np.where(np.asarray(saturated, dtype=bool), z,
                     np.clip(z + dz, zi.sat_min, zi.sat_max))
+
+
+BUMPLESS_PROBE = 1 << 24      # the z at which <name>_bumpless measures the law's slope
+
+
+def bumpless(plan: FixedPointPlan, x: Sequence[int], r: int, u: int) -> int:
+    """The integrator ``<name>_bumpless`` sets so that the next step at (x, r) gives u:
+    z = ((u − u0) · 2^24) / (u(2^24) − u0), truncated toward zero as C divides, then
+    saturated; u0 = the law's output at z = 0."""
+    j = plan.integral.error_of
+    row = [int(v) for v in x]
+    row[j] = int(error_words(plan, [x[j]], [r])[0])
+    u0 = int(step_unsaturated(plan, [row + [0]])[0])
+    d = int(step_unsaturated(plan, [row + [BUMPLESS_PROBE]])[0]) - u0
+    if d == 0:
+        return 0
+    num = (int(u) - u0) * BUMPLESS_PROBE
+    q = abs(num) // abs(d)
+    z = q if (num >= 0) == (d > 0) else -q
+    zi = plan.inputs[-1]
+    return min(max(z, zi.sat_min), zi.sat_max)
 
 
 def run(plan: FixedPointPlan, X: ArrayLike, R: ArrayLike,

@@ -94,6 +94,12 @@ def context_for(plan: FixedPointPlan, target: str, model_sha256: str) -> dict:
         read |= ({p["sched"][0]} if len(p["luts"]) == 1 else
                  {j for t, j in zip(p["luts"], p["sched"]) if t["segments"]})
     ctx["unused_inputs"] = [j for j in range(p["nx"]) if j not in read]
+    # integral action: the law's inputs are (e, x_1, ..., z); the measured x[] and the
+    # reference r[] are what the step function takes
+    ctx["integral"] = p.get("integral")
+    ctx["n_measured"] = plan.n_measured
+    ctx["xin"] = "v" if plan.integral is not None else "x"   # the double law's inputs
+    ctx["law_n"] = p["name"].upper() + ("_NLAW" if plan.integral is not None else "_NX")
     ctx.update({
         "name": p["name"], "NAME": p["name"].upper(), "target": target,
         "target_title": _TITLES[target], "fixed": fixed,
@@ -164,13 +170,19 @@ def manifest_for_plan(plan: FixedPointPlan, target: str, files: dict, model_sha2
                       model: dict | None = None) -> dict:
     p = plan.to_dict()
     keys = ("name", "unit", "frac_bits", "word_bits", "min", "max")
-    return {
+    signals = [{k: i[k] for k in keys} | {"declared_min": i["declared_min"],
+                                           "declared_max": i["declared_max"]}
+               for i in p["inputs"]]
+    extra = {}
+    if plan.integral is not None:            # x[] is the measured state; r[] and z apart
+        ref = dict(signals[plan.integral.error_of])
+        ref["name"] = f"{ref['name']}_ref"
+        extra = {"references": [ref], "integrator": signals[-1]}
+    return extra | {
         "name": p["name"], "target": target, "generator": "tpgen",
         "generator_version": __version__, "model_sha256": model_sha256,
         "sample_time_s": p["sample_time"],
-        "inputs": [{k: i[k] for k in keys} | {"declared_min": i["declared_min"],
-                                               "declared_max": i["declared_max"]}
-                   for i in p["inputs"]],
+        "inputs": signals[:plan.n_measured],
         "output": {k: p["output"][k] for k in keys},
         "lut": plan.lut_summary(),
         "du_bound": p["du_bound"],

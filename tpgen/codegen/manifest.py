@@ -155,9 +155,10 @@ class Module:
             mod._check_files()
         if "plan" in data:                # parsed and validated once, here
             plan = mod.plan
-            if plan.name != mod.name or plan.nx != mod.nx:
-                raise ModuleError(str(mpath), f"'plan' is for {plan.name!r} with {plan.nx} "
-                                  f"inputs, the manifest for {mod.name!r} with {mod.nx}")
+            if plan.name != mod.name or plan.n_measured != mod.nx:
+                raise ModuleError(str(mpath), f"'plan' is for {plan.name!r} with "
+                                  f"{plan.n_measured} inputs, the manifest for "
+                                  f"{mod.name!r} with {mod.nx}")
         return mod
 
     @classmethod
@@ -267,7 +268,10 @@ class Module:
 
     def declared_ranges(self) -> dict:
         """State name → [declared_min, declared_max] of the module's inputs."""
-        return {s.name: [s.declared_min, s.declared_max] for s in self.inputs
+        sig = list(self.inputs)
+        if isinstance(self.raw.get("integrator"), dict):      # integral action's z
+            sig.append(_signal(self.raw["integrator"], self.dir / "manifest.json"))
+        return {s.name: [s.declared_min, s.declared_max] for s in sig
                 if s.declared_min is not None and s.declared_max is not None}
 
     def q_range(self, j: int) -> tuple[int, int]:

@@ -40,10 +40,13 @@ from ..model.servo import SCHED, STATE_NAMES, Servo
 from ..tp.transform import TPModel
 
 __all__ = ["CASES", "SimResult", "scalar_friction", "plant_function", "lf_controller",
-           "tp_controller", "simulate", "run_case", "rk4_substeps", "MAX_SUBSTEP",
+           "tp_controller", "blended_gains", "Reference", "simulate", "simulate_tracking",
+           "run_case", "REFERENCE_CASES", "case_reference", "tracking_verdict",
+           "TRACK_TOL_REL", "rk4_substeps", "MAX_SUBSTEP",
            "LoopVerdict", "loop_verdict", "OMEGA_SETTLED", "MAX_RHS_EVALS"]
 
-CASES = ("lm-lf", "nm-lf", "nm-tp", "open-loop")
+CASES = ("lm-lf", "nm-lf", "nm-tp", "open-loop", "step", "ramp")
+REFERENCE_CASES = ("step", "ramp")     # from rest, tracking θ_ref(t)
 MAX_SUBSTEP = 25e-6
 OMEGA_SETTLED = 0.1   # rad/s: the floor of the settled-velocity limit of loop_verdict
 # The continuous (LSODA) run's work budget: plant evaluations, ~5 us each (~50 s). The
@@ -75,15 +78,23 @@ class SimResult:
     sampled: bool
     sample_time: float | None = None
     info: dict = field(default_factory=dict)
+    reference: np.ndarray | None = None    # θ_ref at each sample (tracking runs)
+    integrator: np.ndarray | None = None   # z at each sample (integral action)
 
     def summary(self) -> dict:
         xf = self.x[-1]
-        return {"case": self.case, "t_end": float(self.t[-1]),
-                "final_state": {n: float(v) for n, v in zip(STATE_NAMES, xf)},
-                "abs_theta_error": float(abs(xf[0])),
-                "max_abs_u": float(np.max(np.abs(self.u))),
-                "sampled": self.sampled, "sample_time": self.sample_time,
-                "samples": int(len(self.t)), **self.info}
+        ref = 0.0 if self.reference is None else float(self.reference[-1])
+        out = {"case": self.case, "t_end": float(self.t[-1]),
+               "final_state": {n: float(v) for n, v in zip(STATE_NAMES, xf)},
+               "abs_theta_error": float(abs(xf[0] - ref)),
+               "max_abs_u": float(np.max(np.abs(self.u))),
+               "sampled": self.sampled, "sample_time": self.sample_time,
+               "samples": int(len(self.t)), **self.info}
+        if self.reference is not None:
+            out["reference"] = {"theta": ref}
+        if self.integrator is not None:
+            out["final_integrator"] = float(self.integrator[-1])
+        return out
 
 
 @dataclass(frozen=True)
@@ -327,6 +338,135 @@ def tp_controller(model: TPModel, ctrl: TPController) -> _Feedback:
     return u
 
 
+@dataclass(frozen=True)
+class Reference:
+    """The position reference θ_ref(t) [rad]: zero, a step of ``size`` at t = 0, or a
+    ramp of ``rate`` [rad/s] from 0."""
+
+    kind: str = "zero"
+    size: float = 0.0
+    rate: float = 0.0
+
+    def __call__(self, t: float) -> float:
+        if self.kind == "step":
+            return self.size
+        if self.kind == "ramp":
+            return self.rate * t
+        return 0.0
+
+
+def case_reference(cfg: Config, case: str) -> tuple[Reference, tuple[float, float, float]]:
+    """The reference and initial state of a case: ``step`` and ``ramp`` start from rest
+    (``simulation.step`` [rad], ``simulation.ramp`` [rad/s]); the published cases
+    regulate to 0 from ``simulation.x0``."""
+    sim = cfg.simulation
+    if case == "step":
+        return Reference("step", size=sim.step), (0.0, 0.0, 0.0)
+    if case == "ramp":
+        return Reference("ramp", rate=sim.ramp), (0.0, 0.0, 0.0)
+    return Reference(), tuple(float(v) for v in sim.x0)
+
+
+TRACK_TOL_REL = 0.01     # tracking_verdict: |e(T)| within 1 % of the reference's size
+
+
+def tracking_verdict(e: ArrayLike, u: ArrayLike, u_max: float, scale: float, *,
+                     tol_rel: float = TRACK_TOL_REL) -> LoopVerdict:
+    """Whether a tracking run (``step``, ``ramp``) converged: the state finite, the
+    position error at the end |e(T)| ≤ ``tol_rel`` · ``scale`` (the reference's size:
+    the step, or the ramp's travel), and u(T) off the actuator limit."""
+    e = np.asarray(e, dtype=float).ravel()
+    u = np.asarray(u, dtype=float).ravel()
+    bad = ~np.isfinite(e)
+    if bad.any():
+        return LoopVerdict(False, f"state not finite from sample {int(np.argmax(bad))}")
+    lim = tol_rel * abs(scale)
+    if abs(e[-1]) > lim:
+        return LoopVerdict(False, f"|theta(T) - theta_ref(T)| = {abs(e[-1]):.3g} rad > "
+                           f"{lim:.3g} rad ({tol_rel:g} of the reference)")
+    if u.size and abs(float(u[-1])) >= u_max:
+        return LoopVerdict(False, f"|u(T)| = {abs(float(u[-1])):.3g} V at the limit "
+                           f"u_max = {u_max:g} V")
+    return LoopVerdict(True)
+
+
+def simulate_tracking(f: _Plant, K: Callable[[float], Sequence[float]], u_max: float,
+                      x0: Sequence[float], reference: Reference, duration: float, *,
+                      integral: bool, sampled: bool = False, sample_time: float = 5e-5,
+                      output_step: float = 1e-3, case: str = "custom",
+                      anti_windup: bool = True) -> SimResult:
+    """Integrate the plant under u = sat(−K(ω) (θ − θ_ref, ω, i[, z])).
+
+    With ``integral`` the controller integrates the tracking error, ż = θ − θ_ref, and
+    the integrator stops while u is saturated (conditional integration: no windup).
+    Sampled: zero-order hold at ``sample_time``, z_{k+1} = z_k + Ts·e_k after a sample
+    whose u was not saturated — what the generated C does; continuous: LSODA on
+    (θ, ω, i, z).
+
+    Parameters
+    ----------
+    f : callable
+        Plant ``f(x0, x1, x2, u)``, see :func:`plant_function`.
+    K : callable
+        ``K(ω) -> gains`` (:func:`blended_gains`, or constant gains).
+    reference : Reference
+    anti_windup : bool
+        False integrates through saturation too (the windup the generated C avoids;
+        for comparison).
+    """
+    a0, b0, c0 = (float(v) for v in x0)
+    if sampled:
+        return _tracking_sampled(f, K, u_max, (a0, b0, c0), reference, duration,
+                                 integral, sample_time, case, anti_windup)
+
+    def law(t, y):
+        e = y[0] - reference(t)
+        g = K(y[1])
+        v = -(g[0] * e + g[1] * y[1] + g[2] * y[2] + (g[3] * y[3] if integral else 0.0))
+        return v, (u_max if v > u_max else (-u_max if v < -u_max else v)), e
+
+    def rhs(t, y):
+        v, u, e = law(t, y)
+        return (*f(y[0], y[1], y[2], u),
+                e if (integral and (u == v or not anti_windup)) else 0.0)
+
+    sol = _lsoda(rhs, [a0, b0, c0, 0.0], duration, output_step)
+    y = sol.y.T
+    u = np.array([law(t, yy)[1] for t, yy in zip(sol.t, y)])
+    return SimResult(case=case, t=sol.t, x=y[:, :3], u=u, sampled=False,
+                     info={"integrator": "LSODA"},
+                     reference=np.array([reference(t) for t in sol.t]),
+                     integrator=y[:, 3] if integral else None)
+
+
+def _tracking_sampled(f, K, u_max, x0, reference, duration, integral, Ts, case,
+                      anti_windup=True):
+    steps = int(round(duration / Ts))
+    n_sub = rk4_substeps(Ts)
+    h = Ts / n_sub
+    X = np.empty((steps + 1, 3))
+    U = np.empty(steps + 1)
+    R = np.empty(steps + 1)
+    Z = np.empty(steps + 1)
+    a, b, c = x0
+    z = 0.0
+    for k in range(steps + 1):
+        r = reference(k * Ts)
+        e = a - r
+        g = K(b)
+        v = -(g[0] * e + g[1] * b + g[2] * c + (g[3] * z if integral else 0.0))
+        u = u_max if v > u_max else (-u_max if v < -u_max else v)
+        X[k], U[k], R[k], Z[k] = (a, b, c), u, r, z
+        if k == steps:
+            break
+        if integral and (u == v or not anti_windup):   # no windup: frozen while saturated
+            z += Ts * e
+        a, b, c = rk4(f, a, b, c, u, h, n_sub)
+    return SimResult(case=case, t=np.arange(steps + 1) * Ts, x=X, u=U, sampled=True,
+                     sample_time=Ts, info={"integrator": f"RK4, {n_sub} substeps of {h:.3g} s"},
+                     reference=R, integrator=Z if integral else None)
+
+
 def rk4_substeps(Ts: float) -> int:
     """Number of RK4 substeps per sample: the smallest n with Ts/n ≤ 25 µs."""
     return max(1, math.ceil(Ts / MAX_SUBSTEP - 1e-9))
@@ -363,19 +503,38 @@ def simulate(f: _Plant, controller: _Feedback | None, x0: Sequence[float], durat
     def uof(t, y):
         return input_fn(t) if controller is None else controller(y[0], y[1], y[2])
 
+    def rhs(t, y):
+        return f(y[0], y[1], y[2], uof(t, y))
+
+    sol = _lsoda(rhs, x0, duration, output_step)
+    x = sol.y.T
+    u = np.array([uof(t, y) for t, y in zip(sol.t, x)])
+    return SimResult(case=case, t=sol.t, x=x, u=u, sampled=False,
+                     info={"integrator": "LSODA"})
+
+
+def _lsoda(rhs: Callable, y0: Sequence[float], duration: float, output_step: float):
+    """LSODA (rtol 1e-9) from y0 over [0, duration], recorded every ``output_step``,
+    with a budget of MAX_RHS_EVALS right-hand-side evaluations.
+
+    Raises
+    ------
+    InputError
+        The run stalled (the budget is spent: stiff friction chattering at zero
+        velocity) or the solver failed; one line with the time reached.
+    """
     evals = 0
 
-    def rhs(t, y):
+    def counted(t, y):
         nonlocal evals
         evals += 1
         if evals > MAX_RHS_EVALS:
             raise _Stalled(t)
-        return f(y[0], y[1], y[2], uof(t, y))
+        return rhs(t, y)
 
-    n_out = int(round(duration / output_step)) + 1
-    t_eval = np.linspace(0.0, duration, n_out)
+    t_eval = np.linspace(0.0, duration, int(round(duration / output_step)) + 1)
     try:
-        sol = solve_ivp(rhs, (0.0, duration), x0, method="LSODA", t_eval=t_eval,
+        sol = solve_ivp(counted, (0.0, duration), list(y0), method="LSODA", t_eval=t_eval,
                         rtol=1e-9, atol=1e-12, max_step=max(duration / 200, 1e-4))
     except _Stalled as exc:
         raise InputError("simulation", f"the continuous run stalled at t = {exc.t:.4g} s "
@@ -386,10 +545,7 @@ def simulate(f: _Plant, controller: _Feedback | None, x0: Sequence[float], durat
         raise InputError("simulation", f"the continuous run failed at t = "
                          f"{float(sol.t[-1]) if sol.t.size else 0.0:.4g} s of {duration:g}"
                          f" s: {sol.message}")
-    x = sol.y.T
-    u = np.array([uof(t, y) for t, y in zip(sol.t, x)])
-    return SimResult(case=case, t=sol.t, x=x, u=u, sampled=False,
-                     info={"integrator": "LSODA"})
+    return sol
 
 
 def _simulate_sampled(f, controller, x0, duration, Ts, case):
@@ -453,5 +609,16 @@ def run_case(cfg: Config, model: TPModel, ctrl: TPController, case: str, *,
         f = plant_function(cfg.servo, V1[:, :3], V1[:, 3:])
     else:
         f = plant_function(cfg.servo)
+    if ctrl.integral or case in REFERENCE_CASES:
+        ref, x0 = case_reference(cfg, case)
+        if case in ("lm-lf", "nm-lf"):
+            k1 = tuple(float(v) for v in K1.ravel())
+
+            def K(om):                             # the linear controller: constant
+                return k1
+        else:
+            K = blended_gains(model, ctrl)
+        return simulate_tracking(f, K, ctrl.u_max, x0, ref, T, integral=ctrl.integral,
+                                 sampled=sampled, sample_time=Ts, case=case)
     u = tp_controller(model, ctrl) if case == "nm-tp" else lf_controller(K1, ctrl.u_max)
     return simulate(f, u, sim.x0, T, sampled=sampled, sample_time=Ts, case=case)

@@ -44,6 +44,8 @@ from .friction import FRICTION_MODELS, Friction
 from ..tp.hull import HULL_KINDS
 from .servo import STATE_NAMES, Motor, Servo
 
+INTEGRAL_RANGE = "integral"   # fixedpoint.integral: the integrator's range [rad s]
+
 __all__ = ["LMISpec", "Config", "TPConfig", "ControlConfig", "FixedPointConfig", "SimulationConfig",
            "PRESETS", "load_config", "config_from_dict", "override_control", "C_KEYWORDS",
            "CONTROL_METHODS", "LIMITS", "MAX_CONFIG_BYTES", "MAX_DURATION", "MAX_SAMPLES",
@@ -94,6 +96,8 @@ LIMITS: dict[str, tuple[float, float, str]] = {
     "control.output_matrix": (-1e9, 1e9, ""),
     "fixedpoint.range": (1e-30, 1e30, ""),          # max(|min|, |max|) of a state's range
     "simulation.x0": (-1e6, 1e6, ""),
+    "simulation.step": (-1e6, 1e6, "rad"),
+    "simulation.ramp": (-1e6, 1e6, "rad/s"),
     "simulation.duration": (1e-7, 1e4, "s"),        # and check_run
     "simulation.amplitude": (-1e6, 1e6, "V"),
     "simulation.offset": (-1e6, 1e6, "V"),
@@ -179,6 +183,7 @@ class ControlConfig:
     u_max: float
     method: str = "place"
     lmi: LMISpec | None = None
+    integral: bool = False       # integral action on the position error (4 poles)
 
 
 @dataclass(frozen=True)
@@ -197,6 +202,8 @@ class SimulationConfig:
     amplitude: float = 12.0
     offset: float = 0.0
     frequency: float = 0.5
+    step: float = 0.1            # the step case's position step [rad]
+    ramp: float = 0.1            # the ramp case's rate [rad/s]
 
 
 @dataclass(frozen=True)
@@ -403,13 +410,14 @@ def config_from_dict(data: dict) -> Config:
                                       else None),
                        output_bound=c.get("output_bound"))
     control = ControlConfig(poles=poles, sample_time=c["sample_time"], u_max=c["u_max"],
-                            method=c["method"], lmi=spec)
+                            method=c["method"], lmi=spec, integral=c.get("integral", False))
     fixed = FixedPointConfig(ranges={k: tuple(v) for k, v in fp.items()
-                                     if k in STATE_NAMES},
+                                     if k in STATE_NAMES + (INTEGRAL_RANGE,)},
                              rounding=fp["rounding"], overflow=fp["overflow"])
     simulation = SimulationConfig(x0=tuple(sim["x0"]), duration=sim["duration"],
                                   amplitude=sim["amplitude"], offset=sim["offset"],
-                                  frequency=sim["frequency"])
+                                  frequency=sim["frequency"],
+                                  **{k: sim[k] for k in ("step", "ramp") if k in sim})
     return Config(name=raw["name"], servo=servo, tp=tp, control=control,
                   fixedpoint=fixed, simulation=simulation, raw=raw)
 
@@ -562,11 +570,16 @@ def _control(t: dict) -> dict:
         if k in ("poles",) + _LMI_KEYS and k not in own:
             raise ConfigError(f"control.{k}", f"not used by method = {method!r} (it is a "
                               f"setting of method = {'lmi' if k != 'poles' else 'place'!r})")
-    _only(t, "control", ("method",) + own + ("sample_time", "u_max"),
+    _only(t, "control", ("method",) + own + ("sample_time", "u_max", "integral"),
           required=(("poles",) if method == "place" else ()) + ("sample_time", "u_max"))
     out: dict = {"method": method}
+    integral = t.get("integral", False)
+    if not isinstance(integral, bool):
+        raise ConfigError("control.integral", f"must be true or false, got {integral!r}")
+    if integral:                          # only when set: other configs hash as before
+        out["integral"] = True
     if method == "place":
-        out["poles"] = _poles(t["poles"])
+        out["poles"] = _poles(t["poles"], len(STATE_NAMES) + (1 if integral else 0))
     else:
         out.update(_lmi(t))
     ts = t["sample_time"]
@@ -579,12 +592,13 @@ def _control(t: dict) -> dict:
     return out
 
 
-def _poles(poles) -> list:
+def _poles(poles, n: int) -> list:
     if not isinstance(poles, list):
         raise ConfigError("control.poles", "must be a list of numbers or [re, im] pairs")
-    if len(poles) != len(STATE_NAMES):
-        raise ConfigError("control.poles", f"needs {len(STATE_NAMES)} poles (one per state),"
-                          f" got {len(poles)}")
+    if len(poles) != n:
+        why = ("one per state and one for the integrator of control.integral"
+               if n > len(STATE_NAMES) else "one per state")
+        raise ConfigError("control.poles", f"needs {n} poles ({why}), got {len(poles)}")
     out_poles = []
     for j, p in enumerate(poles):
         if isinstance(p, list):
@@ -651,9 +665,11 @@ def _lmi(t: dict) -> dict:
 
 
 def _fixedpoint(t: dict, raw: dict) -> dict:
-    _only(t, "fixedpoint", STATE_NAMES + ("rounding", "overflow"))
+    _only(t, "fixedpoint", STATE_NAMES + (INTEGRAL_RANGE, "rounding", "overflow"))
+    if INTEGRAL_RANGE in t and not raw.get("control", {}).get("integral"):
+        raise ConfigError(f"fixedpoint.{INTEGRAL_RANGE}", "only with control.integral = true")
     out: dict = {}
-    for k in STATE_NAMES:
+    for k in STATE_NAMES + (INTEGRAL_RANGE,):
         if k in t:
             lo, hi = _interval(t, "fixedpoint", k)
             if not lo <= 0.0 <= hi:
@@ -676,7 +692,8 @@ def _fixedpoint(t: dict, raw: dict) -> dict:
 
 
 def _simulation(t: dict) -> dict:
-    _only(t, "simulation", ("x0", "duration", "amplitude", "offset", "frequency"))
+    _only(t, "simulation", ("x0", "duration", "amplitude", "offset", "frequency", "step",
+                            "ramp"))
     d = SimulationConfig()
     out = {"x0": list(d.x0), "duration": d.duration, "amplitude": d.amplitude,
            "offset": d.offset, "frequency": d.frequency}
@@ -695,4 +712,8 @@ def _simulation(t: dict) -> dict:
     for k in ("amplitude", "offset"):
         if k in t:
             out[k] = _number(t, "simulation", k)
+    for k in ("step", "ramp"):           # only when set: other configs hash as before
+        if k in t:
+            out[k] = _number(t, "simulation", k)
+            _within(f"simulation.{k}", out[k])
     return out

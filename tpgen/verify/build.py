@@ -82,6 +82,7 @@ class LoadedModule:
     nx: int
     manifest_dir: Path | None = None
     module: Module | None = None
+    integral: bool = False          # step(st, x, r) with an integrator in the state
 
     def new_state(self) -> cffi.FFI.CData:
         st = self.ffi.new(f"{self.name}_state_t *")
@@ -103,6 +104,26 @@ class LoadedModule:
             return fn(st, buf)
         return step
 
+    def tracker(self) -> Tracker:
+        """A controller with integral action over one state: ``step(x, r) -> u``, the
+        integrator ``z()`` before the next step, ``bumpless(x, r, u)``."""
+        return Tracker(self)
+
+    def run_ref(self, X: ArrayLike, R: ArrayLike) -> tuple[np.ndarray, np.ndarray]:
+        """(u, z before each step) over rows of X (M, nx) and references R (M,): one
+        state from init, in C (``<name>_step_batch_ref``)."""
+        dt = np.int32 if self.target == "dsp" else np.float64
+        X = np.ascontiguousarray(X, dtype=dt)
+        R = np.ascontiguousarray(R, dtype=dt)
+        U = np.empty(len(X), dtype=dt)
+        Z = np.empty(len(X), dtype=dt)
+        ct = "int32_t *" if self.target == "dsp" else "double *"
+        c = self.ffi.cast
+        getattr(self.lib, f"{self.name}_step_batch_ref")(
+            c(ct, X.ctypes.data), c(ct, R.ctypes.data), c(ct, U.ctypes.data),
+            c(ct, Z.ctypes.data), len(X))
+        return U, Z
+
     def step_batch(self, X: ArrayLike) -> np.ndarray:
         """u for every row of X (M, nx) (int32 words, or doubles for the host target)."""
         dt = np.int32 if self.target == "dsp" else np.float64
@@ -112,6 +133,35 @@ class LoadedModule:
         getattr(self.lib, f"{self.name}_step_batch")(
             self.ffi.cast(ct, X.ctypes.data), self.ffi.cast(ct, U.ctypes.data), len(X))
         return U
+
+
+class Tracker:
+    """One state of a loaded controller with integral action (:meth:`LoadedModule.tracker`)."""
+
+    def __init__(self, m: LoadedModule) -> None:
+        self._st = m.new_state()
+        ctype = "int32_t[]" if m.target == "dsp" else "double[]"
+        self._x = m.ffi.new(ctype, m.nx)
+        self._r = m.ffi.new(ctype, 1)
+        self._fn = getattr(m.lib, f"{m.name}_step")
+        self._bump = getattr(m.lib, f"{m.name}_bumpless")
+        self._nx = m.nx
+
+    def _load(self, x: Sequence, r: Sequence) -> None:
+        for j in range(self._nx):
+            self._x[j] = x[j]
+        self._r[0] = r[0]
+
+    def step(self, x: Sequence, r: Sequence) -> int | float:
+        self._load(x, r)
+        return self._fn(self._st, self._x, self._r)
+
+    def z(self) -> int | float:
+        return self._st.z
+
+    def bumpless(self, x: Sequence, r: Sequence, u: int | float) -> None:
+        self._load(x, r)
+        self._bump(self._st, self._x, self._r, u)
 
 
 def cache_dir() -> Path:
@@ -200,21 +250,36 @@ def compile_check(module_dir: str | os.PathLike[str], cc: str = "gcc",
         _compile(cc, [*CFLAGS, *extra, "-c", str(m.c_file), "-o", str(Path(tmp) / "m.o")])
 
 
-def _decls(name: str, target: str, nx: int) -> str:
+def _decls(name: str, target: str, nx: int, integral: bool = False) -> str:
     w = "int32_t" if target == "dsp" else "double"
-    return (f"typedef struct {{ ...; }} {name}_state_t;\n"
+    if not integral:
+        return (f"typedef struct {{ ...; }} {name}_state_t;\n"
+                f"void {name}_init({name}_state_t *st);\n"
+                f"{w} {name}_step({name}_state_t *st, const {w} x[{nx}]);\n"
+                f"void {name}_step_batch(const {w} *x, {w} *u, size_t n);\n")
+    return (f"typedef struct {{ {w} z; ...; }} {name}_state_t;\n"
             f"void {name}_init({name}_state_t *st);\n"
-            f"{w} {name}_step({name}_state_t *st, const {w} x[{nx}]);\n"
-            f"void {name}_step_batch(const {w} *x, {w} *u, size_t n);\n")
+            f"{w} {name}_step({name}_state_t *st, const {w} x[{nx}], const {w} r[1]);\n"
+            f"void {name}_bumpless({name}_state_t *st, const {w} x[{nx}], const {w} r[1], "
+            f"{w} u);\n"
+            f"void {name}_step_batch_ref(const {w} *x, const {w} *r, {w} *u, {w} *z, "
+            f"size_t n);\n")
 
 
-def _batch_source(name: str, target: str) -> str:
+def _batch_source(name: str, target: str, integral: bool = False) -> str:
     w = "int32_t" if target == "dsp" else "double"
     n_up = name.upper()
+    if not integral:
+        return (f'#include "{name}.h"\n#include <stddef.h>\n'
+                f"void {name}_step_batch(const {w} *x, {w} *u, size_t n) {{\n"
+                f"    {name}_state_t st; size_t k;\n    {name}_init(&st);\n"
+                f"    for (k = 0; k < n; ++k) u[k] = {name}_step(&st, x + k * {n_up}_NX);\n}}\n")
     return (f'#include "{name}.h"\n#include <stddef.h>\n'
-            f"void {name}_step_batch(const {w} *x, {w} *u, size_t n) {{\n"
+            f"void {name}_step_batch_ref(const {w} *x, const {w} *r, {w} *u, {w} *z, "
+            f"size_t n) {{\n"
             f"    {name}_state_t st; size_t k;\n    {name}_init(&st);\n"
-            f"    for (k = 0; k < n; ++k) u[k] = {name}_step(&st, x + k * {n_up}_NX);\n}}\n")
+            f"    for (k = 0; k < n; ++k) {{ z[k] = st.z; "
+            f"u[k] = {name}_step(&st, x + k * {n_up}_NX, r + k); }}\n}}\n")
 
 
 def module_files(m: Module) -> dict[str, bytes]:
@@ -255,11 +320,14 @@ def load_module(module_dir: str | os.PathLike[str] | Module, *,
         raise ModuleError(str(m.dir), f"module target is {m.target!r}, need 'dsp' or 'host'")
     target = m.target or "dsp"
     files = module_files(m)
+    integral = "integrator" in m.raw
     mod = load_extension(f"{m.name}_{target}", [(m.c_file.name, files[m.c_file.name])],
                          [(m.h_file.name, files[m.h_file.name])],
-                         _decls(m.name, target, m.nx), _batch_source(m.name, target), cc=cc)
+                         _decls(m.name, target, m.nx, integral),
+                         _batch_source(m.name, target, integral), cc=cc)
     return LoadedModule(name=m.name, target=target, ffi=mod.ffi, lib=mod.lib,
-                        manifest=m.raw, nx=m.nx, manifest_dir=m.dir, module=m)
+                        manifest=m.raw, nx=m.nx, manifest_dir=m.dir, module=m,
+                        integral=integral)
 
 
 def _read_sources(items: Sequence[Source]) -> list[tuple[str, bytes]]:

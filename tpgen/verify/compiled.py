@@ -109,10 +109,10 @@ class CompiledLoop:
         self.target = mod.target or "dsp"
         fixed = self.target == "dsp"
         ctx = {"name": name, "plant_name": pname, "target": self.target, "fixed": fixed,
-               "generator_version": __version__}
+               "generator_version": __version__, "integral": "integrator" in manifest}
         if fixed:
             plan = mod.plan
-            ctx["scales"] = [repr(2.0 ** i.frac_bits) for i in plan.inputs]
+            ctx["scales"] = [repr(2.0 ** i.frac_bits) for i in plan.inputs[:plan.n_measured]]
             ctx["u_scale"] = repr(2.0 ** -plan.output.frac_bits)
         loop_c = jinja_env().get_template("sil_loop.c.j2").render(ctx).encode()
         cdef = (_plant_decls(pname) +

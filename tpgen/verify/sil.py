@@ -34,8 +34,9 @@ from ..codegen.emit import emit_servo
 from ..codegen.fixedpoint import make_plan
 from ..codegen.manifest import Module
 from ..model.servo import SCHED
-from ..control.simulate import loop_verdict, plant_function, rk4, rk4_substeps, run_case
-from .compiled import CompiledLoop, plant_module_dir
+from ..control.simulate import (REFERENCE_CASES, case_reference, loop_verdict, plant_function,
+                                rk4, rk4_substeps, run_case, tracking_verdict)
+from .compiled import CompiledLoop, CompiledPlant, plant_module_dir
 from .loop import closed_loop
 from ..codegen.plant import plant_params
 from ..tp.transform import TPModel
@@ -45,7 +46,7 @@ __all__ = ["SilResult", "SweepResult", "SIL_CASES", "run_sil", "run_sweep", "sil
            "THETA_TOL_REL"]
 
 THETA_TOL_REL = 1e-3   # default pass limit of |θ_C − θ_float|, relative to |θ0|
-SIL_CASES = ("nm-tp", "nm-lf", "lm-lf")
+SIL_CASES = ("nm-tp", "nm-lf", "lm-lf") + REFERENCE_CASES
 
 
 @dataclass
@@ -123,7 +124,7 @@ def sil_module(module_dir: str | os.PathLike[str],
     again when the cached copy is damaged (:func:`tpgen.verify.build.cached_module`)."""
     m = Module.from_dir(module_dir, target=("dsp", "host"))
     d = m.designed()
-    if case == "nm-tp":
+    if case in ("nm-tp",) + REFERENCE_CASES:
         return load_module(m), d
     lf = linear_variant(d)
     target = m.target or "dsp"
@@ -178,6 +179,8 @@ def run_sil(module_dir: str | os.PathLike[str], *, case: str = "nm-tp",
     plan = module.module.plan
     cfg = d.cfg
     steps = int(round(duration / cfg.control.sample_time))
+    if module.integral or case in REFERENCE_CASES:
+        return _sil_tracking(module, d, case, plant, steps, theta_tol, progress)
     if theta_tol is None:
         theta_tol = THETA_TOL_REL * max(abs(cfg.simulation.x0[0]), 1e-3)
     run, wall = _run_c_loop(module, d, case, plant, steps, progress)
@@ -202,6 +205,89 @@ def run_sil(module_dir: str | os.PathLike[str], *, case: str = "nm-tp",
                      max_dtheta=float(np.max(np.abs(X[:n_ok, 0] - ref.x[:n_ok, 0]))),
                      theta_tol=theta_tol, wall_s=wall,
                      plant="compiled" if plant == "compiled" else "python-rk4",
+                     module=plan.name, converged=verdict.converged,
+                     convergence=verdict.reason, info=info)
+
+
+def _sil_tracking(module: LoadedModule, d: Designed, case: str, plant: str, steps: int,
+                  theta_tol: float | None,
+                  progress: Callable[[int, int], None] | None) -> SilResult:
+    """SIL of a tracking run (``step``, ``ramp``) or of a controller with integral
+    action: the reference quantised per sample; an integral module gets (x, r) and its
+    integrator is read before every step, a regulation module gets x[0] = θ − θ_ref.
+    The C outputs (and integrator values) are checked against the bit-exact sequence
+    model, u against the float law at the C loop's states (its own z, exactly)."""
+    cfg = d.cfg
+    plan = module.module.plan
+    Ts = cfg.control.sample_time
+    ref, x0 = case_reference(cfg, case)
+    th = plan.inputs[0]
+    RW = np.clip(np.floor(np.array([ref(k * Ts) for k in range(steps)]) * 2.0 ** th.frac_bits
+                          + 0.5), -2.0 ** 31, 2.0 ** 31 - 1).astype(np.int64)
+    q = bitexact.scalar_quantizer(plan)
+    zs: list = []
+    if module.integral:
+        tr = module.tracker()
+
+        def step(w):
+            k = len(zs)
+            zs.append(tr.z())
+            return tr.step(w, (int(RW[k]),))
+        quantize = q
+    else:
+        fn = module.stepper()
+        count = iter(range(steps))
+
+        def quantize(x):                 # the regulation module tracks x[0] = θ − θ_ref
+            return q((x[0] - ref(next(count) * Ts), x[1], x[2]))
+
+        def step(w):
+            return fn(w)
+    if plant == "compiled":
+        advance = CompiledPlant.load(plant_module_dir(cfg)).stepper()
+    else:
+        n_sub = rk4_substeps(Ts)
+        V1 = d.model.vertices.reshape((-1,) + d.model.vertices.shape[-2:])[0]
+        f = (plant_function(cfg.servo, V1[:, :3], V1[:, 3:]) if case == "lm-lf" else
+             plant_function(cfg.servo))
+
+        def advance(x, u):
+            return rk4(f, *x, u, Ts / n_sub, n_sub)
+    fu = 2.0 ** -plan.output.frac_bits
+    t0 = time.perf_counter()
+    run = closed_loop(step, advance, quantize, x0, steps, fu, progress=progress)
+    wall = time.perf_counter() - t0
+    n = run.samples
+    X, XW, UW = run.x, run.x_words, run.u_words
+    t = np.arange(steps + 1) * Ts
+    e = X[:n + 1, 0] - np.array([ref(v) for v in t[:n + 1]])
+    law_in = np.column_stack([e[:n], X[:n, 1:]])
+    if module.integral:
+        Z = np.asarray(zs[:n], dtype=np.int64)
+        Ub, Zb = bitexact.run(plan, XW, RW[:n])
+        mism = int(np.sum(Ub != UW) + np.sum(Zb != Z))
+        law_in = np.column_stack([law_in, Z * 2.0 ** -plan.inputs[-1].frac_bits])
+    else:
+        mism = int(np.sum(bitexact.step(plan, XW) != UW))
+    du = np.abs(UW * fu - float_control_batch(d.model, d.ctrl, law_in))
+    fl = run_case(cfg, d.model, d.ctrl, case, duration=steps * Ts, sampled=True)
+    scale = max(abs(ref(steps * Ts)), abs(x0[0]), 1e-3)
+    if case in REFERENCE_CASES:
+        verdict = tracking_verdict(e, UW * fu, cfg.control.u_max, scale)
+    else:
+        verdict = loop_verdict(X[:n + 1], UW * fu, x0, cfg.control.u_max, steps * Ts)
+    n_ok = n + 1 if n == steps else n
+    info = {"steps_run": n} if n < steps else {}
+    info.update({"reference": case, "final_theta_ref": float(ref(steps * Ts)),
+                 "final_abs_error": float(abs(e[-1]))})
+    if module.integral:
+        info["final_integrator"] = float(zs[n - 1] * 2.0 ** -plan.inputs[-1].frac_bits) if n else 0.0
+    return SilResult(case=case, steps=steps, t=t, x=X, u_words=UW, x_words=XW, x_float=fl.x,
+                     mismatches=mism, max_du_lsb=float(np.max(du, initial=0.0) / fu),
+                     max_du_v=float(np.max(du, initial=0.0)), du_bound=plan.du_bound,
+                     max_dtheta=float(np.max(np.abs(X[:n_ok, 0] - fl.x[:n_ok, 0]))),
+                     theta_tol=THETA_TOL_REL * scale if theta_tol is None else theta_tol,
+                     wall_s=wall, plant="compiled" if plant == "compiled" else "python-rk4",
                      module=plan.name, converged=verdict.converged,
                      convergence=verdict.reason, info=info)
 
@@ -311,7 +397,10 @@ def run_sweep(module_dir: str | os.PathLike[str], runs: int, *, duration: float 
         if ok:
             worst_th = max(worst_th, float(np.max(np.abs(X[:, 0] - Xh[:, 0]))))
             worst_du = max(worst_du, float(np.max(np.abs(U - Uh))))
-            mism += int(np.sum(bitexact.step(plan, XW.astype(np.int64)) != UW))
+            XW = XW.astype(np.int64)
+            ref_u = (bitexact.step(plan, XW) if plan.integral is None else
+                     bitexact.run(plan, XW, np.zeros(len(XW), dtype=np.int64))[0])
+            mism += int(np.sum(ref_u != UW))
         finals[n] = X[k1, 0]
         reason = loop_verdict(X[:k1 + 1], U[:k1], x0, cfg.control.u_max, T).reason
         if reason is None and k2 != steps:
