@@ -113,16 +113,17 @@ def plan_servo(d: Designed) -> FixedPointPlan:
     """The fixed-point plan of a designed servo (:class:`tpgen.control.design.Designed`), with
     default ranges from the published cases simulated.
 
-    The ranges a config does not declare come from the three closed-loop cases run as
+    The ranges a config does not declare come from the three closed-loop cases (with
+    integral action also the step and ramp cases, whose travel θ must cover) run as
     the sampled loop (zero-order hold at the controller's sample time, fixed-step RK4
     between samples, every sample recorded): the loop the C code runs. Its cost is fixed
     by the number of samples, whatever the friction: the continuous-control LSODA run
     chatters at ω = 0 with an exact sign and takes minutes.
     """
     sims = []
+    cases = ("lm-lf", "nm-lf", "nm-tp") + (("step", "ramp") if d.ctrl.integral else ())
     if any(n not in d.cfg.fixedpoint.ranges for n in STATE_NAMES):
-        sims = [run_case(d.cfg, d.model, d.ctrl, c, sampled=True)
-                for c in ("lm-lf", "nm-lf", "nm-tp")]
+        sims = [run_case(d.cfg, d.model, d.ctrl, c, sampled=True) for c in cases]
     return make_plan(d.cfg, d.model, d.ctrl, default_ranges(d.cfg, sims))
 
 

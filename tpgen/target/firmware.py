@@ -28,7 +28,7 @@ from typing import Any, Iterable
 
 
 from ..errors import FirmwareBuildError, FloatLinkedError, OutputError, TargetToolError
-from ..codegen.manifest import Module
+from ..codegen.manifest import Module, ModuleError
 from ..codegen.emit import jinja_env
 from ..util import folder_lock, write_output
 
@@ -421,7 +421,12 @@ def _checked_module(module_dir: str | os.PathLike, hal: str,
         raise ValueError(f"hal must be one of {sorted(HALS)}, got {hal!r}")
     if tick_limit is not None and (int(tick_limit) != tick_limit or tick_limit < 1):
         raise ValueError(f"tick_limit must be a positive integer, got {tick_limit!r}")
-    return Module.from_dir(module_dir)
+    m = Module.from_dir(module_dir)
+    if "integrator" in m.raw:
+        raise ModuleError(str(m.dir), "a module with integral action (step(st, x, r)) is not "
+                          "built into firmware yet: the firmware and the PIL frames carry "
+                          "the state only; verify it with `tpgen sil`")
+    return m
 
 
 def _prepare_build_dir(build_dir: str | os.PathLike, spec: Module, src: Path,
