@@ -129,3 +129,17 @@ def emit_golden(out_root: Path, which: str) -> Path:
     manifest = json.loads((out / "dsp" / "manifest.json").read_text())
     (out / "glue" / "harness.c").write_bytes(render_harness(manifest))
     return out
+
+
+def qemu_pids() -> set:
+    """The pids of the qemu-system-arm processes running now (to check none is left)."""
+    pids = set()
+    for p in os.listdir("/proc"):
+        if p.isdigit():
+            try:
+                with open(f"/proc/{p}/cmdline", "rb") as fh:
+                    if b"qemu-system-arm" in fh.read().split(b"\0")[0]:
+                        pids.add(int(p))
+            except OSError:
+                pass
+    return pids

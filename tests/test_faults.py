@@ -7,7 +7,6 @@ module intact or the new one complete, no staged file left after the next run, a
 every error one line with exit 2.
 """
 
-import hashlib
 import json
 import os
 import re

@@ -23,7 +23,7 @@ import pytest
 
 from tpgen.codegen.manifest import Module, ModuleError, seal
 from tpgen.util import JOURNAL, STAGED_SUFFIX
-from tests.conftest import ROOT, run_cli
+from tests.conftest import ROOT, qemu_pids, run_cli
 
 PILMOD = ROOT / "tests" / "fixtures" / "pilmod"
 SHORT = ("--duration", "0.05")
@@ -81,17 +81,6 @@ def _at_once(n, args, env=None):
     return out
 
 
-def _qemu_pids():
-    pids = set()
-    for p in os.listdir("/proc"):
-        if p.isdigit():
-            try:
-                with open(f"/proc/{p}/cmdline", "rb") as fh:
-                    if b"qemu-system-arm" in fh.read().split(b"\0")[0]:
-                        pids.add(int(p))
-            except OSError:
-                pass
-    return pids
 
 
 def _zero_unreached_row(module):
@@ -284,11 +273,11 @@ def test_a_complete_cache_is_used_without_writing(module, cache, cli):
 # -- target side --------------------------------------------------------------------------
 
 def test_three_pils_at_once_on_one_module(module):
-    before = _qemu_pids()
+    before = qemu_pids()
     runs = _at_once(3, ["pil", module, *SHORT])
     for r in runs:
         _passes(r)
-    assert _qemu_pids() <= before                          # no qemu left behind
+    assert qemu_pids() <= before                          # no qemu left behind
     m = Module.from_dir(module)
     assert m.raw["cortex_m4"]["source_sha256"] == m.files["dc_servo.c"]
     assert _strays(module, module.parent / "dc_servo_fw") == []

@@ -9,6 +9,7 @@ from pathlib import Path
 import pytest
 
 from tpgen.target.firmware import check_no_float
+from tests.conftest import qemu_pids
 
 needs_target = pytest.mark.skipif(
     not (shutil.which("arm-none-eabi-gcc") and shutil.which("qemu-system-arm")),
@@ -78,24 +79,13 @@ def test_firmware_cli(cli, module_copy, tmp_path):
 def test_pil_detects_faults_and_cleans_up(module_copy, fault):
     from tpgen.target.protocol import PilError
     from tpgen.target.pil_loop import run_pil
-    before = _qemu_pids()
+    before = qemu_pids()
     with pytest.raises(PilError) as e:
         run_pil(module_copy, duration=0.05, timeout=0.5, fault_at={300: fault})
     assert ("CRC" if fault == "corrupt" else "timeout") in str(e.value)
-    assert _qemu_pids() <= before                     # no qemu left behind
+    assert qemu_pids() <= before                     # no qemu left behind
 
 
-def _qemu_pids():
-    pids = set()
-    for p in os.listdir("/proc"):
-        if p.isdigit():
-            try:
-                with open(f"/proc/{p}/cmdline", "rb") as fh:
-                    if b"qemu-system-arm" in fh.read().split(b"\0")[0]:
-                        pids.add(int(p))
-            except OSError:
-                pass
-    return pids
 
 
 def test_pil_missing_module_is_bad_input(cli, tmp_path):

@@ -40,7 +40,7 @@ from typing import Callable, Iterable, Iterator, Mapping
 from .errors import OutputError
 
 __all__ = ["write_output", "atomic_write_bytes", "atomic_write_text", "publish_files",
-           "recover_folder", "interrupted", "folder_lock", "failpoint", "JOURNAL", "STAGED_SUFFIX",
+           "recover_folder", "interrupted", "folder_lock", "flock_wait", "failpoint", "JOURNAL", "STAGED_SUFFIX",
            "private_folder", "remove_abandoned", "install_file"]
 
 JOURNAL = ".tpgen-switch.json"      # the renames of a module switch in progress
@@ -170,20 +170,28 @@ def folder_lock(d: str | os.PathLike[str], *, shared: bool = False,
     except OSError as exc:
         raise OutputError(key, f"cannot open {d}: {exc.strerror}") from None
     try:
-        mode = (fcntl.LOCK_SH if shared else fcntl.LOCK_EX) | fcntl.LOCK_NB
-        deadline = time.monotonic() + timeout
-        while True:
-            try:
-                fcntl.flock(fd, mode)
-                break
-            except BlockingIOError:
-                if time.monotonic() > deadline:
-                    raise OutputError(key, f"{d} is locked by another tpgen run for more "
-                                      f"than {timeout:g} s") from None
-                time.sleep(0.02)
+        flock_wait(fd, shared=shared, timeout=timeout,
+                   timed_out=lambda: OutputError(key, f"{d} is locked by another tpgen run "
+                                                 f"for more than {timeout:g} s"))
         yield
     finally:
         os.close(fd)                         # releases the lock
+
+
+def flock_wait(fd: int, *, shared: bool = False, timeout: float = LOCK_TIMEOUT_S,
+               timed_out: Callable[[], Exception]) -> None:
+    """Take ``flock`` on ``fd`` (shared or exclusive), polling every 20 ms; raise
+    ``timed_out()`` after ``timeout`` seconds."""
+    mode = (fcntl.LOCK_SH if shared else fcntl.LOCK_EX) | fcntl.LOCK_NB
+    deadline = time.monotonic() + timeout
+    while True:
+        try:
+            fcntl.flock(fd, mode)
+            return
+        except BlockingIOError:
+            if time.monotonic() > deadline:
+                raise timed_out() from None
+            time.sleep(0.02)
 
 
 def publish_files(out: str | os.PathLike[str], blobs: Mapping[str, bytes], *,

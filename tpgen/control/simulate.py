@@ -167,6 +167,11 @@ def loop_verdict(x: ArrayLike, u: ArrayLike, x0: Sequence[float] | np.ndarray,
     if om > om_lim:
         return LoopVerdict(False, f"|omega(T)| = {om:.3g} rad/s > {om_lim:.3g} rad/s "
                            f"(max({omega_floor:g}, |theta0|/T))")
+    return _off_the_limit(u, u_max)
+
+
+def _off_the_limit(u: np.ndarray, u_max: float) -> LoopVerdict:
+    """The last condition of both verdicts: u(T) is not held at the actuator limit."""
     if u.size and abs(float(u[-1])) >= u_max:
         return LoopVerdict(False, f"|u(T)| = {abs(float(u[-1])):.3g} V at the limit "
                            f"u_max = {u_max:g} V")
@@ -384,10 +389,7 @@ def tracking_verdict(e: ArrayLike, u: ArrayLike, u_max: float, scale: float, *,
     if abs(e[-1]) > lim:
         return LoopVerdict(False, f"|theta(T) - theta_ref(T)| = {abs(e[-1]):.3g} rad > "
                            f"{lim:.3g} rad ({tol_rel:g} of the reference)")
-    if u.size and abs(float(u[-1])) >= u_max:
-        return LoopVerdict(False, f"|u(T)| = {abs(float(u[-1])):.3g} V at the limit "
-                           f"u_max = {u_max:g} V")
-    return LoopVerdict(True)
+    return _off_the_limit(u, u_max)
 
 
 def simulate_tracking(f: _Plant, K: Callable[[float], Sequence[float]], u_max: float,

@@ -32,7 +32,7 @@ from ..codegen.manifest import Module, ModuleError
 from ..control.simulate import loop_verdict, plant_function, rk4, rk4_substeps, run_case
 from ..errors import BuildError, OutputError
 from ..util import failpoint
-from ..verify.build import CACHE_KEY, cache_dir, cache_errors
+from ..verify.build import CACHE_KEY, cache_errors
 from ..verify.compiled import CompiledPlant, plant_module_dir
 from ..verify.loop import closed_loop
 from ..verify.sil import float_control_batch, sil_module

@@ -32,7 +32,6 @@ from __future__ import annotations
 
 import contextlib
 import errno
-import fcntl
 import hashlib
 import importlib.util
 import json
@@ -42,7 +41,6 @@ import subprocess
 import sys
 import sysconfig
 import tempfile
-import time
 from dataclasses import dataclass
 from pathlib import Path
 from types import ModuleType
@@ -55,7 +53,7 @@ from numpy.typing import ArrayLike
 from ..errors import BuildError, OutputError
 from ..codegen.manifest import Module, ModuleError
 from ..codegen.emit import render_harness
-from ..util import (LOCK_TIMEOUT_S, failpoint, install_file, private_folder,
+from ..util import (LOCK_TIMEOUT_S, failpoint, flock_wait, install_file, private_folder,
                     remove_abandoned)
 
 __all__ = ["CFLAGS", "BuildError", "LoadedModule", "load_module", "load_extension",
@@ -410,16 +408,9 @@ def _file_lock(path: Path, timeout: float = LOCK_TIMEOUT_S) -> Iterator[None]:
     """An exclusive ``flock`` on the (kept) lock file ``path``."""
     fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
     try:
-        deadline = time.monotonic() + timeout
-        while True:
-            try:
-                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-                break
-            except BlockingIOError:
-                if time.monotonic() > deadline:
-                    raise OutputError(CACHE_KEY, f"{path} is held by another tpgen run "
-                                      f"for more than {timeout:g} s") from None
-                time.sleep(0.02)
+        flock_wait(fd, timeout=timeout,
+                   timed_out=lambda: OutputError(CACHE_KEY, f"{path} is held by another "
+                                                 f"tpgen run for more than {timeout:g} s"))
         yield
     finally:
         os.close(fd)
