@@ -25,7 +25,8 @@ from .control.certify import Certificate
 from .control.design import Designed
 from .errors import InputError
 from .codegen.manifest import Module
-from .target.pil_loop import firmware_for, record_cost, recorded_cost, run_pil, target_cost
+from .target.firmware import check_timing
+from .target.pil_loop import firmware_for, record_cost, run_pil, timed_cost
 from .pipeline import certify_servo, design_servo, emit_servo, stability_gate
 from .codegen.plant import emit_plant
 from .model.servo import STATE_NAMES
@@ -398,6 +399,8 @@ def _cmd_emit(args) -> int:
         return 0
     default = cfg.name if args.target == "dsp" else f"{cfg.name}_{args.target}"
     out = Path(args.output) if args.output else Path("build") / default
+    if args.target == "dsp":             # SysTick reload and loop overhead, before the design
+        check_timing(cfg.control.sample_time)
     d = design_servo(cfg)
     cert = certify_servo(d)
     warnings = stability_gate(d, cert, require_certificate=args.require_certificate)
@@ -512,8 +515,9 @@ def _cmd_firmware(args) -> int:
     m = _dsp_module(args.dir)
     d = str(m.dir)
     out = Path(args.output) if args.output else m.dir.parent / f"{m.name}_fw"
+    cost = timed_cost(d)                 # the sample time fits the target: before the build
     img = firmware_for(d, out, hal=args.hal)
-    cost = record_cost(d, recorded_cost(d) or target_cost(d), img)
+    cost = record_cost(d, cost, img)
     ips = cost["instructions_per_step"]
     if args.json:
         print(json.dumps({"elf": str(img.elf), "bin": str(img.bin), "hex": str(img.hex),

@@ -16,6 +16,7 @@ run-time library (``__aeabi_fadd``, ``__aeabi_d2iz``, ...), and
 
 from __future__ import annotations
 
+import math
 import os
 import re
 import shutil
@@ -27,7 +28,8 @@ from pathlib import Path
 from typing import Any, Iterable
 
 
-from ..errors import FirmwareBuildError, FloatLinkedError, OutputError, TargetToolError
+from ..errors import (ConfigError, FirmwareBuildError, FloatLinkedError, OutputError,
+                      TargetToolError)
 from ..codegen.manifest import Module, ModuleError
 from ..codegen.emit import jinja_env
 from ..util import folder_lock, write_output
@@ -50,6 +52,14 @@ __all__ = [
     "image_size",
     "first_error_line",
     "require_arm_build_tools",
+    "BOARD_SYSCLK_HZ",
+    "SYST_MAX_RELOAD",
+    "TICK_BUDGET",
+    "LOOP_OVERHEAD_CYCLES",
+    "CYCLES_PER_INSTRUCTION",
+    "systick_ticks",
+    "check_timing",
+    "check_firmware_module",
 ]
 
 #: CPU flags of every target compilation (firmware and instruction counting).
@@ -133,6 +143,101 @@ class FirmwareImage:
         """JSON-friendly view (paths as strings)."""
         d = asdict(self)
         return {k: (str(v) if isinstance(v, Path) else v) for k, v in d.items()}
+
+
+# --------------------------------------------------------------------------
+# timing feasibility
+# --------------------------------------------------------------------------
+
+#: Core and SysTick clock of the MPS2-AN386 image (``BOARD_SYSCLK_HZ`` in
+#: ``firmware/board.h``; SysTick runs on the processor clock).
+BOARD_SYSCLK_HZ: int = 25_000_000
+#: Largest SysTick reload value (24 bits, ``SYST_MAX_RELOAD`` in ``firmware/board.h``).
+SYST_MAX_RELOAD: int = 0x00FFFFFF
+#: Fraction of a tick the control tick may take (step and loop overhead): the rest is
+#: the margin for what the count does not see (wait states, multi-cycle loads and
+#: branches, interrupts of lower priority delayed, the real HAL's drivers).
+TICK_BUDGET: float = 0.5
+#: Core cycles counted per instruction of the step (Cortex-M4: most instructions take
+#: one cycle; loads, branches and long multiplies more, which the budget's margin covers).
+CYCLES_PER_INSTRUCTION: float = 1.0
+#: Core cycles of one control tick besides the step: SysTick exception entry and exit
+#: (12 + 10 cycles), the handler's cycle bookkeeping, ``hal_read_state`` and
+#: ``hal_write_command`` (the skeleton HAL's) and ``control_tick`` itself.
+LOOP_OVERHEAD_CYCLES: int = 100
+
+
+def _round_sig(v: float, to, digits: int) -> float:
+    """``v`` rounded to ``digits`` significant digits by ``to`` (math.floor or ceil):
+    a bound that still holds once printed."""
+    e = math.floor(math.log10(v)) - digits + 1
+    return float(to(v / 10.0 ** e) * 10.0 ** e)
+
+
+def systick_ticks(sample_time_s: float) -> int:
+    """Core cycles per sample: ``SYSTICK_TICKS`` of ``firmware/main.c`` (the sample
+    period rounded to whole ns, times the clock, rounded half up), in exact integers."""
+    period_ns = int(round(float(sample_time_s) * 1e9))
+    return (BOARD_SYSCLK_HZ * period_ns + 500_000_000) // 1_000_000_000
+
+
+def check_timing(sample_time_s: float, instructions: int | None = None, *,
+                 key: str = "control.sample_time", cost: bool = True) -> dict[str, Any]:
+    """Refuse a sample time the target cannot keep, before anything is built.
+
+    Two checks, both with the firmware's own numbers (``firmware/main.c``,
+    ``firmware/board.h``):
+
+    * the SysTick reload ``ticks - 1`` (``ticks`` = :func:`systick_ticks`) fits 24 bits
+      and ``ticks >= 2`` (else the compile-time check ``systick_reload_fits_24_bits``
+      would stop the build);
+    * the control tick fits its budget: ``instructions * CYCLES_PER_INSTRUCTION +
+      LOOP_OVERHEAD_CYCLES <= TICK_BUDGET * ticks``. ``instructions`` is the step's
+      measured worst case (``cortex_m4.instructions_per_step.max``); ``None`` (at emit
+      time, before any count) checks the loop overhead alone, a lower bound of the
+      tick's cost. ``cost=False``: the reload only (a caller about to count the step).
+
+    Returns
+    -------
+    dict
+        ``clock_hz, cycles_per_tick, reload, budget_cycles, needed_cycles,
+        instructions`` (``None`` when not counted).
+
+    Raises
+    ------
+    ConfigError
+        Naming ``key``, with the numbers: the reload that does not fit 24 bits, or the
+        cycles per tick available against those needed and the shortest sample time
+        that would fit.
+    """
+    ts = float(sample_time_s)
+    mhz = f"{BOARD_SYSCLK_HZ / 1e6:g} MHz"
+    ticks = systick_ticks(ts)
+    if ticks - 1 > SYST_MAX_RELOAD:
+        longest = _round_sig((SYST_MAX_RELOAD + 1) / BOARD_SYSCLK_HZ, math.floor, 6)
+        raise ConfigError(key, f"{ts:g} s is {ticks} cycles of the {mhz} SysTick clock: "
+                          f"its reload {ticks - 1} does not fit 24 bits (at most "
+                          f"{SYST_MAX_RELOAD}); the longest sample time is "
+                          f"{longest:g} s")
+    budget = TICK_BUDGET * ticks
+    if not cost:
+        instructions = None
+    counted = instructions is not None
+    step = CYCLES_PER_INSTRUCTION * (int(instructions) if counted else 0)
+    needed = step + LOOP_OVERHEAD_CYCLES
+    if ticks < 2 or (cost and needed > budget):
+        shortest = _round_sig(needed / TICK_BUDGET / BOARD_SYSCLK_HZ, math.ceil, 3)
+        what = (f"the step needs {int(instructions)} instructions (measured worst case) + "
+                f"{LOOP_OVERHEAD_CYCLES} cycles of loop overhead = {needed:g} cycles"
+                if counted else
+                f"the loop overhead alone (SysTick entry/exit, HAL read/write) is "
+                f"{LOOP_OVERHEAD_CYCLES} cycles, before the step")
+        raise ConfigError(key, f"{ts:g} s is {ticks} cycles per tick at {mhz}: {what}, "
+                          f"more than the {TICK_BUDGET:.0%} of the tick it may use "
+                          f"({budget:g} cycles); sample time >= {shortest:g} s")
+    return {"clock_hz": BOARD_SYSCLK_HZ, "cycles_per_tick": ticks, "reload": ticks - 1,
+            "budget_cycles": budget, "needed_cycles": needed,
+            "instructions": int(instructions) if counted else None}
 
 
 # --------------------------------------------------------------------------
@@ -422,11 +527,20 @@ def _checked_module(module_dir: str | os.PathLike, hal: str,
     if tick_limit is not None and (int(tick_limit) != tick_limit or tick_limit < 1):
         raise ValueError(f"tick_limit must be a positive integer, got {tick_limit!r}")
     m = Module.from_dir(module_dir)
+    check_firmware_module(m)
+    return m
+
+
+def check_firmware_module(m: Module, *, cost: bool = True) -> None:
+    """Refuse, before any work, a module the firmware cannot take: one with integral
+    action, or one whose sample time the SysTick reload cannot hold or the tick cannot
+    fit even without the step (:func:`check_timing` without a count; ``cost=False``:
+    the reload only, for a caller that counts the step and checks again with it)."""
     if "integrator" in m.raw:
         raise ModuleError(str(m.dir), "a module with integral action (step(st, x, r)) is not "
                           "built into firmware yet: the firmware and the PIL frames carry "
                           "the state only; verify it with `tpgen sil`")
-    return m
+    check_timing(m.sample_time_s, cost=cost)
 
 
 def _prepare_build_dir(build_dir: str | os.PathLike, spec: Module, src: Path,

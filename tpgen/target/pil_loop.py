@@ -36,13 +36,13 @@ from ..verify.build import CACHE_KEY, cache_errors
 from ..verify.compiled import CompiledPlant, plant_module_dir
 from ..verify.loop import closed_loop
 from ..verify.sil import float_control_batch, sil_module
-from .firmware import FirmwareImage, build_firmware
+from .firmware import FirmwareImage, build_firmware, check_firmware_module, check_timing
 from .session import PilSession
 from .target_cost import count_step_instructions
 
 __all__ = ["PIL_CASES", "representative_inputs", "target_cost", "recorded_cost",
            "record_cost", "source_sha256",
-           "firmware_for", "run_pil"]
+           "firmware_for", "timed_cost", "run_pil"]
 
 PIL_CASES = ("nm-tp", "nm-lf")
 
@@ -166,6 +166,24 @@ def record_cost(module_dir: str | os.PathLike, cost: dict,
     return entry
 
 
+def timed_cost(module_dir: str | os.PathLike) -> dict:
+    """The step's Cortex-M4 cost (the manifest's record, else counted now) of a module
+    the firmware can take and whose sample time fits the target with that cost
+    (:func:`tpgen.target.firmware.check_timing` with the worst count): what
+    ``tpgen firmware`` and ``tpgen pil`` check before they build."""
+    return _timed_cost(Module.from_dir(module_dir, target="dsp"))
+
+
+def _timed_cost(m: Module) -> dict:
+    cost = _recorded_cost(m)
+    # integral action, SysTick reload, and without a record the loop overhead alone:
+    # a sample time no step can fit is refused before the count (its 2 s runs)
+    check_firmware_module(m, cost=cost is None)
+    cost = cost or _target_cost(m)
+    check_timing(m.sample_time_s, cost["instructions_per_step"]["max"])
+    return cost
+
+
 def firmware_for(module_dir: str | os.PathLike, build_dir: str | os.PathLike | None = None,
                  *, hal: str = "pil", key: str = "-o",
                  elf_copy: str | os.PathLike | None = None) -> FirmwareImage:
@@ -224,8 +242,8 @@ def run_pil(module_dir: str | os.PathLike, *, case: str = "nm-tp", duration: flo
         # the session runs a private copy, taken under the build folder's lock: a
         # concurrent build into that folder cannot change the image under qemu
         private = Path(tmp) / f"{module.name}_fw.elf"
+        cost = _timed_cost(module.module)           # refuses before the build
         image = firmware_for(mdir, build_dir, key=key, elf_copy=private)
-        cost = _recorded_cost(module.module) or _target_cost(module.module)
         record_cost(mdir, cost, image)
         advance = _plant_stepper(cfg, plant)
         with PilSession(dataclasses.replace(image, elf=private), timeout=timeout) as s:
