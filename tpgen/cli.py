@@ -45,7 +45,8 @@ class _Parser(argparse.ArgumentParser):
 
 def _add_module_dir(p):
     p.add_argument("dir", nargs="?", default=None, metavar="DIR", type=_path,
-                   help="emitted dsp module (default: build/dc_servo)")
+                   help="emitted dsp module (default: the only dsp module under build/, "
+                        "else build/dc_servo)")
 
 
 def _add_config(p):
@@ -295,6 +296,9 @@ def design_report(d: Designed, cert: Certificate | None = None) -> dict:
         "model": d.cfg.to_dict(),
         "singular_values": [s.tolist() for s in m.singular_values],
         "ranks": list(m.ranks),
+        "nonzero_singular_values": [int(np.sum(s > 1e-12 * s[0])) if s.size and s[0] > 0
+                                    else 0 for s in m.singular_values],
+        "vertices_per_mode": [int(W.shape[1]) for W in m.grid_weights],
         "hull": m.hull,
         "vertices": [{"A": V[:, :k].tolist(), "B": V[:, k:].tolist()} for V in flat_v],
         "gains": [K.tolist() for K in flat_k],
@@ -323,8 +327,11 @@ def _cmd_design(args) -> int:
     print(f"model {d.cfg.name}: {d.cfg.servo.friction.model} friction, "
           f"{m.grid[0].size} grid points on {list(m.domain[0])}, hull {m.hull}")
     sv = m.singular_values[0]
+    nv = m.grid_weights[0].shape[1]
     print(f"singular values: {', '.join(f'{s:.6g}' for s in sv[:max(m.ranks[0] + 1, 3)])}"
-          f"  (kept {m.ranks[0]})")
+          f"  ({rep['nonzero_singular_values'][0]} nonzero of {sv.size}; kept {m.ranks[0]}"
+          f" -> {nv} vertices" + (": the convex hull adds the constant to the kept basis)"
+                                  if nv > m.ranks[0] else ")"))
     print(f"TP error (spectral norm, {m.error['points']} random points): "
           f"max {m.error['max']:.4g}, mean {m.error['mean']:.4g}")
     print(f"{'vertex':>6} {'a22':>12}  {'K':<40} closed-loop poles")
@@ -427,8 +434,35 @@ def _cmd_emit(args) -> int:
 
 
 def _dsp_module(arg):
-    """The validated dsp module in ``DIR`` (default ``build/dc_servo``)."""
-    return Module.from_dir(arg or "build/dc_servo", target="dsp")
+    """The validated dsp module in ``DIR`` (default: :func:`_default_module_dir`)."""
+    return Module.from_dir(arg or _default_module_dir(), target="dsp")
+
+
+def _default_module_dir(root: str = "build") -> str:
+    """DIR when none is given: the only dsp module under ``root`` (a folder whose
+    manifest.json says target dsp), else ``root/dc_servo`` if it exists, else an
+    InputError listing the candidates."""
+    found = []
+    try:
+        subs = sorted(p for p in Path(root).iterdir() if p.is_dir())
+    except OSError:
+        subs = []
+    for p in subs:
+        try:
+            with open(p / "manifest.json", "rb") as f:
+                target = json.loads(f.read(1 << 24)).get("target")
+        except (OSError, ValueError, AttributeError):
+            continue
+        if target == "dsp":
+            found.append(str(p))
+    if len(found) == 1:
+        return found[0]
+    fallback = Path(root) / "dc_servo"
+    if fallback.exists():
+        return str(fallback)
+    raise InputError("DIR", (f"{len(found)} dsp modules under {root}/ ({', '.join(found)}): "
+                             "name one" if found else f"no dsp module under {root}/: emit "
+                             "one with `tpgen emit --target dsp` or name its folder"))
 
 
 def _cmd_sil(args) -> int:

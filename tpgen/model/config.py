@@ -119,6 +119,12 @@ _RK4_STEP = 25e-6            # tpgen.control.simulate.MAX_SUBSTEP (a later stage
 # whose break-away voltage Ra·Fs/Kt (2.00 V) and Coulomb voltage Ra·Fc/Kt (1.42 V) are
 # closest to the observed 2 V start / 1.2 V stick (least squares of relative errors).
 _KT = 4600.0 / 1100.0
+#: Other names of the presets: the preset's model is named ``dc_servo`` everywhere else.
+PRESET_ALIASES: dict[str, str] = {"dc_servo": "dc-servo"}
+#: ``tp.hull`` of a config: the convex hulls, or ``auto`` (LMI design). The library's
+#: ``orthonormal`` (:func:`tpgen.tp.transform`) is no hull to design a controller for.
+CONFIG_HULLS: tuple[str, ...] = tuple(h for h in HULL_KINDS if h != "orthonormal") + ("auto",)
+
 PRESETS: dict[str, dict] = {
     "dc-servo": {
         "name": "dc_servo",
@@ -242,6 +248,8 @@ def load_config(source: str | Path | None = None) -> Config:
         raise ConfigError("config", "the config path is empty: give a TOML file or a "
                           f"preset name ({', '.join(PRESETS)})")
     path = Path(source)
+    if not path.exists():                       # dc_servo: the preset's model name
+        source = PRESET_ALIASES.get(str(source), source)
     if str(source) in PRESETS and not path.exists():
         return config_from_dict(copy.deepcopy(PRESETS[str(source)]))
     text = _read_config_file(str(source))
@@ -547,7 +555,12 @@ def _tp(t: dict) -> dict:
     if not 2 <= out["points"] <= MAX_POINTS:
         raise ConfigError("tp.points", f"must be between 2 and {MAX_POINTS}, got "
                           f"{out['points']}")
-    out["hull"] = _choice(t, "tp", "hull", HULL_KINDS + ("auto",), default="cno")
+    if t.get("hull") == "orthonormal":
+        raise ConfigError("tp.hull", "'orthonormal' (the HOSVD basis) is not a convex hull: "
+                          "its vertices are no systems to design for; it is only for the "
+                          "library, tpgen.tp.transform(..., hull=\"orthonormal\"); use "
+                          f"one of {', '.join(CONFIG_HULLS)}")
+    out["hull"] = _choice(t, "tp", "hull", CONFIG_HULLS, default="cno")
     if "keep" in t and "tol" in t:
         raise ConfigError("tp.keep", "give either keep or tol, not both")
     if "keep" in t:

@@ -250,7 +250,7 @@ def _hosvd(blocks: list, sizes: list[int], shape: tuple[int, int],
         s_full = np.zeros(full_len)
         s_full[: min(len(s), full_len)] = s[:full_len]
         sv.append(s_full)
-        r = _rank(s, keeps[n] if keeps else None, tol, n)
+        r = _rank(s_full, keeps[n] if keeps else None, tol, n)
         bases.append(_fix_signs(U[:, :r]))
     return sv, bases
 
@@ -370,12 +370,21 @@ def _mode_factor(blocks, n, sizes) -> np.ndarray:
 
 
 def _rank(s, keep, tol, n) -> int:
+    """Columns of U_n kept: ``keep`` of the nonzero singular values (numerically: above
+    1e-12 times the largest), else those above ``tol`` times the largest. ``s`` is the
+    listed sequence (padded with the structural zeros)."""
     if keep is not None:
-        avail = int(np.sum(s > 0))
-        if keep > len(s):
-            raise TransformError("keep", f"mode {n} has only {len(s)} singular values, "
-                                 f"cannot keep {keep}")
-        return keep if avail else 1
+        nonzero = int(np.sum(s > 1e-12 * s[0])) if s.size and s[0] > 0 else 0
+        if not nonzero:                  # S constant in p_n: one basis function
+            return 1
+        if keep > nonzero:
+            raise TransformError("keep", f"mode {n} has {nonzero} nonzero singular "
+                                 f"value{'s' if nonzero > 1 else ''} (of the {len(s)} "
+                                 f"listed, the rest are 0): keep counts the nonzero "
+                                 f"singular values kept, at most {nonzero}, not the "
+                                 f"vertices (the convex hull has keep + 1 of them, or "
+                                 f"keep when the kept basis sums to a constant)")
+        return keep
     if s.size == 0 or s[0] == 0:
         return 1
     return max(1, int(np.sum(s > tol * s[0])))
