@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import dataclasses
 
+from .control import quality
 from .control.certify import Certificate, certify
 from .model.config import Config
 from .control.design import Designed, design, design_lmi, integral_model, linear_variant
@@ -13,10 +14,10 @@ from .errors import ConfigError, DesignError, TransformError
 from .codegen.fixedpoint import plan_servo
 from .control.lmi import max_decay_rate
 from .model.servo import servo_lpv
-from .tp.transform import TPModel, transform
+from .tp.transform import TPModel, refined_grid, transform
 
 __all__ = ["Designed", "AUTO_HULLS", "design_servo", "certify_servo", "stability_gate",
-           "linear_variant", "plan_servo", "emit_servo"]
+           "linear_variant", "plan_servo", "emit_servo", "quality_warnings"]
 
 AUTO_HULLS = ("snnn", "cno", "ino", "rno")     # the convex hulls ``hull = "auto"`` tries
 
@@ -58,6 +59,14 @@ def design_servo(cfg: Config) -> Designed:
     return Designed(cfg=cfg, model=model, ctrl=design_lmi(model, c.lmi, c.u_max,
                                                           integral=c.integral),
                     hulls=report)
+
+
+def quality_warnings(d: Designed, du_bound: float | None = None) -> list[str]:
+    """The design quality warnings (:mod:`tpgen.control.quality`): TP error, grid parity,
+    NM-TP against NM-LF and, with the plan's ``du_bound`` (emit), the fixed-point bound."""
+    if du_bound is None:
+        return quality.design_warnings(d, _transform)
+    return quality.emit_warnings(d, du_bound, _transform)
 
 
 def certify_servo(d: Designed, *, solver: bool = True) -> Certificate:
@@ -105,12 +114,27 @@ def _at(p) -> str:
     return ", ".join(f"{v:.6g}" for v in p)
 
 
+def _refined(cfg: Config, points: int):
+    """The refined grid of ``tp.grid = "refined"`` (:func:`tpgen.tp.transform.refined_grid`)
+    over the servo's equivalent viscosity."""
+    a, b = cfg.tp.domain
+    return refined_grid(cfg.servo.p, a, b, points)
+
+
 def _transform(cfg: Config, hull: str) -> TPModel:
     tp = cfg.tp
     try:
-        return transform(servo_lpv(cfg.servo), [tp.domain], [tp.points], keep=tp.keep,
+        grid = [tp.points] if tp.grid == "uniform" else [_refined(cfg, tp.points)]
+        return transform(servo_lpv(cfg.servo), [tp.domain], grid, keep=tp.keep,
                          tol=tp.tol if tp.keep is None else None, hull=hull)
     except TransformError as exc:
+        if exc.key == "grid" and tp.grid == "refined":
+            raise ConfigError("tp.points", exc.message) from None
+        if exc.key == "S" and tp.grid == "refined":
+            raise ConfigError("tp.grid", "\"refined\" samples the extremum of the "
+                              "equivalent viscosity, which is infinite at ω = 0 for this "
+                              "friction model (exact sign): use friction.sign = \"smooth\""
+                              " or tp.grid = \"uniform\" with an even point count") from None
         if exc.key == "S":       # p(ω) infinite: the grid samples ω = 0 with an exact sign
             raise ConfigError("tp.points", f"{exc.message}: the equivalent viscosity is "
                               "infinite at ω = 0 for this friction model; choose a grid "

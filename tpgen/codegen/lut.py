@@ -20,6 +20,8 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import ArrayLike
 
+from ..tp.transform import is_uniform
+
 __all__ = ["LutSegment", "LutLayout", "plan_layout"]
 
 
@@ -116,6 +118,9 @@ def plan_layout(grid: ArrayLike, W: ArrayLike, *, max_error: float, max_entries:
     grid = np.asarray(grid, dtype=float)
     W = np.asarray(W, dtype=float)
     f = _fold(grid, W)
+    if not is_uniform(grid):
+        return _piecewise_layout(grid, W, f, max_error=max_error, max_entries=max_entries,
+                                 max_step=max_step)
     if f is not None:
         center, axis, values = f
         M = len(axis)
@@ -164,3 +169,42 @@ def plan_layout(grid: ArrayLike, W: ArrayLike, *, max_error: float, max_entries:
         raise ValueError(f"lookup table needs {cnt} entries > {max_entries} for "
                          f"error {max_error:g}")
     return LutLayout(False, grid, W, segs, 0.0)
+
+
+def _runs(axis: np.ndarray) -> list[tuple[int, int]]:
+    """Maximal runs of equal spacing of a grid axis: (first, last) indices, sharing
+    their ends (relative tolerance 1e-6 between neighbouring spacings)."""
+    d = np.diff(axis)
+    runs, start = [], 0
+    for i in range(1, len(d)):
+        if abs(d[i] - d[i - 1]) > 1e-6 * max(d[i], d[i - 1]):
+            runs.append((start, i))
+            start = i
+    runs.append((start, len(d)))
+    return runs
+
+
+def _piecewise_layout(grid, W, f, *, max_error, max_entries, max_step) -> LutLayout:
+    """The layout of a piecewise-uniform grid (:func:`tpgen.tp.transform.refined_grid`):
+    one segment per run of equal spacing (so a segment's breakpoints are equally spaced,
+    as the run-time position ``(|p| − start) / h`` needs), each coarsened to every q-th
+    grid point where the chord error stays ≤ ``max_error``."""
+    folded = f is not None
+    if folded:
+        center, axis, values = f
+    else:
+        center, axis, values = 0.0, grid, W
+    segs, cnt = [], 1
+    for lo, hi in _runs(axis):
+        while lo < hi:                  # a coarse segment, then the run's remainder
+            span = hi - lo
+            q = max(q for q in range(1, min(max_step, span) + 1)
+                    if _coarse_error(values, lo, lo + q * (span // q), q) <= max_error)
+            k = span // q
+            segs.append(LutSegment(lo, q, k + 1))
+            cnt += k
+            lo += q * k
+    if cnt > max_entries:
+        raise ValueError(f"lookup table needs {cnt} entries > {max_entries} for "
+                         f"error {max_error:g}")
+    return LutLayout(folded, axis, values, tuple(segs), center if folded else 0.0)

@@ -23,6 +23,8 @@ friction slope of order 10⁴ s⁻¹ at zero velocity):
 
 from __future__ import annotations
 
+import bisect
+
 import itertools
 import math
 from dataclasses import dataclass, field
@@ -284,6 +286,19 @@ def blended_gains(model: TPModel, ctrl: TPController) -> Callable[[float], tuple
     cells = [(p, tuple(y - x for x, y in zip(p, q))) for p, q in zip(Kl, Kl[1:])]
     first, last, top = Kl[0], Kl[-1], n - 1
 
+    if not model.uniform[0]:                      # non-uniform grid: cell by bisection
+        gl = [float(v) for v in g]
+        dg = [y - x for x, y in zip(gl, gl[1:])]
+        lo, hi = gl[0], gl[-1]
+
+        def K(om):
+            if lo < om < hi:
+                j = bisect.bisect_right(gl, om) - 1
+                t = (om - gl[j]) / dg[j]
+                p, d = cells[j]
+                return tuple(x + t * dx for x, dx in zip(p, d))
+            return last if om >= hi else first
+        return K
     if Kg.shape[1] == 3:                          # unrolled: called every sample
         def K(om):
             pos = (om - a) / h

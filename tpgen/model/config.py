@@ -10,7 +10,8 @@ The file format::
     [motor]      J, Kt, Ke, Ra, La                        # SI units
     [friction]   model = "coulomb" | "viscous" | "coulomb-viscous" | "stribeck-exp"
                  | "stribeck-lorentz"; Fc, Fs, Fv, ws, delta, sign, sign_gain
-    [tp]         domain = [a, b], points, hull (or "auto" with lmi), keep | tol
+    [tp]         domain = [a, b], points, hull (or "auto" with lmi), keep | tol,
+                 grid = "uniform" | "refined"
     [control]    method = "place" | "lmi"; poles = [...] (place) | decay_rate,
                  input_bound, initial_radius, output_matrix, output_bound (lmi);
                  sample_time, u_max
@@ -42,6 +43,7 @@ import numpy as np
 from ..errors import ConfigError
 from .friction import FRICTION_MODELS, Friction
 from ..tp.hull import HULL_KINDS
+from ..tp.transform import GRID_KINDS
 from .servo import STATE_NAMES, Motor, Servo
 
 INTEGRAL_RANGE = "integral"   # fixedpoint.integral: the integrator's range [rad s]
@@ -178,6 +180,7 @@ class TPConfig:
     hull: str = "cno"
     keep: int | None = None
     tol: float | None = None
+    grid: str = "uniform"        # "refined": tpgen.tp.transform.refined_grid
 
 
 @dataclass(frozen=True)
@@ -406,7 +409,7 @@ def config_from_dict(data: dict) -> Config:
     servo = Servo(Motor(**raw["motor"]), friction)
     t = raw["tp"]
     tp = TPConfig(domain=tuple(t["domain"]), points=t["points"], hull=t["hull"],
-                  keep=t.get("keep"), tol=t.get("tol"))
+                  keep=t.get("keep"), tol=t.get("tol"), grid=t.get("grid", "uniform"))
     c = raw["control"]
     poles = tuple(complex(p[0], p[1]) if isinstance(p, list) else complex(p)
                   for p in c.get("poles", ()))
@@ -544,7 +547,8 @@ def _friction(t: dict) -> dict:
 
 
 def _tp(t: dict) -> dict:
-    _only(t, "tp", ("domain", "points", "hull", "keep", "tol"), required=("domain", "points"))
+    _only(t, "tp", ("domain", "points", "hull", "keep", "tol", "grid"),
+          required=("domain", "points"))
     out: dict = {"domain": _interval(t, "tp", "domain"),
                  "points": _number(t, "tp", "points", integer=True)}
     for v in out["domain"]:
@@ -561,6 +565,8 @@ def _tp(t: dict) -> dict:
                           "library, tpgen.tp.transform(..., hull=\"orthonormal\"); use "
                           f"one of {', '.join(CONFIG_HULLS)}")
     out["hull"] = _choice(t, "tp", "hull", CONFIG_HULLS, default="cno")
+    if _choice(t, "tp", "grid", GRID_KINDS, default="uniform") != "uniform":
+        out["grid"] = t["grid"]           # only when set: other configs hash as before
     if "keep" in t and "tol" in t:
         raise ConfigError("tp.keep", "give either keep or tol, not both")
     if "keep" in t:

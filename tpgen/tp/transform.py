@@ -33,7 +33,10 @@ from numpy.typing import ArrayLike
 from ..errors import TransformError
 from .hull import HULL_KINDS, hull as hull_weights
 
-__all__ = ["TPModel", "transform", "uniform_grid", "MAX_GRID_POINTS"]
+__all__ = ["TPModel", "transform", "uniform_grid", "refined_grid", "is_uniform",
+           "GRID_KINDS", "MAX_GRID_POINTS"]
+
+GRID_KINDS = ("uniform", "refined")
 
 MAX_GRID_POINTS = 100_000          # per mode
 _PROBES = 8                        # probe evaluations per parameter and base point
@@ -72,6 +75,12 @@ class TPModel:
     bases: list = field(repr=False)
     error: dict = field(default_factory=dict)
     evaluations: int = 0
+    uniform: list = field(init=False, repr=False, compare=False)
+
+    def __post_init__(self):
+        # per mode: is the grid uniform (the weights' cell is found by arithmetic) or
+        # not (found by bisection); derived from the grid, not serialised
+        self.uniform = [is_uniform(g) for g in self.grid]
 
     def to_dict(self) -> dict:
         """JSON-serialisable: every field but the HOSVD bases (floats exact in JSON)."""
@@ -105,14 +114,15 @@ class TPModel:
         """Weights at p: one vector per mode, linear interpolation between grid points,
         clamped at the domain ends."""
         p = _as_point(p, self.n_params)
-        return [_interp_rows(g, W, np.array([pn]))[0]
-                for g, W, pn in zip(self.grid, self.grid_weights, p)]
+        return [_interp_rows(g, W, np.array([pn]), u)[0]
+                for g, W, pn, u in zip(self.grid, self.grid_weights, p, self.uniform)]
 
     def weights_batch(self, P: ArrayLike) -> list[np.ndarray]:
         """Weights at many points P (M, N): per mode an (M, I_n) array."""
         P = np.atleast_2d(np.asarray(P, dtype=float))
-        return [_interp_rows(g, W, P[:, n])
-                for n, (g, W) in enumerate(zip(self.grid, self.grid_weights))]
+        return [_interp_rows(g, W, P[:, n], u)
+                for n, (g, W, u) in enumerate(zip(self.grid, self.grid_weights,
+                                                  self.uniform))]
 
     def evaluate(self, p: ArrayLike) -> np.ndarray:
         """The TP approximation S_TP(p) = Σ ∏_n w_{n,i_n}(p_n) S_{i_1…i_N}."""
@@ -139,6 +149,117 @@ def uniform_grid(a: float, b: float, n: int) -> np.ndarray:
     return g
 
 
+def is_uniform(g: ArrayLike) -> bool:
+    """Whether the points g are equally spaced (relative tolerance 1e-9 of the mean
+    spacing: :func:`uniform_grid` is, up to rounding)."""
+    g = np.asarray(g, dtype=float)
+    if len(g) < 3:
+        return True
+    d = np.diff(g)
+    h = (g[-1] - g[0]) / (len(g) - 1)
+    return bool(np.all(np.abs(d - h) <= 1e-9 * abs(h)))
+
+
+#: Ratio of the widths of successive zones of :func:`refined_grid` (each zone is uniform)
+REFINED_ZONE_RATIO = 8.0
+#: Share of the points of :func:`refined_grid` spread by zone count (the rest by width)
+REFINED_ZONE_SHARE = 0.5
+
+
+def refined_grid(f: Callable, a: float, b: float, n: int) -> np.ndarray:
+    r"""``n`` points from a to b, dense where the scalar function f changes fast, always
+    including its extremum; piecewise uniform.
+
+    f is the one ω-dependent entry of the LPV system (the servo's equivalent viscosity
+    p(ω)), vectorised. Construction:
+
+    1. *Anchor* z: 0 when a < 0 < b (p is even, its extremum is at 0), else the end
+       where :math:`|f - \operatorname{median} f|` is largest on a dense sample.
+    2. *Peak half-width* c: the smallest distance from z at which
+       :math:`|f(z \pm c) - f_{\text{end}}| \le \tfrac12 |f(z) - f_{\text{end}}|` (on either
+       side; the dense sample is geometric around z, from 1e-12 of the width), at most the
+       shorter side.
+    3. *Zones*: on each side of z, [0, c], [c, 8c], [8c, 64c], … (ratio
+       :data:`REFINED_ZONE_RATIO`) up to the end; each zone is uniform. A tail ~ 1/ω
+       (Coulomb friction over ω) is then sampled with a relative step that is about the
+       same in every zone.
+    4. *Counts*: the n − 1 points besides z go to the zones in proportion to
+       :math:`\tfrac12\,1/N_{zones} + \tfrac12\,\text{width}/(b - a)` (largest remainder,
+       at least one point each: its far end), so z and the ends are points for every n,
+       odd or even, and n and n + 1 differ by one point of one zone.
+
+    A symmetric domain with an odd n gives a symmetric grid (the weight table folds).
+
+    Raises
+    ------
+    TransformError
+        f is not finite on [a, b] (key ``S``: e.g. the exact sign's p(0) = −∞), or n is
+        below the number of zones + 1 (key ``grid``).
+    """
+    a, b = float(a), float(b)
+    width = b - a
+    z = 0.0 if a < 0.0 < b else None
+    with np.errstate(all="ignore"):
+        if z is None:
+            dense = np.linspace(a, b, 4097)
+            fd = np.asarray(f(dense), dtype=float)
+            if not np.all(np.isfinite(fd)):
+                raise TransformError("S", "the refined grid needs a finite function")
+            dev = np.abs(fd - np.median(fd))
+            z = a if dev[0] >= dev[-1] else b
+        sides = [L for L in (z - a, b - z) if L > 0]
+        offs = np.unique(np.concatenate([np.geomspace(1e-12 * width, width, 4001),
+                                         np.linspace(0.0, width, 4001)]))
+        fz = float(np.asarray(f(np.array([z])), dtype=float)[0])
+        c = min(sides)
+        for sgn, L in ((-1.0, z - a), (1.0, b - z)):
+            if L <= 0:
+                continue
+            o = offs[offs <= L]
+            fo = np.asarray(f(z + sgn * o), dtype=float)
+            if not (np.all(np.isfinite(fo)) and math.isfinite(fz)):
+                raise TransformError("S", f"is not finite near {z:g}: the refined grid "
+                                     "needs a finite function (its extremum is a point)")
+            fend = fo[-1]
+            half = np.abs(fo - fend) <= 0.5 * abs(fz - fend)
+            if abs(fz - fend) > 0 and np.any(half & (o > 0)):
+                c = min(c, float(o[np.argmax(half & (o > 0))]))
+    # zone edges (offsets from z) per side
+    edges = []
+    for L in (z - a, b - z):
+        e = [0.0]
+        if L > 0:
+            w = c
+            while w < L * (1 - 1e-9):
+                e.append(w)
+                w *= REFINED_ZONE_RATIO
+            e.append(L)
+        edges.append(np.array(e))
+    zones = [(s, i) for s in (0, 1) for i in range(len(edges[s]) - 1)]
+    if n < len(zones) + 1:
+        raise TransformError("grid", f"the refined grid on [{a:g}, {b:g}] has {len(zones)}"
+                             f" zones: it needs at least {len(zones) + 1} points, got {n}")
+    share = np.array([REFINED_ZONE_SHARE / len(zones) + (1 - REFINED_ZONE_SHARE)
+                      * (edges[s][i + 1] - edges[s][i]) / width for s, i in zones])
+    free = n - 1 - len(zones)
+    exact = share / share.sum() * free
+    cnt = np.floor(exact).astype(int)
+    rest = free - int(cnt.sum())
+    order = sorted(range(len(zones)), key=lambda j: (-(exact[j] - cnt[j]), j))
+    for j in order[:rest]:
+        cnt[j] += 1
+    cnt += 1                                   # every zone: its far end
+    side_offsets = [[], []]
+    for (s, i), m in zip(zones, cnt):
+        lo, hi = edges[s][i], edges[s][i + 1]
+        side_offsets[s].append(np.linspace(lo, hi, m + 1)[1:])
+    left = z - np.concatenate(side_offsets[0])[::-1] if side_offsets[0] else np.array([])
+    right = z + np.concatenate(side_offsets[1]) if side_offsets[1] else np.array([])
+    g = np.concatenate([left, [z], right])
+    g[0], g[-1] = a, b
+    return g
+
+
 def transform(S: Callable, domain: Sequence, grid: Sequence[int] | int, *,
               keep: int | Sequence[int] | None = None, tol: float | None = None,
               hull: str = "cno", vectorized: bool | None = None,
@@ -154,8 +275,10 @@ def transform(S: Callable, domain: Sequence, grid: Sequence[int] | int, *,
         (M, rows, cols), so sampling is one call.
     domain : sequence of (a, b)
         The closed hypercube Ω = [a₁, b₁] × … × [a_N, b_N].
-    grid : sequence of int
-        Points per mode (uniform, both ends included), each in [2, 100000].
+    grid : sequence of int or of 1-D arrays
+        Points per mode (uniform, both ends included), each in [2, 100000]; or, per
+        mode, the grid itself (strictly increasing, from a to b: e.g.
+        :func:`refined_grid`).
     keep : int or sequence of int, optional
         Singular values kept per mode (exact ranks).
     tol : float, optional
@@ -181,7 +304,9 @@ def transform(S: Callable, domain: Sequence, grid: Sequence[int] | int, *,
     dom, sizes, keeps, tol = _check_args(domain, grid, keep, tol, hull)
     if vectorized is None:
         vectorized = bool(getattr(S, "vectorized", False))
-    grids = [uniform_grid(a, b, I) for (a, b), I in zip(dom, sizes)]
+    grids = [uniform_grid(a, b, I) if isinstance(I, int) else I
+             for (a, b), I in zip(dom, sizes)]
+    sizes = [len(g) for g in grids]
     sampler = _Sampler(S, grids, vectorized)
     blocks, shape = _sample(sampler, sizes, depends, seed)
     sv, bases = _hosvd(blocks, sizes, shape, keeps, tol)
@@ -200,7 +325,7 @@ def _check_args(domain: Sequence, grid: Sequence[int] | int,
     (default 1e-10); TransformError naming the first bad argument."""
     dom = _check_domain(domain)
     N = len(dom)
-    sizes = _check_grid(grid, N)
+    sizes = _check_grid(grid, N, dom)
     keeps = _check_keep(keep, N)
     if keeps is not None and tol is not None:
         raise TransformError("keep", "give either keep or tol, not both")
@@ -424,9 +549,14 @@ def _core(blocks, bases, sizes, shape):
 
 # -- evaluation ------------------------------------------------------------------------
 
-def _interp_rows(g, W, x):
-    """Linear interpolation of the rows of W (defined at grid g) at points x, clamped."""
+def _interp_rows(g, W, x, uniform=True):
+    """Linear interpolation of the rows of W (defined at grid g) at points x, clamped.
+    A uniform grid finds the cell by arithmetic, another by bisection."""
     x = np.clip(np.asarray(x, dtype=float), g[0], g[-1])
+    if not uniform:
+        k = np.clip(np.searchsorted(g, x, side="right") - 1, 0, len(g) - 2)
+        t = ((x - g[k]) / (g[k + 1] - g[k]))[:, None]
+        return W[k] * (1.0 - t) + W[k + 1] * t
     h = (g[-1] - g[0]) / (len(g) - 1)
     pos = (x - g[0]) / h
     k = np.clip(np.floor(pos).astype(np.int64), 0, len(g) - 2)
@@ -472,19 +602,34 @@ def _check_domain(domain):
     return dom
 
 
-def _check_grid(grid, N):
+def _check_grid(grid, N, dom=None):
+    """Per mode a point count (int) or an explicit grid (float ndarray, checked)."""
     if isinstance(grid, (int, np.integer)):
         grid = [int(grid)] * N
     grid = list(grid)
     if len(grid) != N:
         raise TransformError("grid", f"needs {N} point counts (one per parameter), "
                              f"got {len(grid)}")
+    out = []
     for n, I in enumerate(grid):
+        if isinstance(I, (np.ndarray, list, tuple)):
+            g = np.asarray(I, dtype=float)
+            if g.ndim != 1 or not 2 <= len(g) <= MAX_GRID_POINTS:
+                raise TransformError(f"grid[{n}]", f"must have 2 to {MAX_GRID_POINTS} "
+                                     "points")
+            if not (np.all(np.isfinite(g)) and np.all(np.diff(g) > 0)):
+                raise TransformError(f"grid[{n}]", "must be finite and strictly increasing")
+            if dom is not None and (g[0] != dom[n][0] or g[-1] != dom[n][1]):
+                raise TransformError(f"grid[{n}]", f"must run from {dom[n][0]} to "
+                                     f"{dom[n][1]}")
+            out.append(g)
+            continue
         if isinstance(I, bool) or not isinstance(I, (int, np.integer)):
             raise TransformError(f"grid[{n}]", f"must be an integer, got {I!r}")
         if not 2 <= I <= MAX_GRID_POINTS:
             raise TransformError(f"grid[{n}]", f"must be in [2, {MAX_GRID_POINTS}], got {I}")
-    return [int(I) for I in grid]
+        out.append(int(I))
+    return out
 
 
 def _check_keep(keep, N):
