@@ -27,7 +27,8 @@ from .errors import InputError
 from .codegen.manifest import Module
 from .target.firmware import check_timing
 from .target.pil_loop import firmware_for, record_cost, run_pil, timed_cost
-from .pipeline import certify_servo, design_servo, emit_servo, stability_gate
+from .pipeline import (certify_servo, design_servo, emit_servo, plan_servo, quality_warnings,
+                       stability_gate)
 from .codegen.plant import emit_plant
 from .model.servo import STATE_NAMES
 from .verify.sil import SIL_CASES, run_sil, run_sweep
@@ -320,6 +321,9 @@ def _cmd_design(args) -> int:
     d = _designed(args)
     cert = certify_servo(d)
     rep = design_report(d, cert)
+    rep["warnings"] = quality_warnings(d)
+    for w in rep["warnings"]:
+        print(f"tpgen: warning: {w}", file=sys.stderr)
     if args.json:
         print(json.dumps(rep, indent=2))
         return 0
@@ -411,8 +415,11 @@ def _cmd_emit(args) -> int:
     d = design_servo(cfg)
     cert = certify_servo(d)
     warnings = stability_gate(d, cert, require_certificate=args.require_certificate)
-    res = emit_servo(d, args.target, out, force=args.force, certificate=cert.summary())
-    for w in warnings:                       # only for a module that was written
+    plan = plan_servo(d)
+    quality = quality_warnings(d, plan.du_bound)
+    res = emit_servo(d, args.target, out, force=args.force, certificate=cert.summary(),
+                     plan=plan, warnings=quality)
+    for w in warnings + quality:             # only for a module that was written
         print(f"tpgen: warning: {w}", file=sys.stderr)
     m = res.manifest
     if args.json:

@@ -1,0 +1,143 @@
+"""Design quality checks (issue 10, item 2): the warnings of tpgen.control.quality and
+tp.grid = "refined", on the 24 V motor of examples/my_motor.toml and the preset."""
+
+import dataclasses
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from tpgen.control import quality
+from tpgen.model.config import load_config
+from tpgen.pipeline import _transform, design_servo, plan_servo, quality_warnings
+from tpgen.tp.transform import is_uniform
+
+from .conftest import run_cli
+
+MY_MOTOR = Path(__file__).resolve().parent.parent / "examples" / "my_motor.toml"
+
+
+def _with(cfg, **tp):
+    return dataclasses.replace(cfg, tp=dataclasses.replace(cfg.tp, **tp))
+
+
+def _toml(tmp_path, name, edit):
+    p = tmp_path / name
+    p.write_text(edit(MY_MOTOR.read_text()))
+    return p
+
+
+@pytest.fixture(scope="module")
+def motor():
+    return load_config(MY_MOTOR)
+
+
+@pytest.fixture(scope="module")
+def preset_designed():
+    return design_servo(load_config("dc-servo"))
+
+
+def test_preset_has_no_warning(preset_designed):
+    d = preset_designed
+    assert quality.tp_error_ratio(d.model) < quality.TP_ERROR_RATIO      # 1.6 %
+    assert quality.parity_change(d.cfg, d.model, _transform) < quality.PARITY_TOL  # 0.51
+    assert quality.check_nm_cases(d) == []
+    plan = plan_servo(d)
+    assert quality_warnings(d, plan.du_bound) == []
+
+
+def test_tp_error_and_parity_warn_for_the_motor(motor):
+    for n in (1000, 1001):
+        d = design_servo(_with(motor, points=n))
+        assert quality.tp_error_ratio(d.model) > 0.3                  # 33 % and 50 %
+        (w,) = quality.check_tp_error(d.model, d.cfg)
+        assert 'tp.grid = "refined"' in w and "sign_gain" in w
+        assert quality.parity_change(d.cfg, d.model, _transform) > 10  # a22 -5940 / -75000
+        (w,) = quality.check_parity(d.cfg, d.model, _transform)
+        assert "parity" in w and 'tp.grid = "refined"' in w
+
+
+def test_nm_tp_worse_than_nm_lf_warns(motor):
+    d = design_servo(motor)
+    (w,) = quality.check_nm_cases(d)
+    assert "NM-TP" in w and "NM-LF" in w and "sign_gain" in w
+
+
+def test_du_bound_warning():
+    assert quality.check_du_bound(0.021, 24.0) == []
+    (w,) = quality.check_du_bound(2.69, 24.0)
+    assert "11.2 %" in w and "[fixedpoint]" in w
+
+
+def test_refined_grid_is_parity_free(motor):
+    """Odd and even counts give the same vertices within REFINED_PARITY_TOL (relative to
+    the largest vertex entry); the uniform grid moves them by more than 10 times."""
+    ref = [design_servo(_with(motor, points=n, grid="refined")).model for n in (1000, 1001)]
+    V0, V1 = (m.vertices for m in ref)
+    assert np.max(np.abs(V0 - V1)) / np.max(np.abs(V0)) < quality.REFINED_PARITY_TOL
+    for m in ref:
+        g = m.grid[0]
+        assert 0.0 in g and g[0] == -50.0 and g[-1] == 50.0 and not is_uniform(g)
+        assert m.error["max"] < 1e-3 * m.singular_values[0][0]        # 42 against 5.6e5
+    d = design_servo(_with(motor, points=1000, grid="refined"))
+    assert quality.check_parity(d.cfg, d.model, _transform) == []
+    assert quality.check_tp_error(d.model, d.cfg) == []
+
+
+def test_refined_weights_interpolate_on_the_grid(motor):
+    from tpgen.control.simulate import blended_gains
+    d = design_servo(_with(motor, points=1001, grid="refined", ))
+    m = d.model
+    g = m.grid[0]
+    for j in (0, 499, 500, 501, 1000):                      # at grid points: the rows
+        assert np.allclose(m.weight([g[j]])[0], m.grid_weights[0][j], atol=1e-12)
+    mid = 0.5 * (g[510] + g[511])
+    assert np.allclose(m.weight([mid])[0], 0.5 * (m.grid_weights[0][510]
+                                                  + m.grid_weights[0][511]), atol=1e-12)
+    K = blended_gains(m, d.ctrl)
+    Kref = np.einsum("i,imk->mk", m.weight([mid])[0], d.ctrl.gains)[0]
+    assert np.allclose(K(mid), Kref, rtol=1e-12)
+
+
+def test_uniform_is_the_default_and_hashes_as_before(motor):
+    assert motor.tp.grid == "uniform" and "grid" not in motor.raw["tp"]
+
+
+def test_cli_design_prints_warnings(tmp_path):
+    r = run_cli("design", MY_MOTOR)
+    assert r.returncode == 0, r.stderr
+    lines = [ln for ln in r.stderr.splitlines() if ln]
+    assert len(lines) == 3 and all(ln.startswith("tpgen: warning: ") for ln in lines)
+    r = run_cli("design", MY_MOTOR, "--json")
+    assert r.returncode == 0
+    ws = json.loads(r.stdout)["warnings"]
+    assert len(ws) == 3 and any("parity" in w for w in ws)
+    r = run_cli("design", "--json")
+    assert r.returncode == 0 and r.stderr == "" and json.loads(r.stdout)["warnings"] == []
+
+
+def test_cli_refined_emit_and_sil_are_clean(tmp_path):
+    cfg = _toml(tmp_path, "m.toml", lambda t: t.replace('# grid = "refined"  ', 'grid = "refined"  ')
+                .replace('# sign = "smooth"', 'sign_gain = 20\n# sign = "smooth"'))
+    r = run_cli("design", cfg)
+    assert r.returncode == 0 and "warning" not in r.stderr, r.stderr
+    out = tmp_path / "mod"
+    r = run_cli("emit", cfg, "--target", "dsp", "-o", out)
+    assert r.returncode == 0, r.stderr
+    # only the certificate's warning (no common Lyapunov function), no quality warning
+    assert [ln for ln in r.stderr.splitlines() if "not certified" not in ln] == []
+    m = json.loads((out / "manifest.json").read_text())
+    assert "warnings" not in m
+    r = run_cli("sil", out, "--duration", "2")
+    assert r.returncode == 0 and "PASS" in r.stdout, r.stdout + r.stderr
+
+
+def test_cli_emit_records_warnings(tmp_path):
+    cfg = _toml(tmp_path, "m.toml", lambda t: t.replace("points = 1001", "points = 1000"))
+    out = tmp_path / "mod"
+    r = run_cli("emit", cfg, "--target", "host", "-o", out)
+    assert r.returncode == 0, r.stderr
+    m = json.loads((out / "manifest.json").read_text())
+    assert len(m["warnings"]) == 2 and any("parity" in w for w in m["warnings"])
+    assert all(f"tpgen: warning: {w}" in r.stderr for w in m["warnings"])

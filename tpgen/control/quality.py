@@ -1,0 +1,153 @@
+"""Design quality checks: warnings, with guidance, for a design that works but is poor.
+
+Each check is a plain function returning a list of strings (empty: nothing to say);
+every string says what is wrong and what to change. ``tpgen design`` and ``tpgen emit``
+print them as ``tpgen: warning: ...`` (exit 0); ``design --json`` and emit's manifest
+carry them as ``"warnings"``.
+
+Checks and thresholds
+---------------------
+TP error
+    :math:`e_{max}/\\sigma_1 >` :data:`TP_ERROR_RATIO` (5 %), with
+    :math:`e_{max} = \\max_p \\|S(p) - S_{TP}(p)\\|_2` at the transform's random points
+    (``TPModel.error["max"]``) and :math:`\\sigma_1` the largest singular value of the
+    sampled tensor (the model's size as the HOSVD sees it).
+Fixed-point deviation
+    :math:`du_{bound}/u_{max} >` :data:`DU_RATIO` (2 %), with ``du_bound`` the plan's proven
+    bound on :math:`|u_C - u_{float}|` (emit only: the plan exists there).
+NM-TP against NM-LF
+    the sampled nonlinear-plant runs of the TP controller and of the linear controller
+    of vertex 1: warns when :math:`|\\theta_{TP}(T)| > |\\theta_{LF}(T)|`.
+Grid parity
+    the transform at ``points − 1`` and ``points + 1`` (same grid kind, same hull):
+    :math:`\\max |V_{n\\pm1} - V_n| / \\min(\\max |V_n|, \\max |V_{n\\pm1}|) >`
+    :data:`PARITY_TOL` (100 %: a vertex moves by more than the smaller model's largest
+    vertex entry). ``grid = "refined"`` always samples the
+    extremum of the equivalent viscosity, so its vertices do not depend on the parity
+    (:data:`REFINED_PARITY_TOL`, 1e-6, is what the tests hold it to).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Callable
+
+import numpy as np
+
+from ..model.config import Config
+from ..tp.transform import TPModel
+from .design import Designed
+from .simulate import run_case
+
+__all__ = ["TP_ERROR_RATIO", "DU_RATIO", "PARITY_TOL", "REFINED_PARITY_TOL",
+           "tp_error_ratio", "check_tp_error", "check_du_bound", "check_nm_cases",
+           "parity_change", "check_parity", "design_warnings", "emit_warnings"]
+
+TP_ERROR_RATIO = 0.05       # TP error max / sigma_1
+DU_RATIO = 0.02             # du_bound / u_max
+PARITY_TOL = 1.0            # max |V(n±1) - V(n)| / max |V(n)|
+REFINED_PARITY_TOL = 1e-6   # what grid = "refined" keeps (tests)
+
+
+def tp_error_ratio(model: TPModel) -> float:
+    """:math:`e_{max}/\\sigma_1`: the TP error max over the largest singular value of the
+    first mode (0 when the model records no error)."""
+    e = model.error.get("max")
+    s1 = float(model.singular_values[0][0]) if len(model.singular_values[0]) else 0.0
+    return 0.0 if e is None or s1 <= 0 else float(e) / s1
+
+
+def check_tp_error(model: TPModel, cfg: Config) -> list[str]:
+    """Warn when :func:`tp_error_ratio` > :data:`TP_ERROR_RATIO`."""
+    r = tp_error_ratio(model)
+    if r <= TP_ERROR_RATIO:
+        return []
+    hint = ('set tp.grid = "refined" (points where the equivalent viscosity changes fast)'
+            if cfg.tp.grid == "uniform" else "raise tp.points")
+    return [f"the TP model is poor: its error max {model.error['max']:.4g} is "
+            f"{100 * r:.3g} % of sigma_1 = {model.singular_values[0][0]:.4g} (over "
+            f"{100 * TP_ERROR_RATIO:g} %): the grid misses where the equivalent viscosity "
+            f"changes fast; {hint}, or lower friction.sign_gain (a wider peak at omega = 0)"]
+
+
+def check_du_bound(du_bound: float, u_max: float) -> list[str]:
+    """Warn when the fixed-point bound :math:`du_{bound}/u_{max}` > :data:`DU_RATIO`."""
+    r = du_bound / u_max
+    if r <= DU_RATIO:
+        return []
+    return [f"the fixed-point controller may differ from the float one by up to "
+            f"{du_bound:.3g} V ({100 * r:.3g} % of u_max = {u_max:g} V, over "
+            f"{100 * DU_RATIO:g} %): declare narrower [fixedpoint] ranges (omega, current) "
+            f"that the servo really reaches, or lower the gains (slower control.poles)"]
+
+
+def check_nm_cases(d: Designed, *, duration: float | None = None) -> list[str]:
+    """Sampled NM-TP and NM-LF runs (:func:`tpgen.control.simulate.run_case`); warn when
+    the TP controller ends farther from the target than the linear one."""
+    tp = run_case(d.cfg, d.model, d.ctrl, "nm-tp", duration=duration, sampled=True)
+    lf = run_case(d.cfg, d.model, d.ctrl, "nm-lf", duration=duration, sampled=True)
+    et, el = tp.summary()["abs_theta_error"], lf.summary()["abs_theta_error"]
+    if not et > el:
+        return []
+    grid = 'set tp.grid = "refined", ' if d.cfg.tp.grid == "uniform" else ""
+    return [f"the TP controller does worse than the linear one on the nonlinear plant: "
+            f"NM-TP ends at |theta error| {et:.3g} rad, NM-LF at {el:.3g} rad (sampled, "
+            f"{tp.t[-1]:g} s): the vertex gains are too different for the blend; {grid}"
+            f"lower friction.sign_gain (a smaller peak of the equivalent viscosity at "
+            f"omega = 0) or choose slower control.poles"]
+
+
+def parity_change(cfg: Config, model: TPModel,
+                  transform_fn: Callable[[Config, str], TPModel]) -> float:
+    """:math:`\\max_{\\pm} \\max |V_{n\\pm1} - V_n| / \\min(\\max|V_n|, \\max|V_{n\\pm1}|)`: how much the vertices move
+    when ``tp.points`` is one less or one more (``transform_fn(cfg, hull)`` is the
+    pipeline's transform). A count that leaves the config's range is skipped; a
+    transform that fails at n ± 1 counts as infinite change."""
+    V = model.vertices
+    worst = 0.0
+    for dn in (-1, 1):
+        n = cfg.tp.points + dn
+        if n < 2:
+            continue
+        c = dataclasses.replace(cfg, tp=dataclasses.replace(cfg.tp, points=n))
+        try:
+            V2 = transform_fn(c, model.hull).vertices
+        except Exception:                      # noqa: BLE001 - any failure is a change
+            return float("inf")
+        if V2.shape != V.shape:
+            return float("inf")
+        scale = min(float(np.max(np.abs(V))), float(np.max(np.abs(V2)))) or 1.0
+        worst = max(worst, float(np.max(np.abs(V2 - V))) / scale)
+    return worst
+
+
+def check_parity(cfg: Config, model: TPModel,
+                 transform_fn: Callable[[Config, str], TPModel]) -> list[str]:
+    """Warn when :func:`parity_change` > :data:`PARITY_TOL`."""
+    ch = parity_change(cfg, model, transform_fn)
+    if ch <= PARITY_TOL:
+        return []
+    how = ('set tp.grid = "refined": it always samples the extremum of the equivalent '
+           'viscosity, so the vertices no longer depend on the parity'
+           if cfg.tp.grid == "uniform" else "raise tp.points")
+    return [f"the design depends on the grid's parity: tp.points = {cfg.tp.points} ± 1 "
+            f"moves the vertices by {ch:.3g} of their largest entry (over {PARITY_TOL:g}): "
+            f"the uniform grid misses the extremum of the equivalent viscosity near "
+            f"omega = 0; {how}"]
+
+
+def design_warnings(d: Designed, transform_fn: Callable[[Config, str], TPModel], *,
+                    simulate: bool = True) -> list[str]:
+    """The checks of ``tpgen design``: TP error, grid parity and (``simulate``) NM-TP
+    against NM-LF, in that order."""
+    out = check_tp_error(d.model, d.cfg) + check_parity(d.cfg, d.model, transform_fn)
+    if simulate:
+        out += check_nm_cases(d)
+    return out
+
+
+def emit_warnings(d: Designed, du_bound: float,
+                  transform_fn: Callable[[Config, str], TPModel]) -> list[str]:
+    """The checks of ``tpgen emit``: those of :func:`design_warnings` and the
+    fixed-point bound."""
+    return design_warnings(d, transform_fn) + check_du_bound(du_bound, d.cfg.control.u_max)
