@@ -78,7 +78,6 @@ def describe_exit(rc: int | None, *, firmware_ran: bool = True) -> str:
 
 # ---- process safety net ----------------------------------------------------------
 _LIVE: "weakref.WeakSet[QemuTransport]" = weakref.WeakSet()
-_SIGNALS_INSTALLED = False
 
 
 def _cleanup_all() -> None:
@@ -96,10 +95,11 @@ def _on_signal(signum: int, frame: FrameType | None) -> None:  # pragma: no cove
 
 
 def _install_signal_handlers() -> None:
-    global _SIGNALS_INSTALLED
-    if _SIGNALS_INSTALLED or threading.current_thread() is not threading.main_thread():
+    """Kill qemu on SIGTERM/SIGHUP where nobody handles them (default action): checked
+    at every session start, so a session after ``tpgen.cli.main`` returned (which
+    restores the defaults) is covered too; idempotent."""
+    if threading.current_thread() is not threading.main_thread():
         return
-    _SIGNALS_INSTALLED = True
     for sig in (signal.SIGTERM, getattr(signal, "SIGHUP", None)):
         if sig is not None and signal.getsignal(sig) in (signal.SIG_DFL, None):
             signal.signal(sig, _on_signal)
