@@ -26,7 +26,7 @@ from .control.design import Designed
 from .errors import InputError
 from .codegen.manifest import Module
 from .target.firmware import check_timing
-from .target.pil_loop import firmware_for, record_cost, run_pil, timed_cost
+from .target.pil_loop import firmware_for, record_cost, run_pil, target_cost, timed_cost
 from .pipeline import (certify_servo, design_servo, emit_servo, plan_servo, quality_warnings,
                        stability_gate)
 from .codegen.plant import emit_plant
@@ -558,7 +558,7 @@ def _cmd_firmware(args) -> int:
     out = Path(args.output) if args.output else m.dir.parent / f"{m.name}_fw"
     cost = timed_cost(d)                 # the sample time fits the target: before the build
     img = firmware_for(d, out, hal=args.hal)
-    cost = record_cost(d, cost, img)
+    cost = record_cost(d, cost or target_cost(d), img)
     ips = cost["instructions_per_step"]
     if args.json:
         print(json.dumps({"elf": str(img.elf), "bin": str(img.bin), "hex": str(img.hex),

@@ -166,12 +166,18 @@ def record_cost(module_dir: str | os.PathLike, cost: dict,
     return entry
 
 
-def timed_cost(module_dir: str | os.PathLike) -> dict:
+def timed_cost(module_dir: str | os.PathLike) -> dict | None:
     """The step's Cortex-M4 cost (the manifest's record, else counted now) of a module
     the firmware can take and whose sample time fits the target with that cost
     (:func:`tpgen.target.firmware.check_timing` with the worst count): what
-    ``tpgen firmware`` and ``tpgen pil`` check before they build."""
-    return _timed_cost(Module.from_dir(module_dir, target="dsp"))
+    ``tpgen firmware`` and ``tpgen pil`` check before they build. ``None`` for a module
+    without a fixed-point plan (hand-written: not countable against the bit-exact
+    model), checked without a count (reload and loop overhead)."""
+    m = Module.from_dir(module_dir, target="dsp")
+    if "plan" not in m.raw:
+        check_firmware_module(m)
+        return None
+    return _timed_cost(m)
 
 
 def _timed_cost(m: Module) -> dict:
