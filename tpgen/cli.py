@@ -379,10 +379,8 @@ def _cmd_simulate(args) -> int:
         lines = ["t," + ",".join(STATE_NAMES) + ",u"]
         lines += [",".join(repr(float(v)) for v in (t, *x, u))
                   for t, x, u in zip(res.t, res.x, res.u)]
-        try:
-            atomic_write_text(args.csv, "\n".join(lines) + "\n", key="--csv")
-        except OSError as exc:
-            raise InputError("--csv", f"cannot write {args.csv}: {exc.strerror}") from None
+        # OutputError (one line naming --csv) when it cannot be written
+        atomic_write_text(args.csv, "\n".join(lines) + "\n", key="--csv")
     s = res.summary()
     if args.json:
         print(json.dumps(s, indent=2))
