@@ -13,10 +13,12 @@ $(VENV)/.installed: pyproject.toml
 
 install: $(VENV)/.installed
 
+# the preset's design reproduces the paper (and warns: its uniform grid misses omega = 0,
+# so emit refuses it); the module is the same servo on the refined grid
 demo: install
 	$(VENV)/bin/tpgen design
-	$(VENV)/bin/tpgen emit --target dsp --force
-	$(VENV)/bin/tpgen sil build/dc_servo --duration 1
+	$(VENV)/bin/tpgen emit examples/dc_servo.toml --target dsp --force
+	$(VENV)/bin/tpgen sil build/dc_servo --duration 30
 
 test: install
 	$(PY) -m pytest -q

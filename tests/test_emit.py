@@ -16,7 +16,7 @@ PRESET = PRESETS["dc-servo"]
 
 def test_emit_writes_module_and_manifest(cli, tmp_path):
     out = tmp_path / "m"
-    r = cli("emit", "--target", "dsp", "-o", out)
+    r = cli("emit", "--unsafe-unstable-plant", "--target", "dsp", "-o", out)
     assert r.returncode == 0, r.stderr
     names = sorted(p.name for p in out.iterdir())
     assert names == ["dc_servo.c", "dc_servo.h", "manifest.json"]
@@ -39,7 +39,7 @@ def test_emit_writes_module_and_manifest(cli, tmp_path):
 
 
 def test_default_output_dir(cli, tmp_path):
-    r = cli("emit", "--target", "host", cwd=tmp_path)
+    r = cli("emit", "--unsafe-unstable-plant", "--target", "host", cwd=tmp_path)
     assert r.returncode == 0, r.stderr
     # the host variant has its own folder: it cannot land on the dsp module's
     assert (tmp_path / "build" / "dc_servo_host" / "dc_servo.c").is_file()
@@ -48,8 +48,8 @@ def test_default_output_dir(cli, tmp_path):
 
 def test_byte_identical_across_processes_and_folders(cli, tmp_path):
     a, b = tmp_path / "a" / "x", tmp_path / "b" / "y"
-    assert cli("emit", "--target", "dsp", "-o", a, env={"PYTHONHASHSEED": "1"}).returncode == 0
-    assert cli("emit", "--target", "dsp", "-o", b, env={"PYTHONHASHSEED": "987"},
+    assert cli("emit", "--unsafe-unstable-plant", "--target", "dsp", "-o", a, env={"PYTHONHASHSEED": "1"}).returncode == 0
+    assert cli("emit", "--unsafe-unstable-plant", "--target", "dsp", "-o", b, env={"PYTHONHASHSEED": "987"},
                cwd=tmp_path).returncode == 0
     for n in ("dc_servo.c", "dc_servo.h", "manifest.json"):
         assert (a / n).read_bytes() == (b / n).read_bytes(), n
@@ -59,18 +59,18 @@ def test_refuses_foreign_file_then_force(cli, tmp_path):
     out = tmp_path / "m"
     out.mkdir()
     (out / "dc_servo.c").write_text("/* my own code */\n")
-    r = cli("emit", "--target", "dsp", "-o", out)
+    r = cli("emit", "--unsafe-unstable-plant", "--target", "dsp", "-o", out)
     assert r.returncode == 2 and "--force" in r.stderr and r.stdout == ""
     assert len(r.stderr.strip().splitlines()) == 1
     assert (out / "dc_servo.c").read_text() == "/* my own code */\n"
     assert sorted(p.name for p in out.iterdir()) == ["dc_servo.c"]
-    r = cli("emit", "--target", "dsp", "-o", out, "--force")
+    r = cli("emit", "--unsafe-unstable-plant", "--target", "dsp", "-o", out, "--force")
     assert r.returncode == 0 and "tpgen" in (out / "dc_servo.c").read_text()
     # its own files it overwrites freely; an edited one is foreign again
-    assert cli("emit", "--target", "dsp", "-o", out).returncode == 0
+    assert cli("emit", "--unsafe-unstable-plant", "--target", "dsp", "-o", out).returncode == 0
     with open(out / "dc_servo.h", "a") as fh:
         fh.write("/* edited */\n")
-    assert cli("emit", "--target", "dsp", "-o", out).returncode == 2
+    assert cli("emit", "--unsafe-unstable-plant", "--target", "dsp", "-o", out).returncode == 2
 
 
 def test_failed_emit_leaves_nothing(cli, tmp_path):

@@ -106,7 +106,7 @@ def test_kill_between_renames_then_tpgen_emit_and_sil_work(module, cli, tmp_path
     shutil.copytree(module, src)
     assert _variant(src, module, "v2", "emit.rename#2=kill").returncode == -9
     assert (module / JOURNAL).exists()                      # the switch is half done
-    r = cli("emit", "--target", "dsp", "-o", module)
+    r = cli("emit", "--unsafe-unstable-plant", "--target", "dsp", "-o", module)
     assert r.returncode == 0, r.stderr
     assert _strays(module) == [] and _tag_of(module) == ""
     r = cli("sil", module, "--duration", "0.05")
@@ -120,7 +120,7 @@ def test_kill_between_renames_then_tpgen_emit_and_sil_work(module, cli, tmp_path
                                    "emit.rename#3=erofs"])
 def test_failing_io_is_one_line_and_the_module_unchanged(module, cli, point):
     old = _snapshot(module)
-    r = cli("emit", "--target", "dsp", "-o", module, "--force",
+    r = cli("emit", "--unsafe-unstable-plant", "--target", "dsp", "-o", module, "--force",
             env={"TPGEN_FAILPOINTS": point})
     assert r.returncode == 2 and "Traceback" not in r.stderr
     assert len(r.stderr.strip().splitlines()) == 1 and str(module) in r.stderr
@@ -131,7 +131,7 @@ def test_a_folder_where_the_manifest_goes_is_refused_with_force(module, cli):
     (module / "manifest.json").unlink()
     (module / "manifest.json").mkdir()
     old = _snapshot(module)
-    r = cli("emit", "--target", "dsp", "-o", module, "--force")
+    r = cli("emit", "--unsafe-unstable-plant", "--target", "dsp", "-o", module, "--force")
     assert r.returncode == 2 and "is a folder" in r.stderr
     assert len(r.stderr.strip().splitlines()) == 1
     assert _snapshot(module) == old and _strays(module) == []
@@ -208,15 +208,15 @@ def test_a_hand_edited_manifest_is_not_overwritten(module, cli):
     m = json.loads((module / "manifest.json").read_text())
     m["note"] = "my notes"
     (module / "manifest.json").write_text(json.dumps(m))
-    r = cli("emit", "--target", "dsp", "-o", module)
+    r = cli("emit", "--unsafe-unstable-plant", "--target", "dsp", "-o", module)
     assert r.returncode == 2 and "edited by hand" in r.stderr
     assert json.loads((module / "manifest.json").read_text())["note"] == "my notes"
-    assert cli("emit", "--target", "dsp", "-o", module, "--force").returncode == 0
+    assert cli("emit", "--unsafe-unstable-plant", "--target", "dsp", "-o", module, "--force").returncode == 0
 
 
 def test_another_targets_module_is_not_overwritten(module, cli):
     old = _snapshot(module)
-    r = cli("emit", "--target", "host", "-o", module)
+    r = cli("emit", "--unsafe-unstable-plant", "--target", "host", "-o", module)
     assert r.returncode == 2 and "holds the dsp module" in r.stderr
     assert _snapshot(module) == old
 
@@ -238,10 +238,10 @@ def test_another_models_module_is_not_overwritten_and_force_removes_it(module, c
 
 def test_each_target_has_its_own_default_folder(cli, tmp_path):
     for target, folder in (("dsp", "dc_servo"), ("host", "dc_servo_host")):
-        r = cli("emit", "--target", target, cwd=tmp_path)
+        r = cli("emit", "--unsafe-unstable-plant", "--target", target, cwd=tmp_path)
         assert r.returncode == 0, r.stderr
         assert Module.from_dir(tmp_path / "build" / folder).target == target
-    r = cli("emit", "--target", "plant", cwd=tmp_path)
+    r = cli("emit", "--unsafe-unstable-plant", "--target", "plant", cwd=tmp_path)
     assert r.returncode == 0, r.stderr
     assert Module.from_dir(tmp_path / "build" / "dc_servo_plant").target == "plant"
 

@@ -106,7 +106,7 @@ def test_a_hand_edited_manifest_is_refused(copy_of, cli, change):
 
 def test_target_is_checked(cli, tmp_path):
     out = tmp_path / "h"
-    assert cli("emit", "--target", "host", "-o", out).returncode == 0
+    assert cli("emit", "--unsafe-unstable-plant", "--target", "host", "-o", out).returncode == 0
     with pytest.raises(ModuleError, match="need 'dsp'"):
         Module.from_dir(out, target="dsp")
     assert Module.from_dir(out, target=("dsp", "host")).target == "host"

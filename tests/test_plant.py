@@ -37,7 +37,7 @@ def test_sil_compiled_and_python_plant_agree(dsp_dir):
 
 def test_emit_plant_cli(cli, tmp_path):
     out = tmp_path / "p"
-    r = cli("emit", "--target", "plant", "-o", out, "--json")
+    r = cli("emit", "--unsafe-unstable-plant", "--target", "plant", "-o", out, "--json")
     assert r.returncode == 0, r.stderr
     m = json.loads(r.stdout)
     assert m["target"] == "plant" and m["substeps"] == 2

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from tpgen.control import quality
-from tpgen.model.config import load_config
+from tpgen.model.config import config_from_dict, load_config
 from tpgen.pipeline import _transform, design_servo, plan_servo, quality_warnings
 from tpgen.tp.transform import is_uniform
 
@@ -81,7 +81,9 @@ def test_du_bound_warning_on_a_real_module(tmp_path):
         '# sign = "smooth"', 'sign_gain = 100\n# sign = "smooth"')
         + '\n[fixedpoint]\nomega = [-25.0, 25.0]\nweight_tol = 0.01\n')
     out = tmp_path / "mod"
-    r = run_cli("emit", cfg, "--target", "dsp", "-o", out)
+    r = run_cli("emit", cfg, "--target", "dsp", "-o", out)     # the plant gate refuses it
+    assert r.returncode == 2 and "control.poles" in r.stderr
+    r = run_cli("emit", cfg, "--target", "dsp", "-o", out, "--unsafe-unstable-plant")
     assert r.returncode == 0, r.stderr
     m = json.loads((out / "manifest.json").read_text())
     du = m["plan"]["du_bound"]
@@ -114,7 +116,7 @@ def test_tuned_motor_is_clean_and_sweeps_20_of_20(tmp_path):
     assert s["converged"] == 20 and s["mismatches"] == 0 and s["pass"] is True
     assert s["worst_final_abs_theta"] < 1e-4
     # the untuned pole-placement design at sign_gain 20 is what the advice improves on
-    cfg = _toml(tmp_path, "m.toml", lambda t: t.replace('# grid = "refined"  ', 'grid = "refined"  ')
+    cfg = _toml(tmp_path, "m.toml", lambda t: t.replace('grid = "uniform"', 'grid = "refined"')
                 .replace('# sign = "smooth"', 'sign_gain = 20\n# sign = "smooth"'))
     r = run_cli("emit", cfg, "--target", "dsp", "-o", tmp_path / "place")
     assert r.returncode == 0, r.stderr
@@ -153,25 +155,32 @@ def test_refined_weights_interpolate_on_the_grid(motor):
     assert np.allclose(K(mid), Kref, rtol=1e-12)
 
 
-def test_uniform_is_the_default_and_hashes_as_before(motor):
-    assert motor.tp.grid == "uniform" and "grid" not in motor.raw["tp"]
+def test_refined_is_the_default_and_the_example_keeps_uniform(motor):
+    assert motor.tp.grid == "uniform" and motor.raw["tp"]["grid"] == "uniform"
+    raw = {k: dict(v) if isinstance(v, dict) else v for k, v in motor.raw.items()}
+    del raw["tp"]["grid"]
+    assert config_from_dict(raw).tp.grid == "refined"
 
 
 def test_cli_design_prints_warnings(tmp_path):
     r = run_cli("design", MY_MOTOR)
     assert r.returncode == 0, r.stderr
     lines = [ln for ln in r.stderr.splitlines() if ln]
-    assert len(lines) == 3 and all(ln.startswith("tpgen: warning: ") for ln in lines)
+    # the plant gate's finding first (emit refuses this design), then the quality checks
+    assert len(lines) == 4 and all(ln.startswith("tpgen: warning: ") for ln in lines)
+    assert "plant's closed loop is unstable" in lines[0] and lines[0].endswith("[tp.grid]")
     r = run_cli("design", MY_MOTOR, "--json")
     assert r.returncode == 0
     ws = json.loads(r.stdout)["warnings"]
-    assert len(ws) == 3 and any("parity" in w for w in ws)
-    r = run_cli("design", "--json")
-    assert r.returncode == 0 and r.stderr == "" and json.loads(r.stdout)["warnings"] == []
+    assert len(ws) == 4 and any("parity" in w for w in ws)
+    r = run_cli("design", "--json")           # the preset: only the plant gate's finding
+    assert r.returncode == 0
+    (w,) = json.loads(r.stdout)["warnings"]
+    assert w.endswith("[tp.grid]") and r.stderr == f"tpgen: warning: {w}\n"
 
 
 def test_cli_refined_emit_and_sil_are_clean(tmp_path):
-    cfg = _toml(tmp_path, "m.toml", lambda t: t.replace('# grid = "refined"  ', 'grid = "refined"  ')
+    cfg = _toml(tmp_path, "m.toml", lambda t: t.replace('grid = "uniform"', 'grid = "refined"')
                 .replace('# sign = "smooth"', 'sign_gain = 20\n# sign = "smooth"'))
     r = run_cli("design", cfg)
     assert r.returncode == 0 and "warning" not in r.stderr, r.stderr
@@ -189,7 +198,7 @@ def test_cli_refined_emit_and_sil_are_clean(tmp_path):
 def test_cli_emit_records_warnings(tmp_path):
     cfg = _toml(tmp_path, "m.toml", lambda t: t.replace("points = 1001", "points = 1000"))
     out = tmp_path / "mod"
-    r = run_cli("emit", cfg, "--target", "host", "-o", out)
+    r = run_cli("emit", cfg, "--target", "host", "-o", out, "--unsafe-unstable-plant")
     assert r.returncode == 0, r.stderr
     m = json.loads((out / "manifest.json").read_text())
     assert len(m["warnings"]) == 2 and any("parity" in w for w in m["warnings"])

@@ -74,7 +74,7 @@ def test_every_accepted_key_is_accepted():
 
 
 @pytest.mark.parametrize("key,default", [
-    ("friction.sign", "`smooth`"), ("friction.sign_gain", "500"), ("tp.grid", "`uniform`"),
+    ("friction.sign", "`smooth`"), ("friction.sign_gain", "500"), ("tp.grid", "`refined`"),
     ("tp.hull", "`cno`"), ("control.method", "`place`"), ("control.decay_rate", "0"),
     ("control.integral", "false"), ("fixedpoint.rounding", "`nearest`"),
     ("fixedpoint.overflow", "`saturate`"), ("fixedpoint.weight_tol", "10⁻³"),

@@ -55,7 +55,7 @@ def test_c_tp_beats_c_lf_at_8s(dsp_dir):
 
 def test_sil_cli_json(cli, tmp_path):
     out = tmp_path / "m"
-    assert cli("emit", "--target", "dsp", "-o", out).returncode == 0
+    assert cli("emit", "--unsafe-unstable-plant", "--target", "dsp", "-o", out).returncode == 0
     r = cli("sil", out, "--case", "nm-lf", "--duration", "0.2", "--json")
     assert r.returncode == 0, r.stderr
     s = json.loads(r.stdout)

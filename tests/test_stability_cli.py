@@ -96,13 +96,13 @@ def test_exact_sign_default_ranges_finish(cli, tmp_path):
 
 
 def test_preset_emit_warns_and_require_certificate_refuses(cli, tmp_path):
-    r = cli("emit", "--target", "dsp", "-o", tmp_path / "a")
+    r = cli("emit", "--unsafe-unstable-plant", "--target", "dsp", "-o", tmp_path / "a")
     assert r.returncode == 0
     assert "warning" in r.stderr and "not certified" in r.stderr
     m = json.loads((tmp_path / "a" / "manifest.json").read_text())
     assert m["certificate"]["verdict"] == "not certified"
     assert m["certificate"]["decay_rate"] is None
-    r = cli("emit", "--target", "dsp", "-o", tmp_path / "b", "--require-certificate")
+    r = cli("emit", "--unsafe-unstable-plant", "--target", "dsp", "-o", tmp_path / "b", "--require-certificate")
     assert r.returncode == 2 and "--require-certificate" in r.stderr
     assert not (tmp_path / "b" / "manifest.json").exists()
 
@@ -114,7 +114,9 @@ def test_design_json_certificate_of_an_lmi_design(cli, tmp_path):
     assert rep["method"] == "lmi" and rep["lmi"]["decay_rate"] == 0.5
     c = rep["certificate"]
     assert set(c) >= {"verdict", "kind", "decay_rate", "continuous", "sampled", "frozen"}
-    assert c["verdict"] == "certified" and c["decay_rate"] >= 0.5
+    # the design's 0.5 assumes matched weights; the certificate holds for any weight
+    # mismatch, bounded by the slowest loop A_r - B_r K_s (-0.5002 1/s): 0.4992
+    assert c["verdict"] == "certified" and c["decay_rate"] >= 0.49
     assert len(c["continuous"]["P"]) == 3 and len(c["sampled"]["P"]) == 3
 
 
@@ -182,6 +184,9 @@ def test_method_override_and_missing_extra(cli, tmp_path):
     assert r.returncode == 2 and "tpgen[lmi]" in r.stderr
     assert len(r.stderr.strip().splitlines()) == 1
     # the certificate degrades to "not certified" with the reason, design still works
-    r = cli("design", small(tmp_path), "--json", env={"PYTHONPATH": f"{stub}:{ROOT}"})
+    # (a narrow domain: the solver-free checks do not settle it, every mismatched
+    # loop A_r - B_r K_s is stable)
+    r = cli("design", small(tmp_path, tp__domain=[1.0, 4.0]), "--json",
+            env={"PYTHONPATH": f"{stub}:{ROOT}"})
     assert r.returncode == 0
     assert "tpgen[lmi]" in json.loads(r.stdout)["certificate"]["continuous"]["reason"]

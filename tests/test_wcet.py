@@ -181,7 +181,7 @@ def test_emulated_loop_with_branches_and_it(triv_dir):                # noqa: F8
 @pytest.fixture(scope="module")
 def preset_fw(tmp_path_factory):
     d = tmp_path_factory.mktemp("wcet") / "dc_servo"
-    r = run_cli("emit", "--target", "dsp", "-o", d)
+    r = run_cli("emit", "--unsafe-unstable-plant", "--target", "dsp", "-o", d)
     assert r.returncode == 0, r.stderr
     r = run_cli("firmware", d, "-o", d.parent / "fw")
     assert r.returncode == 0, r.stderr
@@ -274,7 +274,7 @@ def test_stack_of_a_step_with_a_callee(tmp_path):
     stack does not exceed it (here: equal)."""
     from tests.conftest import ROOT
     d = tmp_path / "m"
-    r = run_cli("emit", "--target", "dsp", ROOT / "examples" / "dc_servo_integral.toml",
+    r = run_cli("emit", "--unsafe-unstable-plant", "--target", "dsp", ROOT / "examples" / "dc_servo_integral.toml",
                 "-o", d)
     assert r.returncode == 0, r.stderr
     img = tc.build_cost_image(d, tmp_path / "cost")

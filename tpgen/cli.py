@@ -34,7 +34,10 @@ from .target.flash import PROBES, flash
 from .target.links import DEFAULT_BAUD
 from .target.pil_loop import (PIL_CASES, default_build_dir, firmware_for, record_cost,
                               run_hil, run_pil, target_cost, timed_cost)
+from .control.plantloop import UNSAFE_FLAG
+from .errors import DesignError
 from .pipeline import (certify_servo, design_servo, emit_servo, plan_servo, quality_warnings,
+                       plant_check, plant_gate, certificate_record,
                        stability_gate)
 from .codegen.plant import emit_plant
 from .model.servo import STATE_NAMES
@@ -119,6 +122,10 @@ def _parser() -> argparse.ArgumentParser:
                         "another model's or target's module (whose files are removed)")
     p.add_argument("--require-certificate", action="store_true",
                    help="refuse a controller whose stability is not certified")
+    p.add_argument(UNSAFE_FLAG, action="store_true", dest="unsafe_unstable_plant",
+                   help="write the module even when its frozen loop on the plant is "
+                        "unstable at some velocity (it will limit-cycle or diverge there); "
+                        "the manifest records the risk")
     p.add_argument("--json", action="store_true", help="print the manifest")
 
     p = sub.add_parser("sil", help="software-in-the-loop: C controller in closed loop")
@@ -433,8 +440,16 @@ def design_report(d: Designed, cert: Certificate | None = None) -> dict:
 def _cmd_design(args) -> int:
     d = _designed(args)
     cert = certify_servo(d)
+    check = plant_check(d)
     rep = design_report(d, cert)
-    rep["warnings"] = quality_warnings(d)
+    rep["plant"] = check.to_dict()
+    rep["certificate"]["inclusion"] = certificate_record(cert, check)["inclusion"]
+    try:
+        plant_warnings = plant_gate(d, check)
+    except DesignError as exc:             # emit refuses it; design shows it
+        plant_warnings = [f"{exc.message} [{exc.key}]"] + plant_gate(d, check,
+                                                                      unsafe=True)[1:]
+    rep["warnings"] = plant_warnings + quality_warnings(d)
     for w in rep["warnings"]:
         print(f"tpgen: warning: {w}", file=sys.stderr)
     if args.json:
@@ -608,9 +623,13 @@ def _cmd_emit(args) -> int:
     cert = certify_servo(d)
     warnings = stability_gate(d, cert, require_certificate=args.require_certificate)
     plan = plan_servo(d)
+    check = plant_check(d, plan if args.target == "dsp" else None)
+    warnings += plant_gate(d, check, unsafe=args.unsafe_unstable_plant)
     quality = quality_warnings(d, plan.du_bound)
-    res = emit_servo(d, args.target, out, force=args.force, certificate=cert.summary(),
-                     plan=plan, warnings=quality)
+    plant = check.to_dict() | ({"override": UNSAFE_FLAG} if not check.stable else {})
+    res = emit_servo(d, args.target, out, force=args.force,
+                     certificate=certificate_record(cert, check), plan=plan,
+                     warnings=quality, plant_check=plant)
     for w in warnings + quality:             # only for a module that was written
         print(f"tpgen: warning: {w}", file=sys.stderr)
     m = res.manifest
@@ -734,7 +753,9 @@ def _print_sweep(r, args) -> int:
         print(f"  worst |dtheta| C vs host double: {s['worst_abs_dtheta']:.3g} rad")
         print(f"  worst |du|     C vs host double: {s['worst_abs_du_v']:.3g} V")
         print(f"  C vs bit-exact: {s['mismatches']} mismatches")
-        print(f"  converged: {s['converged']}/{s['runs']}")
+        print(f"  converged: {s['converged']}/{s['runs']}" + (
+            " (" + ", ".join(f"{k} {n}" for k, n in s["verdicts"].items()) + ")"
+            if set(s["verdicts"]) - {"converged"} else ""))
         f = s["first_failure"]
         if f is not None:
             print(f"  first failure: run {f['run']} (friction x{f['friction_factor']:.3f}, "
@@ -849,14 +870,26 @@ def _print_loop_end(r: dict) -> None:
 
 
 def _print_verdict(r: dict) -> None:
-    """The reference (tracking cases) and the loop's verdict of a SIL, PIL or HIL report."""
-    tracking = r["case"] in REFERENCE_CASES
-    if tracking:
+    """The reference (tracking cases), the loop's verdict (tpgen.verify.verdict), its
+    figures and the certificate's decay check of a SIL, PIL or HIL report."""
+    v = r["loop"]
+    if r["case"] in REFERENCE_CASES:
         print(f"  reference: theta_ref(T) {r['final_theta_ref']:.6g} rad, |error(T)| "
               f"{r['final_abs_error']:.3g} rad")
-    print(("  loop: tracked" if tracking else "  loop: converged") if r["converged"] else
-          (f"  loop: NOT TRACKED ({r['convergence']})" if tracking else
-           f"  loop: DIVERGED ({r['convergence']})"))
+        st = v["settling_time_s"]
+        print("  settling time " + ("not within the run" if st is None else f"{st:.4g} s")
+              + f" (band +-{v['band_rad']:.3g} rad), overshoot {100 * v['overshoot']:.3g} %")
+    print(f"  loop: {v['text']}")
+    if v["verdict"] == "inconclusive":
+        print(f"    {v['reason']}")
+    dc = v.get("decay")
+    if dc is not None:
+        a, need = dc["measured_rate"], dc["required_rate"]
+        print("  decay: " + (f"not checked ({dc['skipped']})" if "skipped" in dc else
+                             f"V on the plant {'no sample above the floor' if a is None else f'{a:.4g} 1/s'}"
+                             f" {'>=' if dc['ok'] else '<'} 0.9 x certified "
+                             f"{dc['certified_rate']:.4g} 1/s = {need:.4g} 1/s (floor "
+                             f"V > {dc['floor']:.3g})"))
     print("  PASS" if r["pass"] else "  FAIL")
 
 

@@ -5,6 +5,8 @@ from __future__ import annotations
 
 import dataclasses
 
+import numpy as np
+
 from .control import quality
 from .control.certify import Certificate, certify
 from .model.config import Config
@@ -13,10 +15,15 @@ from .codegen.emit import emit_servo
 from .errors import ConfigError, DesignError, TransformError
 from .codegen.fixedpoint import plan_servo
 from .control.lmi import max_decay_rate
-from .model.servo import servo_lpv
+from .control.plantloop import UNSAFE_FLAG, PlantCheck, plant_loop_check
+from .codegen.bitexact import blended_gains
+from .codegen.plan import FixedPointPlan
+from .tp.inclusion import hull_excess
+from .model.servo import servo_lpv, servo_matrices
 from .tp.transform import TPModel, refined_grid, transform
 
 __all__ = ["Designed", "AUTO_HULLS", "design_servo", "certify_servo", "stability_gate",
+           "plant_check", "plant_gate", "certificate_record",
            "linear_variant", "plan_servo", "emit_servo", "quality_warnings"]
 
 AUTO_HULLS = ("snnn", "cno", "ino", "rno")     # the convex hulls ``hull = "auto"`` tries
@@ -108,6 +115,120 @@ def stability_gate(d: Designed, cert: Certificate, *,
                           f"frozen parameter but not certified: {why}")
     return [f"the controller is stable at every frozen parameter but its stability is not "
             f"certified: {why}"]
+
+
+def certificate_record(cert: Certificate, check: PlantCheck) -> dict:
+    """The manifest's ``certificate``: the certificate's summary with the polytope's
+    ``inclusion`` of the plant. A certificate proves decay for the plant only where the
+    plant lies in the polytope: when it does not, the verdict is "not certified" and the
+    reason says where the plant leaves it (the proved figures stay, for the TP model)."""
+    out = dict(cert.summary())
+    inc = check.inclusion
+    out["inclusion"] = {"holds": inc.holds, "worst_point": inc.worst_point,
+                        "worst_excess": inc.worst_excess}
+    if not inc.holds and out.get("verdict") == "certified":
+        out["verdict"] = "not certified"
+        out["reason"] = (f"certified for the TP model only: the plant leaves the polytope "
+                         f"at omega = {_at(inc.worst_point)} rad/s by {inc.worst_excess:.4g}")
+        out["model_decay_rate"] = out.pop("decay_rate")
+        out["decay_rate"] = None
+    return out
+
+
+def plant_check(d: Designed, plan: FixedPointPlan | None = None) -> PlantCheck:
+    """The frozen plant loop and the polytope inclusion (:mod:`tpgen.control.plantloop`)
+    with the controller's blended gains: the plan's weight table (quantised, as the
+    emitted module computes them) when ``plan`` is given, else the model's weights."""
+    if plan is None:
+        return plant_loop_check(d)
+    j = plan.sched[0]
+    frac = plan.inputs[j].frac_bits
+    scale = 2.0 ** -np.asarray(plan.gain_frac, dtype=float)
+
+    def table_gains(w):
+        X = np.zeros((len(w), plan.nx), dtype=np.int64)
+        X[:, j] = np.round(np.asarray(w) * 2.0 ** frac).astype(np.int64)
+        return -blended_gains(plan, X) * scale        # the C computes u = +Σ K_j x_j
+    return plant_loop_check(d, table_gains, label="table")
+
+
+def plant_gate(d: Designed, check: PlantCheck, *, unsafe: bool = False) -> list[str]:
+    """Refuse a controller whose frozen *plant* loop is unstable at some velocity of the
+    domain; return the warnings for one that is stable (or emitted with ``unsafe``).
+
+    Raises
+    ------
+    DesignError
+        The plant loop is unstable and not ``unsafe``. The key names what fixes it: a
+        plant outside the TP polytope where it is unstable → ``tp.grid`` (a uniform grid
+        that misses the peak of p(ω)) or ``tp.points``; inside it → ``control.poles``
+        (``control.method`` for an LMI design) or, for the sampled loop only,
+        ``control.sample_time``.
+    """
+    out = []
+    key, msg = _plant_finding(d, check) if not check.stable else (None, "")
+    if not check.inclusion.holds and key not in ("tp.grid", "tp.points"):
+        inc = check.inclusion
+        out.append(f"the plant leaves the TP polytope at omega = {_at(inc.worst_point)} "
+                   f"rad/s by {inc.worst_excess:.4g} ({100 * inc.worst_excess_rel:.3g} % of "
+                   f"the polytope's size): a certificate holds for the TP model only; "
+                   f"{_fix_inclusion(d)}")
+    if check.stable:
+        return out
+    if not unsafe:
+        raise DesignError(key, msg + f" (or emit anyway with {UNSAFE_FLAG})")
+    return [f"emitted with {UNSAFE_FLAG}: {msg}"] + out
+
+
+#: A TP model error above this fraction of the polytope's size at the point where the
+#: plant loop is unstable blames the grid (the weights), not the gains.
+TP_MISS = 0.05
+
+
+def _fix_inclusion(d: Designed) -> str:
+    if d.cfg.tp.grid == "uniform":
+        return (f"the uniform grid of {d.cfg.tp.points} points misses the extremum of the "
+                "equivalent viscosity; set tp.grid = \"refined\"")
+    return "raise tp.points or lower tp.tol (keep more singular values)"
+
+
+def _plant_finding(d: Designed, check: PlantCheck) -> tuple[str, str]:
+    """(key, one line): why the plant loop is unstable and what to change."""
+    cont = check.continuous_max_real >= 0.0
+    w = check.continuous_at if cont else check.sampled_at
+    what = (f"max Re(eig) = {check.continuous_max_real:.4g} 1/s" if cont else
+            f"max |eig| = {check.sampled_max_abs:.6g} at sample time "
+            f"{d.cfg.control.sample_time:g} s")
+    head = f"the plant's closed loop is unstable at omega = {w:.6g} rad/s ({what})"
+    S = d.model.vertices
+    a22 = S[..., 1, 1].ravel()
+    p = float(d.cfg.servo.p(w))
+    excess, size, _ = hull_excess(S.reshape((-1,) + S.shape[-2:]), _plant_S(d, w))
+    exc = float(excess[0])
+    if exc > 1e-9 * max(1.0, float(np.abs(a22).max())):
+        why = (f"the plant's a22 = p(omega) = {p:.6g} lies outside the TP vertices' "
+               f"[{a22.min():.6g}, {a22.max():.6g}]")
+        key = "tp.grid" if d.cfg.tp.grid == "uniform" else "tp.points"
+        return key, f"{head}: {why}; {_fix_inclusion(d)}"
+    err = float(np.linalg.norm(d.model.evaluate_batch(np.array([[w]]))[0] - _plant_S(d, w)[0]))
+    if err > TP_MISS * size:
+        key = "tp.grid" if d.cfg.tp.grid == "uniform" else "tp.points"
+        return key, (f"{head}: the controller's weights miss the plant there (the TP "
+                     f"model's error at that omega is {err:.4g}, {100 * err / size:.3g} % of "
+                     f"the polytope's size); " + ("set tp.grid = \"refined\"" if key ==
+                                                  "tp.grid" else "raise tp.points"))
+    if cont:
+        key = "control.poles" if d.ctrl.method == "place" else "control.method"
+        return key, (f"{head}, inside the TP polytope: the blended gains do not stabilise "
+                     f"the plant there; change {key} (an LMI design with a decay rate "
+                     "certifies every vertex pair)")
+    return "control.sample_time", f"{head}: sample faster"
+
+
+def _plant_S(d: Designed, w: float) -> np.ndarray:
+    """The plant's [A(ω) B] at one ω, shape (1, 3, 4)."""
+    A, B = servo_matrices(d.cfg.servo, np.array([w]))
+    return np.concatenate([A, B[None]], axis=2)
 
 
 def _at(p) -> str:

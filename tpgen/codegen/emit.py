@@ -236,7 +236,8 @@ def render(cfg: Config, plan: FixedPointPlan, target: str) -> dict:
 def emit_servo(d: Designed, target: str, out_dir: str | os.PathLike[str], *,
                force: bool = False, plan: FixedPointPlan | None = None,
                certificate: dict | None = None,
-               warnings: list[str] | None = None) -> EmitResult:
+               warnings: list[str] | None = None,
+               plant_check: dict | None = None) -> EmitResult:
     """Plan (unless ``plan`` is given), render and write the controller module of a
     designed servo (:class:`tpgen.control.design.Designed`) for ``target``.
 
@@ -244,7 +245,9 @@ def emit_servo(d: Designed, target: str, out_dir: str | os.PathLike[str], *,
     ``controller``: the vertex gains), so verification reads the law the module
     implements instead of designing again; ``certificate`` (a
     :meth:`tpgen.control.certify.Certificate.summary`) is recorded too, and the design
-    quality ``warnings`` (:mod:`tpgen.control.quality`) when there are any.
+    quality ``warnings`` (:mod:`tpgen.control.quality`) when there are any, and the
+    frozen plant loop ``plant_check`` (:meth:`tpgen.control.plantloop.PlantCheck.to_dict`,
+    with ``override`` when it was emitted unstable) when given.
     """
     plan = plan_servo(d) if plan is None else plan
     files = render(d.cfg, plan, target)
@@ -253,6 +256,8 @@ def emit_servo(d: Designed, target: str, out_dir: str | os.PathLike[str], *,
     manifest["controller"] = d.ctrl.to_dict()
     if certificate is not None:
         manifest["certificate"] = certificate
+    if plant_check is not None:
+        manifest["plant_check"] = plant_check
     if warnings:                  # only when there are some: clean modules as before
         manifest["warnings"] = list(warnings)
     return emit_files(out_dir, files, manifest, force=force)

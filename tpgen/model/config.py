@@ -136,7 +136,10 @@ PRESETS: dict[str, dict] = {
         "friction": {"model": "stribeck-lorentz", "Fc": 2.66821601099,
                      "Fs": 3.7485534747, "Fv": 1.34420136795, "ws": 0.00155,
                      "sign": "smooth", "sign_gain": 500.0},
-        "tp": {"domain": [-4.0, 4.0], "points": 1370, "hull": "cno", "tol": 1e-10},
+        # the paper's uniform grid of 1370 points (its figures are regression tests); it
+        # misses omega = 0, and `tpgen emit` refuses it (see tpgen.control.plantloop)
+        "tp": {"domain": [-4.0, 4.0], "points": 1370, "hull": "cno", "tol": 1e-10,
+               "grid": "uniform"},
         "control": {"poles": [-1.0, -1750.0, -2500.0], "sample_time": 5e-5,
                     "u_max": 22.0},
     }
@@ -181,7 +184,7 @@ class TPConfig:
     hull: str = "cno"
     keep: int | None = None
     tol: float | None = None
-    grid: str = "uniform"        # "refined": tpgen.tp.transform.refined_grid
+    grid: str = "refined"        # tpgen.tp.transform.refined_grid, or "uniform"
 
 
 @dataclass(frozen=True)
@@ -357,7 +360,7 @@ def config_from_dict(data: dict) -> Config:
                     for k in _only(motor_d, "motor", ("J", "Kt", "Ke", "Ra", "La"),
                                    required=("J", "Kt", "Ke", "Ra", "La"))}
     raw["friction"] = _friction(_table(data, "friction"))
-    raw["tp"] = _tp(_table(data, "tp"))
+    raw["tp"] = _tp(_table(data, "tp"), raw["friction"]["sign"])
     raw["control"] = _control(_table(data, "control"))
     if raw["tp"]["hull"] == "auto" and raw["control"]["method"] != "lmi":
         raise ConfigError("tp.hull", "'auto' picks the hull on which the LMI design reaches "
@@ -375,7 +378,7 @@ def config_from_dict(data: dict) -> Config:
     servo = Servo(Motor(**raw["motor"]), friction)
     t = raw["tp"]
     tp = TPConfig(domain=tuple(t["domain"]), points=t["points"], hull=t["hull"],
-                  keep=t.get("keep"), tol=t.get("tol"), grid=t.get("grid", "uniform"))
+                  keep=t.get("keep"), tol=t.get("tol"), grid=t["grid"])
     c = raw["control"]
     poles = tuple(complex(p[0], p[1]) if isinstance(p, list) else complex(p)
                   for p in c.get("poles", ()))
@@ -513,7 +516,9 @@ def _friction(t: dict) -> dict:
     return out
 
 
-def _tp(t: dict) -> dict:
+def _tp(t: dict, sign: str) -> dict:
+    """The [tp] table; ``grid`` defaults to "refined" (it samples the peak of p(ω) at
+    ω = 0), but to "uniform" for ``friction.sign = "exact"`` (p(0) is infinite)."""
     _only(t, "tp", ("domain", "points", "hull", "keep", "tol", "grid"),
           required=("domain", "points"))
     out: dict = {"domain": _interval(t, "tp", "domain"),
@@ -532,8 +537,8 @@ def _tp(t: dict) -> dict:
                           "library, tpgen.tp.transform(..., hull=\"orthonormal\"); use "
                           f"one of {', '.join(CONFIG_HULLS)}")
     out["hull"] = _choice(t, "tp", "hull", CONFIG_HULLS, default="cno")
-    if _choice(t, "tp", "grid", GRID_KINDS, default="uniform") != "uniform":
-        out["grid"] = t["grid"]           # only when set: other configs hash as before
+    out["grid"] = _choice(t, "tp", "grid", GRID_KINDS,
+                          default="uniform" if sign == "exact" else "refined")
     if "keep" in t and "tol" in t:
         raise ConfigError("tp.keep", "give either keep or tol, not both")
     if "keep" in t:
