@@ -89,7 +89,11 @@ def test_exact_sign_default_ranges_finish(cli, tmp_path):
     d["tp"]["points"] = 800
     p = tmp_path / "exact.toml"
     p.write_text(toml_of(d))
+    # stuck at omega ~ 0 (p = -4e20), the vertex-2 current gain -4.03 < -Ra: the plant
+    # loop is unstable there (+1305 1/s), so the gate refuses it; the override emits
     r = cli("emit", p, "--target", "dsp", "-o", tmp_path / "m")
+    assert r.returncode == 2 and "tp.grid" in r.stderr
+    r = cli("emit", p, "--target", "dsp", "-o", tmp_path / "m", "--unsafe-unstable-plant")
     assert r.returncode == 0, r.stderr
     m = json.loads((tmp_path / "m" / "manifest.json").read_text())
     assert m["certificate"]["verdict"] in ("certified", "not certified")

@@ -124,8 +124,8 @@ def certificate_record(cert: Certificate, check: PlantCheck) -> dict:
     reason says where the plant leaves it (the proved figures stay, for the TP model)."""
     out = dict(cert.summary())
     inc = check.inclusion
-    out["inclusion"] = {"holds": inc.holds, "worst_point": inc.worst_point,
-                        "worst_excess": inc.worst_excess}
+    out["inclusion"] = {k: v for k, v in inc.to_dict().items()
+                        if k in ("holds", "worst_point", "worst_excess")}
     if not inc.holds and out.get("verdict") == "certified":
         out["verdict"] = "not certified"
         out["reason"] = (f"certified for the TP model only: the plant leaves the polytope "
@@ -169,9 +169,11 @@ def plant_gate(d: Designed, check: PlantCheck, *, unsafe: bool = False) -> list[
     key, msg = _plant_finding(d, check) if not check.stable else (None, "")
     if not check.inclusion.holds and key not in ("tp.grid", "tp.points"):
         inc = check.inclusion
+        by = (f"by {inc.worst_excess:.4g} ({100 * inc.worst_excess_rel:.3g} % of the "
+              f"polytope's size)" if np.isfinite(inc.worst_excess) else
+              "(its matrix is not finite there: the exact sign's p(0) = -inf)")
         out.append(f"the plant leaves the TP polytope at omega = {_at(inc.worst_point)} "
-                   f"rad/s by {inc.worst_excess:.4g} ({100 * inc.worst_excess_rel:.3g} % of "
-                   f"the polytope's size): a certificate holds for the TP model only; "
+                   f"rad/s {by}: a certificate holds for the TP model only; "
                    f"{_fix_inclusion(d)}")
     if check.stable:
         return out

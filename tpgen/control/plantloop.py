@@ -62,6 +62,7 @@ class PlantCheck:
     equilibrium : dict
         Both figures at ω = 0 (``None`` when 0 is outside the domain).
     points : int
+        Velocities checked (where p(ω) is finite: the exact sign's ω = 0 is not).
     gains : str
         ``"table"`` (an emitted module's quantised weights) or ``"interpolated"``.
     inclusion : Inclusion
@@ -150,6 +151,8 @@ def plant_loop_check(d: Designed, gains: Callable[[np.ndarray], np.ndarray] | No
         dense = np.zeros(0)
     w = np.unique(np.concatenate([np.linspace(a, b, LOOP_POINTS), dense, grid,
                                   inclusion_points(S, d.model.domain, dense=0)[:, 0]]))
+    with np.errstate(all="ignore"):         # the exact sign: p(0) = −∞, no frozen loop
+        w = w[np.isfinite(np.asarray(d.cfg.servo.p(w), dtype=float))]
     K = np.asarray((gains or model_gains(d))(w), dtype=float)
     Hc, Hd = _loops(d, w, K, d.cfg.control.sample_time)
     rc = np.linalg.eigvals(Hc).real.max(axis=1)

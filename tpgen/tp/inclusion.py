@@ -52,7 +52,8 @@ class Inclusion:
     worst_point : list of float
         The parameters of the largest excess.
     worst_excess : float
-        Its excess, in the units of S's entries (0.0 when every point is inside).
+        Its excess, in the units of S's entries (0.0 when every point is inside; inf
+        where S is not finite).
     worst_excess_rel : float
         worst_excess over the hull's size.
     points : int
@@ -69,9 +70,13 @@ class Inclusion:
     dimension: int
 
     def to_dict(self) -> dict:
+        """JSON-serialisable; an infinite excess (S not finite at the worst point: the
+        exact sign's p(0) = −∞) is null."""
+        def num(v):
+            return v if math.isfinite(v) else None
         return {"holds": self.holds, "worst_point": list(self.worst_point),
-                "worst_excess": self.worst_excess,
-                "worst_excess_rel": self.worst_excess_rel, "points": self.points,
+                "worst_excess": num(self.worst_excess),
+                "worst_excess_rel": num(self.worst_excess_rel), "points": self.points,
                 "dimension": self.dimension}
 
 
