@@ -85,20 +85,22 @@ def test_lmi_design_of_the_preset_is_certified_with_a_checkable_P(lmi_designed):
     d = lmi_designed
     c = certify_servo(d)
     assert c.verdict == "certified"
-    assert c.decay_rate >= 0.5
     A, B = flat_vertices(d.model.vertices)
     K = d.ctrl.gains.reshape(2, 1, 3)
-    # continuous: the relaxed conditions with the reported P, by numpy
+    # the design's 0.5 1/s assumes matched weights; the certificate holds for any
+    # mismatch, so it is bounded by the slowest loop A_r - B_r K_s (-0.5002 1/s)
+    slowest = min(-np.linalg.eigvals(A[r] - B[r] @ K[s]).real.max()
+                  for r in range(2) for s in range(2))
+    assert 0.99 * slowest <= c.decay_rate < slowest
+    # continuous: every pair's condition with the reported P, by numpy
     P = np.array(c.continuous.to_dict()["P"])
     a = c.continuous.decay_rate
     Dn = np.diag(1 / np.sqrt(np.diag(P)))           # congruence for a well-scaled check
     for r in range(2):
-        H = A[r] - B[r] @ K[r]
-        L = Dn @ (H.T @ P + P @ H + 2 * a * P) @ Dn
-        assert np.linalg.eigvalsh((L + L.T) / 2).max() < 0
-    Hp = A[0] - B[0] @ K[1] + A[1] - B[1] @ K[0]
-    L = Dn @ (Hp.T @ P + P @ Hp + 4 * a * P) @ Dn
-    assert np.linalg.eigvalsh((L + L.T) / 2).max() < 0
+        for q in range(2):
+            H = A[r] - B[r] @ K[q]
+            L = Dn @ (H.T @ P + P @ H + 2 * a * P) @ Dn
+            assert np.linalg.eigvalsh((L + L.T) / 2).max() < 0
     # sampled: G_rrᵀ P G_rr < ρ² P at the vertices of the ZOH loop
     Ps = np.array(c.sampled.to_dict()["P"])
     rho = c.sampled.rho
