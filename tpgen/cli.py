@@ -628,7 +628,7 @@ def _cmd_emit(args) -> int:
     quality = quality_warnings(d, plan.du_bound)
     plant = check.to_dict() | ({"override": UNSAFE_FLAG} if not check.stable else {})
     res = emit_servo(d, args.target, out, force=args.force,
-                     certificate=certificate_record(cert, check), plan=plan,
+                     certificate=certificate_record(cert, check, d, plan), plan=plan,
                      warnings=quality, plant_check=plant)
     for w in warnings + quality:             # only for a module that was written
         print(f"tpgen: warning: {w}", file=sys.stderr)

@@ -8,7 +8,7 @@ import dataclasses
 import numpy as np
 
 from .control import quality
-from .control.certify import Certificate, certify
+from .control.certify import Certificate, certify, ultimate_bound
 from .model.config import Config
 from .control.design import Designed, design, design_lmi, integral_model, linear_variant
 from .codegen.emit import emit_servo
@@ -79,7 +79,8 @@ def quality_warnings(d: Designed, du_bound: float | None = None) -> list[str]:
 def certify_servo(d: Designed, *, solver: bool = True) -> Certificate:
     """The stability certificate of a designed servo at its sample time
     (:func:`tpgen.control.certify.certify`)."""
-    return certify(d.design_model, d.ctrl.gains, d.cfg.control.sample_time, solver=solver)
+    return certify(d.design_model, d.ctrl.gains, d.cfg.control.sample_time, solver=solver,
+                   integral=d.ctrl.integral)
 
 
 def stability_gate(d: Designed, cert: Certificate, *,
@@ -117,12 +118,21 @@ def stability_gate(d: Designed, cert: Certificate, *,
             f"certified: {why}"]
 
 
-def certificate_record(cert: Certificate, check: PlantCheck) -> dict:
+def certificate_record(cert: Certificate, check: PlantCheck, d: Designed | None = None,
+                       plan: FixedPointPlan | None = None) -> dict:
     """The manifest's ``certificate``: the certificate's summary with the polytope's
-    ``inclusion`` of the plant. A certificate proves decay for the plant only where the
-    plant lies in the polytope: when it does not, the verdict is "not certified" and the
-    reason says where the plant leaves it (the proved figures stay, for the TP model)."""
+    ``inclusion`` of the plant and, given the design and its plan, the ``floor``
+    (:func:`tpgen.control.certify.ultimate_bound` at the plan's ``du_bound``: the level
+    of V = xᵀPx the loop is proved to enter and stay in, and the per-state ``ball``).
+
+    A certificate proves decay for the plant only where the plant lies in the polytope:
+    when it does not, the verdict is "not certified" and the reason says where the plant
+    leaves it (the proved rate is kept as ``model_decay_rate``, for the TP model)."""
     out = dict(cert.summary())
+    if d is not None and plan is not None:
+        ub = ultimate_bound(cert, d.design_model, plan.du_bound, d.cfg.control.sample_time)
+        out["floor"] = None if ub is None else ub["V"]
+        out["ball"] = None if ub is None else [float(v) for v in ub["ball"]]
     inc = check.inclusion
     out["inclusion"] = {k: v for k, v in inc.to_dict().items()
                         if k in ("holds", "worst_point", "worst_excess")}
