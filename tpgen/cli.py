@@ -883,13 +883,14 @@ def _print_verdict(r: dict) -> None:
     if v["verdict"] == "inconclusive":
         print(f"    {v['reason']}")
     dc = v.get("decay")
-    if dc is not None:
-        a, need = dc["measured_rate"], dc["required_rate"]
-        print("  decay: " + (f"not checked ({dc['skipped']})" if "skipped" in dc else
-                             f"V on the plant {'no sample above the floor' if a is None else f'{a:.4g} 1/s'}"
-                             f" {'>=' if dc['ok'] else '<'} 0.9 x certified "
-                             f"{dc['certified_rate']:.4g} 1/s = {need:.4g} 1/s (floor "
-                             f"V > {dc['floor']:.3g})"))
+    if dc is not None and "skipped" in dc:
+        print(f"  decay: not checked ({dc['skipped']})")
+    elif dc is not None:
+        a = dc["measured_rate"]
+        rate = "no sample above the floor" if a is None else f"{a:.4g} 1/s"
+        print(f"  decay: V on the plant {rate} {'>=' if dc['ok'] else '<'} 0.9 x certified "
+              f"{dc['certified_rate']:.4g} 1/s = {dc['required_rate']:.4g} 1/s (above the "
+              f"floor V = {dc['floor']:.3g})")
     print("  PASS" if r["pass"] else "  FAIL")
 
 

@@ -43,14 +43,12 @@ from ..tp.transform import TPModel
 
 __all__ = ["CASES", "SimResult", "scalar_friction", "plant_function", "lf_controller",
            "tp_controller", "blended_gains", "Reference", "simulate", "simulate_tracking",
-           "run_case", "REFERENCE_CASES", "case_reference", "tracking_verdict",
-           "TRACK_TOL_REL", "rk4_substeps", "MAX_SUBSTEP",
-           "LoopVerdict", "loop_verdict", "OMEGA_SETTLED", "MAX_RHS_EVALS"]
+           "run_case", "REFERENCE_CASES", "case_reference", "rk4_substeps", "MAX_SUBSTEP",
+           "MAX_RHS_EVALS"]
 
 CASES = ("lm-lf", "nm-lf", "nm-tp", "open-loop", "step", "ramp")
 REFERENCE_CASES = ("step", "ramp")     # from rest, tracking θ_ref(t)
 MAX_SUBSTEP = 25e-6
-OMEGA_SETTLED = 0.1   # rad/s: the floor of the settled-velocity limit of loop_verdict
 # The continuous (LSODA) run's work budget: plant evaluations, ~5 us each (~50 s). The
 # preset's 200 s nm-tp run takes 0.4 M; a stiff smooth sign (sign_gain 1e4) chatters at
 # omega = 0 and takes ~0.7 M per simulated second: beyond the budget the run stops with
@@ -101,87 +99,6 @@ class SimResult:
         if self.integrator is not None:
             out["final_integrator"] = float(self.integrator[-1])
         return out
-
-
-@dataclass(frozen=True)
-class LoopVerdict:
-    """Whether a closed-loop run converged; ``reason`` names the failed condition."""
-
-    converged: bool
-    reason: str | None = None
-
-    def __str__(self) -> str:
-        return "converged" if self.converged else f"DIVERGED ({self.reason})"
-
-
-def loop_verdict(x: ArrayLike, u: ArrayLike, x0: Sequence[float] | np.ndarray,
-                 u_max: float, duration: float, *,
-                 omega_floor: float = OMEGA_SETTLED) -> LoopVerdict:
-    """Judge whether a closed-loop run of the servo converged.
-
-    The one rule of every verification run (``tpgen sil``, ``tpgen sil --sweep``,
-    ``tpgen pil``): C agreeing with its float reference proves nothing about a loop
-    that diverges, so each run is also judged on its own trajectory. Conditions, checked
-    in this order (the first that fails is the reason):
-
-    1. the state (and the input) is finite at every sample;
-    2. |θ(T)| < |θ(0)|: the position offset shrank (for θ(0) = 0: θ(T) = 0);
-    3. |ω(T)| ≤ max(``omega_floor``, |θ(0)|/T): the motor has (nearly) stopped. A loop
-       that removes the offset over the run moves at about |θ0|/T, so a fixed limit
-       would fail a short run of a slow loop (the preset's dominant pole is −1 s⁻¹);
-       with one dominant real pole λ, |ω(T)| = |λ θ0| e^(−|λ|T) ≤ |θ0|/(e T) for every
-       λ, so such a loop always passes, while a loop that keeps swinging does not;
-    4. |u(T)| < u_max: the command is not held at the actuator limit.
-
-    Parameters
-    ----------
-    x : array_like, shape (M, 3)
-        States (θ [rad], ω [rad/s], i [A]) at the samples, x[-1] at the end time T.
-    u : array_like, shape (N,)
-        The commands [V]; u[-1] is the last one computed.
-    x0 : sequence of float
-        Initial state (θ0 is the offset the loop must reduce).
-    u_max : float
-        Actuator limit [V].
-    duration : float
-        T, the run's length [s] (> 0).
-    omega_floor : float, optional
-        Lower bound of the settled-velocity limit [rad/s], default 0.1.
-
-    Returns
-    -------
-    LoopVerdict
-        ``converged`` and, when not, ``reason``: the failed condition with its numbers,
-        e.g. ``"|theta(T)| = 39.9 rad >= |theta0| = 0.2 rad"``.
-    """
-    x = np.asarray(x, dtype=float).reshape(-1, 3)
-    u = np.asarray(u, dtype=float).ravel()
-    if x.shape[0] == 0 or duration <= 0:
-        raise ValueError("loop_verdict: an empty run")
-    bad = ~np.all(np.isfinite(x), axis=1)
-    if bad.any():
-        k = int(np.argmax(bad))
-        return LoopVerdict(False, f"state not finite from sample {k} of {x.shape[0] - 1}")
-    if u.size and not np.all(np.isfinite(u)):
-        k = int(np.argmax(~np.isfinite(u)))
-        return LoopVerdict(False, f"u not finite from sample {k}")
-    th0 = abs(float(x0[0]))
-    th, om = abs(float(x[-1, 0])), abs(float(x[-1, 1]))
-    if not (th < th0 or th == th0 == 0.0):
-        return LoopVerdict(False, f"|theta(T)| = {th:.3g} rad >= |theta0| = {th0:.3g} rad")
-    om_lim = max(omega_floor, th0 / duration)
-    if om > om_lim:
-        return LoopVerdict(False, f"|omega(T)| = {om:.3g} rad/s > {om_lim:.3g} rad/s "
-                           f"(max({omega_floor:g}, |theta0|/T))")
-    return _off_the_limit(u, u_max)
-
-
-def _off_the_limit(u: np.ndarray, u_max: float) -> LoopVerdict:
-    """The last condition of both verdicts: u(T) is not held at the actuator limit."""
-    if u.size and abs(float(u[-1])) >= u_max:
-        return LoopVerdict(False, f"|u(T)| = {abs(float(u[-1])):.3g} V at the limit "
-                           f"u_max = {u_max:g} V")
-    return LoopVerdict(True)
 
 
 def scalar_friction(fr: Friction) -> Callable[[float], float]:
@@ -389,26 +306,6 @@ def case_reference(cfg: Config, case: str) -> tuple[Reference, tuple[float, floa
     if case == "ramp":
         return Reference("ramp", rate=sim.ramp), (0.0, 0.0, 0.0)
     return Reference(), tuple(float(v) for v in sim.x0)
-
-
-TRACK_TOL_REL = 0.01     # tracking_verdict: |e(T)| within 1 % of the reference's size
-
-
-def tracking_verdict(e: ArrayLike, u: ArrayLike, u_max: float, scale: float, *,
-                     tol_rel: float = TRACK_TOL_REL) -> LoopVerdict:
-    """Whether a tracking run (``step``, ``ramp``) converged: the state finite, the
-    position error at the end |e(T)| ≤ ``tol_rel`` · ``scale`` (the reference's size:
-    the step, or the ramp's travel), and u(T) off the actuator limit."""
-    e = np.asarray(e, dtype=float).ravel()
-    u = np.asarray(u, dtype=float).ravel()
-    bad = ~np.isfinite(e)
-    if bad.any():
-        return LoopVerdict(False, f"state not finite from sample {int(np.argmax(bad))}")
-    lim = tol_rel * abs(scale)
-    if abs(e[-1]) > lim:
-        return LoopVerdict(False, f"|theta(T) - theta_ref(T)| = {abs(e[-1]):.3g} rad > "
-                           f"{lim:.3g} rad ({tol_rel:g} of the reference)")
-    return _off_the_limit(u, u_max)
 
 
 def simulate_tracking(f: _Plant, K: Callable[[float], Sequence[float]], u_max: float,

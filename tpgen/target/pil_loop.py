@@ -41,15 +41,15 @@ from ..codegen import bitexact
 from ..codegen.manifest import Module, ModuleError
 from ..codegen.plan import FixedPointPlan
 from ..control.design import Designed
-from ..control.simulate import (REFERENCE_CASES, case_reference, loop_verdict,
-                                plant_function, rk4, rk4_substeps, run_case,
-                                tracking_verdict)
+from ..control.simulate import (REFERENCE_CASES, case_reference, plant_function, rk4,
+                                rk4_substeps, run_case)
 from ..errors import BuildError, OutputError
 from ..util import failpoint
 from ..verify.build import CACHE_KEY, LoadedModule, cache_errors
 from ..verify.compiled import CompiledPlant, plant_module_dir
 from ..verify.loop import LoopRun, closed_loop
 from ..verify.sil import float_control_batch, sil_module
+from ..verify.verdict import judge_module_run
 from .firmware import (MODEL_HASH_BYTES, FirmwareImage, build_firmware,
                        check_firmware_module, check_timing, module_references)
 from .boards import DEFAULT_BOARD, Board, board_names, load_board
@@ -426,28 +426,35 @@ class _Loop:
         steps, nr = self.steps, self.nr
         x = tuple(X[n])
         t = np.arange(steps + 1) * Ts
-        e = X[:n + 1, 0] - np.array([ref(v) for v in t[:n + 1]])
+        R = np.array([ref(v) for v in t[:n + 1]])
+        e = X[:n + 1, 0] - R
         law_in = np.column_stack([e[:n], X[:n, 1:]])
+        zq = 2.0 ** -plan.inputs[-1].frac_bits
+        zv = None
         if nr:
             ref_u, Z = bitexact.run(plan, XW, self.RW[:n])
-            law_in = np.column_stack([law_in, Z * 2.0 ** -plan.inputs[-1].frac_bits])
+            law_in = np.column_stack([law_in, Z * zq])
+            # z before each sample (the sequence model's: the target's when no mismatch)
+            zv = np.append(Z * zq, np.nan)
         else:
             ref_u = bitexact.step(plan, XW)
         du = np.abs(ref_u - UW)
         uf = float_control_batch(self.d.model, self.d.ctrl, law_in)
-        if self.case in REFERENCE_CASES:
-            scale = max(abs(ref(steps * Ts)), abs(self.x0[0]), 1e-3)
-            verdict = tracking_verdict(e, UW * fu, cfg.control.u_max, scale)
-        else:
-            verdict = loop_verdict(X[:n + 1], UW * fu, self.x0, cfg.control.u_max, steps * Ts)
+        tracking = self.case in REFERENCE_CASES
+        verdict = judge_module_run(
+            self.module.module, self.case, X[:n + 1], UW * fu, cfg.control.u_max,
+            reference=R if tracking else None, z=zv,
+            scale=max(abs(ref(steps * Ts)), abs(self.x0[0]), 1e-3) if tracking else None)
         mism = int(np.sum(du != 0))
         out = {"case": self.case, "module": self.module.name, "steps": steps,
                "mismatches": mism, "max_abs_du_lsb": int(du.max(initial=0)),
                "max_abs_du_float_v": float(np.max(np.abs(UW * fu - uf), initial=0.0)),
                "steps_per_second": steps / wall if wall > 0 else None, "wall_s": wall,
                "final_state": dict(zip(("theta", "omega", "current"), map(float, x))),
-               "converged": verdict.converged, "convergence": verdict.reason,
-               "pass": mism == 0 and verdict.converged}
+               "converged": verdict.passed,
+               "convergence": None if verdict.passed else verdict.detail,
+               "verdict": verdict.verdict, "loop": verdict.summary(),
+               "pass": mism == 0 and verdict.passed}
         if nr or self.case in REFERENCE_CASES:          # beside the final state, as sil
             out.update({"reference": self.case, "final_theta_ref": float(ref(steps * Ts)),
                         "final_abs_error": float(abs(e[-1]))})
@@ -533,9 +540,9 @@ def run_pil(module_dir: str | os.PathLike, *, case: str = "nm-tp", duration: flo
         with integral action the sequence model, its integrator carried from z = 0),
         ``max_abs_du_float_v``, ``instructions_per_step``, ``flash_bytes``,
         ``ram_bytes``, ``elf``, ``hex``, ``bin``, ``steps_per_second``, ``final_state``,
-        ``converged`` and ``convergence`` (the loop's verdict and, when it did not
-        converge, why: :func:`tpgen.control.simulate.tracking_verdict` for ``step`` and
-        ``ramp``, :func:`tpgen.control.simulate.loop_verdict` otherwise) and ``pass``
+        ``verdict`` and ``loop`` (:func:`tpgen.verify.verdict.judge`, as ``tpgen sil``:
+        the verdict string and its figures), ``converged`` (the verdict passes) and
+        ``convergence`` (None, or the verdict ``LIMIT CYCLE (…)``, …) and ``pass``
         (no mismatch and converged); the link's figures (``retries``, ``faults``,
         ``latency_s``, ``target_cycles``, ``target``, ``target_bye``). A tracking case
         or a module with integral action adds, as ``tpgen sil`` does, ``reference``

@@ -7,8 +7,9 @@ the compiled C controller steps at Ts on the quantised state, and beside it
 * the float sampled controller runs its own closed loop from the same x0 (Δθ);
 * the float controller is evaluated on the C loop's states (Δu, within ``du_bound``);
 * the bit-exact Python model is evaluated on the same input words (must be identical);
-* the C loop itself is judged by :func:`tpgen.control.simulate.loop_verdict` (it must converge:
-  C that reproduces its float reference exactly still fails on a diverging loop).
+* the C loop itself is judged by :func:`tpgen.verify.verdict.judge` (it must settle in
+  its band with no limit cycle, and decay as a certified module's certificate says: C
+  that reproduces its float reference exactly still fails on a loop that does not).
 
 Cases: ``nm-tp`` runs the emitted TP module; ``nm-lf`` and ``lm-lf`` run its linear
 variant (vertex 1, gain K¹; emitted from the same manifest into the build cache) on the
@@ -35,11 +36,12 @@ from ..codegen.fixedpoint import make_plan
 from ..codegen.manifest import Module
 from ..errors import InputError
 from ..model.servo import SCHED
-from ..control.simulate import (REFERENCE_CASES, case_reference, loop_verdict, plant_function,
-                                rk4, rk4_substeps, run_case, tracking_verdict)
+from ..control.simulate import (REFERENCE_CASES, case_reference, plant_function, rk4,
+                                rk4_substeps, run_case)
 from .compiled import CompiledLoop, CompiledPlant, plant_module_dir
 from .loop import closed_loop
 from .sweep import FRICTION_RANGE, INERTIA_RANGE, Execution, SweepSpec, execute, manifest_sha
+from .verdict import Verdict, judge_module_run
 from ..codegen.plant import plant_params
 from ..tp.transform import TPModel
 
@@ -70,9 +72,18 @@ class SilResult:
     wall_s: float
     plant: str
     module: str
-    converged: bool          # the C loop's own verdict (tpgen.control.simulate.loop_verdict)
-    convergence: str | None  # why it did not converge, None when it did
+    verdict: Verdict         # the C loop's own verdict (tpgen.verify.verdict.judge)
     info: dict = field(default_factory=dict)
+
+    @property
+    def converged(self) -> bool:
+        """The loop's verdict passes (converged, tracked)."""
+        return self.verdict.passed
+
+    @property
+    def convergence(self) -> str | None:
+        """The verdict when it does not pass (``LIMIT CYCLE (…)``, …), else None."""
+        return None if self.verdict.passed else self.verdict.detail
 
     @property
     def passed(self) -> bool:
@@ -89,6 +100,7 @@ class SilResult:
                 "final_theta_float": float(self.x_float[-1, 0]),
                 "loop_wall_s": self.wall_s, "plant": self.plant,
                 "converged": self.converged, "convergence": self.convergence,
+                "verdict": self.verdict.verdict, "loop": self.verdict.summary(),
                 "pass": self.passed, **self.info}
 
 
@@ -162,8 +174,10 @@ def run_sil(module_dir: str | os.PathLike[str], *, case: str = "nm-tp",
         Pass limit of max |θ_C − θ_float| [rad]; default 10⁻³ |θ0| (10⁻⁴ rad for the
         preset). The other pass conditions: no mismatch with the bit-exact model,
         |Δu| ≤ ``du_bound`` (both guaranteed properties of a correct module), and the
-        C loop converged (:func:`tpgen.control.simulate.loop_verdict`) — C agreeing with its
-        float reference says nothing about a loop that diverges.
+        C loop's verdict passes (:func:`tpgen.verify.verdict.judge`: settled in its band
+        over the tail window, no limit cycle, and for a certified module V decaying at
+        0.9 × the certified rate) — C agreeing with its float reference says nothing
+        about a loop that does not settle.
     plant : {"auto", "compiled", "python"}
         The plant integrator: the compiled plant (:mod:`tpgen.verify.compiled`, the whole loop in
         C), or Python RK4 (same integrator, same results). ``auto``: compiled for the
@@ -194,8 +208,8 @@ def run_sil(module_dir: str | os.PathLike[str], *, case: str = "nm-tp",
         XW, UW = XW[:n_run], UW[:n_run]
         info["steps_run"] = n_run
     fu = 2.0 ** -plan.output.frac_bits
-    verdict = loop_verdict(X[:n_run + 1], UW * fu, cfg.simulation.x0, cfg.control.u_max,
-                           steps * cfg.control.sample_time)
+    verdict = judge_module_run(module.module, case, X[:n_run + 1], UW * fu,
+                               cfg.control.u_max)
     n_ok = n_run + 1 if n_run == steps else n_run        # finite states
     ref = run_case(cfg, d.model, d.ctrl, case, duration=duration, sampled=True)
     du = np.abs(UW * fu - float_control_batch(d.model, d.ctrl, X[:n_run]))
@@ -208,8 +222,7 @@ def run_sil(module_dir: str | os.PathLike[str], *, case: str = "nm-tp",
                      max_dtheta=float(np.max(np.abs(X[:n_ok, 0] - ref.x[:n_ok, 0]))),
                      theta_tol=theta_tol, wall_s=wall,
                      plant="compiled" if plant == "compiled" else "python-rk4",
-                     module=plan.name, converged=verdict.converged,
-                     convergence=verdict.reason, info=info)
+                     module=plan.name, verdict=verdict, info=info)
 
 
 def _sil_tracking(module: LoadedModule, d: Designed, case: str, plant: str, steps: int,
@@ -262,7 +275,8 @@ def _sil_tracking(module: LoadedModule, d: Designed, case: str, plant: str, step
     n = run.samples
     X, XW, UW = run.x, run.x_words, run.u_words
     t = np.arange(steps + 1) * Ts
-    e = X[:n + 1, 0] - np.array([ref(v) for v in t[:n + 1]])
+    R = np.array([ref(v) for v in t[:n + 1]])
+    e = X[:n + 1, 0] - R
     law_in = np.column_stack([e[:n], X[:n, 1:]])
     if module.integral:
         Z = np.asarray(zs[:n], dtype=np.int64)
@@ -274,24 +288,38 @@ def _sil_tracking(module: LoadedModule, d: Designed, case: str, plant: str, step
     du = np.abs(UW * fu - float_control_batch(d.model, d.ctrl, law_in))
     fl = run_case(cfg, d.model, d.ctrl, case, duration=steps * Ts, sampled=True)
     scale = max(abs(ref(steps * Ts)), abs(x0[0]), 1e-3)
-    if case in REFERENCE_CASES:
-        verdict = tracking_verdict(e, UW * fu, cfg.control.u_max, scale)
-    else:
-        verdict = loop_verdict(X[:n + 1], UW * fu, x0, cfg.control.u_max, steps * Ts)
+    if module.integral:                  # z at every sample (read before each step)
+        zs.append(tr.z() if n == steps else np.nan)
+    verdict = _judge_tracking(module, case, X[:n + 1], UW * fu, cfg.control.u_max, R, scale,
+                              zs[:n + 1] if module.integral else None)
     n_ok = n + 1 if n == steps else n
     info = {"steps_run": n} if n < steps else {}
     info.update({"reference": case, "final_theta_ref": float(ref(steps * Ts)),
                  "final_abs_error": float(abs(e[-1]))})
     if module.integral:
-        info["final_integrator"] = float(zs[n - 1] * 2.0 ** -plan.inputs[-1].frac_bits) if n else 0.0
+        info["final_integrator"] = (float(zs[n - 1] * 2.0 ** -plan.inputs[-1].frac_bits)
+                                    if n else 0.0)
     return SilResult(case=case, steps=steps, t=t, x=X, u_words=UW, x_words=XW, x_float=fl.x,
                      mismatches=mism, max_du_lsb=float(np.max(du, initial=0.0) / fu),
                      max_du_v=float(np.max(du, initial=0.0)), du_bound=plan.du_bound,
                      max_dtheta=float(np.max(np.abs(X[:n_ok, 0] - fl.x[:n_ok, 0]))),
                      theta_tol=THETA_TOL_REL * scale if theta_tol is None else theta_tol,
                      wall_s=wall, plant="compiled" if plant == "compiled" else "python-rk4",
-                     module=plan.name, converged=verdict.converged,
-                     convergence=verdict.reason, info=info)
+                     module=plan.name, verdict=verdict, info=info)
+
+
+def _judge_tracking(module: LoadedModule, case: str, X: np.ndarray, U: np.ndarray,
+                    u_max: float, R: np.ndarray, scale: float,
+                    zs: list | None) -> Verdict:
+    """The verdict of a tracking run (or of a module with integral action regulating):
+    ``zs`` the integrator's words at the samples (integral action), else None."""
+    plan = module.module.plan
+    tracking = case in REFERENCE_CASES
+    z = (None if zs is None else
+         np.asarray(zs, dtype=float) * 2.0 ** -plan.inputs[-1].frac_bits)
+    return judge_module_run(module.module, case, X, U, u_max,
+                            reference=R if tracking else None,
+                            scale=scale if tracking else None, z=z)
 
 
 def _run_c_loop(module: LoadedModule, d: Designed, case: str, plant: str, steps: int,
@@ -343,7 +371,9 @@ class SweepResult:
     factors : ndarray (runs, 2)
         Friction and inertia factors (:func:`tpgen.verify.sweep.perturbation`).
     failures : list of (run, reason)
-        The runs that did not converge.
+        The runs that did not converge (the reason: the run's verdict).
+    verdicts : dict
+        How many runs got each verdict (:data:`tpgen.verify.verdict.VERDICTS`).
     """
 
     runs: int
@@ -365,12 +395,14 @@ class SweepResult:
     interrupted: bool = False
     backend: str = "serial"
     workers: int = 1
+    verdicts: dict = field(default_factory=dict)
 
     def summary(self) -> dict:
         return {"runs": self.runs, "duration": self.duration, "seed": self.seed,
                 "worst_abs_dtheta": self.worst_dtheta, "worst_abs_du_v": self.worst_du_v,
                 "mismatches": self.mismatches, "converged": self.converged,
-                "all_converged": self.all_converged, "wall_s": self.wall_s,
+                "all_converged": self.all_converged, "verdicts": dict(self.verdicts),
+                "wall_s": self.wall_s,
                 "worst_final_abs_theta": float(np.max(np.abs(self.final_theta),
                                                       initial=0.0)),
                 "friction_factor_range": list(FRICTION_RANGE),
@@ -397,9 +429,9 @@ def run_sweep(module_dir: str | os.PathLike[str], runs: int, *, duration: float 
     double-precision host build of the same controller (``--target host``) — and checks
     the C outputs against the bit-exact model.
 
-    A run *converged* by :func:`tpgen.control.simulate.loop_verdict` on its C loop: the state
-    stays finite, |θ(T)| < |θ(0)|, |ω(T)| ≤ max(0.1 rad/s, |θ0|/T) and |u(T)| < u_max
-    (not pinned at the actuator limit).
+    A run *converged* by :func:`tpgen.verify.verdict.judge` on its C loop: θ inside its
+    band over the tail window, no limit cycle, the command not held at the limit (the
+    certificate is not checked: it is about the nominal plant, not the perturbed ones).
 
     Parameters
     ----------
@@ -491,6 +523,9 @@ def _sweep_result(ex: Execution, runs: int, duration: float, seed: int,
     dth, du = cat("dtheta"), cat("du_v")
     mism = cat("mismatches", dtype=np.int64)
     reasons = [r for c in ch for r in c.reasons]
+    counts: dict = {}
+    for v in (v for c in ch for v in c.verdicts):
+        counts[v] = counts.get(v, 0) + 1
     ok = ~np.isnan(dth)
     failures = [(i, r) for i, r in enumerate(reasons) if r is not None]
     n = len(reasons)
@@ -502,4 +537,4 @@ def _sweep_result(ex: Execution, runs: int, duration: float, seed: int,
                        factors=factors, final_theta=cat("final_theta"), failures=failures,
                        run_dtheta=dth, run_du_v=du, run_mismatches=mism, requested=runs,
                        interrupted=ex.interrupt is not None, backend=ex.backend,
-                       workers=ex.workers)
+                       workers=ex.workers, verdicts=dict(sorted(counts.items())))

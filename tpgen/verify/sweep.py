@@ -45,11 +45,11 @@ import numpy as np
 
 from ..codegen import bitexact
 from ..codegen.manifest import Module
-from ..control.simulate import loop_verdict
 from ..errors import InputError
 from ..util import publish_files
 from .build import CACHE_KEY, cache_dir, cached_module
 from .compiled import CompiledLoop
+from .verdict import judge
 
 __all__ = ["FRICTION_RANGE", "INERTIA_RANGE", "SweepSpec", "SweepChunk", "Execution",
            "perturbation", "run_chunk", "execute", "default_jobs", "chunk_bounds", "bundle_of",
@@ -122,7 +122,9 @@ class SweepChunk:
     mismatches : ndarray (n,), int64
         C output words that differ from the bit-exact model (0 where not checked).
     reasons : list of (str or None)
-        Why a run did not converge; None when it did.
+        Why a run did not converge (its verdict, ``LIMIT CYCLE (…)``, …); None when it did.
+    verdicts : list of str
+        Each run's verdict (:data:`tpgen.verify.verdict.VERDICTS`).
     """
 
     start: int
@@ -132,6 +134,7 @@ class SweepChunk:
     du_v: np.ndarray
     mismatches: np.ndarray
     reasons: list
+    verdicts: list = field(default_factory=list)
 
 
 @dataclass
@@ -166,8 +169,8 @@ def run_chunk(spec: SweepSpec, start: int, stop: int,
 
     Each run closes the loop twice on the same perturbed plant — the fixed-point C
     module and its double-precision host build — checks the C output words against
-    the bit-exact model and judges the C loop with
-    :func:`tpgen.control.simulate.loop_verdict`.
+    the bit-exact model and judges the C loop with :func:`tpgen.verify.verdict.judge`
+    (no certificate check: the certificate is about the nominal plant).
 
     Parameters
     ----------
@@ -185,7 +188,10 @@ def run_chunk(spec: SweepSpec, start: int, stop: int,
     du = np.full(n, np.nan)
     mism = np.zeros(n, dtype=np.int64)
     reasons: list = []
+    verdicts: list = []
     base = dict(spec.base)
+    ts = spec.t_end / max(spec.steps, 1)
+    lsb = [2.0 ** -s.frac_bits for s in plan.inputs[:3]]
     steps = spec.steps
     for k in range(n):
         kf, kj = factors[k] = perturbation(spec.seed, start + k)
@@ -202,12 +208,15 @@ def run_chunk(spec: SweepSpec, start: int, stop: int,
                      bitexact.run(plan, XW, np.zeros(len(XW), dtype=np.int64))[0])
             mism[k] = int(np.sum(ref_u != UW))
         finals[k] = X[k1, 0]
-        reason = loop_verdict(X[:k1 + 1], U[:k1], spec.x0, spec.u_max, spec.t_end).reason
+        v = judge(X[:k1 + 1], U[:k1], ts, u_max=spec.u_max, lsb=lsb,
+                  u_lsb=2.0 ** -plan.output.frac_bits)
+        reason = None if v.passed else v.detail
         if reason is None and k2 != steps:
             reason = f"host double loop: state not finite from sample {k2} of {steps}"
         reasons.append(reason)
+        verdicts.append(v.verdict)
     return SweepChunk(start=start, factors=factors, final_theta=finals, dtheta=dth,
-                      du_v=du, mismatches=mism, reasons=reasons)
+                      du_v=du, mismatches=mism, reasons=reasons, verdicts=verdicts)
 
 
 def default_jobs() -> int:

@@ -1,0 +1,535 @@
+"""Verify stage: the one verdict of a closed-loop run (SIL, the sweep's runs, PIL, HIL).
+
+C that agrees with its float reference proves nothing about a loop that does not settle,
+so every verification run is also judged on its own trajectory by :func:`judge`:
+
+``converged`` / ``tracked`` (pass)
+    The position error e = θ − θ_ref stays inside the band over the whole *tail window*,
+    no state oscillates there, the command is not held at the actuator limit, and (a
+    certified module) V decays at the certified rate.
+``limit cycle`` (fail)
+    A state oscillates in the tail window with an amplitude above its floor and does
+    not decay between the two halves of the window; amplitude per state and period.
+``inconclusive`` (fail)
+    The run is too short to decide: the error is outside the band but still shrinking
+    (or still moving), with no cycle; the duration that would decide, estimated from the
+    decay over the tail.
+``diverged`` (fail)
+    A state is not finite, or the error in the tail is no smaller than the initial one.
+``stuck`` / ``not tracked`` (fail)
+    The error is outside the band and no longer changes (settled at an offset), or the
+    command is held at the actuator limit over the whole tail and the error does not
+    shrink (the loop cannot move).
+``decay too slow`` (fail)
+    A certified module whose V = xᵀPx on the plant decays slower than 0.9 × the
+    certified rate (:func:`decay_check`).
+
+Definitions (the constants below):
+
+* tail window: the last :data:`TAIL_FRACTION` (20 %) of the samples, at least
+  :data:`TAIL_MIN_SAMPLES`; its two halves are compared;
+* band on e: ± max(:data:`BAND_REL` · scale, :data:`BAND_LSB` LSB of θ's input word),
+  scale = |θ0| (regulation) or the reference's size (tracking: the step, or the ramp's
+  travel), at least :data:`SCALE_MIN`;
+* oscillation floor of state j: :data:`OSC_FLOOR_LSB` LSB of its input word.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Sequence
+
+import numpy as np
+from numpy.typing import ArrayLike
+
+from ..codegen.manifest import Module
+from ..model.config import MAX_SAMPLES
+from ..model.servo import STATE_NAMES
+
+__all__ = ["Verdict", "judge", "judge_module_run", "decay_check", "limit_cycle", "VERDICTS",
+           "PASSING",
+           "TAIL_FRACTION", "TAIL_MIN_SAMPLES", "BAND_REL", "BAND_LSB", "OSC_FLOOR_LSB",
+           "MIN_TOGGLES", "SUSTAIN_RATIO", "DECAY_TOLERANCE", "SCALE_MIN",
+           "CERTIFIED_CASES"]
+
+TAIL_FRACTION = 0.2      # the tail window: the last 20 % of the run ...
+TAIL_MIN_SAMPLES = 200   # ... and at least this many samples
+BAND_REL = 0.01          # the band on e: 1 % of the scale ...
+BAND_LSB = 4             # ... and at least 4 LSB of theta's input word
+SCALE_MIN = 1e-3         # rad: the smallest scale (a run from theta0 = 0)
+OSC_FLOOR_LSB = 4        # an oscillation counts above 4 LSB of its state's input word
+MIN_TOGGLES = 3          # ... that crosses the middle of its range 3 times per half
+SUSTAIN_RATIO = 0.9      # ... and keeps 90 % of its amplitude from half to half
+DECAY_TOLERANCE = 0.9    # the measured decay must reach 0.9 x the certified rate
+#: every verdict, and the two that pass
+VERDICTS = ("converged", "tracked", "limit cycle", "inconclusive", "diverged", "stuck",
+            "not tracked", "decay too slow")
+PASSING = ("converged", "tracked")
+#: the cases a module's certificate speaks for: regulation to 0 and the step (the
+#: equilibrium is the origin of (e, ω, i[, z])); not the ramp, not the linear variant
+CERTIFIED_CASES = ("nm-tp", "step")
+_LABEL = {"theta": "theta", "omega": "omega", "current": "i"}
+_UNIT = {"theta": "rad", "omega": "rad/s", "current": "A"}
+
+
+@dataclass(frozen=True)
+class Verdict:
+    """The verdict of one closed-loop run (:func:`judge`).
+
+    Attributes
+    ----------
+    verdict : str
+        One of :data:`VERDICTS`.
+    reason : str or None
+        Why it does not pass (None when it passes).
+    band : float
+        Half-width of the band on e [rad].
+    tail_s, tail_samples : float, int
+        The tail window.
+    amplitude : dict or None
+        Limit cycle: half the peak-to-peak of each state in the tail's second half
+        (trend removed), by :data:`tpgen.model.servo.STATE_NAMES`.
+    period : float or None
+        Limit cycle: its period [s].
+    settling_time : float or None
+        The first time from which |e| stays inside the band [s] (None: never).
+    overshoot : float or None
+        The largest error on the far side of the target, as a fraction of the scale.
+    needs_duration : float or None
+        Inconclusive: the run length that would decide [s].
+    decay : dict or None
+        The certificate check (:func:`decay_check`), when it applied.
+    """
+
+    verdict: str
+    reason: str | None
+    tracking: bool
+    band: float
+    scale: float
+    tail_s: float
+    tail_samples: int
+    final_error: float
+    amplitude: dict | None = None
+    period: float | None = None
+    settling_time: float | None = None
+    overshoot: float | None = None
+    needs_duration: float | None = None
+    decay: dict | None = field(default=None)
+
+    @property
+    def passed(self) -> bool:
+        return self.verdict in PASSING
+
+    def __str__(self) -> str:
+        """``converged (band ±0.001 rad, tail 6 s)``, ``LIMIT CYCLE (theta ±…)``, …"""
+        v = self.verdict
+        if v in PASSING:
+            return (f"{v} (band +-{self.band:.3g} rad, tail {self.tail_s:.3g} s = "
+                    f"{self.tail_samples} samples)")
+        if v == "limit cycle":
+            amp = ", ".join(f"{_LABEL[k]} +-{a:.3g} {_UNIT[k]}"
+                            for k, a in self.amplitude.items())
+            return f"LIMIT CYCLE ({amp}, period {self.period:.3g} s)"
+        if v == "inconclusive":
+            d = _round_up(self.needs_duration)
+            return f"INCONCLUSIVE (needs about {d:g} s; run with --duration {d:g})"
+        return f"{v.upper()} ({self.reason})"
+
+    @property
+    def detail(self) -> str:
+        """:meth:`__str__`, with the reason of an inconclusive run after a colon."""
+        return f"{self}: {self.reason}" if self.verdict == "inconclusive" else str(self)
+
+    def summary(self) -> dict:
+        """The JSON fields of the verdict (the ``loop`` entry of a run's summary)."""
+        return {"verdict": self.verdict, "pass": self.passed, "text": str(self),
+                "reason": self.reason,
+                "band_rad": self.band, "scale_rad": self.scale, "tail_s": self.tail_s,
+                "tail_samples": self.tail_samples, "final_abs_error": self.final_error,
+                "amplitude": self.amplitude, "period_s": self.period,
+                "settling_time_s": self.settling_time, "overshoot": self.overshoot,
+                "needs_duration_s": (None if self.needs_duration is None else
+                                     _round_up(self.needs_duration)),
+                "decay": self.decay}
+
+
+def _round_up(v: float) -> float:
+    """v rounded up to two significant digits (a duration to suggest)."""
+    if not math.isfinite(v) or v <= 0:
+        return v
+    q = 10.0 ** (math.floor(math.log10(v)) - 1)
+    return math.ceil(v / q - 1e-9) * q
+
+
+def _tail_start(m: int) -> int:
+    """Index of the first sample of the tail window of m samples."""
+    n = max(math.ceil(TAIL_FRACTION * m), TAIL_MIN_SAMPLES)
+    return max(0, m - n)
+
+
+def _reversals(s: np.ndarray, h: float) -> tuple[np.ndarray, np.ndarray]:
+    """(indices, values) of the extrema where ``s`` reverses direction by more than
+    ``h`` (a zigzag with hysteresis h): a monotone signal, however curved or stepped,
+    has none."""
+    d = np.diff(s)
+    nz = np.flatnonzero(d)
+    if nz.size < 2:
+        return np.empty(0, dtype=int), np.empty(0)
+    sg = np.sign(d[nz])
+    turn = nz[1:][sg[1:] != sg[:-1]]            # local extrema (plateaus: their end)
+    cand = np.concatenate([[0], turn, [s.size - 1]])
+    v = s[cand]
+    idx, val = [], []
+    hi = lo = float(v[0])
+    k_hi = k_lo = 0
+    up = None                                   # the direction, once the swing exceeds h
+    for k in range(1, v.size):
+        x = float(v[k])
+        if up is None:
+            if x > hi:
+                hi, k_hi = x, k
+            if x < lo:
+                lo, k_lo = x, k
+            if hi - lo > h:
+                up = k_hi > k_lo
+                k_ext, v_ext = (k_hi, hi) if up else (k_lo, lo)
+        elif (x > v_ext) if up else (x < v_ext):
+            k_ext, v_ext = k, x
+        elif abs(x - v_ext) > h:
+            idx.append(cand[k_ext])
+            val.append(v_ext)
+            up, k_ext, v_ext = not up, k, x
+    return np.asarray(idx, dtype=int), np.asarray(val)
+
+
+def _half_oscillation(s: np.ndarray, t: np.ndarray, floor: float
+                      ) -> tuple[float, np.ndarray]:
+    """(amplitude, times of the reversals) of one half of a tail window: the
+    reversals of direction by more than max(floor, a quarter of the peak-to-peak);
+    amplitude = half the median swing between successive reversals (half the
+    peak-to-peak when the state does not reverse)."""
+    if s.size < 3:
+        return 0.0, np.empty(0)
+    ptp = float(s.max() - s.min())
+    k, v = _reversals(s, max(floor, 0.25 * ptp))
+    if k.size < 2:
+        return 0.5 * ptp, t[k]
+    return 0.5 * float(np.median(np.abs(np.diff(v)))), t[k]
+
+
+def limit_cycle(x: ArrayLike, t: ArrayLike, floors: Sequence[float]) -> dict | None:
+    """A sustained oscillation in a tail window, or None.
+
+    Parameters
+    ----------
+    x : array_like, shape (M, S)
+        The states over the tail window.
+    t : array_like, shape (M,)
+        Their times [s].
+    floors : sequence of float
+        Per state, the amplitude an oscillation must exceed.
+
+    Returns
+    -------
+    dict or None
+        ``{"amplitude": {state: a}, "period": T, "state": name}``: the amplitude of
+        every state in the second half, the period of the state that cycles clearest
+        (largest amplitude over its floor).
+
+    Notes
+    -----
+    State j cycles when in each half of the window it reverses direction at least
+    :data:`MIN_TOGGLES` times by more than max(floor, ¼ of its peak-to-peak there) (a
+    zigzag: a monotone drift, a curve or a staircase of quantised steps never
+    reverses), its amplitude a (half the median swing between reversals) in the second
+    half exceeds its floor, and a₂ ≥ :data:`SUSTAIN_RATIO` · a₁ (it does not decay).
+    The period is 2 (t_last − t_first)/(n − 1) over the n reversals of the second half.
+    """
+    x = np.asarray(x, dtype=float)
+    t = np.asarray(t, dtype=float)
+    h = x.shape[0] // 2
+    amps, best = {}, None
+    for j, name in enumerate(STATE_NAMES[:x.shape[1]]):
+        a1, c1 = _half_oscillation(x[:h, j], t[:h], floors[j])
+        a2, c2 = _half_oscillation(x[h:, j], t[h:], floors[j])
+        amps[name] = a2
+        if (len(c1) >= MIN_TOGGLES and len(c2) >= MIN_TOGGLES and a2 > floors[j]
+                and a2 >= SUSTAIN_RATIO * a1):
+            period = 2.0 * float(c2[-1] - c2[0]) / (len(c2) - 1)
+            score = a2 / max(floors[j], 1e-300)
+            if best is None or score > best[0]:
+                best = (score, period, name)
+    if best is None:
+        return None
+    return {"amplitude": amps, "period": best[1], "state": best[2]}
+
+
+def decay_check(x: ArrayLike, t: ArrayLike, certificate: dict | None,
+                lsb: Sequence[float], z: ArrayLike | None = None) -> dict | None:
+    """The measured decay of V = xᵀPx on a run against a module's certificate.
+
+    Parameters
+    ----------
+    x : array_like, shape (M, 3)
+        The run's states (e = θ − θ_ref, ω, i) at the samples.
+    t : array_like, shape (M,)
+        Their times [s], t[0] = 0.
+    certificate : dict or None
+        The manifest's ``certificate``: ``verdict``, ``decay_rate`` [1/s], ``P`` (on
+        (θ, ω, i), or (e, ω, i, z) with integral action) and ``floor`` (V level, may be
+        None).
+    lsb : sequence of float
+        The LSB of each state's input word (θ, ω, i[, z]).
+    z : array_like, shape (M,), optional
+        The integrator's value at the samples (a 4×4 P).
+
+    Returns
+    -------
+    dict or None
+        None when nothing is claimed (not certified, or no P); else
+        ``certified_rate``, ``required_rate`` (0.9 ×), ``measured_rate`` (None when no
+        sample is above the floor), ``at_s`` (where the minimum is), ``floor``,
+        ``samples`` (above the floor), ``ok`` and, when the check could not run,
+        ``skipped`` (why; ``ok`` is then True).
+
+    Notes
+    -----
+    .. math:: \\alpha_{meas} = \\min_{k \\ge 1,\\ V_k > V_f}
+              \\frac{-\\ln(V_k / V_0)}{2 t_k} \\ \\ge\\ 0.9\\,\\alpha
+
+    V_f = max(floor, λ_max(P) Σ_j (4 LSB_j)²): below a few LSB of every input word the
+    quantised loop cannot show a decay, whatever the certificate's own floor.
+    """
+    c = certificate if isinstance(certificate, dict) else {}
+    rate, P = c.get("decay_rate"), c.get("P")
+    if c.get("verdict") != "certified" or P is None or not rate:
+        return None
+    P = np.asarray(P, dtype=float)
+    X = np.asarray(x, dtype=float)
+    out = {"certified_rate": float(rate), "required_rate": DECAY_TOLERANCE * float(rate),
+           "measured_rate": None, "at_s": None, "floor": None, "samples": 0, "ok": True}
+    if P.shape[0] == X.shape[1] + 1 and z is not None:
+        X = np.column_stack([X, np.asarray(z, dtype=float)])
+    if P.shape != (X.shape[1], X.shape[1]) or len(lsb) < X.shape[1]:
+        out["skipped"] = f"P is {P.shape[0]}x{P.shape[1]}, the run has {X.shape[1]} states"
+        return out
+    t = np.asarray(t, dtype=float)
+    V = np.einsum("ki,ij,kj->k", X, P, X)
+    q = OSC_FLOOR_LSB * np.asarray(lsb[:X.shape[1]], dtype=float)
+    floor = max(float(c.get("floor") or 0.0),
+                float(np.linalg.eigvalsh(0.5 * (P + P.T))[-1] * np.dot(q, q)))
+    out["floor"] = floor
+    if not V[0] > floor:
+        out["skipped"] = f"V(x0) = {V[0]:.3g} is not above the floor {floor:.3g}"
+        return out
+    k = np.flatnonzero((V > floor) & (t > 0))
+    out["samples"] = int(k.size)
+    if k.size:
+        r = -np.log(V[k] / V[0]) / (2.0 * t[k])
+        j = int(np.argmin(r))
+        out.update(measured_rate=float(r[j]), at_s=float(t[k[j]]),
+                   ok=bool(r[j] >= out["required_rate"]))
+    return out
+
+
+def judge(x: ArrayLike, u: ArrayLike, sample_time: float, *, u_max: float,
+          lsb: Sequence[float], reference: ArrayLike | None = None,
+          scale: float | None = None, u_lsb: float = 0.0,
+          certificate: dict | None = None, z: ArrayLike | None = None,
+          max_duration: float | None = None) -> Verdict:
+    """Judge a sampled closed-loop run of the servo (see the module docstring).
+
+    Parameters
+    ----------
+    x : array_like, shape (M, 3)
+        States (θ [rad], ω [rad/s], i [A]) at t_k = k·Ts, k = 0 … M − 1 (the run ends
+        at the first non-finite state).
+    u : array_like, shape (N,)
+        The commands applied [V].
+    sample_time : float
+        Ts [s].
+    u_max : float
+        Actuator limit [V].
+    lsb : sequence of float
+        LSB of the input word of θ, ω, i (and z) [units of the state]: the floors.
+    reference : array_like, shape (M,), optional
+        θ_ref at the samples (a tracking run); None: regulation to θ = 0.
+    scale : float, optional
+        The size the band is relative to [rad]; default max(|e(0)|, |θ_ref(T)|,
+        :data:`SCALE_MIN`).
+    u_lsb : float
+        LSB of the command [V]: |u| within 1 LSB of u_max is at the limit.
+    certificate : dict, optional
+        A module's certificate (:func:`decay_check`); None: no decay check.
+    z : array_like, shape (M,), optional
+        The integrator's values (integral action), for a 4×4 P.
+    max_duration : float, optional
+        The longest run there may be [s] (an inconclusive verdict says when it needs more).
+
+    Returns
+    -------
+    Verdict
+    """
+    x = np.asarray(x, dtype=float).reshape(-1, 3)
+    u = np.asarray(u, dtype=float).ravel()
+    m = x.shape[0]
+    if m == 0 or not sample_time > 0:
+        raise ValueError("judge: an empty run")
+    t = np.arange(m) * float(sample_time)
+    tracking = reference is not None
+    r = np.zeros(m) if reference is None else np.asarray(reference, dtype=float).ravel()[:m]
+    e = x[:, 0] - r
+    if scale is None:
+        scale = max(abs(float(e[0])), abs(float(r[-1])), SCALE_MIN)
+    band = max(BAND_REL * scale, BAND_LSB * float(lsb[0]))
+    i0 = _tail_start(m)
+    base = dict(tracking=tracking, band=band, scale=float(scale),
+                tail_s=(m - i0) * float(sample_time), tail_samples=m - i0,
+                final_error=float(abs(e[-1])) if np.isfinite(e[-1]) else float("nan"))
+    bad = ~np.all(np.isfinite(x), axis=1)
+    if bad.any():
+        return Verdict("diverged", f"state not finite from sample {int(np.argmax(bad))} "
+                       f"of {m - 1}", **base)
+    if not np.all(np.isfinite(u)):
+        return Verdict("diverged", f"u not finite from sample "
+                       f"{int(np.argmax(~np.isfinite(u)))}", **base)
+    base.update(settling_time=_settling(e, t, band), overshoot=_overshoot(e, band, scale))
+    a1, a2 = _halves(np.abs(e[i0:]))
+    if a2 > scale and a2 >= a1:          # beyond the start, and not shrinking
+        what = "|theta - theta_ref|" if tracking else "|theta|"
+        return Verdict("diverged", f"{what} = {a2:.3g} rad in the tail, not below "
+                       f"{scale:.3g} rad (the " + ("reference's size)" if tracking else
+                                                  "offset at the start)"), **base)
+    xe = np.column_stack([e, x[:, 1:]])
+    lc = limit_cycle(xe[i0:], t[i0:], [OSC_FLOOR_LSB * float(v) for v in lsb[:3]])
+    if lc is not None:
+        a = lc["amplitude"]
+        return Verdict("limit cycle", f"a sustained oscillation in the tail: "
+                       + ", ".join(f"{_LABEL[k]} +-{v:.3g} {_UNIT[k]}" for k, v in a.items())
+                       + f", period {lc['period']:.3g} s", amplitude=a,
+                       period=lc["period"], **base)
+    base["decay"] = None if certificate is None else decay_check(xe, t, certificate, lsb, z)
+    return _settled(e, u, t, i0, u_max, u_lsb, BAND_LSB * float(lsb[0]), max_duration,
+                    base)
+
+
+def _settled(e: np.ndarray, u: np.ndarray, t: np.ndarray, i0: int, u_max: float,
+             u_lsb: float, still: float, max_duration: float | None,
+             base: dict) -> Verdict:
+    """The verdict of a run without a limit cycle: in the band, or why not. ``still``:
+    the change of the error's maximum between the tail's halves below which it is
+    steady [rad]."""
+    band, tracking = base["band"], base["tracking"]
+    ae = np.abs(e)
+    tail = ae[i0:]
+    a1, a2 = _halves(tail)
+    ut = u[min(i0, max(u.size - 1, 0)):]
+    held = bool(ut.size) and bool(np.all(np.abs(ut) >= u_max - max(u_lsb * 1.01,
+                                                                   1e-9 * u_max)))
+    decay = base.get("decay")
+    slow = decay is not None and not decay["ok"]
+    what = "|theta - theta_ref|" if tracking else "|theta|"
+    if slow:
+        return Verdict("decay too slow", f"V decays at {decay['measured_rate']:.3g} 1/s "
+                       f"(at t = {decay['at_s']:.3g} s), below 0.9 x the certified "
+                       f"{decay['certified_rate']:.3g} 1/s = {decay['required_rate']:.3g} "
+                       "1/s", **base)
+    T = float(t[-1])
+    h_s = _half_span(t, i0)
+    crawl = (a2 - base["band"]) * h_s / (a1 - a2) if a1 > a2 else math.inf
+    if held and crawl > (max_duration or 100.0 * T):
+        return Verdict("stuck", f"u held at the limit (+-{u_max:g} V) over the tail and "
+                       f"{what} = {a2:.3g} rad does not shrink (band +-{band:.3g} rad)",
+                       **base)
+    if float(tail.max()) <= band:
+        return Verdict("tracked" if tracking else "converged", None, **base)
+    if abs(a2 - a1) <= still:
+        return Verdict("not tracked" if tracking else "stuck",
+                       f"{what} = {a2:.3g} rad over the tail, steady outside the band "
+                       f"+-{band:.3g} rad", **base)
+    need, how = _needs(ae, t, i0, a1, a2, band)
+    reason = f"{what} = {a2:.3g} rad outside the band +-{band:.3g} rad, {how}"
+    if max_duration is not None and _round_up(need) > max_duration:
+        reason += f"; longer than a run may be ({max_duration:g} s)"
+    return Verdict("inconclusive", reason, needs_duration=need, **base)
+
+
+def _halves(tail: np.ndarray) -> tuple[float, float]:
+    """The maxima of |e| over the two halves of the tail window."""
+    h = max(1, tail.size // 2)
+    return float(tail[:h].max()), float(tail[h:].max() if tail.size > h else tail[-1])
+
+
+def _half_span(t: np.ndarray, i0: int) -> float:
+    """The time between the starts of the tail window's two halves [s]."""
+    return float(t[i0 + max(1, (t.size - i0) // 2)] - t[i0]) if t.size - i0 > 1 else 0.0
+
+
+def _needs(ae: np.ndarray, t: np.ndarray, i0: int, a1: float, a2: float,
+           band: float) -> tuple[float, str]:
+    """(duration that would decide [s], how the error moves) of an inconclusive run.
+
+    Notes
+    -----
+    With the error shrinking from a₁ to a₂ (the maxima of |e| over the tail's halves,
+    h apart) at λ = ln(a₁/a₂)/h, it enters the band at t_b = T + ln(a₂/band)/λ; the run
+    that decides has its tail window inside the band: D = t_b / (1 − 0.2). An error
+    still growing in the tail (a transient) is extrapolated from the peak of |e| over
+    the run instead; with no decay at all yet, D = 4 T.
+    """
+    T = float(t[-1])
+    h = _half_span(t, i0)
+    if a2 < a1 and h > 0:
+        lam = math.log(a1 / a2) / h
+        how = f"shrinking at {lam:.3g} 1/s"
+    else:
+        k = int(np.argmax(ae))
+        lam = math.log(ae[k] / a2) / (T - float(t[k])) if ae[k] > a2 and t[k] < T else 0.0
+        how = "still moving" + (f" (down from its peak at {lam:.3g} 1/s)" if lam else "")
+    t_band = T + math.log(a2 / band) / lam if lam > 0 else 3.2 * T
+    return max(t_band / (1.0 - TAIL_FRACTION), 1.25 * T), how
+
+
+def _settling(e: np.ndarray, t: np.ndarray, band: float) -> float | None:
+    """The first time from which |e| stays inside the band (None: not by the end)."""
+    out = np.flatnonzero(np.abs(e) > band)
+    if out.size == 0:
+        return 0.0
+    k = int(out[-1]) + 1
+    return float(t[k]) if k < t.size else None
+
+
+def _overshoot(e: np.ndarray, band: float, scale: float) -> float:
+    """The largest error beyond the target, on the other side of the first error
+    outside the band, as a fraction of ``scale`` (0: none)."""
+    out = np.flatnonzero(np.abs(e) > band)
+    if out.size == 0:
+        return 0.0
+    d = math.copysign(1.0, float(e[out[0]]))
+    return max(0.0, float(np.max(-d * e))) / scale
+
+
+def judge_module_run(module: Module, case: str, x: ArrayLike, u: ArrayLike, u_max: float,
+                     *, reference: ArrayLike | None = None, scale: float | None = None,
+                     z: ArrayLike | None = None) -> Verdict:
+    """:func:`judge` for a run of an emitted module (SIL, PIL, HIL): the floors from
+    its input and output words, its sample time, and its certificate for the cases
+    of :data:`CERTIFIED_CASES`.
+
+    Parameters
+    ----------
+    module : Module
+        The module that ran (the linear variant for nm-lf / lm-lf: no certificate).
+    case : str
+    x, u, reference, scale, z
+        As :func:`judge`; ``z`` the integrator's value at each sample [rad s].
+    u_max : float
+        Actuator limit [V].
+    """
+    lsb = [2.0 ** -s.frac_bits for s in module.inputs]
+    ts = module.sample_time_s
+    cert = module.raw.get("certificate") if case in CERTIFIED_CASES else None
+    return judge(x, u, ts, u_max=u_max, lsb=lsb[:3] + lsb[-1:] if len(lsb) > 3 else lsb,
+                 reference=reference, scale=scale, u_lsb=2.0 ** -module.output.frac_bits,
+                 certificate=cert, z=z, max_duration=MAX_SAMPLES * ts)
