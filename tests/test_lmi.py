@@ -53,7 +53,8 @@ def test_pendulum_decay_rate_design_is_verified_independently():
         assert np.linalg.eigvalsh(H.T @ P + P @ H + 2 * alpha * P).max() < 0
     Hp = A[0] - B[0] @ K[1] + A[1] - B[1] @ K[0]
     assert np.linalg.eigvalsh(Hp.T @ P + P @ Hp + 4 * alpha * P).max() <= 1e-12 * np.abs(P).max()
-    assert res.margins["decay_vertex"] >= lmi.MARGIN * res.time_scale
+    assert res.margins["decay_vertex"] >= lmi.DESIGN_MARGIN * res.time_scale
+    assert res.margins["decay_pairs"] >= lmi.DESIGN_MARGIN * res.time_scale
 
 
 def test_decay_rate_beyond_reach_is_infeasible():
@@ -147,3 +148,72 @@ def test_missing_solver_names_the_extra(monkeypatch):
     with pytest.raises(lmi.SolverMissing) as e:
         lmi.lmi_design(PENDULUM, lmi.LMISpec())
     assert "tpgen[lmi]" in str(e.value)
+
+
+def test_decay_rate_zero_chooses_the_slowest_open_loop_mode():
+    # the gentlest α = 0 design barely stabilises (a pole near 0); decay rate 0 instead
+    # designs for the slowest open-loop mode |λ| = √14.4706 = 3.804 1/s of vertex 2
+    res = lmi.lmi_design(PENDULUM, lmi.LMISpec())
+    assert res.decay_rate == pytest.approx(np.sqrt(14.4706), rel=1e-9)
+    assert "slowest open-loop mode" in res.info["decay_rate_rule"]
+    A, B = lmi.flat_vertices(PENDULUM)
+    for r in range(2):
+        for s in range(2):
+            assert np.linalg.eigvals(A[r] - B[r] @ res.gains[s]).real.max() < -res.decay_rate
+
+
+def test_decay_rate_zero_under_a_tight_bound_takes_half_the_reachable_rate():
+    spec = lmi.LMISpec(input_bound=1000.0, initial_radius=0.1)
+    best, _ = lmi.max_decay_rate(PENDULUM, spec)
+    assert best < 2 * np.sqrt(14.4706)               # the bound, not the mode, limits α
+    res = lmi.lmi_design(PENDULUM, spec)
+    assert res.decay_rate == pytest.approx(0.5 * best, rel=2e-2)
+    assert res.margins["input_bound"] >= 0
+
+
+class FakePanic(BaseException):
+    """Like pyo3's PanicException (Clarabel's Rust panics): not an Exception."""
+
+
+def _failing_solve(monkeypatch, every=1):
+    """Make cvxpy's solve raise FakePanic on every ``every``-th call."""
+    import cvxpy
+    real = cvxpy.Problem.solve
+    calls = {"n": 0}
+
+    def solve(self, *a, **kw):
+        calls["n"] += 1
+        if calls["n"] % every == 0:
+            raise FakePanic("thread panicked at 'index out of bounds'")
+        return real(self, *a, **kw)
+    monkeypatch.setattr(cvxpy.Problem, "solve", solve)
+    return calls
+
+
+def test_a_solver_panic_is_a_design_error_naming_the_method(monkeypatch):
+    cp = lmi.require_solver()
+    _failing_solve(monkeypatch)
+    X = cp.Variable((2, 2), symmetric=True)
+    assert lmi.run_solver(cp, cp.Problem(cp.Minimize(cp.trace(X)), [X >> np.eye(2)])) is False
+    with pytest.raises(DesignError) as e:
+        lmi.lmi_design(PENDULUM, lmi.LMISpec(decay_rate=1.0))
+    assert e.value.key == "control.method"
+    assert "\n" not in str(e.value)
+    assert lmi.max_decay_rate(PENDULUM, lmi.LMISpec()) == (None, False)
+
+
+def test_a_flaky_solver_does_not_shorten_the_bisection(monkeypatch):
+    spec = lmi.LMISpec(input_bound=1000.0, initial_radius=0.1)
+    clean, _ = lmi.max_decay_rate(PENDULUM, spec)
+    calls = _failing_solve(monkeypatch, every=2)        # every second solve panics
+    flaky, capped = lmi.max_decay_rate(PENDULUM, spec)
+    assert calls["n"] > 10 and not capped
+    assert flaky == pytest.approx(clean, rel=2e-3)
+
+
+def test_cli_prints_one_line_and_exits_2_on_a_solver_panic(monkeypatch, capsys):
+    from tpgen.cli import main
+    _failing_solve(monkeypatch)
+    assert main(["design", "--method", "lmi"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("tpgen: error: control.method")
