@@ -76,9 +76,9 @@ def test_bit_exact_sequence_integrates_only_while_unsaturated(iplan):
     x[:, 0] = 2 ** 30 - 1
     U, Z = bitexact.run(iplan, x, np.zeros(n, dtype=np.int64), z0=12345)
     assert np.all(np.abs(U) == iplan.output.sat_q) and np.all(Z == 12345)
-    # the error is formed in int64 and saturated: x − r never wraps
+    # x and r saturate to 31 bits, then e = x − r in its own 32-bit word: never clips
     e = bitexact.error_words(iplan, [2 ** 31 - 1, -2 ** 31], [-2 ** 31, 2 ** 31 - 1])
-    assert e.tolist() == [2 ** 30 - 1, -2 ** 30]
+    assert e.tolist() == [2 ** 31 - 1, -(2 ** 31 - 1)]
 
 
 # -- the generated C ----------------------------------------------------------------------
@@ -117,7 +117,8 @@ def test_bumpless_transfer(imodule):
         assert tr.z() == bitexact.bumpless(plan, x, r, u)
         got = tr.step(x, (r,))
         if abs(tr.z()) < 2 ** 30 - 1:           # within the integrator's range
-            assert abs(got - u) <= 16, (x, r, u, got)   # to the integrator's resolution
+            U = plan.output.sat_q                # exact, the command clamped to ±U
+            assert got == min(max(u, -U), U), (x, r, u, got)
 
 
 @pytest.mark.parametrize("cc", ["gcc", "clang", "arm-none-eabi-gcc"])

@@ -17,7 +17,8 @@ from .plan import FixedPointPlan, WeightTable
 
 __all__ = ["scalar_quantizer", "saturate_inputs", "lut_weights", "table_cells",
            "table_weights", "vertex_weights", "blended_gains", "step", "step_unsaturated",
-           "quantize_state", "error_words", "integrate", "run", "bumpless", "BUMPLESS_PROBE"]
+           "quantize_state", "error_words", "integrate", "run", "bumpless",
+           "law_accumulator"]
 
 
 def to_words(v: ArrayLike, frac_bits: int | ArrayLike) -> np.ndarray:
@@ -47,10 +48,11 @@ def scalar_quantizer(plan: FixedPointPlan) -> Callable[[Sequence[float]], tuple[
 
 
 def saturate_inputs(plan: FixedPointPlan, X: ArrayLike) -> np.ndarray:
-    """Saturate input words to their word range (±2^30 LSB)."""
+    """Saturate the law's input words to their word range (±2^30 LSB; with integral
+    action the error e to its own ±(2^31 − 1), a range it never leaves)."""
     X = np.asarray(X, dtype=np.int64)
-    lo = np.array([i.sat_min for i in plan.inputs], dtype=np.int64)
-    hi = np.array([i.sat_max for i in plan.inputs], dtype=np.int64)
+    lo = np.array([i.sat_min for i in plan.law_inputs], dtype=np.int64)
+    hi = np.array([i.sat_max for i in plan.law_inputs], dtype=np.int64)
     return np.minimum(np.maximum(X, lo), hi)
 
 
@@ -151,21 +153,30 @@ def step(plan: FixedPointPlan, X: ArrayLike) -> np.ndarray:
 
 
 def step_unsaturated(plan: FixedPointPlan, X: ArrayLike) -> np.ndarray:
-    """The output words before the saturation: acc = Σ_j K_j x_j (int64),
-    ``(acc + RND32) >> 32`` (the C code: hi word + bit 31 of the low word)."""
+    """The output words before the saturation: ``(acc + RND32) >> 32`` of the
+    accumulator (:func:`law_accumulator`; the C code: hi word + bit 31 of the low
+    word)."""
+    return (law_accumulator(plan, X) + plan.rnd32) >> 32
+
+
+def law_accumulator(plan: FixedPointPlan, X: ArrayLike) -> np.ndarray:
+    """The law's accumulator acc = Σ_j K_j x_j (int64, Q(F)) at the law's input words
+    X (M, nx), saturated first (``<name>_law`` of an integral module returns it)."""
     X = saturate_inputs(plan, np.atleast_2d(X))
     K = blended_gains(plan, X)
     acc = np.zeros(len(X), dtype=np.int64)
     for j in plan.law_terms:
         acc = acc + K[:, j] * X[:, j]
-    return (acc + plan.rnd32) >> 32
+    return acc
 
 
 def error_words(plan: FixedPointPlan, x: ArrayLike, r: ArrayLike) -> np.ndarray:
-    """The tracking error e = sat31(x − r) of integral action (int64 difference)."""
-    d = np.asarray(x, dtype=np.int64) - np.asarray(r, dtype=np.int64)
+    """The tracking error of integral action, e = sat31(x) − sat31(r): the state and
+    reference words saturated to the state's 31-bit range, then subtracted (exact in
+    int32: e in [−(2^31 − 1), 2^31 − 1], the error's own format, never clipped)."""
     i = plan.inputs[plan.integral.error_of]
-    return np.clip(d, i.sat_min, i.sat_max)
+    x = np.clip(np.asarray(x, dtype=np.int64), i.sat_min, i.sat_max)
+    return x - np.clip(np.asarray(r, dtype=np.int64), i.sat_min, i.sat_max)
 
 
 def integrate(plan: FixedPointPlan, z: ArrayLike, e: ArrayLike,
@@ -180,24 +191,48 @@ def integrate(plan: FixedPointPlan, z: ArrayLike, e: ArrayLike,
                     np.clip(z + dz, zi.sat_min, zi.sat_max))
 
 
-BUMPLESS_PROBE = 1 << 24      # the z at which <name>_bumpless measures the law's slope
-
-
 def bumpless(plan: FixedPointPlan, x: Sequence[int], r: int, u: int) -> int:
-    """The integrator ``<name>_bumpless`` sets so that the next step at (x, r) gives u:
-    z = ((u − u0) · 2^24) / (u(2^24) − u0), truncated toward zero as C divides, then
-    saturated; u0 = the law's output at z = 0."""
-    j = plan.integral.error_of
+    """The integrator ``<name>_bumpless`` sets so that the next step at (x, r) gives u.
+
+    The law's accumulator is affine in z: acc(z) = acc0 + K_z z, with acc0 = acc(0) and
+    the blended gain K_z = acc(1) − acc0 (|K_z| ≤ 2^31 − 1, :func:`tpgen.codegen.
+    fixedpoint.prove`). With u clamped to ±U, h = hi(acc0) (floor) and l = acc0 − h·2^32:
+
+    * |u − h| > bump_limit: z = the end of z's range toward sign((u − h) K_z);
+    * else n = (u − h)·2^32 + (bump_center − l) (= u·2^32 + bump_center − acc0) and
+      z = sign(n K_z) · ⌊(|n| + ⌊|K_z|/2⌋) / |K_z|⌋ (n / K_z rounded half away from 0),
+      saturated to z's range;
+    * K_z = 0 (u does not depend on z): z = 0.
+
+    Notes
+    -----
+    Guarantee: when the rounded z lies in z's range, the next step gives u exactly (0
+    LSB) for every |u| ≤ U. Proof: |n − K_z z| ≤ |K_z|/2 < 2^30, so acc(z) + RND32 =
+    u·2^32 + 2^31 − (n − K_z z) lies in (u·2^32 + 2^30, u·2^32 + 3·2^30), whose high word is
+    u, and |u| ≤ U leaves it unsaturated. When |u − h| > 2^30, |n| ≥ 2^62 > 2^31 |K_z|
+    (since |bump_center − l| < 2^32), so the quotient is outside z's range and the
+    shortcut gives the same z as the division. Otherwise z is saturated, and as acc is
+    monotone in z no word of z's range gives a closer command.
+    """
+    g = plan.integral
+    j = g.error_of
     row = [int(v) for v in x]
     row[j] = int(error_words(plan, [x[j]], [r])[0])
-    u0 = int(step_unsaturated(plan, [row + [0]])[0])
-    d = int(step_unsaturated(plan, [row + [BUMPLESS_PROBE]])[0]) - u0
-    if d == 0:
-        return 0
-    num = (int(u) - u0) * BUMPLESS_PROBE
-    q = abs(num) // abs(d)
-    z = q if (num >= 0) == (d > 0) else -q
+    acc0 = int(law_accumulator(plan, [row + [0]])[0])
+    kz = int(law_accumulator(plan, [row + [1]])[0]) - acc0
     zi = plan.inputs[-1]
+    if kz == 0:
+        return 0
+    U = plan.output.sat_q
+    uc = min(max(int(u), -U), U)
+    h = acc0 >> 32
+    dh = uc - h
+    if abs(dh) > g.bump_limit:
+        return zi.sat_max if (dh > 0) == (kz > 0) else zi.sat_min
+    n = dh * (1 << 32) + (g.bump_center - (acc0 - h * (1 << 32)))
+    m = abs(kz)
+    q = (abs(n) + m // 2) // m
+    z = q if (n >= 0) == (kz > 0) else -q
     return min(max(z, zi.sat_min), zi.sat_max)
 
 

@@ -26,6 +26,15 @@ low word to the high word) and 0 for ``"floor"``. The interval proof (:func:`pro
 bounds every partial sum of step 1 inside int32 and the accumulator inside int64 over
 every input word, so no intermediate can overflow for *any* int32 input.
 
+Integral action (:class:`tpgen.codegen.plan.IntegralFormat`): the law's inputs are
+(e, ω, i, z) with e = sat31(θ) − sat31(θ_ref) in its own format — θ's fractional bits in
+a full int32 word, ±(2^31 − 1) LSB, which holds the difference of every two θ words —
+so e never clips, and the proof and ``du_bound`` run over e's word
+(:attr:`tpgen.codegen.plan.FixedPointPlan.law_inputs`; x[] and r[] keep θ's format).
+``<name>_bumpless`` solves acc0 + K_z z = u · 2^32 + (2^31 − RND32) for z, rounded:
+the next step gives u exactly wherever that z is in z's range
+(:func:`tpgen.codegen.bitexact.bumpless` has the interval argument).
+
 The weight table (:mod:`tpgen.codegen.lut` chooses the layout against the budget
 ``weight_tol``; :class:`tpgen.codegen.plan.WeightTable` gives the lookup) is addressed
 by a count of leading zeros: no segment choice, no search, one multiply for the
@@ -238,8 +247,15 @@ def plan_controller(name: str, model: TPModel, K: ArrayLike, *, sched: Sequence[
                               f"{MAX_WEIGHT_TOL:g}], got {weight_tol!r}")
     inputs = _input_formats(signals, key)
     rnd32 = 1 << 31 if rounding == "nearest" else 0
-    integral = (None if integral_of is None else
-                _integral_format(inputs, integral_of, sample_time, rounding, key))
+    law_in = inputs
+    integral = None
+    if integral_of is not None:
+        if integral_of in sched:
+            raise FixedPointError(f"{key}.{inputs[integral_of].name}", "the state whose "
+                                  "error is integrated cannot schedule the weights (the "
+                                  "law sees the error, not the state)")
+        integral = _integral_format(inputs, integral_of, sample_time, rnd32, key)
+        law_in = inputs[:integral_of] + (integral.error,) + inputs[integral_of + 1:]
     fields = dict(name=name, nx=nx, n_vertices=R, sched=tuple(int(j) for j in sched),
                   dims=dims, rounding=rounding, overflow=overflow,
                   sample_time=float(sample_time), inputs=inputs, rnd32=rnd32,
@@ -252,11 +268,11 @@ def plan_controller(name: str, model: TPModel, K: ArrayLike, *, sched: Sequence[
     cand, _ = _accumulator_format(K, inputs, u_max, rnd32, key, dict(
         fields, luts=tuple(WeightTable(suffix="") for _ in sched)))
     _check_gain_bits(K, inputs, cand.acc_frac, key,
-                     _binding(K, inputs, u_max, rnd32, cand.acc_frac + 1), signals)
+                     _binding(K, law_in, u_max, rnd32, cand.acc_frac + 1), signals)
     luts = _weight_tables(model, inputs, sched, dims, rnd32, float(weight_tol), key)
     cand, bounds = _accumulator_format(K, inputs, u_max, rnd32, key, dict(fields, luts=luts))
     _check_gain_bits(K, inputs, cand.acc_frac, key,
-                     _binding(K, inputs, u_max, rnd32, cand.acc_frac + 1), signals)
+                     _binding(K, law_in, u_max, rnd32, cand.acc_frac + 1), signals)
     plan = _constant_block(dataclasses.replace(cand, bounds=bounds))
     return dataclasses.replace(plan, du_bound=_du_bound(plan, K, model))
 
@@ -279,10 +295,24 @@ def _input_formats(signals: Sequence[dict], key: str) -> tuple[InputFormat, ...]
 
 
 def _integral_format(inputs: Sequence[InputFormat], error_of: int, sample_time: float,
-                     rounding: str, key: str) -> IntegralFormat:
-    """z += Ts·e as one multiply and one rounding shift: dz_mul · 2^−s = Ts · 2^(f_z − f_e)
-    with dz_mul in [2^30, 2^31)."""
-    scale = sample_time * 2.0 ** (inputs[-1].frac_bits - inputs[error_of].frac_bits)
+                     rnd32: int, key: str) -> IntegralFormat:
+    """The tracking error's format and the integrator's update.
+
+    e = sat31(x) − sat31(r) keeps the state's fractional bits in a 32-bit word: both
+    words lie in [−2^30, 2^30 − 1], so e in [−(2^31 − 1), 2^31 − 1] exactly (it never
+    clips, whatever the words). z += Ts·e as one multiply and one rounding shift:
+    dz_mul · 2^−s = Ts · 2^(f_z − f_e) with dz_mul in [2^30, 2^31). The bumpless
+    transfer's constants: the accumulator target's offset 2^31 − RND32 and the limit
+    2^30 on |u − hi(acc0)| (:class:`tpgen.codegen.plan.IntegralFormat`)."""
+    x = inputs[error_of]
+    lsb = 2.0 ** -x.frac_bits
+    e_max = (x.sat_max - x.sat_min)                  # 2^31 − 1
+    error = InputFormat(name=f"{x.name}_error", unit=x.unit, frac_bits=x.frac_bits,
+                        word_bits=32, min=-e_max * lsb, max=e_max * lsb,
+                        declared_min=x.declared_min - x.declared_max,
+                        declared_max=x.declared_max - x.declared_min,
+                        sat_min=-e_max, sat_max=e_max)
+    scale = sample_time * 2.0 ** (inputs[-1].frac_bits - x.frac_bits)
     s = 30 - math.floor(math.log2(scale))
     while round(scale * 2.0 ** s) >= 2 ** 31:
         s -= 1
@@ -290,14 +320,15 @@ def _integral_format(inputs: Sequence[InputFormat], error_of: int, sample_time: 
         s += 1
     if s > 62:
         raise FixedPointError(f"{key}.{inputs[-1].name}", f"range too wide: a sample of "
-                              f"the largest {inputs[error_of].name} error moves the "
+                              f"the largest {x.name} error moves the "
                               "integrator by less than one LSB")
     if s < 1:
         raise FixedPointError(f"{key}.{inputs[-1].name}", f"range too narrow: one LSB of "
-                              f"the {inputs[error_of].name} error moves the integrator by "
+                              f"the {x.name} error moves the integrator by "
                               "more than 2^30 LSB per sample")
     return IntegralFormat(error_of=error_of, dz_mul=int(round(scale * 2.0 ** s)), dz_shift=s,
-                          dz_rnd=(1 << (s - 1)) if rounding == "nearest" else 0)
+                          dz_rnd=(1 << (s - 1)) if rnd32 else 0, error=error,
+                          bump_center=(1 << 31) - rnd32, bump_limit=1 << 30)
 
 
 def _weight_tables(model: TPModel, inputs: Sequence[InputFormat], sched: Sequence[int],
@@ -664,7 +695,8 @@ def _cell_index(p: int, m: int) -> int:
 
 
 def prove(plan: FixedPointPlan) -> Bounds:
-    """Interval bounds of every intermediate over all saturated input words.
+    """Interval bounds of every intermediate over all saturated words of the law's
+    inputs (``plan.law_inputs``: with integral action the error's own 32-bit word).
 
     Checked: the table inputs d = x − center_q and positions p (1 ≤ p < 2^31, cells
     inside the table), the weights and the implicit last one (int32), the vertex
@@ -673,7 +705,7 @@ def prove(plan: FixedPointPlan) -> Bounds:
     Returns the bounds (absolute values, in LSB). Raises OverflowError when one
     would leave its container.
     """
-    X = tuple(max(-i.sat_min, i.sat_max) for i in plan.inputs)
+    X = tuple(max(-i.sat_min, i.sat_max) for i in plan.law_inputs)
     one = 1 << WEIGHT_FRAC
     positions, wmax, steps, wbounds = [], [], [], []
     for n, (lut, j) in enumerate(zip(plan.luts, plan.sched)):
@@ -683,7 +715,7 @@ def prove(plan: FixedPointPlan) -> Bounds:
             steps.append(0)
             wbounds.append([one] * plan.dims[n])
             continue
-        inp = plan.inputs[j]
+        inp = plan.law_inputs[j]
         c = lut.center_q
         if not (I32_MIN <= inp.sat_min - c and inp.sat_max - c <= I32_MAX):
             raise OverflowError("table input")
@@ -824,21 +856,30 @@ def _constant_block(plan: FixedPointPlan) -> FixedPointPlan:
 def _du_bound(plan: FixedPointPlan, K: np.ndarray, model: TPModel) -> float:
     """Guaranteed |u_C − u_float| over the saturated input words [V].
 
-    Sum of: input quantisation (½ LSB each, the caller rounds), gain quantisation, the
+    Sum of: input quantisation (½ LSB each, the caller rounds; twice for the tracking
+    error of integral action, e = x − r of two rounded words), gain quantisation, the
     roundings of the blend (one per hi(w_r E_rj)) and of u, and the table's weight error
     times |E_r x|: with one parameter bounded between every two neighbouring knots
     (where both the table and the TP weights are linear up to ``rounding_slack``) by
     the larger error of the two ends times the larger |E_r x|.
+
+    Over the law's inputs (:attr:`tpgen.codegen.plan.FixedPointPlan.law_inputs`): with
+    integral action the error's own word, ±(2^31 − 1) LSB, which holds x − r for every
+    pair of state and reference words, so e never clips and the bound holds for every
+    (θ, θ_ref) pair in θ's word range.
     """
-    X = [max(-i.min, i.max) for i in plan.inputs]
-    fx = [i.frac_bits for i in plan.inputs]
+    law_in = plan.law_inputs
+    X = [max(-i.min, i.max) for i in law_in]
+    fx = [i.frac_bits for i in law_in]
+    n_round = [2 if plan.integral is not None and j == plan.integral.error_of else 1
+               for j in range(plan.nx)]
     R = plan.n_vertices
     KR = K[-1]
     Dr = K[:-1] - KR
     step = 1.0 if plan.rounding == "floor" else 0.5
     Kabs = np.max(np.abs(K), axis=0)
     wtop = max(plan.bounds.weights) / 2.0 ** WEIGHT_FRAC if plan.bounds else 1.0
-    t_in = sum(Kabs[j] * step * 2.0 ** -fx[j] for j in range(plan.nx))
+    t_in = sum(Kabs[j] * n_round[j] * step * 2.0 ** -fx[j] for j in range(plan.nx))
     t_g = sum(abs(plan.G[j] * 2.0 ** -(plan.gain_frac[j]) + KR[j]) * X[j]
               for j in range(plan.nx))
     t_e = wtop * sum(abs(plan.E[r][j] * 2.0 ** -(plan.diff_frac[j]) + Dr[r, j]) * X[j]
@@ -850,7 +891,7 @@ def _du_bound(plan: FixedPointPlan, K: np.ndarray, model: TPModel) -> float:
     n_dims = len(plan.sched)
     if R > 1 and n_dims == 1:
         lut, j = plan.luts[0], plan.sched[0]
-        inp = plan.inputs[j]
+        inp = law_in[j]
         lsb = 2.0 ** -inp.frac_bits
         a = np.concatenate([lut.row_start, np.asarray(lut.row_end) + 1]) * lsb
         cell_ends = (np.concatenate([lut.center + a, lut.center - a]) if lut.folded else

@@ -173,19 +173,39 @@ class Bounds:
 @dataclass(frozen=True)
 class IntegralFormat:
     """The integrator of the tracking error of measured state ``error_of`` (integral
-    action). The law's last input is the integrator z; per sample, with
-    e = sat31(x[error_of] − r) (int64 difference, in the state's format),
+    action). The law's last input is the integrator z; its input ``error_of`` is the
+    error e, in its own format ``error``. Per sample,
 
+        e = sat31(x[error_of]) − sat31(r)                        (``error``: int32, exact)
         z ← sat31(z + ((e · dz_mul + dz_rnd) >> dz_shift))   when u was not saturated
 
     so that z ≈ Σ Ts·e in Q(z's frac_bits): dz_mul · 2^−dz_shift = Ts · 2^(f_z − f_e),
-    dz_mul in [2^30, 2^31). |e · dz_mul| < 2^61 and |z + dz| < 2^62: int64 throughout.
+    dz_mul in [2^30, 2^31).
+
+    The error's format has the measured state's fractional bits in a 32-bit word: the
+    difference of two 31-bit words lies in [−(2^31 − 1), 2^31 − 1], so e never clips
+    for any state and reference word (and ``error.declared_min``/``max`` are the
+    differences of the state's declared ends). |e · dz_mul| < 2^62, and |z + dz| < 2^62:
+    int64 throughout.
+
+    ``<name>_bumpless(st, x, r, u)`` (see :func:`tpgen.codegen.bitexact.bumpless`) sets
+    z from the law's accumulator, which is affine in z: acc(z) = acc0 + K_z · z (K_z the
+    blended gain of z, |K_z| ≤ 2^31 − 1 by the interval proof). With the command
+    clamped to ±U and written as the target acc* = u · 2^32 + ``bump_center``
+    (``bump_center`` = 2^31 − RND32, the middle of the accumulators that round to u),
+    z = round(n / K_z), n = acc* − acc0, computed as n = (u − hi(acc0)) · 2^32 +
+    (bump_center − lo(acc0)); when |u − hi(acc0)| > ``bump_limit`` (2^30) the
+    quotient exceeds z's range (|n| ≥ 2^62 > 2^31 |K_z|) and z saturates without the
+    division, which keeps n inside int64.
     """
 
     error_of: int
     dz_mul: int
     dz_shift: int
     dz_rnd: int
+    error: InputFormat
+    bump_center: int
+    bump_limit: int
 
 
 @dataclass(frozen=True)
@@ -198,7 +218,10 @@ class FixedPointPlan:
     (Q(acc_frac − f_j)); u = Σ_{j in law_terms} K_j x_j; rounding constant ``rnd32``.
     ``block`` is the one constant block of the step (the C array ``<name>_k``): the
     words ``G_at``/``E_at`` (−1: not stored, the value is 0), each table's position
-    constants and rows; ``block_notes`` says what each word is.
+    constants and rows; ``block_notes`` says what each word is. ``inputs`` are the
+    formats of the words the caller passes (x[], with integral action z last; the
+    reference in the format of ``inputs[integral.error_of]``); the law reads
+    :attr:`law_inputs`.
     """
 
     name: str
@@ -236,6 +259,17 @@ class FixedPointPlan:
     def n_measured(self) -> int:
         """The measured state inputs x[] (the law's inputs but the integrator)."""
         return self.nx - (1 if self.integral is not None else 0)
+
+    @property
+    def law_inputs(self) -> tuple[InputFormat, ...]:
+        """The formats of the law's inputs: ``inputs``, with integral action the
+        tracking error's own format (:attr:`IntegralFormat.error`) in place of the
+        measured state it is formed from (``inputs`` keep the measured words' formats:
+        x[] and r[])."""
+        if self.integral is None:
+            return self.inputs
+        j = self.integral.error_of
+        return self.inputs[:j] + (self.integral.error,) + self.inputs[j + 1:]
 
     @property
     def lut(self) -> WeightTable:
@@ -281,10 +315,16 @@ class FixedPointPlan:
             kw["output"] = OutputFormat(**d["output"])
             kw["luts"] = tuple(_table(t) for t in d["luts"])
             kw["bounds"] = Bounds(**_tuples(d["bounds"])) if d.get("bounds") else None
-            kw["integral"] = IntegralFormat(**d["integral"]) if d.get("integral") else None
+            kw["integral"] = _integral(d["integral"]) if d.get("integral") else None
             return cls(**kw)
         except (KeyError, TypeError, AttributeError) as exc:
             raise PlanFormatError(f"{type(exc).__name__}: {exc}") from None
+
+
+def _integral(g: dict) -> IntegralFormat:
+    kw = dict(g)
+    kw["error"] = InputFormat(**g["error"])
+    return IntegralFormat(**kw)
 
 
 def _table(t: dict) -> WeightTable:
