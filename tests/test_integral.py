@@ -180,8 +180,12 @@ def test_no_windup_after_saturation():
 
 
 def test_sweep_of_an_integral_module(imodule):
-    s = run_sweep(imodule.manifest_dir, 3, duration=1.0)
-    assert s.mismatches == 0 and s.all_converged
+    # 4 s: the loop settles in about 2 s on the nominal plant; on runs 1 and 2 (friction
+    # x1.11 and x1.20) it cycles (u +-0.15 V and +-0.44 V, sustained to 20 s): issue 20
+    s = run_sweep(imodule.manifest_dir, 3, duration=4.0)
+    assert s.mismatches == 0 and s.verdicts == {"converged": 1, "limit cycle": 2}
+    assert [n for n, _ in s.failures] == [1, 2]
+    assert all(why.startswith("LIMIT CYCLE (theta +-") for _, why in s.failures)
 
 
 # -- config and CLI ---------------------------------------------------------------------

@@ -48,7 +48,8 @@ def test_emit_plant_cli(cli, tmp_path):
 def test_sweep(dsp_dir, cli):
     from tpgen.verify.sil import run_sweep
     r = run_sweep(dsp_dir, 12, duration=0.5, seed=3)
-    assert r.runs == 12 and r.all_converged and r.mismatches == 0
+    # 0.5 s is too short for the preset's -1 1/s pole to settle: inconclusive, exit 1
+    assert r.runs == 12 and r.verdicts == {"inconclusive": 12} and r.mismatches == 0
     f = r.factors
     assert np.all((0.7 <= f[:, 0]) & (f[:, 0] <= 1.3) & (0.8 <= f[:, 1]) & (f[:, 1] <= 1.2))
     assert len(np.unique(r.final_theta)) == 12        # the variations change the loops
@@ -56,5 +57,6 @@ def test_sweep(dsp_dir, cli):
     assert run_sweep(dsp_dir, 12, duration=0.5, seed=3).summary()["worst_abs_du_v"] == \
         r.summary()["worst_abs_du_v"]                 # seeded
     res = cli("sil", dsp_dir, "--sweep", "3", "--duration", "0.2", "--json")
-    assert res.returncode == 0, res.stderr
-    assert json.loads(res.stdout)["converged"] == 3
+    assert res.returncode == 1, res.stderr
+    s = json.loads(res.stdout)
+    assert s["converged"] == 0 and s["verdicts"] == {"inconclusive": 3} and not s["pass"]

@@ -48,11 +48,15 @@ def _run_on_a_terminal(*args) -> tuple[int, str, bytes]:
 def test_progress_on_a_terminal_only(dsp_dir, tmp_path, cmd, label):
     args = [str(dsp_dir) if a == "{d}" else str(ROOT / a) if a.startswith("examples/")
             else a for a in cmd]
+    # 0.1 s of the preset's loop is too short to settle (its -1 1/s pole): the sweep and
+    # pil finish with INCONCLUSIVE, exit 1; identify exits 0
+    ok = 1 if cmd[0] in ("sil", "pil") else 0
     rc, out, err = _run_on_a_terminal(*args)
-    assert rc == 0, out + err.decode(errors="replace")
+    assert rc == ok, out + err.decode(errors="replace")
+    assert ok == 0 or ("inconclusive" in out or "INCONCLUSIVE" in out), out
     assert label in err and b"100%" in err
     rc, out, err = _run_on_a_terminal(*args, "--json")
-    assert rc == 0 and label not in err and out.lstrip().startswith("{")
+    assert rc == ok and label not in err and out.lstrip().startswith("{")
     r = subprocess.run([sys.executable, "-m", "tpgen.cli", *args], capture_output=True,
                        env=dict(os.environ, PYTHONPATH=str(ROOT)))
-    assert r.returncode == 0 and label not in r.stderr          # piped: quiet
+    assert r.returncode == ok and label not in r.stderr         # piped: quiet

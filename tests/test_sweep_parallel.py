@@ -44,7 +44,8 @@ def assert_same_sweep(a, b, runs=None):
 def serial(dsp_dir):
     r = run_sweep(dsp_dir, RUNS, duration=DURATION, jobs=1)
     assert r.backend == "serial" and r.workers == 1 and r.runs == RUNS
-    assert r.all_converged and r.mismatches == 0
+    # 0.2 s is too short for the preset's -1 1/s pole to settle: every run inconclusive
+    assert r.verdicts == {"inconclusive": RUNS} and r.mismatches == 0
     return r
 
 
@@ -234,7 +235,7 @@ def test_an_interrupted_sweep_stops_its_workers_and_reports_the_runs_so_far(dsp_
     assert s["backend"] == "processes" and s["workers"] == 2 and 0 <= s["runs"] < 20000
     if how == "ctrl-c" and s["runs"]:     # the runs reported are the sweep of that many
         full = run_sweep(dsp_dir, s["runs"], duration=DURATION, jobs=1).summary()
-        assert full["all_converged"] and not s["all_converged"]
+        assert full["verdicts"] == {"inconclusive": s["runs"]} and not s["all_converged"]
         same = HOW | {"requested_runs", "interrupted", "all_converged"}
         assert {k: v for k, v in s.items() if k not in same | {"pass"}} == \
             {k: v for k, v in full.items() if k not in same}

@@ -106,6 +106,21 @@ def test_a_drift_or_a_staircase_is_no_cycle():
     assert v.verdict == "inconclusive" and v.amplitude is None
 
 
+def test_a_command_dithering_by_one_lsb_is_no_cycle():
+    # a ramp tracked at constant speed: u toggles between two adjacent words, the
+    # current ripples by ~80 LSB of its word (measured on the integral example's ramp);
+    # that is the output's quantisation, not a limit cycle. A command swinging by 8 LSB
+    # with the same ripple is one (checked: without the command test both are cycles)
+    t = np.arange(8001) * TS
+    ul = 2.0 ** -16
+    sq = (np.floor(t / 0.0031) % 2)                       # 1-LSB toggles
+    x = np.column_stack([np.zeros(t.size), np.zeros(t.size), 80 * LSB[2] * (sq - 0.5)])
+    kw = dict(u_max=U_MAX, lsb=LSB, u_lsb=ul)
+    assert judge(x, 0.7 + ul * sq[:-1], TS, **kw).verdict == "converged"
+    v = judge(x, 0.7 + 8 * ul * sq[:-1], TS, **kw)
+    assert v.verdict == "limit cycle" and v.period == pytest.approx(0.0062, rel=0.05)
+
+
 def test_stuck_at_the_limit():
     # u_max = 0.05 V: the loop crawls at 1e-4 rad/s with u held at the limit; the old
     # rule passed it (|theta| shrank, omega small, and u(T) was just below u_max)

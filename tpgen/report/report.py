@@ -354,8 +354,9 @@ def _runs(m: Module, kind: str) -> tuple[list[dict], str]:
             rows.append(("rate", f"{_g(r['steps_per_second'], 3)} steps/s"
                          + ("" if "real_time" not in r else
                             ", real time" if r["real_time"] else ", not real time")))
+        conv = str(r.get("convergence"))         # a verdict (LIMIT CYCLE (…)), or an old reason
         rows.append(("loop", "converged" if r.get("converged") else
-                     f"DIVERGED ({r.get('convergence')})"))
+                     conv if conv[:1].isupper() else f"DIVERGED ({conv})"))
         verdict = "PASS" if r.get("pass") else "FAIL"
         rows.append(("verdict", verdict))
         out.append({"case": str(case), "verdict": verdict,
@@ -409,7 +410,8 @@ def module_context(m: Module, cfg: Config, sil: SilResult | None = None,
             ("max |Δθ| C loop vs float loop", f"{_g(s['max_abs_dtheta'], 3)} rad (limit "
                                               f"{_g(s['theta_tol'], 3)} rad)"),
             ("final θ", f"C {_g(s['final_theta_c'])} rad, float {_g(s['final_theta_float'])} rad"),
-            ("loop", "converged" if s["converged"] else f"DIVERGED ({s['convergence']})"),
+            ("loop", "converged" if s["converged"] else s.get("verdict") and s["convergence"]
+             or f"DIVERGED ({s['convergence']})"),
             ("verdict", "PASS" if s["pass"] else "FAIL")]
     files = [{"name": k, "sha256": v} for k, v in sorted(m.files.items())]
     pil, pil_note = _runs(m, "pil")

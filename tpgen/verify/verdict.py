@@ -50,7 +50,7 @@ from ..model.servo import STATE_NAMES
 __all__ = ["Verdict", "judge", "judge_module_run", "decay_check", "limit_cycle", "VERDICTS",
            "PASSING",
            "TAIL_FRACTION", "TAIL_MIN_SAMPLES", "BAND_REL", "BAND_LSB", "OSC_FLOOR_LSB",
-           "MIN_TOGGLES", "SUSTAIN_RATIO", "DECAY_TOLERANCE", "SCALE_MIN",
+           "MIN_TOGGLES", "U_FLOOR_LSB", "SUSTAIN_RATIO", "DECAY_TOLERANCE", "SCALE_MIN",
            "CERTIFIED_CASES"]
 
 TAIL_FRACTION = 0.2      # the tail window: the last 20 % of the run ...
@@ -60,6 +60,7 @@ BAND_LSB = 4             # ... and at least 4 LSB of theta's input word
 SCALE_MIN = 1e-3         # rad: the smallest scale (a run from theta0 = 0)
 OSC_FLOOR_LSB = 4        # an oscillation counts above 4 LSB of its state's input word
 MIN_TOGGLES = 3          # ... that crosses the middle of its range 3 times per half
+U_FLOOR_LSB = 2          # ... while the command swings by more than 2 LSB of its word
 SUSTAIN_RATIO = 0.9      # ... and keeps 90 % of its amplitude from half to half
 DECAY_TOLERANCE = 0.9    # the measured decay must reach 0.9 x the certified rate
 #: every verdict, and the two that pass
@@ -403,6 +404,8 @@ def judge(x: ArrayLike, u: ArrayLike, sample_time: float, *, u_max: float,
                                                   "offset at the start)"), **base)
     xe = np.column_stack([e, x[:, 1:]])
     lc = limit_cycle(xe[i0:], t[i0:], [OSC_FLOOR_LSB * float(v) for v in lsb[:3]])
+    if lc is not None and not _command_cycles(u, t, i0, u_lsb):
+        lc = None                        # the command's last bits dither: no cycle
     if lc is not None:
         a = lc["amplitude"]
         return Verdict("limit cycle", f"a sustained oscillation in the tail: "
@@ -453,6 +456,21 @@ def _settled(e: np.ndarray, u: np.ndarray, t: np.ndarray, i0: int, u_max: float,
     if max_duration is not None and _round_up(need) > max_duration:
         reason += f"; longer than a run may be ({max_duration:g} s)"
     return Verdict("inconclusive", reason, needs_duration=need, **base)
+
+
+def _command_cycles(u: np.ndarray, t: np.ndarray, i0: int, u_lsb: float) -> bool:
+    """Whether the command cycles in the second half of the tail window: reverses
+    :data:`MIN_TOGGLES` times by more than :data:`U_FLOOR_LSB` LSB of its word (a
+    command toggling between adjacent words drives the states' small ripple of a
+    quantised output, not a limit cycle of the loop). True when ``u_lsb`` is 0."""
+    if u_lsb <= 0:
+        return True
+    j = i0 + (t.size - i0) // 2
+    seg = u[j:]
+    if seg.size < 3:
+        return False
+    amp, rev = _half_oscillation(seg, t[j:j + seg.size], U_FLOOR_LSB * u_lsb)
+    return len(rev) >= MIN_TOGGLES and amp > U_FLOOR_LSB * u_lsb
 
 
 def _halves(tail: np.ndarray) -> tuple[float, float]:
