@@ -141,7 +141,7 @@ def test_lmi_example_emits_with_its_certificate_and_passes_sil(cli, tmp_path):
 
 @pytest.mark.parametrize("control,key", [
     (dict(decay_rate=5.0), "control.decay_rate"),          # beyond reach with |u| <= 22
-    (dict(decay_rate=0.0, input_bound=0.5), "control.input_bound"),
+    (dict(decay_rate=0.0, input_bound=1e-4), "control.input_bound"),   # 0.5 V is feasible
 ])
 def test_infeasible_lmi_requests_exit_2_and_emit_nothing(cli, tmp_path, control, key):
     cfg = lmi_preset_toml(tmp_path, **control)

@@ -49,7 +49,11 @@ def design_servo(cfg: Config) -> Designed:
     for h in AUTO_HULLS:
         model = _transform(cfg, h)
         V = (integral_model(model) if c.integral else model).vertices
-        alpha, capped = max_decay_rate(V, dataclasses.replace(c.lmi, decay_rate=0.0))
+        # one cap for every hull (a rate beyond the sampling rate means nothing for the
+        # sampled loop): without input or output bounds the LMIs reach any rate, and
+        # each hull's own cap would decide the choice
+        alpha, capped = max_decay_rate(V, dataclasses.replace(c.lmi, decay_rate=0.0),
+                                       cap=1.0 / c.sample_time)
         feasible = alpha is not None and alpha >= c.lmi.decay_rate
         report.append({"hull": h, "feasible": feasible, "max_decay_rate": alpha,
                        "capped": capped})

@@ -84,17 +84,19 @@ def check_du_bound(du_bound: float, u_max: float) -> list[str]:
 #: NM-TP within this fraction of the initial offset |θ0| (at least of 1 mrad) of the
 #: target has settled: no warning however NM-LF ends (integral action: both ~1e-6 rad).
 NM_SETTLED = 1e-3
+NM_WORSE_REL = 0.05     # NM-TP warns only when its error exceeds NM-LF's by 5 %
 
 
 def check_nm_cases(d: Designed, *, duration: float | None = None) -> list[str]:
     """Sampled NM-TP and NM-LF runs (:func:`tpgen.control.simulate.run_case`); warn when
-    the TP controller ends farther from the target than the linear one, unless it has
-    settled (within ``NM_SETTLED`` |θ0| of the target)."""
+    the TP controller ends farther from the target than the linear one (by more than
+    ``NM_WORSE_REL``), unless it has settled (within ``NM_SETTLED`` |θ0| of the target)."""
     tp = run_case(d.cfg, d.model, d.ctrl, "nm-tp", duration=duration, sampled=True)
     lf = run_case(d.cfg, d.model, d.ctrl, "nm-lf", duration=duration, sampled=True)
     et, el = tp.summary()["abs_theta_error"], lf.summary()["abs_theta_error"]
     settled = NM_SETTLED * max(abs(float(d.cfg.simulation.x0[0])), 1e-3)
-    if not et > el or et <= settled:     # both at the target: which is closer is noise
+    # both at the target, or equal within NM_WORSE_REL: which is closer is noise
+    if not et > el * (1.0 + NM_WORSE_REL) or et <= settled:
         return []
     grid = 'set tp.grid = "refined", ' if d.cfg.tp.grid == "uniform" else ""
     return [f"the TP controller does worse than the linear one on the nonlinear plant: "
