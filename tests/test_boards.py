@@ -186,7 +186,8 @@ def test_pil_on_both_boards_gives_the_same_loop(dsp_dir, tmp_path):
     assert a["mismatches"] == b["mismatches"] == 0
     assert a["final_state"] == b["final_state"]
     assert a["instructions_per_step"] == b["instructions_per_step"]
-    assert a["pass"] and b["pass"]
+    assert a["verdict"] == b["verdict"] == "inconclusive"     # 0.1 s: too short to settle
+    assert a["loop"] == b["loop"] and not a["pass"]
     assert qemu_pids() <= before
 
 
@@ -197,7 +198,7 @@ def test_cli_firmware_and_pil_take_the_board(dsp_dir, tmp_path):
     assert j["board"] == "stm32f4" and j["load_address"] == 0x0800_0000
     assert j["instructions_per_step"]["max"] == 37
     r = run_cli("pil", dsp_dir, "--board", "stm32f4", "--duration", "0.05")
-    assert r.returncode == 0, r.stdout + r.stderr
+    assert r.returncode == 1 and "loop: INCONCLUSIVE" in r.stdout, r.stdout + r.stderr
     assert "PIL nm-tp (dc_servo) on stm32f4 (qemu netduinoplus2): 1000 steps" in r.stdout
 
 

@@ -109,8 +109,9 @@ def test_kill_between_renames_then_tpgen_emit_and_sil_work(module, cli, tmp_path
     r = cli("emit", "--unsafe-unstable-plant", "--target", "dsp", "-o", module)
     assert r.returncode == 0, r.stderr
     assert _strays(module) == [] and _tag_of(module) == ""
-    r = cli("sil", module, "--duration", "0.05")
-    assert r.returncode == 0 and "PASS" in r.stdout, r.stdout + r.stderr
+    r = cli("sil", module, "--duration", "0.05")         # too short to settle: exit 1
+    assert r.returncode == 1 and "loop: INCONCLUSIVE" in r.stdout, r.stdout + r.stderr
+    assert "C vs bit-exact model:  0 mismatches" in r.stdout
 
 
 # -- items 2, 9: failing writes and renames -----------------------------------------------

@@ -195,10 +195,12 @@ def test_hil_nm_tp_over_a_pty(images, dsp_dir, board, capsys):
     with qemu_on_a_pty(images[board].elf, board) as (q, dev):
         rc, out, err = hil(capsys, dsp_dir, "--port", dev, "--board", board,
                            "--duration", "0.5", "--json")
-        assert rc == 0, err
+        # 0.5 s is too short for the preset's -1 1/s pole: INCONCLUSIVE, exit 1, as sil
+        assert rc == 1, err
         r = json.loads(out)
         assert r["steps"] == 10_000 and r["mismatches"] == 0 and r["max_abs_du_lsb"] == 0
-        assert r["retries"] == 0 and r["faults"] == {} and r["pass"] is True
+        assert r["retries"] == 0 and r["faults"] == {} and r["pass"] is False
+        assert r["verdict"] == "inconclusive" and r["loop"]["needs_duration_s"] > 0.5
         assert r["final_state"]["theta"] == sil_final(dsp_dir, 0.5)
         assert r["target_bye"] == {"steps": 10_000, "rejected": 0, "replayed": 0}
         assert r["board"] == board and r["port"] == dev and r["baud"] == 921600
@@ -214,7 +216,7 @@ def test_hil_nm_tp_over_a_pty(images, dsp_dir, board, capsys):
         assert r["target"]["clock"] == clock and r["target"]["exits_on_stop"] is False
         assert q.poll() is None                            # still waiting for a host
         c = run_cli("hil", dsp_dir, "--port", dev, "--duration", "0.05")
-        assert c.returncode == 0, c.stderr
+        assert c.returncode == 1, c.stderr
         lines = c.stdout.splitlines()
         assert lines[0].startswith(f"HIL nm-tp (dc_servo) on {board} over {dev} (921600 "
                                    "baud): 1000 steps, ")
@@ -224,12 +226,14 @@ def test_hil_nm_tp_over_a_pty(images, dsp_dir, board, capsys):
         assert lines[3].startswith("  link: 0 retries; round trip median ")
         assert "the controller runs at 20 kHz: not real time" in lines[4]
         assert lines[5] == f"  final theta {sil_final(dsp_dir, 0.05):.6g} rad"
-        assert lines[-2:] == ["  loop: converged", "  PASS"]
+        assert lines[-3].startswith("  loop: INCONCLUSIVE (needs about ")
+        assert lines[-1] == "  FAIL"
         # the latest run of the case is in the manifest, for the report
         m = json.loads((dsp_dir / "manifest.json").read_text())
         rec = m["hil"]["nm-tp"]
         assert rec["source_sha256"] == m["files"]["dc_servo.c"]
-        assert (rec["steps"], rec["mismatches"], rec["pass"]) == (1000, 0, True)
+        assert (rec["steps"], rec["mismatches"], rec["pass"]) == (1000, 0, False)
+        assert rec["convergence"].startswith("INCONCLUSIVE")
         assert (rec["board"], rec["port"], rec["baud"]) == (board, dev, 921600)
         assert rec["final_theta"] == sil_final(dsp_dir, 0.05) and rec["real_time"] is False
     assert qemu_pids() <= before
@@ -251,11 +255,11 @@ def test_a_faulty_line_is_survived_with_retries(images, dsp_dir, board, capsys):
                                "--timeout", "0.1", "--retries", "5", "--json")
         finally:
             line.close()
-        assert rc == 0, err
+        assert rc == 1, err                              # 0.05 s: inconclusive
         r = json.loads(out)
         assert {(w, k) for w, k, _ in line.applied} == \
             {("t2h", k) for k in replies} | {("h2t", k) for k in frames}
-        assert r["steps"] == 1000 and r["mismatches"] == 0 and r["pass"] is True
+        assert r["steps"] == 1000 and r["mismatches"] == 0 and r["verdict"] == "inconclusive"
         assert r["final_state"]["theta"] == sil_final(dsp_dir, 0.05)
         bye = r["target_bye"]
         assert bye["steps"] == 1000                      # never stepped twice
@@ -320,7 +324,8 @@ def test_a_board_running_another_module_is_refused(images, dsp_dir, preset, plan
         assert rc == 2 and err == ("tpgen: error: firmware was built for board 'stm32f4', "
                                    "the host expects 'mps2-an386'\n")
         rc, out, err = hil(capsys, dsp_dir, "--port", dev, "--duration", "0.01")
-        assert rc == 0, err                          # and the right one still runs
+        assert rc == 1 and "mismatches vs bit-exact model: 0" in out, err   # it runs (0.01
+        assert "  loop: INCONCLUSIVE" in out                               # s: too short)
     assert qemu_pids() <= before
 
 

@@ -195,7 +195,7 @@ def test_pil_step_equals_the_bit_exact_model_and_sil(pil_copy):
     assert s["final_integrator"] == sil.info["final_integrator"]
     assert s["final_abs_error"] == sil.info["final_abs_error"]
     assert s["converged"] is False and s["convergence"] == sil.convergence
-    assert s["convergence"].startswith("|theta(T) - theta_ref(T)| = 0.0")
+    assert s["convergence"].startswith("INCONCLUSIVE (needs about ")
     assert s["pass"] is False
 
 
@@ -211,7 +211,8 @@ def test_pil_ramp_tracks(pil_copy):
     assert "mismatches vs bit-exact model: 0 (max |du| 0 LSB)" in out
     m = re.search(r"reference: theta_ref\(T\) 0.1 rad, \|error\(T\)\| ([0-9.e-]+) rad", out)
     assert m and 2.5e-4 < float(m[1]) < 3.5e-4, out      # tracked: under 1 % of 0.1 rad
-    assert out.endswith("  loop: tracked\n  PASS\n")
+    assert out.endswith("  loop: tracked (band +-0.001 rad, tail 0.2 s = 4001 samples)\n"
+                        "  PASS\n")
     assert qemu_pids() <= before
 
 
@@ -220,7 +221,9 @@ def test_pil_regulation_case_of_an_integral_module_sends_r_zero(pil_copy):
     r = pil_loop.run_pil(pil_copy, case="nm-tp", duration=0.2)
     assert r["steps"] == 4000 and r["mismatches"] == 0 and r["max_abs_du_lsb"] == 0
     assert r["reference"] == "nm-tp" and r["final_theta_ref"] == 0.0
-    assert r["converged"] is True and r["pass"] is True
+    # 0.2 s: too short to settle (it does by about 2 s): inconclusive, as sil says
+    assert r["verdict"] == "inconclusive" and r["pass"] is False
+    assert r["convergence"] == run_sil(pil_copy, case="nm-tp", duration=0.2).convergence
     assert r["final_abs_error"] == abs(r["final_state"]["theta"])
 
 

@@ -26,7 +26,7 @@ def module_copy(dsp_dir, tmp_path_factory):
 @needs_target
 def test_pil_nm_tp_half_second(cli, module_copy):
     r = cli("pil", module_copy, "--case", "nm-tp", "--duration", "0.5", "--json")
-    assert r.returncode == 0, r.stderr
+    assert r.returncode == 1, r.stderr      # 0.5 s: too short for the -1 1/s pole
     s = json.loads(r.stdout)
     assert s["steps"] == 10_000 and s["mismatches"] == 0 and s["max_abs_du_lsb"] == 0
     for k in ("elf", "bin", "hex"):
@@ -35,14 +35,16 @@ def test_pil_nm_tp_half_second(cli, module_copy):
     ips = s["instructions_per_step"]
     assert ips["max"] <= 60 and ips["min"] > 20 and ips["n"] > 100
     assert s["flash_bytes"] > 0 and s["ram_bytes"] > 0
-    assert s["converged"] is True and s["convergence"] is None and s["pass"] is True
+    assert s["verdict"] == "inconclusive" and s["pass"] is False
+    assert s["convergence"].startswith("INCONCLUSIVE (needs about ")
     m = json.loads((module_copy / "manifest.json").read_text())
     assert m["cortex_m4"]["instructions_per_step"] == ips
     # the run is recorded by case, for the .c it ran, where `tpgen report` reads it
     rec = m["pil"]["nm-tp"]
     assert rec["source_sha256"] == m["files"]["dc_servo.c"]
     assert (rec["steps"], rec["mismatches"], rec["max_abs_du_lsb"]) == (10_000, 0, 0)
-    assert rec["duration_s"] == pytest.approx(0.5) and rec["pass"] is True
+    assert rec["duration_s"] == pytest.approx(0.5) and rec["pass"] is False
+    assert rec["verdict"] == "inconclusive"
     assert rec["final_theta"] == s["final_state"]["theta"]
     assert rec["board"] == "mps2-an386" and rec["qemu_machine"] == "mps2-an386"
     assert rec["retries"] == 0 and rec["target_cycles"] is None
@@ -51,7 +53,7 @@ def test_pil_nm_tp_half_second(cli, module_copy):
     from tpgen.report.report import module_context
     mod = Module.from_dir(module_copy, target="dsp")
     pil = module_context(mod, mod.designed().cfg)["pil"]
-    assert [(r["case"], r["verdict"]) for r in pil] == [("nm-tp", "PASS")]
+    assert [(r["case"], r["verdict"]) for r in pil] == [("nm-tp", "FAIL")]
     assert {r["key"]: r["value"] for r in pil[0]["rows"]}["steps, plant time"] == \
         "10000, 0.5 s"
 
@@ -61,6 +63,7 @@ def test_pil_fails_a_diverging_loop(cli, tmp_path):
     from tpgen.model.config import config_from_dict
     from tpgen.pipeline import design_servo, emit_servo
     from tpgen.target.pil_loop import run_pil
+    from tpgen.verify.sil import run_sil
     raw = tomllib.loads((Path(__file__).resolve().parents[1] / "examples" /
                          "small_servo.toml").read_text())
     raw["control"]["sample_time"] = 0.5          # the sampled loop is unstable
@@ -70,11 +73,13 @@ def test_pil_fails_a_diverging_loop(cli, tmp_path):
     assert r["steps"] == 2 and r["mismatches"] == 0      # the target computes what it should
     assert r["final_state"]["theta"] < -39.0
     assert r["converged"] is False and r["pass"] is False
-    assert r["convergence"] == "|theta(T)| = 39.9 rad >= |theta0| = 0.2 rad"
+    assert r["verdict"] == "diverged"
+    assert r["convergence"] == run_sil(d, duration=1.0).convergence     # SIL's verdict
+    assert r["convergence"].startswith("DIVERGED (|theta| = ")
     c = cli("pil", d, "--duration", "1.0")
     assert c.returncode == 1, c.stderr
     assert "mismatches vs bit-exact model: 0" in c.stdout
-    assert "  loop: DIVERGED (|theta(T)| = 39.9 rad >= |theta0| = 0.2 rad)\n  FAIL" in c.stdout
+    assert f"  loop: {r['convergence']}\n  FAIL" in c.stdout
     rec = json.loads((d / "manifest.json").read_text())["pil"]
     assert list(rec) == ["nm-tp"] and rec["nm-tp"]["pass"] is False
     assert rec["nm-tp"]["convergence"] == r["convergence"]

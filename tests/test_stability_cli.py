@@ -134,9 +134,12 @@ def test_lmi_example_emits_with_its_certificate_and_passes_sil(cli, tmp_path):
     assert m["certificate"]["verdict"] == "certified"
     assert m["certificate"]["decay_rate"] >= 0.5
     assert "stability: certified" in r.stdout
-    r = cli("sil", out, "--duration", "1", "--json")
+    r = cli("sil", out, "--duration", "30", "--json")     # the slow LMI loop settles
     assert r.returncode == 0, r.stderr
-    assert json.loads(r.stdout)["pass"] is True
+    s = json.loads(r.stdout)
+    assert s["pass"] is True and s["verdict"] == "converged"
+    d = s["loop"]["decay"]                               # measured on the plant: 0.588 1/s
+    assert d["ok"] and d["measured_rate"] >= 0.9 * m["certificate"]["decay_rate"]
 
 
 @pytest.mark.parametrize("control,key", [

@@ -2,9 +2,10 @@
 against the plant: settled in a band over the tail window, LIMIT CYCLE, INCONCLUSIVE,
 stuck, and the certificate's decay check (issue 20, What to build item 4).
 
-Each test was checked to fail on a broken verdict, as noted in its comment: the old
-rule (|theta(T)| < |theta0|, omega(T) small, u(T) off the limit) passes every loop
-here that must fail."""
+Each test was checked to fail on a broken verdict (the cycle test, the command's dither
+rule and the decay check disabled in turn); the old rule (|theta(T)| < |theta0|,
+omega(T) small, u(T) off the limit) passed the preset's 30 s cycle and the loop that
+cannot move."""
 
 import copy
 import math
@@ -261,7 +262,7 @@ def test_small_servo_with_101_points_limit_cycles(tmp_path):
 
 def test_small_servo_on_the_refined_grid_limit_cycles(tmp_path):
     # tp.grid = "refined" (the default since the plant gate) on small_servo: a ~360 Hz
-    # cycle, i +-0.6 A, that the old verdict passed (|theta(T)| tiny, omega(T) < 0.1)
+    # cycle, i +-0.6 A, sustained (0.5976 A from 3 s to 5 s)
     raw = _example("small_servo")
     raw["tp"]["grid"] = "refined"
     r = run_sil(_emit(raw, tmp_path / "small_servo"), duration=4.0)
@@ -288,8 +289,8 @@ def integral_uniform(tmp_path_factory):
 
 @pytest.mark.parametrize("module", ["preset", "integral"])
 def test_step_verdicts_agree_across_durations(module, dsp_dir, integral_uniform):
-    # the old verdict said tracked / NOT TRACKED / tracked at 0.05 / 0.1 / 0.2 s for the
-    # integral example, by where the overshoot was at the last instant
+    # issue 20: the old verdict said tracked / NOT TRACKED / tracked at 0.05 / 0.1 / 0.2 s
+    # for the integral example, by where the overshoot was at the last instant
     d = dsp_dir if module == "preset" else integral_uniform
     got = []
     for T in (0.05, 0.1, 0.2):

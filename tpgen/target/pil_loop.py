@@ -268,8 +268,8 @@ def record_cost(module_dir: str | os.PathLike, cost: dict,
 
 #: The figures of a PIL or HIL report a run record keeps (manifest ``pil``, ``hil``).
 RUN_RECORD_KEYS = ("board", "steps", "mismatches", "max_abs_du_lsb", "max_abs_du_float_v",
-                   "converged", "convergence", "pass", "retries", "steps_per_second",
-                   "final_abs_error")
+                   "converged", "convergence", "verdict", "pass", "retries",
+                   "steps_per_second", "final_abs_error")
 
 
 def run_record(report: dict, sample_time_s: float) -> dict:
