@@ -23,7 +23,7 @@ from .model.servo import servo_lpv, servo_matrices
 from .tp.transform import TPModel, refined_grid, transform
 
 __all__ = ["Designed", "AUTO_HULLS", "design_servo", "certify_servo", "stability_gate",
-           "plant_check", "plant_gate", "certificate_record",
+           "plant_check", "plant_gate", "certificate_record", "unsaturated_level",
            "linear_variant", "plan_servo", "emit_servo", "quality_warnings"]
 
 AUTO_HULLS = ("snnn", "cno", "ino", "rno")     # the convex hulls ``hull = "auto"`` tries
@@ -125,7 +125,9 @@ def stability_gate(d: Designed, cert: Certificate, *,
 def certificate_record(cert: Certificate, check: PlantCheck, d: Designed | None = None,
                        plan: FixedPointPlan | None = None) -> dict:
     """The manifest's ``certificate``: the certificate's summary with the polytope's
-    ``inclusion`` of the plant and, given the design and its plan, the ``floor``
+    ``inclusion`` of the plant, the ``region`` where no gain saturates
+    (:func:`unsaturated_level`, the V level inside which the decay is claimed) and, given
+    the design and its plan, the ``floor``
     (:func:`tpgen.control.certify.ultimate_bound` at the plan's ``du_bound``: the level
     of V = xᵀPx the loop is proved to enter and stay in, and the per-state ``ball``).
 
@@ -133,6 +135,8 @@ def certificate_record(cert: Certificate, check: PlantCheck, d: Designed | None 
     when it does not, the verdict is "not certified" and the reason says where the plant
     leaves it (the proved rate is kept as ``model_decay_rate``, for the TP model)."""
     out = dict(cert.summary())
+    if d is not None and cert.sampled.certified:
+        out["region"] = unsaturated_level(cert.sampled.P, d.ctrl.gains, d.ctrl.u_max)
     if d is not None and plan is not None:
         ub = ultimate_bound(cert, d.design_model, plan.du_bound, d.cfg.control.sample_time)
         out["floor"] = None if ub is None else ub["V"]
@@ -147,6 +151,19 @@ def certificate_record(cert: Certificate, check: PlantCheck, d: Designed | None 
         out["model_decay_rate"] = out.pop("decay_rate")
         out["decay_rate"] = None
     return out
+
+
+def unsaturated_level(P: np.ndarray, gains: np.ndarray, u_max: float) -> float:
+    r"""The largest level c with |K_s x| ≤ u_max on {xᵀPx ≤ c} for every vertex gain K_s.
+
+    .. math:: c = \min_s \frac{u_{max}^2}{K_s P^{-1} K_s^\top}
+
+    The blended gain is a convex combination of the K_s, so |K(p) x| ≤ max_s |K_s x|
+    and the command does not saturate in that ellipsoid; V decreasing keeps the loop
+    there. The certificate (of the unsaturated loop) claims its decay inside it."""
+    Pinv = np.linalg.inv(np.asarray(P, dtype=float))
+    K = np.asarray(gains, dtype=float).reshape(-1, Pinv.shape[0])
+    return float(u_max ** 2 / np.max(np.einsum("si,ij,sj->s", K, Pinv, K)))
 
 
 def plant_check(d: Designed, plan: FixedPointPlan | None = None) -> PlantCheck:

@@ -278,8 +278,9 @@ def decay_check(x: ArrayLike, t: ArrayLike, certificate: dict | None,
         Their times [s], t[0] = 0.
     certificate : dict or None
         The manifest's ``certificate``: ``verdict``, ``decay_rate`` [1/s], ``P`` (on
-        (θ, ω, i), or (e, ω, i, z) with integral action) and ``floor`` (V level, may be
-        None).
+        (θ, ω, i), or (e, ω, i, z) with integral action), ``floor`` (V level, may be
+        None) and ``region`` (the V level below which no vertex gain saturates: the
+        certificate is for the unsaturated loop; may be None).
     lsb : sequence of float
         The LSB of each state's input word (θ, ω, i[, z]).
     z : array_like, shape (M,), optional
@@ -291,6 +292,7 @@ def decay_check(x: ArrayLike, t: ArrayLike, certificate: dict | None,
         None when nothing is claimed (not certified, or no P); else
         ``certified_rate``, ``required_rate`` (0.9 ×), ``measured_rate`` (None when no
         sample is above the floor), ``at_s`` (where the minimum is), ``floor``,
+        ``from_s`` (where the run enters the region: the measurement starts there),
         ``samples`` (above the floor), ``ok`` and, when the check could not run,
         ``skipped`` (why; ``ok`` is then True).
 
@@ -300,7 +302,9 @@ def decay_check(x: ArrayLike, t: ArrayLike, certificate: dict | None,
               \\frac{-\\ln(V_k / V_0)}{2 t_k} \\ \\ge\\ 0.9\\,\\alpha
 
     V_f = max(floor, λ_max(P) Σ_j (4 LSB_j)²): below a few LSB of every input word the
-    quantised loop cannot show a decay, whatever the certificate's own floor.
+    quantised loop cannot show a decay, whatever the certificate's own floor. A run that
+    starts outside the certificate's ``region`` (where a gain saturates u) is measured
+    from the first sample inside it (k = 0 and t = 0 there).
     """
     c = certificate if isinstance(certificate, dict) else {}
     rate, P = c.get("decay_rate"), c.get("P")
@@ -321,6 +325,17 @@ def decay_check(x: ArrayLike, t: ArrayLike, certificate: dict | None,
     floor = max(float(c.get("floor") or 0.0),
                 float(np.linalg.eigvalsh(0.5 * (P + P.T))[-1] * np.dot(q, q)))
     out["floor"] = floor
+    region = c.get("region")
+    k0 = 0
+    if region is not None and V[0] > region:
+        inside = np.flatnonzero(V <= region)
+        if not inside.size:
+            out["skipped"] = (f"V never enters the certified region V <= {region:.3g} "
+                              "(where u does not saturate)")
+            return out
+        k0 = int(inside[0])
+    out["from_s"] = float(t[k0])
+    V, t = V[k0:], t[k0:] - t[k0]
     if not V[0] > floor:
         out["skipped"] = f"V(x0) = {V[0]:.3g} is not above the floor {floor:.3g}"
         return out
@@ -329,7 +344,7 @@ def decay_check(x: ArrayLike, t: ArrayLike, certificate: dict | None,
     if k.size:
         r = -np.log(V[k] / V[0]) / (2.0 * t[k])
         j = int(np.argmin(r))
-        out.update(measured_rate=float(r[j]), at_s=float(t[k[j]]),
+        out.update(measured_rate=float(r[j]), at_s=float(t[k[j]]) + out["from_s"],
                    ok=bool(r[j] >= out["required_rate"]))
     return out
 
