@@ -17,8 +17,8 @@
 #define CTRL_NX       DC_SERVO_NX
 
 /* The model the module was generated from: the first bytes of its SHA-256
- * (manifest model_sha256 e652f8d61eacf57f...), announced in the PIL/HIL HELLO. */
-#define CTRL_MODEL_SHA256_PREFIX_INIT { 0xe6u, 0x52u, 0xf8u, 0xd6u, 0x1eu, 0xacu, 0xf5u, 0x7fu }   /* MISRA C:2012 deviation D4 (rule 2.5) */
+ * (manifest model_sha256 2ff85161400f0d0d...), announced in the PIL/HIL HELLO. */
+#define CTRL_MODEL_SHA256_PREFIX_INIT { 0x2fu, 0xf8u, 0x51u, 0x61u, 0x40u, 0x0fu, 0x0du, 0x0du }   /* MISRA C:2012 deviation D4 (rule 2.5) */
 
 /* Sample time 5e-05 s */
 #define CTRL_SAMPLE_PERIOD_NS 50000UL   /* MISRA C:2012 deviation D4 (rule 2.5) */

@@ -17,8 +17,8 @@
 #define CTRL_NX       SMALL_SERVO_NX
 
 /* The model the module was generated from: the first bytes of its SHA-256
- * (manifest model_sha256 73901212c1d6b625...), announced in the PIL/HIL HELLO. */
-#define CTRL_MODEL_SHA256_PREFIX_INIT { 0x73u, 0x90u, 0x12u, 0x12u, 0xc1u, 0xd6u, 0xb6u, 0x25u }   /* MISRA C:2012 deviation D4 (rule 2.5) */
+ * (manifest model_sha256 776475d26cdec1d6...), announced in the PIL/HIL HELLO. */
+#define CTRL_MODEL_SHA256_PREFIX_INIT { 0x77u, 0x64u, 0x75u, 0xd2u, 0x6cu, 0xdeu, 0xc1u, 0xd6u }   /* MISRA C:2012 deviation D4 (rule 2.5) */
 
 /* Sample time 0.0001 s */
 #define CTRL_SAMPLE_PERIOD_NS 100000UL   /* MISRA C:2012 deviation D4 (rule 2.5) */
@@ -30,9 +30,9 @@
 #define CTRL_X_FRAC_BITS_INIT { 30, 25, 26 }   /* MISRA C:2012 deviation D4 (rule 2.5) */
 
 /* Output: u = value * 2^frac_bits, u [V] */
-#define CTRL_U_FRAC_BITS 21   /* MISRA C:2012 deviation D4 (rule 2.5) */
-#define CTRL_U_MIN_Q (-25165824)   /* MISRA C:2012 deviation D4 (rule 2.5) */
-#define CTRL_U_MAX_Q (25165824)   /* MISRA C:2012 deviation D4 (rule 2.5) */
+#define CTRL_U_FRAC_BITS 18   /* MISRA C:2012 deviation D4 (rule 2.5) */
+#define CTRL_U_MIN_Q (-3145728)   /* MISRA C:2012 deviation D4 (rule 2.5) */
+#define CTRL_U_MAX_Q (3145728)   /* MISRA C:2012 deviation D4 (rule 2.5) */
 
 /* The module header and the manifest must agree on the number of inputs. */
 #if CTRL_NX != 3
