@@ -181,3 +181,13 @@ def test_shipped_module_configs_hold_on_the_plant():
         d = design_servo(load_config(str(ROOT / "examples" / name)))
         c = plant_loop_check(d)
         assert c.stable and c.inclusion.holds, name
+
+
+def test_the_overridden_preset_limit_cycles_in_sil(cli, tmp_path):
+    """issue 20, Done when: with the override the module is written, and a 30 s SIL run
+    on the plant reports the limit cycle and exits non-zero (it said PASS before)."""
+    out = tmp_path / "m"
+    assert cli("emit", "--target", "dsp", "-o", out, UNSAFE_FLAG).returncode == 0
+    r = cli("sil", out, "--duration", "30")
+    assert r.returncode == 1, r.stdout + r.stderr
+    assert "loop: LIMIT CYCLE (theta +-0.000176 rad" in r.stdout and "FAIL" in r.stdout
