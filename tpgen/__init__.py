@@ -6,7 +6,7 @@ fixed-point plan → emit → verify.
 
 from __future__ import annotations
 
-__version__ = "0.1.0"
+__version__ = "0.2.0"
 
 from .tp.transform import TPModel, transform  # noqa: E402
 
