@@ -70,19 +70,20 @@ def _fmt(v, spec=".3g"):
 def table(rows: list[dict]) -> str:
     """The README's markdown table."""
     out = ["| example | grid | inclusion | plant loop max Re λ [1/s] | certified α [1/s] | "
-           "measured α on the plant [1/s] | 30 s C loop |",
-           "| --- | --- | --- | --- | --- | --- | --- |"]
+           "floor (V) | measured α on the plant [1/s] | 30 s C loop |",
+           "| --- | --- | --- | --- | --- | --- | --- | --- |"]
     for r in rows:
         inc = "—" if "inclusion" not in r else ("holds" if r["inclusion"] else "fails")
         if not r["emits"]:
             loop = "emit refuses (`" + r["refused"].split(":")[0] + "`)"
             out.append(f"| {r['config']} | {r['grid']} | {inc} | "
-                       f"{_fmt(r.get('plant_max_real_eig'), '.4g')} | — | — | {loop} |")
+                       f"{_fmt(r.get('plant_max_real_eig'), '.4g')} | — | — | — | {loop} |")
             continue
         loop = f"{r['verdict']}, \\|e(T)\\| {r['final_error']:.2g} rad"
         out.append(f"| {r['config']} | {r['grid']} | {inc} | "
                    f"{r['plant_max_real_eig']:.4g} | "
                    f"{_fmt(r['decay_rate'], '.4g') if r['certified'] else 'not certified'} | "
+                   f"{_fmt(r['floor'], '.2g') if r['certified'] else '—'} | "
                    f"{_fmt(r['measured_decay'], '.4g')} | {loop} |")
     return "\n".join(out)
 

@@ -45,7 +45,8 @@ def test_the_table_lists_every_config():
     rows = [{"config": "a", "grid": "refined", "emits": False, "refused": "tp.grid: x"},
             {"config": "b", "grid": "refined", "emits": True, "inclusion": True,
              "plant_max_real_eig": -1.0, "certified": True, "decay_rate": 0.4,
-             "measured_decay": 0.6, "verdict": "converged", "final_error": 1e-8}]
+             "floor": 1e-7, "measured_decay": 0.6, "verdict": "converged",
+             "final_error": 1e-8}]
     t = pg.table(rows).splitlines()
     assert len(t) == 4 and "emit refuses (`tp.grid`)" in t[2]
-    assert "| b | refined | holds | -1 | 0.4 | 0.6 | converged" in t[3]
+    assert "| b | refined | holds | -1 | 0.4 | 1e-07 | 0.6 | converged" in t[3]
