@@ -219,7 +219,10 @@ def _emit(raw: dict, out: Path) -> Path:
 
 
 def _example(name: str) -> dict:
-    return tomllib.loads((ROOT / "examples" / f"{name}.toml").read_text())
+    raw = tomllib.loads((ROOT / "examples" / f"{name}.toml").read_text())
+    if name == "small_servo":        # as the issue measured it (the example is at 200 now)
+        raw["friction"]["sign_gain"] = 500.0
+    return raw
 
 
 def _small_uniform() -> dict:
@@ -261,8 +264,9 @@ def test_small_servo_with_101_points_limit_cycles(tmp_path):
 
 
 def test_small_servo_on_the_refined_grid_limit_cycles(tmp_path):
-    # tp.grid = "refined" (the default since the plant gate) on small_servo: a ~360 Hz
-    # cycle, i +-0.6 A, sustained (0.5976 A from 3 s to 5 s)
+    # tp.grid = "refined" (the default since the plant gate) on small_servo at sign_gain
+    # 500: a ~360 Hz cycle, i +-0.6 A, sustained (0.5976 A from 3 s to 5 s); the example
+    # now uses sign_gain 200, where it settles (tests/test_example_guarantees.py)
     raw = _example("small_servo")
     raw["tp"]["grid"] = "refined"
     r = run_sil(_emit(raw, tmp_path / "small_servo"), duration=4.0)

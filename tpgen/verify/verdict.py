@@ -51,7 +51,7 @@ __all__ = ["Verdict", "judge", "judge_module_run", "decay_check", "limit_cycle",
            "PASSING",
            "TAIL_FRACTION", "TAIL_MIN_SAMPLES", "BAND_REL", "BAND_LSB", "OSC_FLOOR_LSB",
            "MIN_TOGGLES", "U_FLOOR_LSB", "SUSTAIN_RATIO", "DECAY_TOLERANCE", "SCALE_MIN",
-           "CERTIFIED_CASES"]
+           "RUN_DECAY_FACTOR", "CERTIFIED_CASES"]
 
 TAIL_FRACTION = 0.2      # the tail window: the last 20 % of the run ...
 TAIL_MIN_SAMPLES = 200   # ... and at least this many samples
@@ -62,6 +62,7 @@ OSC_FLOOR_LSB = 4        # an oscillation counts above 4 LSB of its state's inpu
 MIN_TOGGLES = 3          # ... that crosses the middle of its range 3 times per half
 U_FLOOR_LSB = 2          # ... while the command swings by more than 2 LSB of its word
 SUSTAIN_RATIO = 0.9      # ... and keeps 90 % of its amplitude from half to half
+RUN_DECAY_FACTOR = 1.5   # inconclusive: the tail's decay unless 1.5 x slower than the run's
 DECAY_TOLERANCE = 0.9    # the measured decay must reach 0.9 x the certified rate
 #: every verdict, and the two that pass
 VERDICTS = ("converged", "tracked", "limit cycle", "inconclusive", "diverged", "stuck",
@@ -508,17 +509,23 @@ def _needs(ae: np.ndarray, t: np.ndarray, i0: int, a1: float, a2: float,
     With the error shrinking from a₁ to a₂ (the maxima of |e| over the tail's halves,
     h apart) at λ = ln(a₁/a₂)/h, it enters the band at t_b = T + ln(a₂/band)/λ; the run
     that decides has its tail window inside the band: D = t_b / (1 − 0.2). An error
-    still growing in the tail (a transient) is extrapolated from the peak of |e| over
-    the run instead; with no decay at all yet, D = 4 T.
+    still growing in the tail (a transient), or shrinking in it more than
+    :data:`RUN_DECAY_FACTOR` times slower than since the peak of |e| over the run (the
+    swing of an overshoot), is extrapolated from that peak instead; with no decay at
+    all yet, D = 4 T.
     """
     T = float(t[-1])
     h = _half_span(t, i0)
-    if a2 < a1 and h > 0:
+    k = int(np.argmax(ae))
+    peak = math.log(ae[k] / a2) / (T - float(t[k])) if ae[k] > a2 and t[k] < T else 0.0
+    if a2 < a1 and h > 0 and math.log(a1 / a2) / h * RUN_DECAY_FACTOR >= peak:
         lam = math.log(a1 / a2) / h
         how = f"shrinking at {lam:.3g} 1/s"
+    elif a2 < a1 and h > 0:      # an overshoot's swing in the tail: the decay since the peak
+        lam = peak
+        how = f"shrinking at {lam:.3g} 1/s since its peak"
     else:
-        k = int(np.argmax(ae))
-        lam = math.log(ae[k] / a2) / (T - float(t[k])) if ae[k] > a2 and t[k] < T else 0.0
+        lam = peak
         how = "still moving" + (f" (down from its peak at {lam:.3g} 1/s)" if lam else "")
     t_band = T + math.log(a2 / band) / lam if lam > 0 else 3.2 * T
     return max(t_band / (1.0 - TAIL_FRACTION), 1.25 * T), how
