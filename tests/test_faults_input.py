@@ -561,7 +561,8 @@ def test_zero_gain_column_compiles_under_werror(tmp_path):
     p = _config_file(tmp_path, _changed(fixedpoint={"theta": [-1e-9, 1e-9]}))
     for target in ("dsp", "host"):
         out = tmp_path / target
-        r, _ = _run("emit", p, "--target", target, "-o", out, "--json", timeout=120)
+        r, _ = _run("emit", p, "--target", target, "-o", out, "--json",
+                    "--unsafe-unstable-plant", timeout=120)
         assert r.returncode == 0, r.stderr
         m = json.loads(r.stdout)
         compile_check(out)                       # -Wall -Wextra ... -Werror

@@ -141,6 +141,7 @@ def test_user_servo_modules_match_bit_exact(tmp_path, domain):
     from tests.conftest import ROOT
     d = tomllib.loads((ROOT / "examples" / "small_servo.toml").read_text())
     d["tp"]["domain"] = list(domain)
+    d["tp"]["grid"] = "uniform"        # the table kinds on a uniform grid (1 KiB budget)
     d["fixedpoint"]["omega"] = list(domain) if domain[0] < 0 else [-1.0, domain[1]]
     emit_servo(design_servo(config_from_dict(d)), "dsp", tmp_path / "m")
     m = load_module(tmp_path / "m")

@@ -146,6 +146,7 @@ def test_verification_never_designs_again(dsp_dir, monkeypatch):
     monkeypatch.setattr(tpgen.pipeline, "design_servo", refuse)
     monkeypatch.setattr(tpgen.pipeline, "_transform", refuse)
     for case in ("nm-tp", "nm-lf", "lm-lf"):
-        assert run_sil(dsp_dir, case=case, duration=0.05).passed
+        r = run_sil(dsp_dir, case=case, duration=0.05)     # too short: inconclusive
+        assert r.mismatches == 0 and r.verdict.verdict == "inconclusive"
     assert run_sweep(dsp_dir, 1, duration=0.05).mismatches == 0
     assert representative_inputs(dsp_dir).shape[1] == 3

@@ -210,7 +210,8 @@ def test_pil_ramp_tracks(pil_copy):
     assert "PIL ramp (dc_servo_i) on mps2-an386 (qemu mps2-an386): 20000 steps" in out
     assert "mismatches vs bit-exact model: 0 (max |du| 0 LSB)" in out
     m = re.search(r"reference: theta_ref\(T\) 0.1 rad, \|error\(T\)\| ([0-9.e-]+) rad", out)
-    assert m and 2.5e-4 < float(m[1]) < 3.5e-4, out      # tracked: under 1 % of 0.1 rad
+    # tracked: under 1 % of 0.1 rad (3.51e-4 on the refined grid, 3.0e-4 on the uniform)
+    assert m and 2.5e-4 < float(m[1]) < 4e-4, out
     assert out.endswith("  loop: tracked (band +-0.001 rad, tail 0.2 s = 4001 samples)\n"
                         "  PASS\n")
     assert qemu_pids() <= before

@@ -120,9 +120,10 @@ def test_tuned_motor_is_clean_and_sweeps_20_of_20(tmp_path):
                 .replace('# sign = "smooth"', 'sign_gain = 20\n# sign = "smooth"'))
     r = run_cli("emit", cfg, "--target", "dsp", "-o", tmp_path / "place")
     assert r.returncode == 0, r.stderr
-    r = run_cli("sil", tmp_path / "place", "--sweep", "50", "--json")
+    # 8 s runs (the untuned loop is slow on some plants): it limit-cycles on several
+    r = run_cli("sil", tmp_path / "place", "--sweep", "20", "--duration", "8", "--json")
     s = json.loads(r.stdout)
-    assert r.returncode == 1 and s["converged"] == 49 and s["first_failure"]["run"] == 26
+    assert r.returncode == 1 and s["converged"] < 20 and s["verdicts"]["limit cycle"] >= 1
 
 
 def test_refined_grid_is_parity_free(motor):

@@ -84,7 +84,8 @@ def test_the_report_content(report, module_dir):
     # the certificate: not certified, and why
     assert ctx["certificate"]["verdict"] == "not certified"
     assert "not certified</span> — no common quadratic Lyapunov function exists" in html
-    assert "H1 + t*inv(H2)" in html
+    assert "the mismatched continuous loop of vertex 1 with the gain of vertex 2 is " \
+        "unstable" in html
     # TP error, warnings (none for the preset)
     assert "1.58 %" in html and ctx["warnings"] == []
     # the module: Q formats (README: θ, ω Q3.28, i Q5.26, u Q15.16), table, bound
@@ -96,8 +97,9 @@ def test_the_report_content(report, module_dir):
     assert "not measured: run `tpgen firmware" in html
     assert "not recorded: the manifest holds no PIL result" in html
     assert "not recorded: the manifest holds no HIL result" in html
-    # the short SIL run passed, and the file hashes are the manifest's
-    assert m["sil_verdict"] == "PASS" and "0 mismatches" in html
+    # the short SIL run (1 s) agrees with the bit-exact model but is too short for the
+    # preset's -1 1/s pole to settle: the report says so; the file hashes are the manifest's
+    assert m["sil_verdict"] == "FAIL" and "0 mismatches" in html and "INCONCLUSIVE" in html
     for name, sha in manifest["files"].items():
         assert name in html and sha in html
     assert manifest["manifest_sha256"] in html

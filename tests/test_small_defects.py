@@ -119,16 +119,18 @@ def test_sil_defaults_to_the_only_dsp_module(cli, tmp_path, small_dsp):
     (tmp_path / "build" / "notes").mkdir()
     (tmp_path / "build" / "notes" / "manifest.json").write_text("[1, 2")   # not one either
     r = cli("sil", "--duration", "0.01", "--json", cwd=tmp_path)
-    assert r.returncode == 0, r.stderr
-    assert json.loads(r.stdout)["module"] == "small_servo"
+    assert r.returncode == 1, r.stderr          # 10 ms cannot settle: inconclusive
+    s = json.loads(r.stdout)
+    assert s["module"] == "small_servo" and s["verdict"] == "inconclusive"
 
 
 def test_two_modules_fall_back_to_dc_servo(cli, tmp_path, small_dsp, dsp_dir):
     shutil.copytree(small_dsp, tmp_path / "build" / "small_servo")
     shutil.copytree(dsp_dir, tmp_path / "build" / "dc_servo")
     r = cli("sil", "--duration", "0.01", "--json", cwd=tmp_path)
-    assert r.returncode == 0, r.stderr
-    assert json.loads(r.stdout)["module"] == "dc_servo"
+    assert r.returncode == 1, r.stderr          # 10 ms cannot settle: inconclusive
+    s = json.loads(r.stdout)
+    assert s["module"] == "dc_servo" and s["verdict"] == "inconclusive"
 
 
 def test_two_modules_without_dc_servo_are_listed(cli, tmp_path, small_dsp):

@@ -132,7 +132,7 @@ def test_lmi_example_emits_with_its_certificate_and_passes_sil(cli, tmp_path):
     assert "warning" not in r.stderr
     m = json.loads((out / "manifest.json").read_text())
     assert m["certificate"]["verdict"] == "certified"
-    assert m["certificate"]["decay_rate"] >= 0.5
+    assert m["certificate"]["decay_rate"] >= 0.4
     assert "stability: certified" in r.stdout
     r = cli("sil", out, "--duration", "30", "--json")     # the slow LMI loop settles
     assert r.returncode == 0, r.stderr

@@ -33,7 +33,11 @@ def _with_tol(raw: dict, tol: float | None) -> dict:
 
 
 def _small_servo_raw() -> dict:
-    return tomllib.loads((ROOT / "examples" / "small_servo.toml").read_text())
+    """small_servo on its former uniform grid: the budgets down to 3e-4 fit 4 KiB there
+    (on the refined grid, dense at the peak of p(omega), 3e-4 does not)."""
+    raw = tomllib.loads((ROOT / "examples" / "small_servo.toml").read_text())
+    raw["tp"]["grid"] = "uniform"
+    return raw
 
 
 @pytest.fixture(scope="module")
