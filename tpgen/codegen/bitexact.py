@@ -243,16 +243,28 @@ def run(plan: FixedPointPlan, X: ArrayLike, R: ArrayLike,
     exactly as successive ``<name>_step`` calls from ``z0``."""
     X = np.atleast_2d(np.asarray(X, dtype=np.int64))
     R = np.asarray(R, dtype=np.int64)
-    j = plan.integral.error_of
+    g = plan.integral
+    j = g.error_of
     E = error_words(plan, X[:, j], R)
+    rows = X.copy()
+    rows[:, j] = E
+    # the accumulator is affine in z (the weights and gains depend on the scheduling
+    # words only): acc(z) = acc0 + K_z z exactly in int64, as in the C; so every sample's
+    # acc0 and K_z come from two batch evaluations and only z is carried one by one
+    zero = np.zeros((len(X), 1), dtype=np.int64)
+    acc0 = law_accumulator(plan, np.hstack([rows, zero])).tolist()
+    kz = (law_accumulator(plan, np.hstack([rows, zero + 1])) - np.asarray(acc0)).tolist()
+    zi = plan.inputs[-1]
+    dz = ((E * g.dz_mul + g.dz_rnd) >> g.dz_shift).tolist()
+    Uq, rnd, lo, hi = plan.output.sat_q, plan.rnd32, zi.sat_min, zi.sat_max
     U = np.empty(len(X), dtype=np.int64)
     Z = np.empty(len(X), dtype=np.int64)
-    z = np.int64(z0)
+    z = int(z0)
     for k in range(len(X)):
-        row = X[k:k + 1].copy()
-        row[0, j] = E[k]
-        u_pre = step_unsaturated(plan, np.column_stack([row, [[z]]]))
-        u = np.clip(u_pre, -plan.output.sat_q, plan.output.sat_q)
-        U[k], Z[k] = u[0], z
-        z = integrate(plan, [z], E[k:k + 1], u != u_pre)[0]
+        zs = lo if z < lo else (hi if z > hi else z)      # the input saturation
+        u_pre = (acc0[k] + kz[k] * zs + rnd) >> 32
+        u = -Uq if u_pre < -Uq else (Uq if u_pre > Uq else u_pre)
+        U[k], Z[k] = u, z
+        if u == u_pre:                      # no windup: z holds while u saturates
+            z = min(max(z + dz[k], lo), hi)
     return U, Z
