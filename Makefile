@@ -21,7 +21,7 @@ demo: install
 	$(VENV)/bin/tpgen sil build/dc_servo --duration 30
 
 test: install
-	$(PY) -m pytest -q
+	$(PY) -m pytest -q -n auto --dist loadgroup
 
 bench: install
 	$(PY) benchmarks/run.py

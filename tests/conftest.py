@@ -26,6 +26,22 @@ def pytest_runtest_makereport(item, call):
         report.longrepr = f"skipped under TPGEN_NO_SKIPS=1 (.ci/run): {reason}"
 
 
+#: Test modules that start qemu (or check that none is left): under pytest-xdist they
+#: run on one worker (``--dist loadgroup``), so a leak check never sees another
+#: worker's qemu.
+QEMU_MODULES = frozenset({
+    "test_boards", "test_errors", "test_faults_cache", "test_faults_input", "test_firmware",
+    "test_hil", "test_manifest", "test_misra_firmware", "test_pil", "test_pil_integral",
+    "test_pil_loop", "test_progress", "test_protocol_v3", "test_small_defects",
+    "test_target_cost", "test_timing", "test_walkthrough", "test_flash", "test_wcet"})
+
+
+def pytest_collection_modifyitems(config, items):
+    for item in items:
+        if item.module.__name__.rsplit(".", 1)[-1] in QEMU_MODULES:
+            item.add_marker(pytest.mark.xdist_group("qemu"))
+
+
 @pytest.fixture(scope="session", autouse=True)
 def _cache_dir(tmp_path_factory):
     """A private cffi build cache per test session (parallel-safe, no stale modules)."""
