@@ -1,6 +1,8 @@
 """Every generated file of the preset and of examples/small_servo.toml is byte-identical
 to its golden copy in tests/golden (apart from the generator version); the manifests are
-equal as JSON, floats to 1e-12 (a last-bit difference of another BLAS is not a change)."""
+equal as JSON, floats to 1e-9 relative or 1e-12 absolute: the design's data in them
+(the SVD's weights, the TP error, the gains) moves by ~1e-12 with the BLAS kernel, which
+is not a change (tests/test_golden_blas.py runs this under several kernels)."""
 
 import json
 import re
@@ -19,7 +21,7 @@ def _files(root):
 
 def _same(a, b, where):
     if isinstance(a, float) or isinstance(b, float):
-        assert b == pytest.approx(a, rel=1e-12, abs=1e-300), where
+        assert b == pytest.approx(a, rel=1e-9, abs=1e-12), where
     elif isinstance(a, dict):
         assert sorted(a) == sorted(b), where
         for k in a:

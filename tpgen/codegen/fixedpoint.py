@@ -60,7 +60,7 @@ from ..model.config import Config
 from ..tp.transform import TPModel
 from .bitexact import table_weights
 from .plan import (Bounds, FixedPointPlan, InputFormat, IntegralFormat, OutputFormat,
-                   TableSide, WeightTable)
+                   TableSide, WeightTable, canonical)
 
 __all__ = ["FixedPointPlan", "make_plan", "default_ranges", "integral_range", "prove",
            "weight_errors", "INTEGRAL_NAME", "INTEGRAL_UNIT", "WEIGHT_FRAC",
@@ -261,7 +261,7 @@ def plan_controller(name: str, model: TPModel, K: ArrayLike, *, sched: Sequence[
                   sample_time=float(sample_time), inputs=inputs, rnd32=rnd32,
                   u_max=float(u_max), weight_tol=float(weight_tol),
                   vertex_index=tuple(tuple(int(i) for i in ix) for ix in np.ndindex(*dims)),
-                  float_gains=tuple(tuple(float(v) for v in row) for row in K),
+                  float_gains=tuple(tuple(canonical(v) for v in row) for row in K),
                   integral=integral)
     # the formats first, with weights of at most ONE (what a range or a gain cannot
     # hold is the first thing to fix), then the tables and the formats they allow
@@ -274,7 +274,9 @@ def plan_controller(name: str, model: TPModel, K: ArrayLike, *, sched: Sequence[
     _check_gain_bits(K, inputs, cand.acc_frac, key,
                      _binding(K, law_in, u_max, rnd32, cand.acc_frac + 1), signals)
     plan = _constant_block(dataclasses.replace(cand, bounds=bounds))
-    return dataclasses.replace(plan, du_bound=_du_bound(plan, K, model))
+    # rounded up to 6 significant digits: still a bound, and the same on every BLAS
+    # kernel (its last digits move by ~1e-11 relative with the design's)
+    return dataclasses.replace(plan, du_bound=_round_up(_du_bound(plan, K, model), 6))
 
 
 def _input_formats(signals: Sequence[dict], key: str) -> tuple[InputFormat, ...]:
@@ -612,9 +614,11 @@ def _quantised_table(model: TPModel, inp: InputFormat, L: layout_search.LutLayou
             words.append(tuple(int(v) for v in row[c]))
             starts.append(int(a_lo[c]))
             ends.append(int(a_hi[c]))
+            # the host's lines canonical (BLAS-independent bytes); the start and the
+            # width come from integer words and are exact
             ftab.append((float(start_phys[c]), float(1.0 / width_phys[c]))
                         + tuple(v for i in range(cols)
-                                for v in (float(alpha[c, i]), float(beta[c, i]))))
+                                for v in (canonical(alpha[c, i]), canonical(beta[c, i]))))
         steps.append(float(np.max(np.abs(D))) / scale)
         knots_w.append(om_of(np.concatenate([a_lo, a_hi]) * lsb))
     rows = len(words)
@@ -851,6 +855,16 @@ def _constant_block(plan: FixedPointPlan) -> FixedPointPlan:
     return dataclasses.replace(plan, luts=tuple(luts), block=tuple(words),
                                block_notes=tuple(notes), G_at=tuple(G_at),
                                E_at=tuple(tuple(r) for r in E_at))
+
+
+def _round_up(v: float, digits: int) -> float:
+    """v rounded up (toward +inf) to ``digits`` significant digits (v ≥ 0)."""
+    if not (v > 0 and math.isfinite(v)):
+        return float(v)
+    r = float(f"{v:.{digits}g}")
+    if r < v:                                  # rounded down: one unit of the last digit up
+        r = float(f"{r + 10.0 ** (math.floor(math.log10(v)) - digits + 1):.{digits}g}")
+    return r
 
 
 def _du_bound(plan: FixedPointPlan, K: np.ndarray, model: TPModel) -> float:

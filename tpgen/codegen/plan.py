@@ -20,7 +20,28 @@ from typing import Any
 
 __all__ = ["Format", "InputFormat", "OutputFormat", "TableSide", "WeightTable", "Bounds",
            "IntegralFormat",
-           "FixedPointPlan", "PlanFormatError"]
+           "FixedPointPlan", "PlanFormatError", "HOST_DIGITS", "canonical"]
+
+#: Significant digits of every double the host target prints (its gains and its table's
+#: lines): the design's last digits depend on the BLAS kernel and the thread count
+#: (~1e-15 relative), so the full repr would give other bytes on another machine.
+HOST_DIGITS = 10
+
+
+def canonical(v: float) -> float:
+    """``v`` rounded to :data:`HOST_DIGITS` significant digits: the value the host target
+    prints (``repr`` of the result is at most that long) and the plan records.
+
+    A BLAS difference of ~1e-15 relative changes it only when v lies that close to a
+    rounding boundary of the 10th digit (odds about 1e-5 per value); the host model
+    differs from the design by at most 5e-11 relative.
+
+    Examples
+    --------
+    >>> canonical(359.07320346354584), canonical(359.0732034635438)
+    (359.0732035, 359.0732035)
+    """
+    return float(f"{float(v):.{HOST_DIGITS}g}")
 
 
 class PlanFormatError(ValueError):
