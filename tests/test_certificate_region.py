@@ -5,7 +5,7 @@
 import numpy as np
 import pytest
 
-from tpgen.pipeline import unsaturated_level
+from tpgen.control.certify import unsaturated_level
 from tpgen.verify.verdict import decay_check
 
 

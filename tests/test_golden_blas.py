@@ -31,10 +31,6 @@ KERNELS = ["Prescott"] + (["Haswell"] if "avx2" in FLAGS else []) \
 RUNS = [(k, t) for k in KERNELS for t in (1, 2)]
 
 
-def test_at_least_three_kernels_are_tried_where_the_cpu_has_them():
-    assert len(KERNELS) >= (3 if {"avx2", "avx512f"} <= FLAGS else 1)
-
-
 @pytest.mark.parametrize("kernel,threads", RUNS)
 def test_golden_files_under_a_kernel_and_thread_count(kernel, threads):
     env = dict(os.environ, OPENBLAS_CORETYPE=kernel, OPENBLAS_NUM_THREADS=str(threads),

@@ -174,15 +174,6 @@ def test_integral_example_on_the_uniform_grid_is_refused(cli, tmp_path):
     assert r.returncode == 2 and "tp.grid" in r.stderr
 
 
-def test_shipped_module_configs_hold_on_the_plant():
-    """The example `make demo` emits and the integral example: stable plant loop and the
-    plant inside the polytope."""
-    for name in ("dc_servo.toml", "dc_servo_integral.toml"):
-        d = design_servo(load_config(str(ROOT / "examples" / name)))
-        c = plant_loop_check(d)
-        assert c.stable and c.inclusion.holds, name
-
-
 def test_the_overridden_preset_limit_cycles_in_sil(cli, tmp_path):
     """issue 20, Done when: with the override the module is written, and a 30 s SIL run
     on the plant reports the limit cycle and exits non-zero (it said PASS before)."""

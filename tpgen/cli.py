@@ -35,9 +35,8 @@ from .target.links import DEFAULT_BAUD
 from .target.pil_loop import (PIL_CASES, default_build_dir, firmware_for, record_cost,
                               run_hil, run_pil, target_cost, timed_cost)
 from .control.plantloop import UNSAFE_FLAG
-from .errors import DesignError
 from .pipeline import (certify_servo, design_servo, emit_servo, plan_servo, quality_warnings,
-                       plant_check, plant_gate, certificate_record,
+                       plant_check, plant_gate, plant_warnings, certificate_record,
                        stability_gate)
 from .codegen.plant import emit_plant
 from .model.servo import STATE_NAMES
@@ -444,12 +443,7 @@ def _cmd_design(args) -> int:
     rep = design_report(d, cert)
     rep["plant"] = check.to_dict()
     rep["certificate"]["inclusion"] = certificate_record(cert, check)["inclusion"]
-    try:
-        plant_warnings = plant_gate(d, check)
-    except DesignError as exc:             # emit refuses it; design shows it
-        plant_warnings = [f"{exc.message} [{exc.key}]"] + plant_gate(d, check,
-                                                                      unsafe=True)[1:]
-    rep["warnings"] = plant_warnings + quality_warnings(d)
+    rep["warnings"] = plant_warnings(d, check) + quality_warnings(d)
     for w in rep["warnings"]:
         print(f"tpgen: warning: {w}", file=sys.stderr)
     if args.json:

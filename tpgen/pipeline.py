@@ -8,7 +8,7 @@ import dataclasses
 import numpy as np
 
 from .control import quality
-from .control.certify import Certificate, certify, ultimate_bound
+from .control.certify import Certificate, certify, ultimate_bound, unsaturated_level
 from .model.config import Config
 from .control.design import Designed, design, design_lmi, integral_model, linear_variant
 from .codegen.emit import emit_servo
@@ -19,11 +19,11 @@ from .control.plantloop import UNSAFE_FLAG, PlantCheck, plant_loop_check
 from .codegen.bitexact import blended_gains
 from .codegen.plan import FixedPointPlan
 from .tp.inclusion import hull_excess
-from .model.servo import servo_lpv, servo_matrices
+from .model.servo import servo_lpv
 from .tp.transform import TPModel, refined_grid, transform
 
 __all__ = ["Designed", "AUTO_HULLS", "design_servo", "certify_servo", "stability_gate",
-           "plant_check", "plant_gate", "certificate_record", "unsaturated_level",
+           "plant_check", "plant_gate", "plant_warnings", "certificate_record",
            "linear_variant", "plan_servo", "emit_servo", "quality_warnings"]
 
 AUTO_HULLS = ("snnn", "cno", "ino", "rno")     # the convex hulls ``hull = "auto"`` tries
@@ -126,7 +126,8 @@ def certificate_record(cert: Certificate, check: PlantCheck, d: Designed | None 
                        plan: FixedPointPlan | None = None) -> dict:
     """The manifest's ``certificate``: the certificate's summary with the polytope's
     ``inclusion`` of the plant, the ``region`` where no gain saturates
-    (:func:`unsaturated_level`, the V level inside which the decay is claimed) and, given
+    (:func:`tpgen.control.certify.unsaturated_level`, the V level inside which the decay
+    is claimed) and, given
     the design and its plan, the ``floor``
     (:func:`tpgen.control.certify.ultimate_bound` at the plan's ``du_bound``: the level
     of V = xᵀPx the loop is proved to enter and stay in, and the per-state ``ball``).
@@ -151,19 +152,6 @@ def certificate_record(cert: Certificate, check: PlantCheck, d: Designed | None 
         out["model_decay_rate"] = out.pop("decay_rate")
         out["decay_rate"] = None
     return out
-
-
-def unsaturated_level(P: np.ndarray, gains: np.ndarray, u_max: float) -> float:
-    r"""The largest level c with |K_s x| ≤ u_max on {xᵀPx ≤ c} for every vertex gain K_s.
-
-    .. math:: c = \min_s \frac{u_{max}^2}{K_s P^{-1} K_s^\top}
-
-    The blended gain is a convex combination of the K_s, so |K(p) x| ≤ max_s |K_s x|
-    and the command does not saturate in that ellipsoid; V decreasing keeps the loop
-    there. The certificate (of the unsaturated loop) claims its decay inside it."""
-    Pinv = np.linalg.inv(np.asarray(P, dtype=float))
-    K = np.asarray(gains, dtype=float).reshape(-1, Pinv.shape[0])
-    return float(u_max ** 2 / np.max(np.einsum("si,ij,sj->s", K, Pinv, K)))
 
 
 def plant_check(d: Designed, plan: FixedPointPlan | None = None) -> PlantCheck:
@@ -218,6 +206,15 @@ def plant_gate(d: Designed, check: PlantCheck, *, unsafe: bool = False) -> list[
 TP_MISS = 0.05
 
 
+def plant_warnings(d: Designed, check: PlantCheck) -> list[str]:
+    """What :func:`plant_gate` says, as warnings (``tpgen design``): the finding that
+    makes emit refuse, with its key in brackets, then the inclusion warning."""
+    try:
+        return plant_gate(d, check)
+    except DesignError as exc:
+        return [f"{exc.message} [{exc.key}]"] + plant_gate(d, check, unsafe=True)[1:]
+
+
 def _fix_inclusion(d: Designed) -> str:
     if d.cfg.tp.grid == "uniform":
         return (f"the uniform grid of {d.cfg.tp.points} points misses the extremum of the "
@@ -260,8 +257,7 @@ def _plant_finding(d: Designed, check: PlantCheck) -> tuple[str, str]:
 
 def _plant_S(d: Designed, w: float) -> np.ndarray:
     """The plant's [A(ω) B] at one ω, shape (1, 3, 4)."""
-    A, B = servo_matrices(d.cfg.servo, np.array([w]))
-    return np.concatenate([A, B[None]], axis=2)
+    return servo_lpv(d.cfg.servo)(np.array([[w]]))
 
 
 def _at(p) -> str:

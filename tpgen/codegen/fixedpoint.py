@@ -60,7 +60,7 @@ from ..model.config import Config
 from ..tp.transform import TPModel
 from .bitexact import table_weights
 from .plan import (Bounds, FixedPointPlan, InputFormat, IntegralFormat, OutputFormat,
-                   TableSide, WeightTable, canonical)
+                   TableSide, WeightTable, canonical, round_up)
 
 __all__ = ["FixedPointPlan", "make_plan", "default_ranges", "integral_range", "prove",
            "weight_errors", "INTEGRAL_NAME", "INTEGRAL_UNIT", "WEIGHT_FRAC",
@@ -195,6 +195,19 @@ def integral_range(kz: ArrayLike, u_max: float) -> list[float]:
     return [-z, z]
 
 
+def _integral_law(inputs, integral_of, sched, sample_time, rnd32, key):
+    """(the integrator's format or None, the law's input formats): with integral action
+    the law sees the error e in its own format in place of the state it integrates."""
+    if integral_of is None:
+        return None, inputs
+    if integral_of in sched:
+        raise FixedPointError(f"{key}.{inputs[integral_of].name}", "the state whose "
+                              "error is integrated cannot schedule the weights (the "
+                              "law sees the error, not the state)")
+    integral = _integral_format(inputs, integral_of, sample_time, rnd32, key)
+    return integral, inputs[:integral_of] + (integral.error,) + inputs[integral_of + 1:]
+
+
 def plan_controller(name: str, model: TPModel, K: ArrayLike, *, sched: Sequence[int],
                     signals: Sequence[dict], u_max: float, sample_time: float,
                     rounding: str = "nearest", overflow: str = "saturate",
@@ -247,15 +260,7 @@ def plan_controller(name: str, model: TPModel, K: ArrayLike, *, sched: Sequence[
                               f"{MAX_WEIGHT_TOL:g}], got {weight_tol!r}")
     inputs = _input_formats(signals, key)
     rnd32 = 1 << 31 if rounding == "nearest" else 0
-    law_in = inputs
-    integral = None
-    if integral_of is not None:
-        if integral_of in sched:
-            raise FixedPointError(f"{key}.{inputs[integral_of].name}", "the state whose "
-                                  "error is integrated cannot schedule the weights (the "
-                                  "law sees the error, not the state)")
-        integral = _integral_format(inputs, integral_of, sample_time, rnd32, key)
-        law_in = inputs[:integral_of] + (integral.error,) + inputs[integral_of + 1:]
+    integral, law_in = _integral_law(inputs, integral_of, sched, sample_time, rnd32, key)
     fields = dict(name=name, nx=nx, n_vertices=R, sched=tuple(int(j) for j in sched),
                   dims=dims, rounding=rounding, overflow=overflow,
                   sample_time=float(sample_time), inputs=inputs, rnd32=rnd32,
@@ -276,7 +281,7 @@ def plan_controller(name: str, model: TPModel, K: ArrayLike, *, sched: Sequence[
     plan = _constant_block(dataclasses.replace(cand, bounds=bounds))
     # rounded up to 6 significant digits: still a bound, and the same on every BLAS
     # kernel (its last digits move by ~1e-11 relative with the design's)
-    return dataclasses.replace(plan, du_bound=_round_up(_du_bound(plan, K, model), 6))
+    return dataclasses.replace(plan, du_bound=round_up(_du_bound(plan, K, model), 6))
 
 
 def _input_formats(signals: Sequence[dict], key: str) -> tuple[InputFormat, ...]:
@@ -855,16 +860,6 @@ def _constant_block(plan: FixedPointPlan) -> FixedPointPlan:
     return dataclasses.replace(plan, luts=tuple(luts), block=tuple(words),
                                block_notes=tuple(notes), G_at=tuple(G_at),
                                E_at=tuple(tuple(r) for r in E_at))
-
-
-def _round_up(v: float, digits: int) -> float:
-    """v rounded up (toward +inf) to ``digits`` significant digits (v ≥ 0)."""
-    if not (v > 0 and math.isfinite(v)):
-        return float(v)
-    r = float(f"{v:.{digits}g}")
-    if r < v:                                  # rounded down: one unit of the last digit up
-        r = float(f"{r + 10.0 ** (math.floor(math.log10(v)) - digits + 1):.{digits}g}")
-    return r
 
 
 def _du_bound(plan: FixedPointPlan, K: np.ndarray, model: TPModel) -> float:

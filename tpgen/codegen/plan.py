@@ -14,13 +14,15 @@ changed after it is built.
 
 from __future__ import annotations
 
+import math
+
 import dataclasses
 from dataclasses import asdict, dataclass
 from typing import Any
 
 __all__ = ["Format", "InputFormat", "OutputFormat", "TableSide", "WeightTable", "Bounds",
            "IntegralFormat",
-           "FixedPointPlan", "PlanFormatError", "HOST_DIGITS", "canonical"]
+           "FixedPointPlan", "PlanFormatError", "HOST_DIGITS", "canonical", "round_up"]
 
 #: Significant digits of every double the host target prints (its gains and its table's
 #: lines): the design's last digits depend on the BLAS kernel and the thread count
@@ -42,6 +44,22 @@ def canonical(v: float) -> float:
     (359.0732035, 359.0732035)
     """
     return float(f"{float(v):.{HOST_DIGITS}g}")
+
+
+def round_up(v: float, digits: int) -> float:
+    """v ≥ 0 rounded up (toward +inf) to ``digits`` significant digits (a bound stays a
+    bound; a duration to suggest). Non-finite or non-positive v is returned as it is.
+
+    Examples
+    --------
+    >>> round_up(0.06475129430133802, 6), round_up(1.31, 2), round_up(1.3, 2)
+    (0.0647513, 1.4, 1.3)
+    """
+    if not (math.isfinite(v) and v > 0):
+        return v
+    q = 10.0 ** (math.floor(math.log10(v)) - digits + 1)
+    r = float(f"{math.ceil(v / q - 1e-9) * q:.{digits}g}")
+    return r if r >= v else float(f"{r + q:.{digits}g}")
 
 
 class PlanFormatError(ValueError):

@@ -101,7 +101,7 @@ from ..tp.transform import TPModel
 
 __all__ = ["Certificate", "LyapunovPart", "FrozenView", "certify", "frozen_view",
            "zoh", "cqlf_obstruction", "plant_lattice", "sampled_loops", "ultimate_bound",
-           "KIND"]
+           "unsaturated_level", "KIND"]
 
 KIND = ("common quadratic Lyapunov function V = x'Px of every vertex pair "
         "A_r - B_r K_s (r, s over all vertices; sampled: the ZOH plant at a lattice of "
@@ -685,3 +685,16 @@ def ultimate_bound(cert: Certificate, model: TPModel, du_bound: float,
     ball = np.sqrt(r ** 2 * np.diag(Pi))
     return {"V": r ** 2, "sqrt_V": r, "ball": ball.tolist(), "gain": gain, "rho": rho,
             "du_bound": float(du_bound)}
+
+
+def unsaturated_level(P: np.ndarray, gains: np.ndarray, u_max: float) -> float:
+    r"""The largest level c with |K_s x| ≤ u_max on {xᵀPx ≤ c} for every vertex gain K_s.
+
+    .. math:: c = \min_s \frac{u_{max}^2}{K_s P^{-1} K_s^\top}
+
+    The blended gain is a convex combination of the K_s, so |K(p) x| ≤ max_s |K_s x|
+    and the command does not saturate in that ellipsoid; V decreasing keeps the loop
+    there. The certificate (of the unsaturated loop) claims its decay inside it."""
+    Pinv = np.linalg.inv(np.asarray(P, dtype=float))
+    K = np.asarray(gains, dtype=float).reshape(-1, Pinv.shape[0])
+    return float(u_max ** 2 / np.max(np.einsum("si,ij,sj->s", K, Pinv, K)))

@@ -38,7 +38,7 @@ from .design import Designed
 from ..model.servo import SCHED, servo_lpv, servo_matrices
 from ..errors import TransformError
 from ..tp.transform import refined_grid
-from ..tp.inclusion import Inclusion, inclusion_points, polytope_inclusion
+from ..tp.inclusion import DENSE_1D, Inclusion, inclusion_points, polytope_inclusion
 
 __all__ = ["PlantCheck", "plant_loop_check", "model_gains", "UNSAFE_FLAG"]
 
@@ -143,14 +143,17 @@ def plant_loop_check(d: Designed, gains: Callable[[np.ndarray], np.ndarray] | No
         raise ValueError("plant_loop_check: the servo has one scheduling parameter")
     S = servo_lpv(d.cfg.servo)
     grid = np.asarray(d.model.grid[0], dtype=float)
-    inc = polytope_inclusion(S, d.model.vertices, d.model.domain, extra=grid[:, None])
+    # the extrema of p(ω) are located once: the inclusion's points are the dense ones,
+    # then the extrema and ω = 0 (inclusion_points), then the grid
+    P = inclusion_points(S, d.model.domain, extra=grid[:, None])
+    inc = polytope_inclusion(S, d.model.vertices, d.model.domain, points=P)
     a, b = d.model.domain[0]
     try:                        # dense where p(ω) changes fast (not for an exact sign)
         dense = refined_grid(d.cfg.servo.p, a, b, LOOP_POINTS)
     except TransformError:
         dense = np.zeros(0)
-    w = np.unique(np.concatenate([np.linspace(a, b, LOOP_POINTS), dense, grid,
-                                  inclusion_points(S, d.model.domain, dense=0)[:, 0]]))
+    w = np.unique(np.concatenate([np.linspace(a, b, LOOP_POINTS), dense,
+                                  P[DENSE_1D:, 0]]))
     with np.errstate(all="ignore"):         # the exact sign: p(0) = −∞, no frozen loop
         w = w[np.isfinite(np.asarray(d.cfg.servo.p(w), dtype=float))]
     K = np.asarray((gains or model_gains(d))(w), dtype=float)

@@ -165,24 +165,22 @@ def _extrema_1d(S: Callable, a: float, b: float, grid: np.ndarray) -> list[float
 
 
 def inclusion_points(S: Callable, domain: Sequence[tuple[float, float]], *,
-                     extra: Sequence[Sequence[float]] = (), seed: int = 0,
-                     dense: int | None = None) -> np.ndarray:
+                     extra: Sequence[Sequence[float]] = (), seed: int = 0) -> np.ndarray:
     """The points :func:`polytope_inclusion` checks, shape (M, N).
 
     One parameter: :data:`DENSE_1D` uniform points, the located extrema of every entry
     and 0 when it is inside the domain. N parameters: the 2^N corners, the centre, per
     parameter a dense line through the centre with its located extrema, and
     :data:`RANDOM_ND` seeded uniform points. ``extra`` points (the model's own grid, the
-    equilibrium) are added. ``dense`` (one parameter): 0 leaves out the uniform points
-    (the extrema are still located on a grid of :data:`DENSE_1D`).
+    equilibrium) are added last. One parameter: the :data:`DENSE_1D` uniform points
+    come first, then the extrema and 0, then ``extra``.
     """
     dom = [(float(lo), float(hi)) for lo, hi in domain]
     N = len(dom)
     if N == 1:
         a, b = dom[0]
         g = np.linspace(a, b, DENSE_1D)
-        pts = (list(g) if dense is None else list(np.linspace(a, b, dense)) if dense else [])
-        pts += _extrema_1d(S, a, b, g) + ([0.0] if a < 0.0 < b else [])
+        pts = list(g) + _extrema_1d(S, a, b, g) + ([0.0] if a < 0.0 < b else [])
         P = np.asarray(pts, dtype=float)[:, None]
     else:
         rng = np.random.default_rng(seed)
@@ -211,7 +209,8 @@ def inclusion_points(S: Callable, domain: Sequence[tuple[float, float]], *,
 
 def polytope_inclusion(S: Callable, vertices: ArrayLike,
                        domain: Sequence[tuple[float, float]], *,
-                       extra: Sequence[Sequence[float]] = (), seed: int = 0) -> Inclusion:
+                       extra: Sequence[Sequence[float]] = (), seed: int = 0,
+                       points: ArrayLike | None = None) -> Inclusion:
     """Check that S(p) ∈ conv{S_r} over the domain.
 
     Parameters
@@ -224,6 +223,9 @@ def polytope_inclusion(S: Callable, vertices: ArrayLike,
     extra : points (M, N) to check besides :func:`inclusion_points`' own.
     seed : int
         For the random points of an N-parameter domain.
+    points : array_like (M, N), optional
+        The points to check instead (a caller that computed :func:`inclusion_points`
+        already); ``extra`` and ``seed`` are then not used.
 
     Returns
     -------
@@ -248,7 +250,8 @@ def polytope_inclusion(S: Callable, vertices: ArrayLike,
     """
     V = np.asarray(vertices, dtype=float)
     Vf = V.reshape((-1,) + V.shape[-2:])
-    P = inclusion_points(S, domain, extra=extra, seed=seed)
+    P = (inclusion_points(S, domain, extra=extra, seed=seed) if points is None
+         else np.asarray(points, dtype=float))
     with np.errstate(all="ignore"):
         X = np.asarray(S(P), dtype=float)
     finite = np.all(np.isfinite(X.reshape(X.shape[0], -1)), axis=1)

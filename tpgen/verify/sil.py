@@ -233,8 +233,7 @@ def _sil_tracking(module: LoadedModule, d: Designed, case: str, plant: str, step
     integrator is read before every step, a regulation module gets x[0] = θ − θ_ref.
     The C outputs (and integrator values) are checked against the bit-exact sequence
     model, u against the float law at the C loop's states (its own z, exactly)."""
-    cfg = d.cfg
-    plan = module.module.plan
+    cfg, plan = d.cfg, module.module.plan
     Ts = cfg.control.sample_time
     ref, x0 = case_reference(cfg, case)
     th = plan.inputs[0]

@@ -44,6 +44,7 @@ import numpy as np
 from numpy.typing import ArrayLike
 
 from ..codegen.manifest import Module
+from ..codegen.plan import round_up
 from ..model.config import MAX_SAMPLES
 from ..model.servo import STATE_NAMES
 
@@ -134,7 +135,7 @@ class Verdict:
                             for k, a in self.amplitude.items())
             return f"LIMIT CYCLE ({amp}, period {self.period:.3g} s)"
         if v == "inconclusive":
-            d = _round_up(self.needs_duration)
+            d = round_up(self.needs_duration, 2)
             return f"INCONCLUSIVE (needs about {d:g} s; run with --duration {d:g})"
         return f"{v.upper()} ({self.reason})"
 
@@ -152,16 +153,8 @@ class Verdict:
                 "amplitude": self.amplitude, "period_s": self.period,
                 "settling_time_s": self.settling_time, "overshoot": self.overshoot,
                 "needs_duration_s": (None if self.needs_duration is None else
-                                     _round_up(self.needs_duration)),
+                                     round_up(self.needs_duration, 2)),
                 "decay": self.decay}
-
-
-def _round_up(v: float) -> float:
-    """v rounded up to two significant digits (a duration to suggest)."""
-    if not math.isfinite(v) or v <= 0:
-        return v
-    q = 10.0 ** (math.floor(math.log10(v)) - 1)
-    return math.ceil(v / q - 1e-9) * q
 
 
 def _tail_start(m: int) -> int:
@@ -326,15 +319,11 @@ def decay_check(x: ArrayLike, t: ArrayLike, certificate: dict | None,
     floor = max(float(c.get("floor") or 0.0),
                 float(np.linalg.eigvalsh(0.5 * (P + P.T))[-1] * np.dot(q, q)))
     out["floor"] = floor
-    region = c.get("region")
-    k0 = 0
-    if region is not None and V[0] > region:
-        inside = np.flatnonzero(V <= region)
-        if not inside.size:
-            out["skipped"] = (f"V never enters the certified region V <= {region:.3g} "
-                              "(where u does not saturate)")
-            return out
-        k0 = int(inside[0])
+    k0 = _region_start(V, c.get("region"))
+    if k0 is None:
+        out["skipped"] = (f"V never enters the certified region V <= {c['region']:.3g} "
+                          "(where u does not saturate)")
+        return out
     out["from_s"] = float(t[k0])
     V, t = V[k0:], t[k0:] - t[k0]
     if not V[0] > floor:
@@ -348,6 +337,15 @@ def decay_check(x: ArrayLike, t: ArrayLike, certificate: dict | None,
         out.update(measured_rate=float(r[j]), at_s=float(t[k[j]]) + out["from_s"],
                    ok=bool(r[j] >= out["required_rate"]))
     return out
+
+
+def _region_start(V: np.ndarray, region: float | None) -> int | None:
+    """The first sample with V inside the certificate's region (0 without a region;
+    None when the run never enters it)."""
+    if region is None or V[0] <= region:
+        return 0
+    inside = np.flatnonzero(V <= region)
+    return int(inside[0]) if inside.size else None
 
 
 def judge(x: ArrayLike, u: ArrayLike, sample_time: float, *, u_max: float,
@@ -429,8 +427,7 @@ def judge(x: ArrayLike, u: ArrayLike, sample_time: float, *, u_max: float,
                        + f", period {lc['period']:.3g} s", amplitude=a,
                        period=lc["period"], **base)
     base["decay"] = None if certificate is None else decay_check(xe, t, certificate, lsb, z)
-    return _settled(e, u, t, i0, u_max, u_lsb, BAND_LSB * float(lsb[0]), max_duration,
-                    base)
+    return _settled(e, u, t, i0, u_max, u_lsb, BAND_LSB * float(lsb[0]), max_duration, base)
 
 
 def _settled(e: np.ndarray, u: np.ndarray, t: np.ndarray, i0: int, u_max: float,
@@ -469,7 +466,7 @@ def _settled(e: np.ndarray, u: np.ndarray, t: np.ndarray, i0: int, u_max: float,
                        f"+-{band:.3g} rad", **base)
     need, how = _needs(ae, t, i0, a1, a2, band)
     reason = f"{what} = {a2:.3g} rad outside the band +-{band:.3g} rad, {how}"
-    if max_duration is not None and _round_up(need) > max_duration:
+    if max_duration is not None and round_up(need, 2) > max_duration:
         reason += f"; longer than a run may be ({max_duration:g} s)"
     return Verdict("inconclusive", reason, needs_duration=need, **base)
 
