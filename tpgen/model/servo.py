@@ -1,4 +1,4 @@
-"""Friction/servo model stage: the DC servo of section 4 as an LPV system and a plant.
+"""Friction/servo model stage: the DC servo of section 4, its parameters and LPV system.
 
 State x = (θ, ω, i) [rad, rad/s, A], input u [V]:
 
@@ -24,20 +24,16 @@ from typing import Callable
 import numpy as np
 from numpy.typing import ArrayLike
 
-from .friction import Friction, equivalent_viscosity, friction_torque
+from .friction import Friction, equivalent_viscosity
 
 __all__ = ["Motor", "Servo", "STATE_NAMES", "STATE_UNITS", "SCHED", "servo_matrices",
-           "servo_lpv", "plant_rhs"]
+           "servo_lpv"]
 
 STATE_NAMES = ("theta", "omega", "current")
 STATE_UNITS = ("rad", "rad/s", "A")
 #: The scheduling map: TP parameter n of :func:`servo_lpv` is state ``SCHED[n]``
 #: (the servo has one parameter, ω = state 1), so ``P = X[:, list(SCHED)]``.
 SCHED = (1,)
-
-# a value of the plant equations: a float, or an array of them (evaluated elementwise)
-_Value = float | np.ndarray
-
 
 @dataclass(frozen=True)
 class Motor:
@@ -118,22 +114,3 @@ def servo_lpv(servo: Servo) -> Callable[[ArrayLike], np.ndarray]:
     S.depends = {(1, 1): (0,)}
     return S
 
-
-def plant_rhs(servo: Servo) -> Callable[[_Value, _Value, _Value, _Value],
-                                        tuple[_Value, _Value, _Value]]:
-    """The nonlinear plant as ``f(x, u) -> dx/dt`` for scalars (fast) or arrays.
-
-    Returns
-    -------
-    f : callable
-        ``f(theta, omega, current, u) -> (dtheta, domega, dcurrent)``.
-    """
-    m = servo.motor
-    fr = servo.friction
-    kj, kei, rai, li, ji = m.Kt / m.J, m.Ke / m.La, m.Ra / m.La, 1.0 / m.La, 1.0 / m.J
-
-    def f(theta, omega, current, u):
-        tau = friction_torque(fr, omega)
-        return (omega, kj * current - ji * tau, -kei * omega - rai * current + li * u)
-
-    return f
