@@ -16,7 +16,7 @@ from .errors import ConfigError, DesignError, TransformError
 from .codegen.fixedpoint import plan_servo
 from .control.lmi import max_decay_rate
 from .control.plantloop import UNSAFE_FLAG, PlantCheck, plant_loop_check
-from .codegen.bitexact import blended_gains
+from .codegen.bitexact import quantised_gains
 from .codegen.plan import FixedPointPlan
 from .tp.inclusion import hull_excess
 from .model.servo import servo_lpv
@@ -167,7 +167,7 @@ def plant_check(d: Designed, plan: FixedPointPlan | None = None) -> PlantCheck:
     def table_gains(w):
         X = np.zeros((len(w), plan.nx), dtype=np.int64)
         X[:, j] = np.round(np.asarray(w) * 2.0 ** frac).astype(np.int64)
-        return -blended_gains(plan, X) * scale        # the C computes u = +Σ K_j x_j
+        return -quantised_gains(plan, X) * scale        # the C computes u = +Σ K_j x_j
     return plant_loop_check(d, table_gains, label="table")
 
 

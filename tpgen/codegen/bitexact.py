@@ -1,4 +1,4 @@
-"""Verify stage (reference): bit-exact model of the generated fixed-point arithmetic.
+"""Fixed-point plan stage (reference): a bit-exact model of the generated arithmetic.
 
 numpy int64, the same operations in the same order as the generated C
 (``templates/controller_fixed.c.j2``), driven by the same :class:`~tpgen.codegen.fixedpoint.FixedPointPlan`.
@@ -16,7 +16,7 @@ from numpy.typing import ArrayLike
 from .plan import FixedPointPlan, WeightTable
 
 __all__ = ["scalar_quantizer", "saturate_inputs", "lut_weights", "table_cells",
-           "table_weights", "vertex_weights", "blended_gains", "step", "step_unsaturated",
+           "table_weights", "vertex_weights", "quantised_gains", "step", "step_unsaturated",
            "quantize_state", "error_words", "integrate", "run", "bumpless",
            "law_accumulator"]
 
@@ -129,8 +129,8 @@ def vertex_weights(plan: FixedPointPlan, X: np.ndarray) -> np.ndarray:
     return W
 
 
-def blended_gains(plan: FixedPointPlan, X: np.ndarray) -> np.ndarray:
-    """The blended gains (M, nx) in the gain formats Q(F − f_j) from saturated words X:
+def quantised_gains(plan: FixedPointPlan, X: np.ndarray) -> np.ndarray:
+    """The quantised table's blended gains (M, nx) in the gain formats Q(F − f_j) from saturated words X:
     K_j = G_j + Σ_{r in blend_j} ((W_r · E_rj + RND32) >> 32) (SMMLAR / SMMLA, in the
     order of ``plan.blend[j]``)."""
     K = np.tile(np.asarray(plan.G, dtype=np.int64), (len(X), 1))
@@ -163,7 +163,7 @@ def law_accumulator(plan: FixedPointPlan, X: ArrayLike) -> np.ndarray:
     """The law's accumulator acc = Σ_j K_j x_j (int64, Q(F)) at the law's input words
     X (M, nx), saturated first (``<name>_law`` of an integral module returns it)."""
     X = saturate_inputs(plan, np.atleast_2d(X))
-    K = blended_gains(plan, X)
+    K = quantised_gains(plan, X)
     acc = np.zeros(len(X), dtype=np.int64)
     for j in plan.law_terms:
         acc = acc + K[:, j] * X[:, j]

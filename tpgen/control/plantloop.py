@@ -131,7 +131,7 @@ def plant_loop_check(d: Designed, gains: Callable[[np.ndarray], np.ndarray] | No
     gains : callable, optional
         ``gains(w) -> K`` (M, k) for velocities w (M,): the controller's blended gain.
         Default: :func:`model_gains` (the model's interpolated weights); an emitted
-        module passes its table's (:func:`tpgen.codegen.bitexact.blended_gains`).
+        module passes its table's (:func:`tpgen.codegen.bitexact.quantised_gains`).
     label : str
         Names the gains in the record (``"table"`` for an emitted module's).
 
