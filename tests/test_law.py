@@ -26,12 +26,12 @@ from tpgen.verify.build import CFLAGS
 from tpgen.model.config import PRESETS, config_from_dict, load_config
 from tpgen.control.design import TPController, control_law, control_law_batch
 from tpgen.errors import ConfigError
-from tpgen.model.friction import FRICTION_MODELS, Friction, friction_torque
+from tpgen.model.friction import FRICTION_MODELS, Friction, friction_torque, scalar_friction
 from tpgen.pipeline import design_servo
 from tpgen.codegen.plant import render_plant
 from tpgen.model.servo import SCHED, STATE_NAMES
 from tpgen.verify.sil import float_control_batch
-from tpgen.control.simulate import scalar_friction, tp_controller
+from tpgen.control.simulate import tp_controller
 from tpgen.tp.transform import transform
 
 from .conftest import ROOT

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import hashlib
 import os
+import re
 
 from .. import __version__
 from .emit import EmitResult, emit_files, jinja_env
@@ -18,7 +19,7 @@ from ..model.config import Config
 from ..model.friction import FRICTION_MODELS
 from ..control.simulate import rk4_substeps
 
-__all__ = ["PARAM_NAMES", "plant_params", "render_plant", "emit_plant"]
+__all__ = ["PARAM_NAMES", "plant_params", "friction_c", "render_plant", "emit_plant"]
 
 PARAM_NAMES = ("J", "Kt", "Ke", "Ra", "La", "Fc", "Fs", "Fv", "ws", "delta", "sign_gain", "Ts")
 
@@ -32,6 +33,39 @@ def plant_params(cfg: Config) -> dict:
             "Ts": cfg.control.sample_time}
 
 
+def friction_c(model: str, prefix: str = "p->") -> list[str]:
+    """The C statements after the sign ``s`` of the plant's friction function: the
+    law of :data:`tpgen.model.friction.FRICTION_MODELS` written once, its parameters
+    read through ``prefix`` (``p->Fc``); a parameter or the sign the law does not use
+    is cast to void (MISRA C rule 2.7's intent, and no unused-variable warning).
+
+    Examples
+    --------
+    >>> friction_c("stribeck-lorentz")[-1]
+    'return ((p->Fc + ((p->Fs - p->Fc) / (1.0 + ((w / p->ws) * (w / p->ws))))) * s) + (p->Fv * w);'
+    >>> friction_c("viscous")
+    ['(void)s;', 'return p->Fv * w;']
+    """
+    spec = FRICTION_MODELS[model]
+    names = "|".join(spec.params)
+
+    def c(expr: str) -> str:
+        return re.sub(rf"\b({names})\b", lambda m: prefix + m.group(1), expr)
+
+    terms = []
+    if spec.magnitude is not None:
+        g = c(spec.magnitude)
+        terms.append(f"{g} * s" if g == prefix + spec.magnitude else f"({g}) * s")
+    if spec.viscous:
+        terms.append(f"{prefix}Fv * w")
+    body = terms[0] if len(terms) == 1 else " + ".join(f"({t})" for t in terms)
+    unused = [f"(void){prefix}{k};" for k in spec.params
+              if k != "Fv" and not re.search(rf"\b{k}\b", spec.magnitude or "")]
+    if spec.magnitude is None:
+        unused.append("(void)s;")
+    return unused + [f"return {body};"]
+
+
 def render_plant(cfg: Config) -> dict:
     """``<name>_plant.h`` and ``<name>_plant.c`` as bytes."""
     fr = cfg.servo.friction
@@ -39,6 +73,7 @@ def render_plant(cfg: Config) -> dict:
            "model_sha256": cfg.sha256(), "sample_time_s": cfg.control.sample_time,
            "substeps": rk4_substeps(cfg.control.sample_time), "friction_model": fr.model,
            "friction_doc": FRICTION_MODELS[fr.model].formula,
+           "friction_c": friction_c(fr.model),
            "smooth_sign": fr.sign_gain is not None, "misra": markers(),
            "p": {k: repr(float(v)) for k, v in plant_params(cfg).items()}}
     env = jinja_env()

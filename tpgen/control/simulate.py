@@ -37,11 +37,11 @@ from scipy.integrate import solve_ivp
 from .design import TPController
 from ..errors import InputError
 from ..model.config import Config
-from ..model.friction import Friction
+from ..model.friction import scalar_friction
 from ..model.servo import SCHED, STATE_NAMES, Servo
 from ..tp.transform import TPModel
 
-__all__ = ["CASES", "SimResult", "scalar_friction", "plant_function", "lf_controller",
+__all__ = ["CASES", "SimResult", "plant_function", "lf_controller",
            "tp_controller", "blended_gains", "Reference", "simulate", "simulate_tracking",
            "run_case", "REFERENCE_CASES", "case_reference", "rk4_substeps", "MAX_SUBSTEP",
            "MAX_RHS_EVALS"]
@@ -99,57 +99,6 @@ class SimResult:
         if self.integrator is not None:
             out["final_integrator"] = float(self.integrator[-1])
         return out
-
-
-def scalar_friction(fr: Friction) -> Callable[[float], float]:
-    """The friction torque τ_f(ω) as a closure on one Python float.
-
-    The fast path of :func:`tpgen.model.friction.friction_torque` (the reference) for the
-    inner loop of the Python RK4 plant, written in the operation order of the C plant
-    (``templates/plant.c.j2``), so that the two plants agree bit for bit.
-
-    Parameters
-    ----------
-    fr : Friction
-
-    Returns
-    -------
-    tau : callable
-        ``tau(w) -> float`` [N·m].
-
-    Notes
-    -----
-    The formulas of :data:`tpgen.model.friction.FRICTION_MODELS`, e.g. for the Lorentzian
-    Stribeck model
-
-    .. math:: \\tau_f(\\omega) = \\Big(F_c + \\frac{F_s - F_c}{1 + (\\omega/\\omega_s)^2}\\Big)
-              \\operatorname{sgn}(\\omega) + F_v\\,\\omega,
-
-    with sgn(ω) = tanh(kω/2) (smooth) or the exact sign, 0 at ω = 0 (as the reference
-    and the C plant; the static friction at rest that ``friction_torque(...,
-    applied=...)`` models for ``coulomb`` is not part of the plant). ``tests/test_law.py``
-    compares it with the reference for every model and both signs.
-    """
-    k2 = None if fr.sign_gain is None else 0.5 * fr.sign_gain
-    Fc, Fs, Fv, ws, d = fr.Fc, fr.Fs, fr.Fv, fr.ws, fr.delta
-    tanh, exp = math.tanh, math.exp
-
-    def sgn(w):
-        if k2 is not None:
-            return tanh(k2 * w)
-        return 1.0 if w > 0.0 else (-1.0 if w < 0.0 else 0.0)     # as the C plant
-
-    m = fr.model
-    if m == "coulomb":
-        return lambda w: Fc * sgn(w)
-    if m == "viscous":
-        return lambda w: Fv * w
-    if m == "coulomb-viscous":
-        return lambda w: (Fc + Fv * abs(w) ** d) * sgn(w)
-    if m == "stribeck-exp":
-        return lambda w: (Fc + (Fs - Fc) * exp(-abs(w / ws) ** d)) * sgn(w) + Fv * w
-    # (w/ws)*(w/ws) as in C: (w/ws)**2 calls pow(), which is not always the product
-    return lambda w: (Fc + (Fs - Fc) / (1.0 + (w / ws) * (w / ws))) * sgn(w) + Fv * w
 
 
 def plant_function(servo: Servo, linear_A: ArrayLike | None = None,

@@ -12,18 +12,38 @@ with its limit at :math:`\\omega = 0` evaluated in closed form (never 0/0).
 
 from __future__ import annotations
 
+import math
+import re
 from dataclasses import dataclass, field
+from typing import Callable
 
 import numpy as np
 from numpy.typing import ArrayLike
 
-__all__ = ["FRICTION_MODELS", "FrictionModel", "Friction", "smooth_sign", "friction_torque",
+__all__ = ["FRICTION_MODELS", "FrictionModel", "Friction", "magnitude_function",
+           "scalar_friction", "smooth_sign", "friction_torque",
            "equivalent_viscosity"]
 
 
 @dataclass(frozen=True)
 class FrictionModel:
-    """One friction model's entry in :data:`FRICTION_MODELS`.
+    """One friction law's entry in :data:`FRICTION_MODELS`: its parameters and its
+    formula, written once.
+
+    Every law has the form
+
+    .. math:: \\tau_f(\\omega) = g(\\omega)\\,\\operatorname{sgn}(\\omega)
+              \\;[+\\; F_v\\,\\omega],
+
+    with the even magnitude g (:attr:`magnitude`) and the viscous term when
+    :attr:`viscous` is set. :attr:`magnitude` is one expression in the common subset of
+    Python and C: the parameter names, ``w`` (ω), literals, ``+ - * /`` with every
+    operation parenthesised as MISRA C rule 12.1 asks, and the functions ``fabs``,
+    ``exp`` and ``pow`` (the C library's, and in Python :mod:`math`'s or numpy's). The
+    reference :func:`friction_torque`, the scalar :func:`scalar_law` of the Python
+    plant and the C plant (``templates/plant.c.j2``, through
+    :func:`tpgen.codegen.plant.friction_c`) are all made from it, so they cannot
+    disagree on a formula.
 
     Attributes
     ----------
@@ -32,36 +52,89 @@ class FrictionModel:
         ``sign_gain``).
     optional : tuple of str
         The parameters it may give; an omitted one keeps :class:`Friction`'s default.
-    formula : str
-        τ_f(ω) as plain text (``w`` for ω, ``sgn`` the exact or smooth sign), as the
-        generated plant's header prints it.
+    magnitude : str or None
+        g(ω), or None for a law without a sign term (``viscous``).
+    viscous : bool
+        Whether the law adds F_v ω.
     """
 
     required: tuple[str, ...]
     optional: tuple[str, ...]
-    formula: str
+    magnitude: str | None
+    viscous: bool = False
 
     @property
     def params(self) -> tuple[str, ...]:
         """Every parameter the model uses: required, then optional."""
         return self.required + self.optional
 
+    @property
+    def formula(self) -> str:
+        """τ_f(ω) as one line of text (``w`` for ω, ``sgn`` the exact or smooth sign),
+        as the generated plant's header prints it."""
+        terms = []
+        if self.magnitude is not None:
+            g = self.magnitude
+            terms.append(f"{g} sgn(w)" if _is_atom(g) else f"({g}) sgn(w)")
+        if self.viscous:
+            terms.append("Fv w")
+        return " + ".join(terms)
 
-#: The one table of the friction models: per model its parameters and its formula
-#: (config validation, the generated plant's documentation and the tests read it).
-#: :func:`friction_torque` computes these formulas, the scalar fast path
-#: :func:`tpgen.control.simulate.scalar_friction` and the C plant (``templates/plant.c.j2``)
-#: repeat them and are tested against it (``tests/test_law.py``).
+
+def _is_atom(expr: str) -> bool:
+    return re.fullmatch(r"[A-Za-z_][A-Za-z_0-9]*", expr) is not None
+
+
+#: The one table of the friction laws (eqs. 1-7 of the paper): per model its
+#: parameters and its formula. Config validation, the reference
+#: :func:`friction_torque`, the Python plant's :func:`scalar_law`, the C plant and the
+#: tests read it; nothing else writes a friction formula.
 FRICTION_MODELS: dict[str, FrictionModel] = {
-    "coulomb": FrictionModel(("Fc",), ("Fs",), "Fc sgn(w)"),
-    "viscous": FrictionModel(("Fv",), (), "Fv w"),
+    "coulomb": FrictionModel(("Fc",), ("Fs",), "Fc"),
+    "viscous": FrictionModel(("Fv",), (), None, viscous=True),
     "coulomb-viscous": FrictionModel(("Fc", "Fv"), ("delta",),
-                                     "(Fc + Fv |w|^delta) sgn(w)"),
+                                     "Fc + (Fv * pow(fabs(w), delta))"),
     "stribeck-exp": FrictionModel(("Fc", "Fs", "Fv", "ws", "delta"), (),
-                                  "(Fc + (Fs - Fc) exp(-|w/ws|^delta)) sgn(w) + Fv w"),
+                                  "Fc + ((Fs - Fc) * exp(-pow(fabs(w / ws), delta)))",
+                                  viscous=True),
     "stribeck-lorentz": FrictionModel(("Fc", "Fs", "Fv", "ws"), (),
-                                      "(Fc + (Fs - Fc) / (1 + (w/ws)^2)) sgn(w) + Fv w"),
+                                      "Fc + ((Fs - Fc) / (1.0 + ((w / ws) * (w / ws))))",
+                                      viscous=True),
 }
+
+_MATH = {"fabs": math.fabs, "exp": math.exp, "pow": math.pow}
+_NUMPY = {"fabs": np.abs, "exp": np.exp, "pow": np.power}
+
+
+def magnitude_function(fr: "Friction", *, scalar: bool = False) -> Callable | None:
+    """g(ω) of :attr:`FrictionModel.magnitude` as a function, with fr's parameters.
+
+    Parameters
+    ----------
+    fr : Friction
+    scalar : bool
+        True: a function of one Python float built on :mod:`math` (the operations of
+        the C plant, one by one); False: a numpy function of an array.
+
+    Returns
+    -------
+    g : callable or None
+        None for a law without a sign term.
+
+    Examples
+    --------
+    >>> g = magnitude_function(Friction("stribeck-lorentz", Fc=0.1, Fs=0.3, ws=2.0))
+    >>> [round(float(v), 6) for v in g(np.array([0.0, 2.0]))]
+    [0.3, 0.2]
+    """
+    spec = FRICTION_MODELS[fr.model]
+    if spec.magnitude is None:
+        return None
+    names = {k: float(getattr(fr, k)) for k in spec.params}
+    namespace = {**(_MATH if scalar else _NUMPY), **names, "__builtins__": {}}
+    return eval(compile(f"lambda w: {spec.magnitude}", f"<friction {fr.model}>", "eval"),
+                namespace)
+
 
 # Below this |k w / 2| the series of tanh(x)/x is used: its first dropped term is
 # 2x^4/15 < 1e-17 relative, so the series is exact in double precision.
@@ -146,14 +219,6 @@ def _power_over_w(w, delta: float):
     return np.where(aw > 0.0, safe ** (delta - 1.0), limit)
 
 
-def _stribeck_shape(fr: Friction, w):
-    """The Stribeck decay g(ω) in [0, 1], g(0) = 1 (eqs. 6 and 7)."""
-    r = np.asarray(w, dtype=float) / fr.ws
-    if fr.model == "stribeck-exp":
-        return np.exp(-np.abs(r) ** fr.delta)
-    return 1.0 / (1.0 + r * r)
-
-
 def friction_torque(fr: Friction, w: ArrayLike,
                     applied: ArrayLike | None = None) -> np.ndarray | float:
     """Friction torque opposing motion, :math:`\\tau_f(\\omega)` [N·m].
@@ -185,17 +250,60 @@ def friction_torque(fr: Friction, w: ArrayLike,
     """
     w = np.asarray(w, dtype=float)
     s = smooth_sign(w, fr.sign_gain)
-    m = fr.model
-    if m == "coulomb":
-        tau = fr.Fc * s
-        if applied is not None and fr.sign_gain is None:
-            tau = np.where(w == 0.0, np.clip(applied, -fr.Fs, fr.Fs), tau)
-        return tau
-    if m == "viscous":
-        return fr.Fv * w
-    if m == "coulomb-viscous":
-        return fr.Fc * s + fr.Fv * np.abs(w) ** fr.delta * s
-    return (fr.Fc + (fr.Fs - fr.Fc) * _stribeck_shape(fr, w)) * s + fr.Fv * w
+    spec = FRICTION_MODELS[fr.model]
+    g = magnitude_function(fr)
+    tau = 0.0 if g is None else g(w) * s
+    if spec.viscous:
+        tau = tau + fr.Fv * w
+    if fr.model == "coulomb" and applied is not None and fr.sign_gain is None:
+        tau = np.where(w == 0.0, np.clip(applied, -fr.Fs, fr.Fs), tau)
+    return tau
+
+
+def scalar_friction(fr: Friction) -> Callable[[float], float]:
+    """The friction torque τ_f(ω) as a closure on one Python float.
+
+    The fast path of :func:`friction_torque` (the reference) for the inner loop of the
+    Python RK4 plant: the same :attr:`FrictionModel.magnitude` on :mod:`math`, in the
+    operation order of the C plant (``templates/plant.c.j2``), so that the two plants
+    agree bit for bit.
+
+    Parameters
+    ----------
+    fr : Friction
+
+    Returns
+    -------
+    tau : callable
+        ``tau(w) -> float`` [N·m].
+
+    Notes
+    -----
+    sgn(ω) = tanh(kω/2) (smooth) or the exact sign, 0 at ω = 0 (as the reference and
+    the C plant; the static friction at rest that ``friction_torque(..., applied=...)``
+    models for ``coulomb`` is not part of the plant). ``tests/test_law.py`` compares it
+    with the reference for every model and both signs.
+
+    Examples
+    --------
+    >>> tau = scalar_friction(Friction("coulomb-viscous", Fc=0.2, Fv=0.01, sign_gain=None))
+    >>> tau(-3.0), tau(0.0)
+    (-0.23, 0.0)
+    """
+    g = magnitude_function(fr, scalar=True)
+    k2 = None if fr.sign_gain is None else 0.5 * fr.sign_gain
+    Fv, tanh = fr.Fv, math.tanh
+
+    def sgn(w):
+        if k2 is not None:
+            return tanh(k2 * w)
+        return 1.0 if w > 0.0 else (-1.0 if w < 0.0 else 0.0)     # as the C plant
+
+    if not FRICTION_MODELS[fr.model].viscous:
+        return lambda w: g(w) * sgn(w)
+    if g is None:
+        return lambda w: Fv * w
+    return lambda w: (g(w) * sgn(w)) + (Fv * w)
 
 
 def equivalent_viscosity(fr: Friction, J: float, w: ArrayLike) -> np.ndarray | float:
@@ -210,22 +318,19 @@ def equivalent_viscosity(fr: Friction, J: float, w: ArrayLike) -> np.ndarray | f
     """
     w = np.asarray(w, dtype=float)
     so = _sign_over_w(w, fr.sign_gain)
-    m = fr.model
+    spec = FRICTION_MODELS[fr.model]
+    num = np.full_like(w, fr.Fv) if spec.viscous else np.zeros_like(w)
     with np.errstate(invalid="ignore"):  # 0 * inf when Fc == 0 with the exact sign
-        if m == "coulomb":
-            num = _times(fr.Fc, so)
-        elif m == "viscous":
-            num = np.full_like(w, fr.Fv)
-        elif m == "coulomb-viscous":
-            # Fv |w|^d sgn(w)/w: smooth sign -> Fv |w|^d (tanh(kw/2)/w), finite at 0;
-            # exact sign -> Fv |w|^(d-1), limit 0, Fv or inf at 0 for d >, =, < 1.
+        if fr.model == "coulomb-viscous":
+            # g sgn(w)/w with g = Fc + Fv |w|^d: the viscous part's exact-sign limit at
+            # w = 0 is 0, Fv or inf for d >, =, < 1 (|w|^(d-1)), not Fv |w|^d * inf
             if fr.sign_gain is None:
                 visc = _times(fr.Fv, _power_over_w(w, fr.delta))
             else:
                 visc = _times(fr.Fv, np.abs(w) ** fr.delta * so)
             num = _times(fr.Fc, so) + visc
-        else:
-            num = _times(fr.Fc + (fr.Fs - fr.Fc) * _stribeck_shape(fr, w), so) + fr.Fv
+        elif spec.magnitude is not None:
+            num = num + _times(magnitude_function(fr)(w), so)
     return -num / J
 
 

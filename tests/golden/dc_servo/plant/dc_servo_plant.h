@@ -8,7 +8,7 @@
  *   theta'   = omega
  *   omega'   = (Kt i - tau_f(omega)) / J
  *   current' = (-Ke omega - Ra i + u) / La
- *   tau_f    = (Fc + (Fs - Fc) / (1 + (w/ws)^2)) sgn(w) + Fv w
+ *   tau_f    = (Fc + ((Fs - Fc) / (1.0 + ((w / ws) * (w / ws))))) sgn(w) + Fv w
  *
  * dc_servo_plant_step() advances one sample of 5e-05 s with u held (zero-order
  * hold) by 2 classical RK4 steps, the same integrator as tpgen's Python plant.

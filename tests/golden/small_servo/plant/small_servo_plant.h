@@ -8,7 +8,7 @@
  *   theta'   = omega
  *   omega'   = (Kt i - tau_f(omega)) / J
  *   current' = (-Ke omega - Ra i + u) / La
- *   tau_f    = (Fc + (Fs - Fc) exp(-|w/ws|^delta)) sgn(w) + Fv w
+ *   tau_f    = (Fc + ((Fs - Fc) * exp(-pow(fabs(w / ws), delta)))) sgn(w) + Fv w
  *
  * small_servo_plant_step() advances one sample of 0.0001 s with u held (zero-order
  * hold) by 4 classical RK4 steps, the same integrator as tpgen's Python plant.
