@@ -42,7 +42,7 @@ def test_certified_rate_is_not_above_the_plants_frozen_decay(seed):
     assert check.inclusion.holds                  # the refined grid holds the plant
     slowest = -check.continuous_max_real          # the plant's slowest frozen decay
     assert rec["verdict"] == "certified", rec["reason"]
-    assert rec["decay_rate"] >= 0.99 * d.cfg.control.lmi.decay_rate   # what was asked
+    assert rec["decay_rate"] >= 0.99 * d.cfg.control.decay_rate   # what was asked
     assert rec["decay_rate"] <= slowest * (1 + 1e-6), (rec["decay_rate"], slowest)
 
 

@@ -21,6 +21,7 @@ import pytest
 from scipy.linalg import solve_continuous_are
 
 from tpgen.control import lmi
+from tpgen.control.design import lmi_spec
 from tpgen.model.config import load_config
 from tpgen.pipeline import _transform
 
@@ -30,7 +31,7 @@ def _vertices(path, hull="cno"):
     V = np.asarray(_transform(cfg, hull).vertices, float)
     V = V.reshape((-1,) + V.shape[-2:])
     k = V.shape[1]
-    return V[:, :, :k], V[:, :, k:], cfg.control.lmi
+    return V[:, :, :k], V[:, :, k:], lmi_spec(cfg.control)
 
 
 def _scaling(A, B, alpha):

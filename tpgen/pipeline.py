@@ -10,7 +10,8 @@ import numpy as np
 from .control import quality
 from .control.certify import Certificate, certify, ultimate_bound, unsaturated_level
 from .model.config import Config
-from .control.design import Designed, design, design_lmi, integral_model, linear_variant
+from .control.design import (Designed, design, design_lmi, integral_model, linear_variant,
+                             lmi_spec)
 from .codegen.emit import emit_servo
 from .errors import ConfigError, DesignError, TransformError
 from .codegen.fixedpoint import plan_servo
@@ -41,9 +42,10 @@ def design_servo(cfg: Config) -> Designed:
         model = _transform(cfg, cfg.tp.hull)
         return Designed(cfg=cfg, model=model, ctrl=design(model, c.poles, c.u_max,
                                                           integral=c.integral))
+    spec = lmi_spec(c)
     if cfg.tp.hull != "auto":
         model = _transform(cfg, cfg.tp.hull)
-        return Designed(cfg=cfg, model=model, ctrl=design_lmi(model, c.lmi, c.u_max,
+        return Designed(cfg=cfg, model=model, ctrl=design_lmi(model, spec, c.u_max,
                                                               integral=c.integral))
     report, models = [], {}
     for h in AUTO_HULLS:
@@ -52,9 +54,9 @@ def design_servo(cfg: Config) -> Designed:
         # one cap for every hull (a rate beyond the sampling rate means nothing for the
         # sampled loop): without input or output bounds the LMIs reach any rate, and
         # each hull's own cap would decide the choice
-        alpha, capped = max_decay_rate(V, dataclasses.replace(c.lmi, decay_rate=0.0),
+        alpha, capped = max_decay_rate(V, dataclasses.replace(spec, decay_rate=0.0),
                                        cap=1.0 / c.sample_time)
-        feasible = alpha is not None and alpha >= c.lmi.decay_rate
+        feasible = alpha is not None and alpha >= spec.decay_rate
         report.append({"hull": h, "feasible": feasible, "max_decay_rate": alpha,
                        "capped": capped})
         models[h] = model
@@ -64,10 +66,10 @@ def design_servo(cfg: Config) -> Designed:
                                              else f"{r['max_decay_rate']:.4g}")
                           for r in report)
         raise DesignError("control.decay_rate", f"LMI design infeasible on every hull for "
-                          f"decay rate {c.lmi.decay_rate:g} 1/s (largest reachable: {reach})")
+                          f"decay rate {spec.decay_rate:g} 1/s (largest reachable: {reach})")
     best = max(ok, key=lambda r: r["max_decay_rate"])        # first of equals: AUTO order
     model = models[best["hull"]]
-    return Designed(cfg=cfg, model=model, ctrl=design_lmi(model, c.lmi, c.u_max,
+    return Designed(cfg=cfg, model=model, ctrl=design_lmi(model, spec, c.u_max,
                                                           integral=c.integral),
                     hulls=report)
 

@@ -10,7 +10,6 @@ controller blends them with the model's weighting functions (paper, Case 3):
 
 from __future__ import annotations
 
-import copy
 import dataclasses
 from dataclasses import dataclass, field
 
@@ -18,11 +17,11 @@ import numpy as np
 from numpy.typing import ArrayLike
 
 from ..errors import DesignError
-from .lmi import LMIDesign, flat_vertices, lmi_design, state_scaling
-from ..model.config import Config, LMISpec
+from .lmi import LMIDesign, LMISpec, flat_vertices, lmi_design, state_scaling
+from ..model.config import Config, ControlConfig
 from ..tp.transform import TPModel
 
-__all__ = ["TPController", "Designed", "integral_model", "linear_variant", "place", "design", "design_lmi", "blend_gain", "control_law",
+__all__ = ["TPController", "Designed", "integral_model", "linear_variant", "place", "design", "design_lmi", "lmi_spec", "blend_gain", "control_law",
            "control_law_batch"]
 
 
@@ -130,7 +129,7 @@ def linear_variant(d: Designed) -> Designed:
                                 grid_weights=[np.ones((len(m.grid[0]), 1))])
     ctrl = dataclasses.replace(d.ctrl, gains=K1, closed_loop_poles=d.ctrl.closed_loop_poles
                                .reshape(-1, d.ctrl.closed_loop_poles.shape[-1])[:1])
-    raw = copy.deepcopy(d.cfg.raw)
+    raw = d.cfg.to_dict()
     raw["name"] = f"{d.cfg.name}_lf"[:31]
     cfg = dataclasses.replace(d.cfg, name=raw["name"], raw=raw)
     return Designed(cfg=cfg, model=model, ctrl=ctrl)
@@ -271,6 +270,23 @@ def _check_convex(model):
     if getattr(model, "hull", None) == "orthonormal":
         raise DesignError("tp.hull", "the orthonormal HOSVD basis is not convex: its "
                           "'vertices' are not systems to design for; use snnn, cno, ino or rno")
+
+
+def lmi_spec(control: ControlConfig) -> LMISpec:
+    """What the LMI design must guarantee, from the config's ``[control]`` LMI keys.
+
+    Examples
+    --------
+    >>> c = ControlConfig(poles=(), sample_time=1e-4, u_max=12.0, method="lmi",
+    ...                   decay_rate=0.4)
+    >>> lmi_spec(c).decay_rate, lmi_spec(c).bounded()
+    (0.4, False)
+    """
+    C = control.output_matrix
+    return LMISpec(decay_rate=control.decay_rate, input_bound=control.input_bound,
+                   initial_radius=control.initial_radius,
+                   output_matrix=None if C is None else np.array(C, dtype=float),
+                   output_bound=control.output_bound)
 
 
 def design_lmi(model: TPModel, spec: LMISpec, u_max: float, *,

@@ -64,7 +64,6 @@ import numpy as np
 from numpy.typing import ArrayLike
 from scipy.linalg import matrix_balance
 
-from ..model.config import LMISpec
 from ..errors import DesignError, InputError
 
 if TYPE_CHECKING:
@@ -84,6 +83,35 @@ AUTO_FRACTION = 0.5    # decay rate 0: this fraction of the largest reachable, i
 _SOLVER_OPTS = {"tol_gap_abs": 1e-10, "tol_gap_rel": 1e-10, "tol_feas": 1e-10,
                 "max_iter": 200}
 _BOUND_SLACK = 1e-3    # μ and λ are solved for (1 − slack)·bound, φ for (1 + slack)·φ
+
+
+@dataclass(frozen=True)
+class LMISpec:
+    """What the LMI design must guarantee.
+
+    Attributes
+    ----------
+    decay_rate : float
+        α ≥ 0 [1/s]: V(x(t)) ≤ e^{−2αt} V(x(0)).
+    input_bound : float or None
+        μ [input units]: |u(t)| ≤ μ for every ‖x(0)‖ ≤ ``initial_radius``.
+    initial_radius : float or None
+        φ: the ball of initial states the bounds hold for (needed by either bound).
+    output_matrix : ndarray (p, k) or None
+        C of the bounded output y = C x.
+    output_bound : float or None
+        λ: ‖y(t)‖ ≤ λ for every ‖x(0)‖ ≤ φ.
+    """
+
+    decay_rate: float = 0.0
+    input_bound: float | None = None
+    initial_radius: float | None = None
+    output_matrix: np.ndarray | None = None
+    output_bound: float | None = None
+
+    def bounded(self) -> bool:
+        return self.input_bound is not None or self.output_bound is not None
+
 
 
 class SolverMissing(InputError):

@@ -37,8 +37,6 @@ import tomllib
 from dataclasses import dataclass
 from pathlib import Path
 
-import numpy as np
-
 from ..errors import ConfigError
 from ..util import read_limited
 from .friction import FRICTION_MODELS, Friction
@@ -48,7 +46,7 @@ from .servo import STATE_NAMES, Motor, Servo
 
 INTEGRAL_RANGE = "integral"   # fixedpoint.integral: the integrator's range [rad s]
 
-__all__ = ["LMISpec", "Config", "TPConfig", "ControlConfig", "FixedPointConfig", "SimulationConfig",
+__all__ = ["Config", "TPConfig", "ControlConfig", "FixedPointConfig", "SimulationConfig",
            "PRESETS", "load_config", "config_from_dict", "override_control", "C_KEYWORDS",
            "CONTROL_METHODS", "LIMITS", "MAX_CONFIG_BYTES", "MAX_DURATION", "MAX_SAMPLES",
            "MAX_RK4_STEPS", "check_run"]
@@ -150,34 +148,6 @@ _REQUIRED = ("name", "motor", "friction", "tp", "control")
 
 
 @dataclass(frozen=True)
-class LMISpec:
-    """What the LMI design must guarantee.
-
-    Attributes
-    ----------
-    decay_rate : float
-        α ≥ 0 [1/s]: V(x(t)) ≤ e^{−2αt} V(x(0)).
-    input_bound : float or None
-        μ [input units]: |u(t)| ≤ μ for every ‖x(0)‖ ≤ ``initial_radius``.
-    initial_radius : float or None
-        φ: the ball of initial states the bounds hold for (needed by either bound).
-    output_matrix : ndarray (p, k) or None
-        C of the bounded output y = C x.
-    output_bound : float or None
-        λ: ‖y(t)‖ ≤ λ for every ‖x(0)‖ ≤ φ.
-    """
-
-    decay_rate: float = 0.0
-    input_bound: float | None = None
-    initial_radius: float | None = None
-    output_matrix: np.ndarray | None = None
-    output_bound: float | None = None
-
-    def bounded(self) -> bool:
-        return self.input_bound is not None or self.output_bound is not None
-
-
-@dataclass(frozen=True)
 class TPConfig:
     domain: tuple[float, float]
     points: int
@@ -189,14 +159,21 @@ class TPConfig:
 
 @dataclass(frozen=True)
 class ControlConfig:
-    """``method`` "place": ``poles``; "lmi": ``lmi`` (a :class:`tpgen.control.lmi.LMISpec`)."""
+    """The ``[control]`` table as parsed: ``method`` "place" uses ``poles``; "lmi" the
+    LMI keys (``decay_rate`` .. ``output_bound``, None when not given), which the control
+    stage turns into its :class:`tpgen.control.lmi.LMISpec`
+    (:func:`tpgen.control.design.lmi_spec`)."""
 
     poles: tuple[complex, ...]
     sample_time: float
     u_max: float
     method: str = "place"
-    lmi: LMISpec | None = None
     integral: bool = False       # integral action on the position error (4 poles)
+    decay_rate: float = 0.0      # α [1/s] (lmi)
+    input_bound: float | None = None                           # μ [V] (lmi)
+    initial_radius: float | None = None                        # φ (lmi)
+    output_matrix: tuple[tuple[float, ...], ...] | None = None  # C of y = C x (lmi)
+    output_bound: float | None = None                          # λ (lmi)
 
 
 @dataclass(frozen=True)
@@ -382,15 +359,15 @@ def config_from_dict(data: dict) -> Config:
     c = raw["control"]
     poles = tuple(complex(p[0], p[1]) if isinstance(p, list) else complex(p)
                   for p in c.get("poles", ()))
-    spec = None
-    if c["method"] == "lmi":
-        spec = LMISpec(decay_rate=c["decay_rate"], input_bound=c.get("input_bound"),
-                       initial_radius=c.get("initial_radius"),
-                       output_matrix=(np.array(c["output_matrix"]) if "output_matrix" in c
-                                      else None),
-                       output_bound=c.get("output_bound"))
+    out_c = c.get("output_matrix")
     control = ControlConfig(poles=poles, sample_time=c["sample_time"], u_max=c["u_max"],
-                            method=c["method"], lmi=spec, integral=c.get("integral", False))
+                            method=c["method"], integral=c.get("integral", False),
+                            decay_rate=c.get("decay_rate", 0.0),
+                            input_bound=c.get("input_bound"),
+                            initial_radius=c.get("initial_radius"),
+                            output_matrix=(None if out_c is None else
+                                           tuple(tuple(row) for row in out_c)),
+                            output_bound=c.get("output_bound"))
     fixed = FixedPointConfig(ranges={k: tuple(v) for k, v in fp.items()
                                      if k in STATE_NAMES + (INTEGRAL_RANGE,)},
                              rounding=fp["rounding"], overflow=fp["overflow"],
