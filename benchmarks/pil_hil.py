@@ -43,7 +43,7 @@ from tpgen.pipeline import design_servo, emit_servo  # noqa: E402
 from tpgen.target.boards import board_names, load_board  # noqa: E402
 from tpgen.target.firmware import build_firmware  # noqa: E402
 from tpgen.target.pil_loop import run_hil, run_pil  # noqa: E402
-from tpgen.target.protocol import max_window  # noqa: E402
+from tpgen.target.codec import max_window  # noqa: E402
 from tpgen.target.session import PilSession  # noqa: E402
 
 

@@ -21,7 +21,7 @@ from tpgen.target.boards import MemoryRegion, board_names, load_board
 from tpgen.target.firmware import (build_firmware, check_no_float, firmware_source_dir,
                                    read_build_record)
 from tpgen.target.pil_loop import run_pil
-from tpgen.target.protocol import PIL_S_EXIT, decode_exit_frame, decode_frame
+from tpgen.target.codec import PIL_S_EXIT, decode_exit_frame, decode_frame
 from tests.conftest import qemu_pids, run_cli
 from tests.test_flash import _hex_records as _raw_hex_records
 

@@ -19,19 +19,14 @@ from pathlib import Path
 
 import pytest
 
-from tpgen.target import protocol
+from tpgen.target import codec
 from tpgen.target.firmware import (
     FirmwareImage,
     build_firmware,
     firmware_source_dir,
     missing_tools,
 )
-from tpgen.target.links import QemuTransport
-from tpgen.target.protocol import (
-    FAULTS,
-    LinkError,
-    PilError,
-    PilProtocol,
+from tpgen.target.codec import (
     TargetInfo,
     crc16_ccitt_false,
     decode_frame,
@@ -39,6 +34,8 @@ from tpgen.target.protocol import (
     encode_step,
     encode_stop,
 )
+from tpgen.target.links import LinkError, QemuTransport
+from tpgen.target.protocol import FAULTS, PilError, PilProtocol
 from tpgen.target.session import PilSession
 
 FIXTURE = Path(__file__).parent / "fixtures" / "pilmod"
@@ -104,7 +101,7 @@ def test_decode_detects_corruption_sync_and_length():
 def test_protocol_constants_match_firmware_headers():
     src = firmware_source_dir()
     ring = re.search(r"#define RX_SIZE (\d+)u", (src / "hal_pil_uart.c").read_text())
-    assert int(ring.group(1)) == protocol.RX_RING_BYTES
+    assert int(ring.group(1)) == codec.RX_RING_BYTES
     defs = {}
     for h in ("pil_protocol.h", "fw.h"):
         for m in re.finditer(r"#define\s+((?:PIL|FW_EXIT)_\w+)\s+(0x[0-9A-Fa-f]+|\d+)u?\b",
@@ -112,7 +109,7 @@ def test_protocol_constants_match_firmware_headers():
             defs[m.group(1)] = int(m.group(2), 0)
     assert len(defs) >= 20
     for name, value in defs.items():
-        assert getattr(protocol, name) == value, name
+        assert getattr(codec, name) == value, name
 
 
 # ----------------------------------------------- the protocol over a fake firmware
@@ -143,7 +140,7 @@ class FakeFirmware:
 
     def __init__(self, *, misbehave: dict[int, str] | None = None, chunk: int | None = None,
                  hello: bool = True, **announce: object) -> None:
-        base = TargetInfo(protocol.PIL_PROTO_VERSION, 3, True, 50000, "pilmod",
+        base = TargetInfo(codec.PIL_PROTO_VERSION, 3, True, 50000, "pilmod",
                           clock_hz=25_000_000, u_frac=16, x_frac=(16, 12, 20),
                           board="mps2-an386")
         self.info = replace(base, **announce)
@@ -200,10 +197,10 @@ class FakeFirmware:
     # -- the firmware
     def say(self, status: int, seq: int, payload: bytes) -> None:
         """Send one frame to the host."""
-        self._put(encode_frame(protocol.PIL_SYNC_T2H, status, seq, payload))
+        self._put(encode_frame(codec.PIL_SYNC_T2H, status, seq, payload))
 
     def _next_frame(self) -> bytes | None:
-        while self.rx and self.rx[0] != protocol.PIL_SYNC_H2T:
+        while self.rx and self.rx[0] != codec.PIL_SYNC_H2T:
             del self.rx[0]
         if len(self.rx) < 4 or len(self.rx) < 6 + self.rx[3]:
             return None
@@ -215,32 +212,32 @@ class FakeFirmware:
         kind, seq, n, payload = frame[1], frame[2], frame[3], frame[4:-2]
         crc = frame[-2] | frame[-1] << 8
         if crc != crc16_ccitt_false(frame[1:-2]):
-            return self._reject(protocol.PIL_S_ERR_CRC, seq, crc)
-        if kind == protocol.PIL_T_HELLO:
+            return self._reject(codec.PIL_S_ERR_CRC, seq, crc)
+        if kind == codec.PIL_T_HELLO:
             if self.answers_hello:
-                self.say(protocol.PIL_S_HELLO, seq, self.info.to_payload())
+                self.say(codec.PIL_S_HELLO, seq, self.info.to_payload())
                 self.in_session = True
                 self.expected_seq = self.steps = self.rejected = self.replayed = 0
                 self.model = pilmod_ref.PilmodRef()
             return None
-        if kind == protocol.PIL_T_STOP:
+        if kind == codec.PIL_T_STOP:
             self.in_session = False
-            return self.say(protocol.PIL_S_BYE, seq, struct.pack(
+            return self.say(codec.PIL_S_BYE, seq, struct.pack(
                 "<III", self.steps, self.rejected, self.replayed))
-        if kind != protocol.PIL_T_STEP:
-            return self._reject(protocol.PIL_S_ERR_TYPE, seq, kind)
+        if kind != codec.PIL_T_STEP:
+            return self._reject(codec.PIL_S_ERR_TYPE, seq, kind)
         words = self.info.nx + self.info.nr              # x, then the reference r
         if n != 4 * words:
-            return self._reject(protocol.PIL_S_ERR_LEN, seq, 4 * words)
+            return self._reject(codec.PIL_S_ERR_LEN, seq, 4 * words)
         if not self.in_session:
-            return self._reject(protocol.PIL_S_ERR_SESSION, seq, 0)
+            return self._reject(codec.PIL_S_ERR_SESSION, seq, 0)
         back = (self.expected_seq - seq) & 0xFF
         if seq != self.expected_seq:
             hit = self.cache.get(seq & 15)
             if 1 <= back <= min(16, self.steps) and hit is not None and hit[0] == crc:
                 self.replayed += 1
                 return self._answer(seq, hit[1], None)
-            return self._reject(protocol.PIL_S_ERR_SEQ, seq, self.expected_seq)
+            return self._reject(codec.PIL_S_ERR_SEQ, seq, self.expected_seq)
         self.expected_seq = (seq + 1) & 0xFF
         u = self.model.step(struct.unpack(f"<{words}i", payload)[:self.info.nx])
         self.cache[seq & 15] = (crc, u)
@@ -249,7 +246,7 @@ class FakeFirmware:
         self._answer(seq, u, how)
 
     def _answer(self, seq: int, u: int, how: str | None) -> None:
-        reply = encode_frame(protocol.PIL_SYNC_T2H, protocol.PIL_S_OK,
+        reply = encode_frame(codec.PIL_SYNC_T2H, codec.PIL_S_OK,
                              (seq - (how == "wrong_seq")) & 0xFF, struct.pack("<i", u))
         if how == "corrupt":
             reply[4] ^= 0x04
@@ -335,7 +332,7 @@ def test_hello_missing_or_after_stale_bytes():
         PilProtocol(fw).hello(0.3)                 # asked after 0, 0.05 and 0.15 s
     assert fw.closed and time.monotonic() - t0 >= 0.3
     fw = FakeFirmware()
-    fw.say(protocol.PIL_S_OK, 0, b"1234")          # a stale reply and noise come first
+    fw.say(codec.PIL_S_OK, 0, b"1234")          # a stale reply and noise come first
     fw.tx += b"\x5a\x00\x13"
     p = PilProtocol(fw)
     assert p.hello(1.0).name == "pilmod" and p.stats.hello_requests == 1
@@ -492,7 +489,7 @@ def test_bad_arguments_leave_the_link_up():
         p.step([2**31, 0, 0])
     with pytest.raises(ValueError, match="window must be in 1..14 for NX=3"):
         p.run([[0, 0, 0]], window=15)   # 15 x 18 bytes would overrun the 256-byte RX ring
-    assert protocol.max_window(3) == 14
+    assert codec.max_window(3) == 14
     with pytest.raises(ValueError, match="expected 3 state values"):
         p.run([[0, 0, 0], [0]])
     assert p.in_sync and not fw.closed and p.step([1, 2, 3]) == \
@@ -504,7 +501,7 @@ def test_bad_arguments_leave_the_link_up():
 def test_a_reply_other_than_bye_to_stop():
     fw = FakeFirmware()
     p = started(fw)
-    fw.say(protocol.PIL_S_OK, 0, b"1234")        # a stale reply sits before the BYE
+    fw.say(codec.PIL_S_OK, 0, b"1234")        # a stale reply sits before the BYE
     with pytest.raises(PilError, match="expected BYE, got status 0x00"):
         p.stop(1.0)
     assert not fw.closed and p.failed is None  # well framed: the link is still in sync
@@ -519,7 +516,7 @@ def test_pil_random_steps_match_reference(image):
     ref = pilmod_ref.PilmodRef()
     with PilSession(image, timeout=5.0) as s:
         pid = s.pid
-        assert s.info == TargetInfo(protocol.PIL_PROTO_VERSION, 3, True, 50000, "pilmod",
+        assert s.info == TargetInfo(codec.PIL_PROTO_VERSION, 3, True, 50000, "pilmod",
                                     clock_hz=25_000_000, u_frac=16, x_frac=(16, 12, 20),
                                     board="mps2-an386", exits_on_stop=True)
         mismatches = sum(s.step(x) != ref.step(x) for x in xs[:2000])
@@ -669,20 +666,20 @@ def test_qemu_transport_carries_bytes(image):
     t.open(15.0)
     try:
         assert t.recv(4096, time.monotonic() + 0.2) == b""   # v3: it speaks when asked
-        t.send(protocol.encode_hello(7))
+        t.send(codec.encode_hello(7))
         rx = bytearray()
         deadline = time.monotonic() + 15
         while len(rx) < 6 or len(rx) < 6 + rx[3]:
             rx += t.recv(4096, deadline)
         kind, seq, payload = decode_frame(rx)
-        assert (kind, seq) == (protocol.PIL_S_HELLO, 7)
+        assert (kind, seq) == (codec.PIL_S_HELLO, 7)
         assert TargetInfo.from_payload(payload).name == "pilmod"
         assert t.recv(4096, time.monotonic() + 0.05) == b""       # nothing more: timeout
         t.send(encode_stop(0))
         rx = bytearray()
         while len(rx) < 18:
             rx += t.recv(4096, deadline)
-        assert decode_frame(rx) == (protocol.PIL_S_BYE, 0, bytes(12))
+        assert decode_frame(rx) == (codec.PIL_S_BYE, 0, bytes(12))
         assert t.wait(5.0)
         with pytest.raises(LinkError, match=r"qemu exited with status 0 \(clean stop\): "
                                             r"UART connection closed"):

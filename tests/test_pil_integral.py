@@ -18,9 +18,10 @@ from tpgen import cli as tpgen_cli
 from tpgen.codegen import bitexact
 from tpgen.codegen.manifest import Module
 from tpgen.target import pil_loop
+from tpgen.target.codec import encode_step, max_window
 from tpgen.target.firmware import (build_firmware, check_no_float, firmware_source_dir,
                                    missing_tools, module_references, render_glue_header)
-from tpgen.target.protocol import PilError, PilProtocol, encode_step, max_window
+from tpgen.target.protocol import PilError, PilProtocol
 from tpgen.verify.sil import run_sil
 from tests.conftest import ROOT, qemu_pids, run_cli
 from tests.test_pil import FakeFirmware

@@ -17,14 +17,14 @@ from pathlib import Path
 import pytest
 
 from tpgen.codegen.manifest import Module
-from tpgen.target import protocol
+from tpgen.target import codec
 from tpgen.target.boards import firmware_source_dir
+from tpgen.target.codec import (TargetInfo, decode_frame, encode_frame, encode_hello,
+                                encode_step, encode_stop, hello_mismatch)
 from tpgen.target.firmware import build_firmware, missing_tools, render_glue_header
 from tpgen.target.links import QemuTransport
 from tpgen.target.pil_loop import module_identity
-from tpgen.target.protocol import (PilError, PilProtocol, TargetInfo,
-                                   decode_frame, encode_frame, encode_hello, encode_step,
-                                   encode_stop, hello_mismatch)
+from tpgen.target.protocol import PilError, PilProtocol
 from tests.conftest import qemu_pids
 from tests.test_pil import FakeFirmware
 
@@ -48,13 +48,13 @@ def _defines(text: str) -> dict[str, int]:
 def test_the_header_and_the_host_agree():
     src = firmware_source_dir()
     defs = _defines((src / "pil_protocol.h").read_text())
-    assert defs["PIL_PROTO_VERSION"] == 3 == protocol.PIL_PROTO_VERSION
+    assert defs["PIL_PROTO_VERSION"] == 3 == codec.PIL_PROTO_VERSION
     for name in ("PIL_T_HELLO", "PIL_S_ERR_SESSION", "PIL_REPLAY_DEPTH", "PIL_HELLO_FIXED",
                  "PIL_HELLO_MODEL", "PIL_FLAG_CYCLE_COUNTER", "PIL_FLAG_EXIT_ON_STOP",
                  "PIL_OK_CYCLES_BYTES", "PIL_BYE_BYTES", "PIL_MODEL_HASH_BYTES"):
         assert name in defs, name
     for name, value in defs.items():
-        assert getattr(protocol, name) == value, name
+        assert getattr(codec, name) == value, name
     hal = (src / "hal_pil_uart.c").read_text()
     assert "replay_u[PIL_REPLAY_DEPTH]" in hal and "CTRL_MODEL_SHA256_PREFIX_INIT" in hal
     # the fixed part of the HELLO, field by field where the header puts it
@@ -139,11 +139,11 @@ class CyclingFirmware(FakeFirmware):
 
     def _answer(self, seq, u, how):
         x0 = self.cache_x0.get(seq & 15, 0)
-        self._put(encode_frame(protocol.PIL_SYNC_T2H, protocol.PIL_S_OK, seq,
+        self._put(encode_frame(codec.PIL_SYNC_T2H, codec.PIL_S_OK, seq,
                                struct.pack("<iI", u, 150 + x0)))
 
     def _handle(self, frame):
-        if frame[1] == protocol.PIL_T_STEP and len(frame) > 8:
+        if frame[1] == codec.PIL_T_STEP and len(frame) > 8:
             self.cache_x0 = getattr(self, "cache_x0", {})
             self.cache_x0[frame[2] & 15] = struct.unpack_from("<i", frame, 4)[0]
         return super()._handle(frame)
@@ -177,7 +177,7 @@ def test_a_lost_bye_is_asked_again():
     real = fw.say
 
     def lose_first_bye(status, seq, payload, lost=[]):
-        if status == protocol.PIL_S_BYE and not lost:
+        if status == codec.PIL_S_BYE and not lost:
             lost.append(1)
             return None
         return real(status, seq, payload)
@@ -220,7 +220,7 @@ class RawLink:
             except AssertionError:
                 continue
             while True:
-                assert (kind, rseq) == (protocol.PIL_S_HELLO, seq)
+                assert (kind, rseq) == (codec.PIL_S_HELLO, seq)
                 try:
                     kind, rseq, more = self.reply(0.2)
                 except AssertionError:
@@ -229,7 +229,7 @@ class RawLink:
 
     def u(self, frame: bytes) -> int:
         kind, seq, payload = self.ask(frame)
-        assert (kind, seq, len(payload)) == (protocol.PIL_S_OK, frame[2], 4), (kind, payload)
+        assert (kind, seq, len(payload)) == (codec.PIL_S_OK, frame[2], 4), (kind, payload)
         return struct.unpack("<i", payload)[0]
 
 
@@ -264,15 +264,15 @@ def test_a_repeated_seq_is_answered_without_stepping_twice(pilmod_images, board)
         assert u1 != pilmod_ref.PilmodRef().step(x[1])    # (it did move)
         # seq 0 again but other words: not a retransmission
         kind, seq, payload = link.ask(encode_step(0, x[2]))
-        assert (kind, seq, payload) == (protocol.PIL_S_ERR_SEQ, 0, struct.pack("<I", 2))
+        assert (kind, seq, payload) == (codec.PIL_S_ERR_SEQ, 0, struct.pack("<I", 2))
         for k in range(2, 20):                            # 18 more steps: seq 0 falls out
             last = link.u(encode_step(k, x[2]))
             assert last == ref.step(x[2])
         kind, _, _ = link.ask(f0)
-        assert kind == protocol.PIL_S_ERR_SEQ             # older than the 16 kept
+        assert kind == codec.PIL_S_ERR_SEQ             # older than the 16 kept
         assert link.u(encode_step(19, x[2])) == last      # the last one: from the cache
         kind, seq, payload = link.ask(encode_stop(42))
-        assert (kind, seq) == (protocol.PIL_S_BYE, 42)
+        assert (kind, seq) == (codec.PIL_S_BYE, 42)
         assert struct.unpack("<III", payload) == (20, 2, 3)   # steps, rejected, replayed
     finally:
         link.t.close()
@@ -291,16 +291,16 @@ def test_stop_ends_the_session_and_hello_starts_the_next(pilmod_images):
         info = link.hello()
         assert info.clock_hz == 16_000_000 and info.clock_status == 1   # qemu: HSI
         assert link.ask(encode_stop(0))[2] == bytes(12)        # an empty session
-        assert link.ask(encode_step(0, [1, 2, 3]))[0] == protocol.PIL_S_ERR_SESSION
+        assert link.ask(encode_step(0, [1, 2, 3]))[0] == codec.PIL_S_ERR_SESSION
         link.hello()
         xs = [[20000, 10, 1], [20000, 10, 1], [20000, 10, 1]]
         first = [link.u(encode_step(k, x)) for k, x in enumerate(xs)]
         assert len(set(first)) == 3                    # the integrator moves u
-        assert link.ask(encode_stop(3))[0] == protocol.PIL_S_BYE
+        assert link.ask(encode_stop(3))[0] == codec.PIL_S_BYE
         bye = link.ask(encode_stop(3))                 # BYE lost: STOP again
-        assert bye[0] == protocol.PIL_S_BYE and struct.unpack("<III", bye[2])[0] == 3
+        assert bye[0] == codec.PIL_S_BYE and struct.unpack("<III", bye[2])[0] == 3
         kind, seq, payload = link.ask(encode_step(3, xs[0]))
-        assert (kind, payload) == (protocol.PIL_S_ERR_SESSION, bytes(4))
+        assert (kind, payload) == (codec.PIL_S_ERR_SESSION, bytes(4))
         link.hello(seq=10)
         again = [link.u(encode_step(k, x)) for k, x in enumerate(xs)]
         assert again == first                          # re-initialised, SEQ from 0

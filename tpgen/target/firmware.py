@@ -36,7 +36,7 @@ from ..codegen.emit import c_ulong, jinja_env
 from ..codegen.misra_record import markers
 from ..util import folder_lock, write_output
 from .boards import DEFAULT_BOARD, Board, firmware_source_dir, load_board
-from .protocol import PIL_MAX_PAYLOAD as _PIL_MAX_PAYLOAD
+from .codec import PIL_MAX_PAYLOAD as _PIL_MAX_PAYLOAD
 
 __all__ = [
     "TARGET_CPU_FLAGS",

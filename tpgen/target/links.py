@@ -11,9 +11,10 @@ qemu's exit status (the firmware's, through semihosting) means.
 serial adapter, or qemu's ``-serial pty``) through pyserial, which is imported only
 when a port is opened (``pip install tpgen[hil]``).
 
-A link implements :class:`tpgen.target.protocol.Transport` (``send``,
-``recv(n, deadline)``, ``close``) and raises
-:class:`tpgen.target.protocol.LinkError` when it is gone.
+A link implements :class:`Transport` (``send``, ``recv(n, deadline)``, ``close``) and
+raises :class:`LinkError` when it is gone: the bottom layer of the PIL/HIL stack
+(links, then frames over a link, :mod:`tpgen.target.channel`, then the protocol,
+:mod:`tpgen.target.protocol`, then the session, :mod:`tpgen.target.session`).
 """
 
 from __future__ import annotations
@@ -33,16 +34,71 @@ import time
 import weakref
 from pathlib import Path
 from types import FrameType
-from typing import IO, Callable, Sequence
+from typing import IO, Callable, Protocol, Sequence
 
-from ..errors import TargetToolError
-from .protocol import (
-    EXIT_MEANING,
-    LinkError,
-    PilError,
-)
+from ..errors import PilError, TargetToolError
+from .codec import EXIT_MEANING
 
-__all__ = ["QemuTransport", "SerialTransport", "describe_exit"]
+__all__ = ["Transport", "LinkError", "QemuTransport", "SerialTransport", "describe_exit"]
+
+
+# ---- the interface every link implements ------------------------------------------
+class LinkError(PilError):
+    """The transport is gone: its connection closed or failed, or the emulator exited.
+
+    Parameters
+    ----------
+    reason : str
+        What failed (``"UART connection closed"``, ``"send failed (...)"``).
+    exited : str, optional
+        How the emulator ended, when it did (``"qemu exited with status 3
+        (HardFault)"``).
+    log : str
+        The emulator's own last words, ready to append (``"; qemu said: ..."``).
+    """
+
+    def __init__(self, reason: str, *, exited: str | None = None, log: str = "") -> None:
+        self.reason = reason
+        self.exited = exited
+        self.log = log
+        super().__init__(f"{exited}: {reason}{log}" if exited else reason)
+
+
+class Transport(Protocol):
+    """The bytes link the frame protocol speaks over (qemu's UART, a serial port, a
+    fake): :class:`tpgen.target.channel.FrameChannel` sends and receives through it.
+
+    ``send`` and ``recv`` raise :class:`LinkError` when the link is gone.
+    """
+
+    def send(self, data: bytes | bytearray) -> None:
+        """Send all of ``data``.
+
+        Parameters
+        ----------
+        data : bytes-like
+        """
+
+    def recv(self, n: int, deadline: float) -> bytes:
+        """Wait for bytes until ``deadline``.
+
+        Parameters
+        ----------
+        n : int
+            Most bytes to return.
+        deadline : float
+            A ``time.monotonic()`` value.
+
+        Returns
+        -------
+        bytes
+            1 to ``n`` bytes as soon as any have arrived; ``b""`` when the
+            deadline passed first (the protocol checks the clock itself).
+        """
+
+    def close(self) -> None:
+        """Release the link; idempotent, and a closed link raises on use."""
+
 
 # ---- qemu's exit status (the firmware's, through semihosting) ------------------
 
@@ -278,7 +334,7 @@ class QemuTransport:
             raise self._link_error(f"send failed ({exc})") from exc
 
     def recv(self, n: int, deadline: float) -> bytes:
-        """Bytes from UART0 (:meth:`tpgen.target.protocol.Transport.recv`).
+        """Bytes from UART0 (:meth:`Transport.recv`).
 
         Parameters
         ----------
@@ -498,7 +554,7 @@ class SerialTransport:
         return self
 
     def send(self, data: bytes | bytearray) -> None:
-        """Write all of ``data`` (:meth:`tpgen.target.protocol.Transport.send`).
+        """Write all of ``data`` (:meth:`Transport.send`).
 
         Raises
         ------
@@ -513,7 +569,7 @@ class SerialTransport:
             raise LinkError(f"send failed on {self.port} ({_serial_reason(exc)})") from exc
 
     def recv(self, n: int, deadline: float) -> bytes:
-        """Bytes from the port (:meth:`tpgen.target.protocol.Transport.recv`).
+        """Bytes from the port (:meth:`Transport.recv`).
 
         Returns
         -------

@@ -55,7 +55,7 @@ from .firmware import (MODEL_HASH_BYTES, FirmwareImage, build_firmware,
 from .boards import DEFAULT_BOARD, Board, board_names, load_board
 from .cycles import cycles_record
 from .links import DEFAULT_BAUD, SerialTransport
-from .protocol import ModuleIdentity
+from .codec import ModuleIdentity
 from .session import PilSession, TargetSession
 from .target_cost import count_step_instructions
 

@@ -5,15 +5,21 @@ A session runs a firmware image built with ``hal="pil"``
 :meth:`TargetSession.step` sends the state ``x`` (the controller's Q-format integers)
 and, for a module with integral action, the reference ``r``, and returns the command
 ``u`` computed by the real Cortex-M4 code.  The host is the clock: one frame is one
-sample.  A session is two parts:
+sample.  The session is the top of four layers:
 
 * a transport moves the bytes (:mod:`tpgen.target.links`): a
   :class:`~tpgen.target.links.QemuTransport` (qemu and its UART socket; qemu never
   outlives the session) or a :class:`~tpgen.target.links.SerialTransport` (a board's
   serial port, or qemu's ``-serial pty``);
-* a :class:`tpgen.target.protocol.PilProtocol` speaks the frame protocol over it
-  (HELLO and the identity check, frames, CRC, sequence numbers, resending, the
-  checks of every reply, the pipelining window, the link's figures).
+* a :class:`~tpgen.target.channel.FrameChannel` carries frames over it (the receive
+  buffer, deadlines, the link's state and figures, :mod:`tpgen.target.channel`),
+  encoded and decoded by the pure codec :mod:`tpgen.target.codec` (CRC, frames, the
+  HELLO, OK, BYE and EXIT payloads);
+* a :class:`tpgen.target.protocol.PilProtocol` speaks the frame protocol over the
+  channel (HELLO and the identity check, sequence numbers, resending, the checks of
+  every reply, the pipelining window, fault injection);
+* the session opens the transport, opens the protocol's session, and closes both,
+  checking the firmware's BYE and exit status.
 
 :class:`TargetSession` is the session over any transport; :class:`PilSession` is the
 one whose transport is qemu running the image.  Faults the protocol cannot cure and a
@@ -27,11 +33,13 @@ from pathlib import Path
 from types import TracebackType
 from typing import Iterable, Sequence
 
+from ..errors import PilError
 from .boards import DEFAULT_BOARD, load_board
+from .channel import LinkStats
+from .codec import FW_EXIT_OK, FW_EXIT_PROTOCOL_ERRORS, Bye, ModuleIdentity, TargetInfo
 from .firmware import FirmwareImage, require_tools
-from .links import QemuTransport, describe_exit
-from .protocol import (FW_EXIT_OK, FW_EXIT_PROTOCOL_ERRORS, Bye, LinkStats,
-                       ModuleIdentity, PilError, PilProtocol, TargetInfo, Transport)
+from .links import QemuTransport, Transport, describe_exit
+from .protocol import PilProtocol
 
 __all__ = ["TargetSession", "PilSession"]
 
