@@ -8,9 +8,10 @@ from pathlib import Path
 import pytest
 
 PKG = Path(__file__).resolve().parents[1] / "tpgen"
-# stage order of the pipeline; the root package (tpgen: __version__), errors and util
-# are below every stage, the CLI and the pipeline glue above
-STAGES = {"tpgen": 0, "tpgen.errors": 0, "tpgen.util": 0, "tpgen.tp": 1, "tpgen.model": 2,
+# stage order of the pipeline; the root package (tpgen: __version__), errors, util and
+# cbuild (compile C, cached) are below every stage, the CLI and the pipeline glue above
+STAGES = {"tpgen": 0, "tpgen.errors": 0, "tpgen.util": 0, "tpgen.cbuild": 0, "tpgen.tp": 1,
+          "tpgen.model": 2,
           "tpgen.control": 3, "tpgen.codegen": 4, "tpgen.verify": 5, "tpgen.target": 6,
           "tpgen.pipeline": 7, "tpgen.report": 8, "tpgen.cli": 9}
 # the optional extras' packages: imported inside the function that needs them
