@@ -1,12 +1,18 @@
 """The one reader of manifest.json: typed, validated, and it refuses stale modules."""
 
+import hashlib
 import json
 import shutil
 from pathlib import Path
 
 import pytest
 
-from tpgen.codegen.manifest import Module, ModuleError, Signal, seal
+from tpgen import __version__
+from tpgen.codegen.manifest import (MANIFEST_FORMAT, SEAL_KEY, Module, ModuleError,
+                                    ModuleFormatError, Signal, read_manifest, seal)
+from tpgen.codegen.plan import PLAN_FORMAT, FixedPointPlan, PlanFormatError
+from tpgen.errors import FormatVersionError
+from tpgen.verify.build import cached_module
 
 FIXTURE = Path(__file__).parent / "fixtures" / "pilmod"
 
@@ -27,6 +33,92 @@ def test_generated_module_is_typed(dsp_dir):
     assert m.q_range(1) == (-(2 ** 30), 2 ** 30 - 1)
     assert m.plan.name == "dc_servo" and m.model["name"] == "dc_servo"
     assert set(m.files) == {"dc_servo.c", "dc_servo.h"}
+
+
+def test_the_recorded_fields_are_typed(dsp_dir, preset):
+    m = Module.from_dir(dsp_dir, target="dsp")
+    assert m.format == MANIFEST_FORMAT == 3 and m.to_dict()["plan"]["format"] == PLAN_FORMAT
+    assert m.generator == f"tpgen {__version__}" and m.has_plan
+    assert m.model_sha256 == preset.cfg.sha256() and len(m.manifest_sha256) == 64
+    assert m.integrator is None and not m.integral and m.references == ()
+    assert m.du_bound == m.plan.du_bound > 0
+    assert m.lut["points"] == m.plan.lut_summary()["points"]
+    assert m.annotation("cortex_m4") is None and m.substeps is None
+    assert read_manifest(dsp_dir)["target"] == "dsp" and read_manifest(FIXTURE.parent) is None
+
+
+def test_an_integral_modules_fields(tmp_path):
+    from tpgen.model.config import load_config
+    from tpgen.pipeline import design_servo, emit_servo
+    root = Path(__file__).resolve().parents[1]
+    d = design_servo(load_config(str(root / "examples" / "dc_servo_integral.toml")))
+    m = Module.from_dir(emit_servo(d, "dsp", tmp_path / "i").out_dir)
+    assert m.integral and m.integrator.name == "integral" and m.nx == 3
+    assert m.integrator.unit == "rad s" and m.integrator.declared_max > 0
+    assert [r.name for r in m.references] == ["theta_ref"]
+    assert m.references[0].frac_bits == m.inputs[0].frac_bits
+    assert set(m.declared_ranges()) == {"theta", "omega", "current", "integral"}
+
+
+def _sealed_as(d, fmt, **changes):
+    """Write d's manifest as another tpgen would have: format ``fmt`` (None: no number,
+    before formats were numbered), sealed as tpgen seals."""
+    m = json.loads((d / "manifest.json").read_text())
+    m.pop(SEAL_KEY)
+    m.pop("format")
+    m.update(changes)
+    if fmt is not None:
+        m["format"] = fmt
+    m[SEAL_KEY] = hashlib.sha256(json.dumps(m, sort_keys=True, separators=(",", ":"))
+                                 .encode()).hexdigest()
+    (d / "manifest.json").write_text(json.dumps(m))
+
+
+def test_a_manifest_of_an_older_format_is_refused(copy_of, cli):
+    _sealed_as(copy_of, 2)
+    with pytest.raises(ModuleFormatError) as exc:
+        Module.from_dir(copy_of)
+    assert isinstance(exc.value, FormatVersionError) and isinstance(exc.value, ModuleError)
+    assert exc.value.key == str(copy_of.resolve() / "manifest.json")
+    assert (exc.value.found, exc.value.expected) == (2, MANIFEST_FORMAT)
+    assert (f"manifest format 2 (written by tpgen {__version__}); tpgen {__version__} "
+            f"reads manifest format {MANIFEST_FORMAT} only: emit the module again"
+            in str(exc.value))
+    r = cli("sil", copy_of, "--duration", "0.01")
+    assert r.returncode == 2 and r.stdout == "" and "manifest format 2" in r.stderr
+    assert len(r.stderr.strip().splitlines()) == 1
+
+
+def test_a_manifest_before_format_numbers_is_refused(copy_of):
+    _sealed_as(copy_of, None, generator_version="0.2.0")
+    with pytest.raises(ModuleFormatError, match=r"manifest without a format number "
+                       r"\(written by tpgen 0.2.0\), older than format 3"):
+        Module.from_dir(copy_of)
+
+
+def test_a_plan_of_another_format_is_refused(copy_of, plan):
+    old = dict(plan.to_dict(), format=2)
+    with pytest.raises(FormatVersionError, match="plan format 2; .* reads plan format 3"):
+        FixedPointPlan.from_dict(old, where="x/manifest.json")
+    with pytest.raises(PlanFormatError):           # a malformed one is another error
+        FixedPointPlan.from_dict(dict(plan.to_dict(), surprise=1))
+    assert FixedPointPlan.from_dict(plan.to_dict()) == plan
+    _edit_plan(copy_of, lambda p: p.update(format=2))
+    with pytest.raises(ModuleFormatError, match="plan format 2") as exc:
+        Module.from_dir(copy_of)
+    assert exc.value.key.endswith("manifest.json")
+
+
+def test_the_build_cache_emits_an_older_format_again(copy_of, dsp_dir):
+    _sealed_as(copy_of, 2)
+    emitted = []
+
+    def emit(folder):
+        emitted.append(folder)
+        shutil.rmtree(folder)
+        shutil.copytree(dsp_dir, folder)
+    assert cached_module(copy_of, "dsp", emit).format == MANIFEST_FORMAT
+    assert emitted == [copy_of]
 
 
 def test_hand_written_module_needs_four_keys():

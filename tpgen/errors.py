@@ -10,9 +10,11 @@ from __future__ import annotations
 
 from typing import Iterable
 
+from . import __version__
+
 __all__ = ["InputError", "ConfigError", "TransformError", "HullError", "DesignError",
            "FixedPointError", "OutputError", "EmitError", "BuildError", "TargetToolError",
-           "FirmwareBuildError", "FloatLinkedError", "PilError"]
+           "FirmwareBuildError", "FloatLinkedError", "PilError", "FormatVersionError"]
 
 
 class InputError(ValueError):
@@ -47,6 +49,37 @@ class OutputError(InputError):
 
 class EmitError(OutputError):
     """Generated files cannot be written (foreign file in the way, bad directory)."""
+
+
+class FormatVersionError(InputError):
+    """A file tpgen wrote in another version of its format (a module's
+    ``manifest.json``, its ``plan``): it is refused, never half-read.
+
+    Parameters
+    ----------
+    key : str
+        The file (and the part of it) that is refused.
+    what : str
+        The format's name ("manifest", "plan").
+    found : int or None
+        The file's format number (None: written before formats were numbered, by
+        ``generator`` when it says so).
+    expected : int
+        The format this tpgen reads.
+    remedy : str
+        What to do, e.g. "emit the module again".
+    generator : str, optional
+        Who wrote the file ("tpgen 0.2.0"), when the file says so.
+    """
+
+    def __init__(self, key: str, what: str, found: int | None, expected: int,
+                 remedy: str, generator: str | None = None) -> None:
+        self.found, self.expected = found, expected
+        by = f" (written by {generator})" if generator else ""
+        have = (f"{what} format {found}{by}" if found is not None else
+                f"{what} without a format number{by}, older than format {expected}")
+        super().__init__(key, f"{have}; tpgen {__version__} reads {what} format "
+                         f"{expected} only: {remedy}")
 
 
 class HullError(TransformError):

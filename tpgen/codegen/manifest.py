@@ -2,16 +2,31 @@
 
 ``tpgen emit`` writes ``DIR/manifest.json`` beside the generated files; everything that
 later reads a module (the cffi build, SIL, the firmware build, the target cost, PIL, the
-CLI) goes through :meth:`Module.from_dir`, which parses and validates it once and
-returns typed signal formats. A bad, incomplete or stale module (a file edited since
-tpgen wrote it) is one :class:`ModuleError`, which the CLI reports as one line.
+report, the CLI) goes through :meth:`Module.from_dir`, which parses and validates it
+once and returns typed signal formats and typed properties for every other field
+(:attr:`Module.model_sha256`, :attr:`Module.integrator`, :attr:`Module.certificate`,
+:meth:`Module.annotation`, ...); no other module reads the JSON. A bad, incomplete or
+stale module (a file edited since tpgen wrote it, a manifest of another
+:data:`MANIFEST_FORMAT`) is one :class:`ModuleError`, which the CLI reports as one line.
 
 A hand-written controller that follows the generated API can be built into firmware
 with a manifest of four keys: ``name``, ``sample_time_s``, ``inputs`` and ``output``
 (signals with ``name``, ``frac_bits``, ``min``, ``max``; optional ``unit``,
-``word_bits``). Generated modules also carry ``target``, ``files`` (name → SHA-256),
-``plan``, ``model`` (the resolved config), ``tp_model`` and ``controller`` (the design:
-:meth:`Module.designed`) and the rest of what emit wrote (:attr:`Module.raw`).
+``word_bits``). Generated modules also carry ``format``, ``target``, ``files`` (name →
+SHA-256), ``plan``, ``model`` (the resolved config), ``tp_model`` and ``controller``
+(the design: :meth:`Module.designed`) and the rest of what emit wrote.
+
+Format versions
+---------------
+Every manifest tpgen writes carries ``format`` = :data:`MANIFEST_FORMAT` (stamped by
+:func:`seal`), and its plan its own :data:`tpgen.codegen.plan.PLAN_FORMAT`. Each number
+changes whenever its format changes (a field added, removed or given another meaning):
+1 was tpgen 0.1.0, 2 tpgen 0.2.0 (integral action's error format, the plant check),
+3 the number itself recorded. A manifest of another number — or a tpgen manifest
+without one — is refused on read (:class:`ModuleFormatError`, a
+:class:`tpgen.errors.FormatVersionError`: the file, both numbers, "emit the module
+again"); the build cache emits such a module again by itself. A hand-written manifest
+(no ``generator``) needs no number.
 """
 
 from __future__ import annotations
@@ -27,17 +42,22 @@ from pathlib import Path
 
 from ..model.config import config_from_dict
 from ..control.design import Designed, TPController
-from ..errors import InputError
+from ..errors import FormatVersionError, InputError
 from ..tp.transform import TPModel
 from .plan import FixedPointPlan, Format, PlanFormatError
 from ..util import folder_lock, interrupted, recover_folder, write_output
 
-__all__ = ["Signal", "Module", "ModuleError", "TARGETS", "seal", "seal_ok", "SEAL_KEY"]
+__all__ = ["Signal", "Module", "ModuleError", "ModuleFormatError", "TARGETS", "seal",
+           "seal_ok", "SEAL_KEY", "MANIFEST_FORMAT", "read_manifest"]
 
 TARGETS = ("dsp", "host", "plant")
 _C_IDENT = re.compile(r"^[A-Za-z_][A-Za-z0-9_]*$")
 _SIGNAL_KEYS = ("name", "frac_bits", "min", "max")
 SEAL_KEY = "manifest_sha256"
+#: The manifest's format number (see the module docstring): bump it whenever a field of
+#: the manifest or its meaning changes.
+MANIFEST_FORMAT = 3
+_MAX_MANIFEST_BYTES = 1 << 24      # a manifest read without validation (read_manifest)
 
 
 def _digest(manifest: dict) -> str:
@@ -47,9 +67,11 @@ def _digest(manifest: dict) -> str:
 
 
 def seal(manifest: dict) -> dict:
-    """The manifest with ``manifest_sha256``: the SHA-256 of its canonical JSON without
-    that key. tpgen seals every manifest it writes; a hand edit breaks the seal."""
-    return dict(manifest, **{SEAL_KEY: _digest(manifest)})
+    """The manifest as tpgen writes it: stamped ``format`` = :data:`MANIFEST_FORMAT` and
+    sealed with ``manifest_sha256``, the SHA-256 of its canonical JSON without that key.
+    tpgen seals every manifest it writes; a hand edit breaks the seal."""
+    stamped = dict(manifest, format=MANIFEST_FORMAT)
+    return dict(stamped, **{SEAL_KEY: _digest(stamped)})
 
 
 def seal_ok(manifest: dict) -> bool | None:
@@ -63,6 +85,36 @@ def seal_ok(manifest: dict) -> bool | None:
 
 class ModuleError(InputError):
     """An emitted module is missing, malformed, incomplete or edited since emit."""
+
+
+class ModuleFormatError(ModuleError, FormatVersionError):
+    """A manifest (or its plan) of another format number than this tpgen's: the key is
+    the file, the message names both numbers and says to emit the module again."""
+
+
+def read_manifest(folder: str | os.PathLike[str]) -> dict | None:
+    """The JSON object in ``folder/manifest.json`` as it is, unvalidated, of any format
+    (None when there is none, it is larger than 16 MiB, unreadable or not an object):
+    for a look at a folder (is it a dsp module? tpgen's own?), never to use a module —
+    that is :meth:`Module.from_dir`."""
+    try:
+        with open(Path(folder) / "manifest.json", "rb") as f:
+            data = json.loads(f.read(_MAX_MANIFEST_BYTES))
+    except (OSError, ValueError):
+        return None
+    return data if isinstance(data, dict) else None
+
+
+def _check_format(data: dict, mpath: Path) -> None:
+    """Refuse a tpgen manifest of another :data:`MANIFEST_FORMAT` (a hand-written one,
+    without ``generator``, needs no number)."""
+    fmt = data.get("format")
+    if fmt == MANIFEST_FORMAT or (fmt is None and "generator" not in data):
+        return
+    by = (f"{data.get('generator')} {data.get('generator_version', '')}".strip()
+          if isinstance(data.get("generator"), str) else None)
+    raise ModuleFormatError(str(mpath), "manifest", fmt, MANIFEST_FORMAT,
+                            "emit the module again", generator=by)
 
 
 @dataclass(frozen=True)
@@ -107,7 +159,7 @@ class Module:
     files : dict
         Generated file name → SHA-256 ({} for a hand-written module).
     raw : dict
-        The manifest as read.
+        The manifest as read: private to this module (read the typed properties).
     """
 
     dir: Path
@@ -151,8 +203,8 @@ class Module:
                 data = json.loads(mpath.read_text())
             except (OSError, UnicodeDecodeError, ValueError) as exc:
                 raise ModuleError(str(mpath), f"not a readable JSON manifest: {exc}") from None
-            mod = cls._parse(d, path, data, target)
-            mod._check_files()
+            mod = _parse(d, path, data, target)
+            _check_files(mod)
         if "plan" in data:                # parsed and validated once, here
             plan = mod.plan
             if plan.name != mod.name or plan.n_measured != mod.nx:
@@ -160,48 +212,6 @@ class Module:
                                   f"{plan.n_measured} inputs, the manifest for "
                                   f"{mod.name!r} with {mod.nx}")
         return mod
-
-    @classmethod
-    def _parse(cls, d: Path, path: str | os.PathLike[str], data: object,
-               target: str | tuple | None) -> Module:
-        mpath = d / "manifest.json"
-        if not isinstance(data, dict):
-            raise ModuleError(str(mpath), "must be a JSON object")
-        if seal_ok(data) is False:
-            raise ModuleError(str(mpath), "edited since tpgen wrote it (its "
-                              f"{SEAL_KEY} does not match): emit the module again")
-        name = data.get("name")
-        if not isinstance(name, str) or not _C_IDENT.match(name):
-            raise ModuleError(str(mpath), f"'name' must be a C identifier, got {name!r}")
-        tgt = data.get("target")
-        if tgt is not None and tgt not in TARGETS:
-            raise ModuleError(str(mpath), f"unknown target {tgt!r}")
-        wanted = (target,) if isinstance(target, str) else target
-        if wanted is not None and (tgt or "dsp") not in wanted:
-            raise ModuleError(str(path), f"module target is {tgt!r}, need "
-                              f"{' or '.join(repr(w) for w in wanted)}")
-        ts = data.get("sample_time_s")
-        if isinstance(ts, bool) or not isinstance(ts, (int, float)) or not ts > 0:
-            raise ModuleError(str(mpath), f"'sample_time_s' must be > 0, got {ts!r}")
-        inputs: tuple = ()
-        output = None
-        if tgt != "plant":
-            raw_in = data.get("inputs")
-            if not isinstance(raw_in, list) or not raw_in:
-                raise ModuleError(str(mpath), "'inputs' must be a non-empty list")
-            inputs = tuple(_signal(s, mpath) for s in raw_in)
-            if not isinstance(data.get("output"), dict):
-                raise ModuleError(str(mpath), "'output' missing")
-            output = _signal(data["output"], mpath)
-        files = data.get("files") or {}
-        if not isinstance(files, dict) or not all(
-                isinstance(k, str) and isinstance(v, str) for k, v in files.items()):
-            raise ModuleError(str(mpath), "'files' must map file names to SHA-256")
-        if any(Path(k).name != k or k.startswith(".") for k in files):
-            raise ModuleError(str(mpath), "'files' may name only files of the module's "
-                              "own folder")
-        return cls(dir=d, name=name, target=tgt, sample_time_s=float(ts), inputs=inputs,
-                   output=output, files=dict(files), raw=data)
 
     def annotate(self, key: str, value: object) -> Module:
         """Record ``key: value`` in the manifest (e.g. the measured target cost),
@@ -242,8 +252,12 @@ class Module:
     @cached_property
     def plan(self) -> FixedPointPlan:
         """The fixed-point plan the module was rendered from (generated dsp/host)."""
+        where = str(self.dir / "manifest.json")
         try:
-            return FixedPointPlan.from_dict(self._required("plan"))
+            return FixedPointPlan.from_dict(self._required("plan"), where=where)
+        except FormatVersionError as exc:
+            raise ModuleFormatError(where, "plan", exc.found, exc.expected,
+                                    "emit the module again") from None
         except PlanFormatError as exc:
             raise ModuleError(str(self.dir / "manifest.json"),
                               f"'plan' is malformed ({exc}): emitted by another version "
@@ -253,6 +267,108 @@ class Module:
     def model(self) -> dict:
         """The resolved config the module was generated from."""
         return self._required("model")
+
+    # -- what emit (and later commands) recorded -----------------------------------------
+
+    @property
+    def format(self) -> int | None:
+        """The manifest's format number (:data:`MANIFEST_FORMAT`; None: hand-written)."""
+        return self.raw.get("format")
+
+    @property
+    def generator(self) -> str | None:
+        """Who wrote the module, ``"tpgen 0.2.0"`` (None: hand-written)."""
+        g = self.raw.get("generator")
+        if not isinstance(g, str):
+            return None
+        return f"{g} {self.raw.get('generator_version', '')}".strip()
+
+    @property
+    def model_sha256(self) -> str | None:
+        """SHA-256 of the resolved config the module was generated from
+        (:meth:`tpgen.model.config.Config.sha256`; None: hand-written)."""
+        return self.raw.get("model_sha256")
+
+    @property
+    def manifest_sha256(self) -> str | None:
+        """The manifest's seal (None: unsealed, hand-written)."""
+        return self.raw.get(SEAL_KEY)
+
+    @property
+    def has_plan(self) -> bool:
+        """Whether the manifest records the fixed-point plan (generated dsp/host)."""
+        return "plan" in self.raw
+
+    @cached_property
+    def integrator(self) -> Signal | None:
+        """Integral action's z (its format; None: a regulation module)."""
+        z = self.raw.get("integrator")
+        return None if z is None else _signal(z, self.dir / "manifest.json")
+
+    @property
+    def integral(self) -> bool:
+        """Whether the module has integral action (``step(st, x, r)``)."""
+        return self.integrator is not None
+
+    @cached_property
+    def references(self) -> tuple[Signal, ...]:
+        """The reference inputs r[] of integral action (their formats; () without)."""
+        refs = self.raw.get("references") or []
+        if not isinstance(refs, list):
+            raise ModuleError(str(self.dir / "manifest.json"), "'references' must be a list")
+        return tuple(_signal(r, self.dir / "manifest.json") for r in refs)
+
+    @property
+    def du_bound(self) -> float | None:
+        """The proven bound on |u_C − u_float| [V] (None: not recorded)."""
+        v = self.raw.get("du_bound")
+        return None if v is None else float(v)
+
+    @property
+    def lut(self) -> dict:
+        """The weight table's summary as emit recorded it (points, bytes,
+        max_weight_error, ...; {} when not recorded)."""
+        return dict(self.raw.get("lut") or {})
+
+    @property
+    def certificate(self) -> dict | None:
+        """The stability certificate emit recorded (None: none)."""
+        return self.raw.get("certificate")
+
+    @property
+    def plant_check(self) -> dict | None:
+        """The plant check emit recorded (None: none)."""
+        return self.raw.get("plant_check")
+
+    @property
+    def warnings(self) -> tuple[str, ...]:
+        """The design warnings emit recorded."""
+        return tuple(self.raw.get("warnings") or ())
+
+    @property
+    def misra(self) -> dict | None:
+        """The MISRA record of the generated C (None: none)."""
+        return self.raw.get("misra")
+
+    @property
+    def params(self) -> dict:
+        """A plant module's parameters (name → value of ``<name>_plant_params_t``)."""
+        return dict(self._required("params"))
+
+    @property
+    def substeps(self) -> int | None:
+        """A plant module's RK4 substeps per sample (None: not a plant)."""
+        return self.raw.get("substeps")
+
+    def annotation(self, key: str) -> object | None:
+        """What :meth:`annotate` recorded under ``key`` (``cortex_m4``, ``pil``, ``hil``,
+        ...), None when nothing was."""
+        return self.raw.get(key)
+
+    def to_dict(self) -> dict:
+        """The manifest as JSON (a copy), for a renderer that takes the whole context
+        (:func:`tpgen.codegen.emit.render_harness`)."""
+        return json.loads(json.dumps(self.raw))
 
     def designed(self) -> Designed:
         """The design the module was generated from, as emit recorded it (config, TP
@@ -269,9 +385,7 @@ class Module:
 
     def declared_ranges(self) -> dict:
         """State name → [declared_min, declared_max] of the module's inputs."""
-        sig = list(self.inputs)
-        if isinstance(self.raw.get("integrator"), dict):      # integral action's z
-            sig.append(_signal(self.raw["integrator"], self.dir / "manifest.json"))
+        sig = list(self.inputs) + ([self.integrator] if self.integrator else [])
         return {s.name: [s.declared_min, s.declared_max] for s in sig
                 if s.declared_min is not None and s.declared_max is not None}
 
@@ -285,25 +399,71 @@ class Module:
                               "module generated by tpgen emit")
         return self.raw[key]
 
-    def _check_files(self) -> None:
-        for p in (self.c_file, self.h_file):
-            if not p.is_file():
-                raise ModuleError(str(p), "missing: the module is incomplete")
-        for fname, sha in sorted(self.files.items()):
-            p = self.dir / fname
-            try:
-                got = hashlib.sha256(p.read_bytes()).hexdigest()
-            except OSError:
-                raise ModuleError(str(p), "missing: the module is incomplete") from None
-            if got != sha:
-                raise ModuleError(str(p), "edited since tpgen wrote it (its SHA-256 "
-                                  "differs from the manifest's): emit the module again")
-        if self.target != "plant":
-            up = self.name.upper()
-            m = re.search(rf"#\s*define\s+{up}_NX\s+\(?\s*(\d+)", self.h_file.read_text())
-            if m and int(m.group(1)) != self.nx:
-                raise ModuleError(str(self.h_file), f"{up}_NX = {m.group(1)} but the "
-                                  f"manifest lists {self.nx} inputs")
+def _parse(d: Path, path: str | os.PathLike[str], data: object,
+           target: str | tuple | None) -> Module:
+    """The module the manifest ``data`` describes, validated (not its files)."""
+    mpath = d / "manifest.json"
+    if not isinstance(data, dict):
+        raise ModuleError(str(mpath), "must be a JSON object")
+    if seal_ok(data) is False:
+        raise ModuleError(str(mpath), "edited since tpgen wrote it (its "
+                          f"{SEAL_KEY} does not match): emit the module again")
+    _check_format(data, mpath)
+    name = data.get("name")
+    if not isinstance(name, str) or not _C_IDENT.match(name):
+        raise ModuleError(str(mpath), f"'name' must be a C identifier, got {name!r}")
+    tgt = data.get("target")
+    if tgt is not None and tgt not in TARGETS:
+        raise ModuleError(str(mpath), f"unknown target {tgt!r}")
+    wanted = (target,) if isinstance(target, str) else target
+    if wanted is not None and (tgt or "dsp") not in wanted:
+        raise ModuleError(str(path), f"module target is {tgt!r}, need "
+                          f"{' or '.join(repr(w) for w in wanted)}")
+    ts = data.get("sample_time_s")
+    if isinstance(ts, bool) or not isinstance(ts, (int, float)) or not ts > 0:
+        raise ModuleError(str(mpath), f"'sample_time_s' must be > 0, got {ts!r}")
+    inputs: tuple = ()
+    output = None
+    if tgt != "plant":
+        raw_in = data.get("inputs")
+        if not isinstance(raw_in, list) or not raw_in:
+            raise ModuleError(str(mpath), "'inputs' must be a non-empty list")
+        inputs = tuple(_signal(s, mpath) for s in raw_in)
+        if not isinstance(data.get("output"), dict):
+            raise ModuleError(str(mpath), "'output' missing")
+        output = _signal(data["output"], mpath)
+    files = data.get("files") or {}
+    if not isinstance(files, dict) or not all(
+            isinstance(k, str) and isinstance(v, str) for k, v in files.items()):
+        raise ModuleError(str(mpath), "'files' must map file names to SHA-256")
+    if any(Path(k).name != k or k.startswith(".") for k in files):
+        raise ModuleError(str(mpath), "'files' may name only files of the module's "
+                          "own folder")
+    return Module(dir=d, name=name, target=tgt, sample_time_s=float(ts), inputs=inputs,
+                  output=output, files=dict(files), raw=data)
+
+
+def _check_files(m: Module) -> None:
+    """Every file of the module exists and has the SHA-256 the manifest lists; the
+    header's ``<NAME>_NX`` agrees with the inputs."""
+    for p in (m.c_file, m.h_file):
+        if not p.is_file():
+            raise ModuleError(str(p), "missing: the module is incomplete")
+    for fname, sha in sorted(m.files.items()):
+        p = m.dir / fname
+        try:
+            got = hashlib.sha256(p.read_bytes()).hexdigest()
+        except OSError:
+            raise ModuleError(str(p), "missing: the module is incomplete") from None
+        if got != sha:
+            raise ModuleError(str(p), "edited since tpgen wrote it (its SHA-256 "
+                              "differs from the manifest's): emit the module again")
+    if m.target != "plant":
+        up = m.name.upper()
+        nx = re.search(rf"#\s*define\s+{up}_NX\s+\(?\s*(\d+)", m.h_file.read_text())
+        if nx and int(nx.group(1)) != m.nx:
+            raise ModuleError(str(m.h_file), f"{up}_NX = {nx.group(1)} but the "
+                              f"manifest lists {m.nx} inputs")
 
 
 def _signal(s, mpath) -> Signal:

@@ -5,7 +5,13 @@ the templates render from its serialised form (:meth:`FixedPointPlan.to_dict`, t
 ``plan`` of ``manifest.json``, as acados renders from its JSON) and
 :mod:`tpgen.codegen.bitexact` computes from the same object, so the two cannot drift
 apart. :meth:`FixedPointPlan.from_dict` is the inverse (a manifest's ``plan``); it
-raises :class:`PlanFormatError` on a malformed one.
+raises :class:`PlanFormatError` on a malformed one and
+:class:`tpgen.errors.FormatVersionError` on one of another :data:`PLAN_FORMAT`.
+
+The serialised plan carries its format number (``format``). It changes whenever the
+plan's fields or their meaning change (1: tpgen 0.1.0; 2: 0.2.0, integral action's
+error format; 3: the number itself recorded), so a module emitted by another tpgen is
+refused with one line saying to emit it again, never read with other meanings.
 
 Every number is an integer word or shift unless its name says otherwise; Q(f) means
 value = word · 2^−f. All dataclasses are frozen and hold tuples: a plan is never
@@ -20,9 +26,15 @@ import dataclasses
 from dataclasses import asdict, dataclass
 from typing import Any
 
+from ..errors import FormatVersionError
+
 __all__ = ["Format", "InputFormat", "OutputFormat", "TableSide", "WeightTable", "Bounds",
            "IntegralFormat",
-           "FixedPointPlan", "PlanFormatError", "HOST_DIGITS", "canonical", "round_up"]
+           "FixedPointPlan", "PlanFormatError", "PLAN_FORMAT", "HOST_DIGITS", "canonical", "round_up"]
+
+#: The serialised plan's format number (see the module docstring): bump it whenever a
+#: field of the plan or its meaning changes.
+PLAN_FORMAT = 3
 
 #: Significant digits of every double the host target prints (its gains and its table's
 #: lines): the design's last digits depend on the BLAS kernel and the thread count
@@ -325,8 +337,10 @@ class FixedPointPlan:
                 "weight_tol": self.weight_tol, "block_bytes": 4 * len(self.block)}
 
     def to_dict(self) -> dict:
-        """The JSON form (lists, dicts, numbers): the manifest's ``plan``."""
-        d = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
+        """The JSON form (lists, dicts, numbers, and ``format``: :data:`PLAN_FORMAT`):
+        the manifest's ``plan``."""
+        d = {"format": PLAN_FORMAT}
+        d.update((f.name, getattr(self, f.name)) for f in dataclasses.fields(self))
         d["inputs"] = [asdict(i) for i in self.inputs]
         d["output"] = asdict(self.output)
         d["luts"] = [t.to_dict() for t in self.luts]
@@ -338,18 +352,30 @@ class FixedPointPlan:
         return _plain(d)
 
     @classmethod
-    def from_dict(cls, d: dict) -> FixedPointPlan:
+    def from_dict(cls, d: dict, *, where: str = "plan") -> FixedPointPlan:
         """The plan of :meth:`to_dict` (a manifest's ``plan``).
+
+        Parameters
+        ----------
+        d : dict
+            The serialised plan.
+        where : str
+            What to name in an error (the manifest's path).
 
         Raises
         ------
+        FormatVersionError
+            ``d`` is of another :data:`PLAN_FORMAT` (key ``where``).
         PlanFormatError
             A field is missing, unknown or of the wrong kind.
         """
+        if isinstance(d, dict) and d.get("format") != PLAN_FORMAT:
+            raise FormatVersionError(where, "plan", d.get("format"), PLAN_FORMAT,
+                                     "emit the module again")
         try:
             if not isinstance(d, dict):
                 raise TypeError("the plan must be an object")
-            kw = {k: _tuples(v) for k, v in d.items()}
+            kw = {k: _tuples(v) for k, v in d.items() if k != "format"}
             kw["inputs"] = tuple(InputFormat(**i) for i in d["inputs"])
             kw["output"] = OutputFormat(**d["output"])
             kw["luts"] = tuple(_table(t) for t in d["luts"])
