@@ -202,7 +202,9 @@ def test_fixed_point_error_stays_within_du_bound(drawn, sil, manifest):
 
 def test_the_fixed_point_figure_refuses_an_integral_module(dsp_dir):
     m = Module.from_dir(dsp_dir, target="dsp")
-    fake = dataclasses.replace(m, raw={**m.raw, "integrator": {"name": "z"}})
+    z = dict(m.inputs[0].to_dict(), name="integral", unit="rad s")
+    fake = dataclasses.replace(m, raw={**m.to_dict(), "integrator": z})
+    assert fake.integral and not m.integral
     with pytest.raises(InputError, match="integral action"):
         plots.plot_fixed_point_error(fake)
 

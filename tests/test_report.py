@@ -170,7 +170,7 @@ def test_module_context_with_recorded_target_results(module_dir, tmp_path, capsy
     entry = record_run(d, "hil", failed, 5e-5, sha)
     assert list(entry) == ["nm-tp", "step"]          # each case's latest run is kept
     m = Module.from_dir(d, target="dsp")
-    assert m.raw["hil"] == entry
+    assert m.annotation("hil") == entry
     ctx = module_context(m, m.designed().cfg)
     assert ctx["cortex_m4"] == {"instructions": "57 / 57 / 57", "inputs": "527",
                                 "step_bytes": "204", "stack_bytes": "20",
@@ -200,7 +200,8 @@ def test_module_context_with_recorded_target_results(module_dir, tmp_path, capsy
     record_run(d, "pil", dict(report, case="step"), 5e-5, "0" * 64)
     assert (d / "manifest.json").read_bytes() == before     # another .c ran: not written
     assert "measured for another version of dc_servo.c" in capsys.readouterr().err
-    m = m.annotate("hil", {"nm-tp": dict(m.raw["hil"]["nm-tp"], source_sha256="0" * 64)})
+    old = m.annotation("hil")["nm-tp"]
+    m = m.annotate("hil", {"nm-tp": dict(old, source_sha256="0" * 64)})
     ctx = module_context(m, m.designed().cfg)
     assert ctx["hil"] == [] and "for another version of dc_servo.c" in ctx["hil_note"]
     assert ctx["sil"] == [] and ctx["sil_verdict"] == "not run"

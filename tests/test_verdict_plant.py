@@ -337,7 +337,7 @@ def test_a_certified_module_is_checked_against_its_certificate(tmp_path):
     # V = x'Px of A'P + PA = -I decays at x'x / (2 x'Px) at the start: slowly
     assert 1e-3 < measured < 1.0 and dc["samples"] > 1000
     assert r.summary()["loop"]["decay"]["measured_rate"] == measured
-    m.annotate("certificate", dict(m.raw["certificate"], decay_rate=1.2 * measured / 0.9))
+    m.annotate("certificate", dict(m.certificate, decay_rate=1.2 * measured / 0.9))
     r = run_sil(out, duration=1.0)
     assert r.verdict.verdict == "decay too slow" and not r.passed
     assert f"V decays at {measured:.3g} 1/s" in r.convergence

@@ -547,7 +547,7 @@ def plot_fixed_point_error(module: Module, sil: SilResult | None = None,
         The module has integral action (its float law needs the integrator of every
         sample, which a SIL result does not keep).
     """
-    if module.raw.get("integrator") is not None:
+    if module.integral:
         raise InputError("--module", f"{module.dir}: the fixed-point error figure is drawn "
                          "for regulation modules only (this one has integral action)")
     if sil is None:
@@ -603,6 +603,6 @@ def plot_all(d: Designed, out_dir: str | os.PathLike[str] | None = None, *,
              plot_open_loop(d, out=dest("open_loop")),
              plot_closed_loop(d, runs, dest("closed_loop")),
              plot_weights_time(d, runs["nm-tp"], dest("weights_time"))]
-    if module is not None and module.raw.get("integrator") is None:
+    if module is not None and not module.integral:
         plots.append(plot_fixed_point_error(module, sil, dest("fixed_point_error")))
     return plots

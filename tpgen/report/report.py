@@ -102,7 +102,7 @@ def find_module(cfg: Config, path: str | os.PathLike[str] | None = None, *,
     else:
         where = str(path)
     m = Module.from_dir(where, target="dsp")
-    sha = m.raw.get("model_sha256")
+    sha = m.model_sha256
     if sha != cfg.sha256():
         raise InputError("--module", f"{where} was emitted from another config than "
                          f"{cfg.name}'s (model SHA-256 {str(sha)[:12]}…, the config's "
@@ -270,19 +270,15 @@ def _certificate(cert: Certificate) -> dict:
 
 
 def _signals(m: Module) -> list[dict]:
-    raw = m.raw
-    sig = list(raw.get("inputs", [])) + list(raw.get("references", []))
-    if isinstance(raw.get("integrator"), dict):
-        sig.append(raw["integrator"])
-    sig.append(raw["output"])
+    sig = [*m.inputs, *m.references, *([m.integrator] if m.integral else []), m.output]
     out = []
     for s in sig:
-        f = int(s["frac_bits"])
-        dmin, dmax = s.get("declared_min"), s.get("declared_max")
-        out.append({"name": s["name"], "unit": s.get("unit", ""), "q": f"Q{31 - f}.{f}",
-                    "frac_bits": str(f), "word_bits": str(s.get("word_bits", 32)),
+        f = s.frac_bits
+        dmin, dmax = s.declared_min, s.declared_max
+        out.append({"name": s.name, "unit": s.unit, "q": f"Q{31 - f}.{f}",
+                    "frac_bits": str(f), "word_bits": str(s.word_bits),
                     "lsb": _g(2.0 ** -f, 4),
-                    "range": f"[{_g(s['min'])}, {_g(s['max'])}]",
+                    "range": f"[{_g(s.min)}, {_g(s.max)}]",
                     "declared": ("–" if dmin is None or dmax is None else
                                  f"[{_g(dmin)}, {_g(dmax)}]")})
     return out
@@ -321,7 +317,7 @@ def _runs(m: Module, kind: str) -> tuple[list[dict], str]:
     of the current ``.c``, one table per case, and a note when there are none (or only
     records of another version of the ``.c``)."""
     command = f"tpgen {kind} {m.dir}" + (" --port DEVICE" if kind == "hil" else "")
-    rec = m.raw.get(kind)
+    rec = m.annotation(kind)
     if not isinstance(rec, dict) or not rec:
         return [], (f"not recorded: the manifest holds no {kind.upper()} result (run "
                     f"`{command}`)")
@@ -374,14 +370,13 @@ def module_context(m: Module, cfg: Config, sil: SilResult | None = None,
     ``.c``), the SIL result (``sil``, or why it was not run), the PIL and HIL records
     (manifest keys ``pil``, ``hil``), the recorded warnings and the file hashes. Strings
     only."""
-    raw = m.raw
-    lut = raw.get("lut", {})
+    lut = m.lut
     u_max = cfg.control.u_max
     du = float(m.plan.du_bound)
     cost = recorded_cost(m.dir)
     cortex, cost_note = None, ""
     if cost is not None:
-        cm = raw.get("cortex_m4", {})
+        cm = m.annotation("cortex_m4") or {}
         ips = cost.get("instructions_per_step", {})
         cortex = {"instructions": (f"{ips.get('min')} / {_g(ips.get('mean', float('nan')), 4)}"
                                    f" / {ips.get('max')}"),
@@ -392,7 +387,7 @@ def module_context(m: Module, cfg: Config, sil: SilResult | None = None,
                   "ram_bytes": str(cm.get("ram_bytes", "not recorded")),
                   "stack_usage": _stack_usage(cost),
                   "cycles": _cycles(cost.get("cycles_per_step"))}
-    elif "cortex_m4" in raw:
+    elif m.annotation("cortex_m4") is not None:
         cost_note = ("not measured for the current source (the recorded count is for "
                      f"another version of {m.c_file.name}): run `tpgen firmware {m.dir}`")
     else:
@@ -418,13 +413,13 @@ def module_context(m: Module, cfg: Config, sil: SilResult | None = None,
     hil, hil_note = _runs(m, "hil")
     return {
         "dir": str(m.dir), "name": m.name, "target": m.target or "dsp",
-        "generator": f"{raw.get('generator', '?')} {raw.get('generator_version', '')}".strip(),
+        "generator": m.generator or "?",
         "sample_time": _g(m.sample_time_s), "signals": _signals(m),
         "lut_points": str(lut.get("points", "–")), "lut_bytes": str(lut.get("bytes", "–")),
         "lut_error": _g(lut.get("max_weight_error", float("nan")), 3),
         "du_bound": _g(du, 4), "du_ratio": f"{100 * du / u_max:.3g} %",
         "du_limit": f"{100 * DU_RATIO:g} %",
-        "certificate": _value((raw.get("certificate") or {}).get("verdict", "not recorded")),
+        "certificate": _value((m.certificate or {}).get("verdict", "not recorded")),
         "cortex_m4": cortex,
         "cortex_m4_note": cost_note,
         "sil": [{"key": k, "value": v} for k, v in sil_rows],
@@ -432,10 +427,10 @@ def module_context(m: Module, cfg: Config, sil: SilResult | None = None,
         "sil_duration": _g(SIL_DURATION),
         "sil_error": sil_error or "",
         "pil": pil, "pil_note": pil_note, "hil": hil, "hil_note": hil_note,
-        "warnings": list(raw.get("warnings", [])),
+        "warnings": list(m.warnings),
         "fixed_point_figure": fixed_point_figure,
-        "files": files, "manifest_sha256": str(raw.get("manifest_sha256", "not sealed")),
-        "model_sha256": str(raw.get("model_sha256", "–")),
+        "files": files, "manifest_sha256": m.manifest_sha256 or "not sealed",
+        "model_sha256": m.model_sha256 or "–",
     }
 
 
@@ -456,7 +451,7 @@ def report_context(d: Designed, *, module: Module | None = None,
     du_bound = None if module is None else float(module.plan.du_bound)
     warnings = quality_warnings(d, du_bound)
     sil, sil_error = None, None
-    integral = module is not None and module.raw.get("integrator") is not None
+    integral = module is not None and module.integral
     if module is not None:
         try:
             sil = run_sil(module.dir, case="nm-tp", duration=SIL_DURATION)

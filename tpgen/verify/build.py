@@ -62,7 +62,6 @@ class LoadedModule:
     target: str
     ffi: object
     lib: object
-    manifest: dict
     nx: int
     manifest_dir: Path | None = None
     module: Module | None = None
@@ -249,13 +248,13 @@ def load_module(module_dir: str | os.PathLike[str] | Module, *,
         raise ModuleError(str(m.dir), f"module target is {m.target!r}, need 'dsp' or 'host'")
     target = m.target or "dsp"
     files = module_files(m)
-    integral = "integrator" in m.raw
+    integral = m.integral
     mod = load_extension(f"{m.name}_{target}", [(m.c_file.name, files[m.c_file.name])],
                          [(m.h_file.name, files[m.h_file.name])],
                          _decls(m.name, target, m.nx, integral),
                          _batch_source(m.name, target, integral), cc=cc)
     return LoadedModule(name=m.name, target=target, ffi=mod.ffi, lib=mod.lib,
-                        manifest=m.raw, nx=m.nx, manifest_dir=m.dir, module=m,
+                        nx=m.nx, manifest_dir=m.dir, module=m,
                         integral=integral)
 
 
@@ -269,7 +268,7 @@ def build_harness(module_dir: str | os.PathLike[str], out_dir: str | os.PathLike
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     h = out / "harness.c"
-    h.write_bytes(render_harness(m.raw))
+    h.write_bytes(render_harness(m.to_dict()))
     exe = out / "harness"
     _compile(cc, [*CFLAGS, *extra, "-I", str(m.dir), str(m.c_file), str(h), "-o", str(exe)])
     return exe

@@ -35,7 +35,7 @@ def plant_module_dir(cfg: Config) -> Path:
     sha = cfg.sha256()
     out = cache_dir() / "plants" / f"{cfg.name}-{sha[:16]}"
     return cached_module(out, "plant", lambda d: emit_plant(cfg, d, force=True),
-                         accept=lambda m: m.raw.get("model_sha256") == sha).dir
+                         accept=lambda m: m.model_sha256 == sha).dir
 
 
 def render_sil_loop(mod: Module, plant: Module) -> bytes:
@@ -64,7 +64,7 @@ def render_sil_loop(mod: Module, plant: Module) -> bytes:
     target = mod.target or "dsp"
     fixed = target == "dsp"
     ctx = {"name": mod.name, "plant_name": plant.name, "target": target, "fixed": fixed,
-           "generator_version": __version__, "integral": "integrator" in mod.raw}
+           "generator_version": __version__, "integral": mod.integral}
     if fixed:
         plan = mod.plan
         ctx["scales"] = [repr(2.0 ** i.frac_bits) for i in plan.inputs[:plan.n_measured]]
@@ -106,7 +106,7 @@ class CompiledPlant:
         mod = load_extension(f"{m.name}_plant", [(m.c_file.name, files[m.c_file.name])],
                              [(m.h_file.name, files[m.h_file.name])], _plant_decls(m.name),
                              f'#include "{m.name}_plant.h"\n', libraries=("m",))
-        return cls(name=m.name, params=dict(params or m.raw["params"]), ffi=mod.ffi,
+        return cls(name=m.name, params=dict(params or m.params), ffi=mod.ffi,
                    lib=mod.lib)
 
     def stepper(self) -> Callable[[Sequence[float], float], tuple[float, float, float]]:
@@ -134,11 +134,10 @@ class CompiledLoop:
                  plant_dir: str | os.PathLike[str]) -> None:
         mod = Module.from_dir(module_dir, target=("dsp", "host"))
         pmod = Module.from_dir(plant_dir, target="plant")
-        manifest = mod.raw
         src, hdr = (mod.c_file.name, mod.h_file.name)
         psrc, phdr = (pmod.c_file.name, pmod.h_file.name)
         files, pfiles = module_files(mod), module_files(pmod)
-        self.manifest, self.plant_manifest = manifest, pmod.raw
+        self.plant_params = pmod.params
         name, pname = mod.name, pmod.name
         self.name, self.pname = name, pname
         self.target = mod.target or "dsp"
@@ -163,7 +162,7 @@ class CompiledLoop:
                                          np.ndarray | None, int]:
         """Run the closed loop; returns (X (steps+1, 3), U (steps,), XW, UW, n_run)."""
         ffi = self.ffi
-        pp = _set_params(ffi, self.pname, params or self.plant_manifest["params"])
+        pp = _set_params(ffi, self.pname, params or self.plant_params)
         X = np.empty((steps + 1, 3))
         U = np.empty(steps)
         fixed = self.target == "dsp" and words

@@ -30,7 +30,6 @@ from __future__ import annotations
 import contextlib
 import ctypes
 import hashlib
-import json
 import multiprocessing
 import os
 import signal
@@ -359,7 +358,7 @@ def _local_dirs(spec: SweepSpec) -> tuple[str, str, str]:
             continue
         blobs = dict(spec.bundle[i])
         blobs["manifest.json"] = blobs.pop("manifest.json")       # the manifest last
-        name = json.loads(blobs["manifest.json"])["name"]
+        name = Path(spec.bundle[i][0][0]).stem.removesuffix("_plant")   # bundle_of: .c first
         where = cache_dir() / "sweeps" / f"{name}-{_TARGETS[i]}-{want[:16]}"
         m = cached_module(where, _TARGETS[i],
                           lambda d, b=blobs: publish_files(d, b, key=CACHE_KEY),

@@ -566,7 +566,7 @@ def judge_module_run(module: Module, case: str, x: ArrayLike, u: ArrayLike, u_ma
     """
     lsb = [2.0 ** -s.frac_bits for s in module.inputs]
     ts = module.sample_time_s
-    cert = module.raw.get("certificate") if case in CERTIFIED_CASES else None
+    cert = module.certificate if case in CERTIFIED_CASES else None
     return judge(x, u, ts, u_max=u_max, lsb=lsb[:3] + lsb[-1:] if len(lsb) > 3 else lsb,
                  reference=reference, scale=scale, u_lsb=2.0 ** -module.output.frac_bits,
                  certificate=cert, z=z, max_duration=MAX_SAMPLES * ts)
