@@ -14,6 +14,7 @@ import json
 import os
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Callable
 
 import jinja2
 
@@ -99,101 +100,30 @@ def c_ulong(value: int, name: str = "value") -> str:
 
 
 def context_for(plan: FixedPointPlan, target: str, model_sha256: str) -> dict:
-    """The template context: the plan's numbers plus names and provenance."""
+    """The template context: the plan's numbers (:meth:`FixedPointPlan.to_dict`) plus
+    the constant block's macro names, the weight tables' layout, the primitives the step
+    calls, names and provenance."""
     p = plan.to_dict()
     fixed = target == "dsp"
-    signals = []
-    for i in p["inputs"]:
-        signals.append({"cname": i["name"], "unit": i["unit"],
-                        "q": f"Q{31 - i['frac_bits']}.{i['frac_bits']}",
-                        "min": i["min"] if fixed else i["declared_min"],
-                        "max": i["max"] if fixed else i["declared_max"],
-                        "declared": fixed, "declared_min": i["declared_min"],
-                        "declared_max": i["declared_max"]})
-    o = p["output"]
-    signals.append({"cname": "u (return)", "unit": o["unit"],
-                    "q": f"Q{31 - o['frac_bits']}.{o['frac_bits']}", "min": o["min"],
-                    "max": o["max"], "declared": False})
     ts = p["sample_time"]
     ctx = dict(p)
-    NAME = p["name"].upper()
+    macros: list[dict] = []
+    word = _constant_words(p["name"].upper(), macros)
     names = [i["name"] for i in p["inputs"]]
-    # the constant block's words by name (<NAME>_K_*): the plan placed them
-    macros = []
-
-    def word(label, at, note=""):
-        macros.append({"name": f"{NAME}_K_{label}", "value": at, "note": note})
-        return f"{NAME}_K_{label}"
     k_G = [word(f"G_{names[j].upper()}", at) if at >= 0 else "" for j, at in
            enumerate(p["G_at"])]
     k_E = [[word(f"E{r}_{names[j].upper()}", at) if at >= 0 else "" for j, at in
             enumerate(row)] for r, row in enumerate(p["E_at"])]
-    luts = []
-    for t in p["luts"]:
-        if not t["sides"]:
-            luts.append(dict(t, rows=0))
-            continue
-        sfx = t["suffix"].upper()
-        sides = []
-        rows_from = None
-        for sd in t["sides"]:
-            tag = "" if len(t["sides"]) == 1 else ("_POS" if sd["sign"] > 0 else "_NEG")
-            first = sd["offset"] + sd["idx_first"] * t["row_words"]
-            if len(t["sides"]) == 1 and sd["offset"] == 0:
-                sides.append("")       # the index is the word: no macro, no "+ 0" (rule 2.2)
-                rows_from = first
-                continue
-            sides.append(word(f"LUT{sfx}{tag}", sd["offset"],
-                              f"cell idx at word this + idx"
-                              f"{' * ' + str(t['row_words']) if t['row_words'] > 1 else ''}"
-                              f" (rows from word {first})"))
-        # the host target: each side's rows (first, last) and per row the lines (α, β)
-        host_side = [{"first": sd["first"], "last": sd["first"] + sd["idx_last"]
-                      - sd["idx_first"]} for sd in t["sides"]]
-        host_lines = [[row[2 + 2 * i:4 + 2 * i] for i in range(t["cols"])]
-                      for row in t["float_table"]]
-        luts.append(dict(t, k_mul=word(f"POS_MUL{sfx}", t["mul_at"]),
-                         k_add=word(f"POS_ADD{sfx}", t["add_at"]), k_side=sides,
-                         rows_from=rows_from,
-                         wide_at=[(2 * i, 2 * i + 1) for i in range(t["cols"])],
-                         host_side=host_side, host_lines=host_lines))
-    host_cols = max([t["cols"] for t in p["luts"] if t["sides"]], default=1)
-    for t in luts:
-        for lines in t.get("host_lines", ()):
-            lines.extend([[0.0, 0.0]] * (host_cols - len(lines)))
-    ctx["host_cols"] = host_cols
+    luts = [_lut_context(t, word) for t in p["luts"]]
+    ctx["host_cols"] = _pad_host_lines(luts)
     macros.sort(key=lambda m: (m["value"], m["name"]))
     ctx["luts"] = luts
     ctx["lut"] = luts[0]                       # the one table of a 1-parameter model
     ctx["k_macros"] = macros
     ctx["k_G"], ctx["k_E"] = k_G, k_E
-    ctx["blend_terms"] = [j for j in p["law_terms"] if p["blend"][j]]
-    ctx["blend_vertices"] = sorted({r for rs in p["blend"] for r in rs})
-    one_d = len(p["luts"]) == 1
-    ctx["vertex_weight"] = [f"w{r}" if one_d else f"v{r}"
-                            for r in range(p["n_vertices"] - 1)]
-    ctx["vertex_weight_expr"] = [_product_weight(p["name"], ix) for ix in
-                                 p["vertex_index"][:p["n_vertices"] - 1]]
-    # the inputs the fixed-point step reads nowhere (every gain of the state quantised
-    # to 0, and no weight table over it): the template consumes them with (void), or
-    # the -Werror build stops at an unused variable
-    read = set(p["law_terms"])
-    if ctx["blend_terms"]:
-        read |= {j for t, j in zip(p["luts"], p["sched"]) if t["sides"]}
-    ctx["unused_inputs"] = [j for j in range(p["nx"]) if j not in read]
-    # the primitives the step calls (clang warns of an unused static inline function)
-    tabled = [t for t in p["luts"] if t["sides"]] if ctx["blend_terms"] else []
-    ctx["uses"] = {"mull": bool(p["law_terms"]) or plan.integral is not None,
-                   "mlal": len(p["law_terms"]) > 1, "mmul": len(p["luts"]) > 1,
-                   "mmlar": bool(ctx["blend_terms"]) or any(t["row_format"] == "wide32"
-                                                            for t in tabled),
-                   "mmla": bool(tabled), "clz": bool(tabled),
-                   "lerp16": any(t["row_format"] == "packed16" for t in tabled)}
-    # the high word of an int64 (no signed shift): the rounding of u with floor, and the
-    # portable bodies of the high-word multiplies ("portable": on that path only)
-    u = ctx["uses"]
-    u["hi32"] = ("always" if not p["rnd32"] else
-                 "portable" if u["mmul"] or u["mmlar"] or u["mmla"] else None)
+    ctx.update(_blend_context(p))
+    ctx["unused_inputs"] = _unused_inputs(p, ctx["blend_terms"])
+    ctx["uses"] = _primitives_used(p, ctx["blend_terms"], plan.integral is not None)
     ctx["integral"] = p.get("integral")
     ctx["misra"] = markers()
     # the header's API macros the .c reads itself; the others are for the integrator
@@ -210,13 +140,118 @@ def context_for(plan: FixedPointPlan, target: str, model_sha256: str) -> dict:
         # an unsigned long literal: a time in ns overflows a 16-bit unsigned int
         "sample_time_ns": c_ulong(int(round(ts * 1e9)), "sample_time_ns"),
         "u_max": p["u_max"],
-        "signals": signals, "word_t": "int32_t" if fixed else "double",
+        "signals": _signals(p, fixed), "word_t": "int32_t" if fixed else "double",
         "input_word_bits": p["inputs"][0]["word_bits"],
         # the input words' saturation limits and the weights' ONE, as the plan has them
         "word_sat_min": p["inputs"][0]["sat_min"], "word_sat_max": p["inputs"][0]["sat_max"],
         "weight_one": 1 << WEIGHT_FRAC,
     })
     return ctx
+
+
+def _signals(p: dict, fixed: bool) -> list[dict]:
+    """The header's signal table: per input and for u its unit, Q format and range
+    (the dsp target: the words' range; the host: the declared range)."""
+    signals = []
+    for i in p["inputs"]:
+        signals.append({"cname": i["name"], "unit": i["unit"],
+                        "q": f"Q{31 - i['frac_bits']}.{i['frac_bits']}",
+                        "min": i["min"] if fixed else i["declared_min"],
+                        "max": i["max"] if fixed else i["declared_max"],
+                        "declared": fixed, "declared_min": i["declared_min"],
+                        "declared_max": i["declared_max"]})
+    o = p["output"]
+    signals.append({"cname": "u (return)", "unit": o["unit"],
+                    "q": f"Q{31 - o['frac_bits']}.{o['frac_bits']}", "min": o["min"],
+                    "max": o["max"], "declared": False})
+    return signals
+
+
+def _constant_words(NAME: str, macros: list[dict]) -> Callable[..., str]:
+    """``word(label, at, note="")``: the macro ``<NAME>_K_<label>`` of the constant
+    block's word ``at`` (the plan placed it), recorded in ``macros``; returns its name."""
+    def word(label: str, at: int, note: str = "") -> str:
+        macros.append({"name": f"{NAME}_K_{label}", "value": at, "note": note})
+        return f"{NAME}_K_{label}"
+    return word
+
+
+def _lut_context(t: dict, word: Callable[..., str]) -> dict:
+    """One weight table's context: the plan's table with the macros of its constants
+    (``k_mul``, ``k_add``, per side ``k_side``) and, for the host target, each side's
+    rows and per row the lines (α, β). A constant weight has no table (``rows`` 0)."""
+    if not t["sides"]:
+        return dict(t, rows=0)
+    sfx = t["suffix"].upper()
+    sides = []
+    rows_from = None
+    for sd in t["sides"]:
+        tag = "" if len(t["sides"]) == 1 else ("_POS" if sd["sign"] > 0 else "_NEG")
+        first = sd["offset"] + sd["idx_first"] * t["row_words"]
+        if len(t["sides"]) == 1 and sd["offset"] == 0:
+            sides.append("")       # the index is the word: no macro, no "+ 0" (rule 2.2)
+            rows_from = first
+            continue
+        sides.append(word(f"LUT{sfx}{tag}", sd["offset"],
+                          f"cell idx at word this + idx"
+                          f"{' * ' + str(t['row_words']) if t['row_words'] > 1 else ''}"
+                          f" (rows from word {first})"))
+    host_side = [{"first": sd["first"], "last": sd["first"] + sd["idx_last"]
+                  - sd["idx_first"]} for sd in t["sides"]]
+    host_lines = [[row[2 + 2 * i:4 + 2 * i] for i in range(t["cols"])]
+                  for row in t["float_table"]]
+    return dict(t, k_mul=word(f"POS_MUL{sfx}", t["mul_at"]),
+                k_add=word(f"POS_ADD{sfx}", t["add_at"]), k_side=sides,
+                rows_from=rows_from, wide_at=[(2 * i, 2 * i + 1) for i in range(t["cols"])],
+                host_side=host_side, host_lines=host_lines)
+
+
+def _pad_host_lines(luts: list[dict]) -> int:
+    """The host tables' common column count; every table's rows padded to it with
+    (0, 0) lines (one array type for every table)."""
+    host_cols = max([t["cols"] for t in luts if t["sides"]], default=1)
+    for t in luts:
+        for lines in t.get("host_lines", ()):
+            lines.extend([[0.0, 0.0]] * (host_cols - len(lines)))
+    return host_cols
+
+
+def _blend_context(p: dict) -> dict:
+    """The blend: the law's terms with a blended gain, the vertices that enter one, and
+    each vertex's weight (its name, and its C expression for N parameters)."""
+    one_d = len(p["luts"]) == 1
+    return {"blend_terms": [j for j in p["law_terms"] if p["blend"][j]],
+            "blend_vertices": sorted({r for rs in p["blend"] for r in rs}),
+            "vertex_weight": [f"w{r}" if one_d else f"v{r}"
+                              for r in range(p["n_vertices"] - 1)],
+            "vertex_weight_expr": [_product_weight(p["name"], ix) for ix in
+                                   p["vertex_index"][:p["n_vertices"] - 1]]}
+
+
+def _unused_inputs(p: dict, blend_terms: list[int]) -> list[int]:
+    """The inputs the fixed-point step reads nowhere (every gain of the state quantised
+    to 0, and no weight table over it): the template consumes them with (void), or the
+    -Werror build stops at an unused variable."""
+    read = set(p["law_terms"])
+    if blend_terms:
+        read |= {j for t, j in zip(p["luts"], p["sched"]) if t["sides"]}
+    return [j for j in range(p["nx"]) if j not in read]
+
+
+def _primitives_used(p: dict, blend_terms: list[int], integral: bool) -> dict:
+    """The primitives the step calls (clang warns of an unused static inline function),
+    and ``hi32``: the high word of an int64 (no signed shift) for the rounding of u
+    with floor ("always"), or only in the portable bodies of the high-word multiplies
+    ("portable")."""
+    tabled = [t for t in p["luts"] if t["sides"]] if blend_terms else []
+    u = {"mull": bool(p["law_terms"]) or integral,
+         "mlal": len(p["law_terms"]) > 1, "mmul": len(p["luts"]) > 1,
+         "mmlar": bool(blend_terms) or any(t["row_format"] == "wide32" for t in tabled),
+         "mmla": bool(tabled), "clz": bool(tabled),
+         "lerp16": any(t["row_format"] == "packed16" for t in tabled)}
+    u["hi32"] = ("always" if not p["rnd32"] else
+                 "portable" if u["mmul"] or u["mmlar"] or u["mmla"] else None)
+    return u
 
 
 def _product_weight(name: str, index) -> str:

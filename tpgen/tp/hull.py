@@ -31,6 +31,32 @@ respect to an enclosing simplex.  Every kind below is such a simplex:
 For r' = 2 every convex kind is the same segment [min, max] of the samples (the only
 enclosing 1-simplex whose ends touch them); r' = 1 gives the constant weight 1.
 
+The equations of the kinds, in the notation of :func:`hull` (``W = A Q`` with
+:math:`A = [1, Y]` the samples' affine coordinates, :math:`Q\\mathbf{1} = e_1`):
+
+* snnn: :math:`z_i = y_i - \\min_k y_k`, :math:`s = \\max_i \\mathbf{1}^T z_i`,
+  :math:`W = [\\,1 - \\mathbf{1}^T z / s,\\ z / s\\,]`.
+* cno: :math:`\\max_Q \\log|\\det Q|` s.t. :math:`AQ \\ge 0,\\ Q\\mathbf{1} = e_1`.
+  For r' = 2, :math:`w_2 = (y - y_{\\min})/(y_{\\max} - y_{\\min})`,
+  :math:`w_1 = 1 - w_2`.  For r' = 3 some minimal triangle has a side flush with an
+  edge :math:`e` of the convex hull; with :math:`\\omega_e(h)` the hull's chord
+  length parallel to :math:`e` at distance :math:`h` from it, the least triangle on
+  that side has area :math:`2 \\max_h h\\,\\omega_e(h)` (apex at height
+  :math:`2h^*`, the other two sides touching the hull at their midpoints).  For
+  r' ≥ 4 the log-barrier problem
+  :math:`\\max \\log|\\det Q| + \\mu \\sum_{ij} \\log (AQ)_{ij}` is followed by
+  damped Newton steps for :math:`\\mu \\to 0` (two starts: a greedy inscribed
+  simplex and the snnn one, two :math:`\\mu` schedules; the smallest result wins —
+  a local optimum, the problem being non-convex).
+* ino: with :math:`p_j` / :math:`q_j` the arg-max / arg-min samples of the current
+  :math:`w_j` and :math:`M_j` its maximum,
+  :math:`\\max \\sum_j (AQ)_{p_j j}` s.t. :math:`AQ \\ge 0`, :math:`Q\\mathbf{1} = e_1`,
+  :math:`(AQ)_{p_j j} \\ge M_j`, :math:`(AQ)_{q_j j} = 0`, repeated while it improves.
+* rno: :math:`\\max t` s.t. :math:`0 \\le AQ \\le t`, :math:`(AQ)_{p_j j} = t`,
+  :math:`Q\\mathbf{1} = e_1` and, if feasible, :math:`(AQ)_{q_j j} = 0`; the LPs
+  add the per-sample rows lazily (cutting planes) and run on the HiGHS dual simplex
+  (deterministic).
+
 References: P. Baranyi, "TP model transformation as a way to LMI-based controller
 design", IEEE Trans. Ind. Electron. 51(2), 2004 (SN, NN, NO/CNO, RNO, INO types);
 P. Baranyi, Y. Yam, P. Várlaki, *Tensor Product Model Transformation in Polytopic
@@ -113,33 +139,25 @@ def hull(U: np.ndarray, kind: str = "cno", *, tol: float = 1e-12) -> np.ndarray:
     (:math:`W \\ge 0`) means the simplex encloses all points.  Its volume is
     :math:`\\mathrm{vol} = 1 / ((r'-1)!\\,|\\det Q|)`.
 
-    * snnn: :math:`z_i = y_i - \\min_k y_k`, :math:`s = \\max_i \\mathbf{1}^T z_i`,
-      :math:`W = [\\,1 - \\mathbf{1}^T z / s,\\ z / s\\,]`.
-    * cno: :math:`\\max_Q \\log|\\det Q|` s.t. :math:`AQ \\ge 0,\\ Q\\mathbf{1} = e_1`.
-      For r' = 2, :math:`w_2 = (y - y_{\\min})/(y_{\\max} - y_{\\min})`,
-      :math:`w_1 = 1 - w_2`.  For r' = 3 some minimal triangle has a side flush with an
-      edge :math:`e` of the convex hull; with :math:`\\omega_e(h)` the hull's chord
-      length parallel to :math:`e` at distance :math:`h` from it, the least triangle on
-      that side has area :math:`2 \\max_h h\\,\\omega_e(h)` (apex at height
-      :math:`2h^*`, the other two sides touching the hull at their midpoints).  For
-      r' ≥ 4 the log-barrier problem
-      :math:`\\max \\log|\\det Q| + \\mu \\sum_{ij} \\log (AQ)_{ij}` is followed by
-      damped Newton steps for :math:`\\mu \\to 0` (two starts: a greedy inscribed
-      simplex and the snnn one, two :math:`\\mu` schedules; the smallest result wins —
-      a local optimum, the problem being non-convex).
-    * ino: with :math:`p_j` / :math:`q_j` the arg-max / arg-min samples of the current
-      :math:`w_j` and :math:`M_j` its maximum,
-      :math:`\\max \\sum_j (AQ)_{p_j j}` s.t. :math:`AQ \\ge 0`, :math:`Q\\mathbf{1} = e_1`,
-      :math:`(AQ)_{p_j j} \\ge M_j`, :math:`(AQ)_{q_j j} = 0`, repeated while it improves.
-    * rno: :math:`\\max t` s.t. :math:`0 \\le AQ \\le t`, :math:`(AQ)_{p_j j} = t`,
-      :math:`Q\\mathbf{1} = e_1` and, if feasible, :math:`(AQ)_{q_j j} = 0`; the LPs
-      add the per-sample rows lazily (cutting planes) and run on the HiGHS dual simplex
-      (deterministic).
+    The equations of each kind are in the module docstring (:mod:`tpgen.tp.hull`); a
+    facet that round-off left slightly inside a sample is then moved out exactly.
 
-    Finally any facet that round-off left slightly inside a sample is moved out exactly,
-    :math:`W \\leftarrow (W - \\mathbf{1} m^T) / (1 - \\mathbf{1}^T m)` with
-    :math:`m_j = \\min(0, \\min_i W_{ij})`, rows are renormalised and residual
-    round-off negatives (|w| ≤ 1e-12) are set to zero.
+    Examples
+    --------
+    The quadratics on five points; the minimal simplex gives hat-like weights:
+
+    >>> import numpy as np
+    >>> x = np.linspace(-1.0, 1.0, 5)
+    >>> U = np.linalg.qr(np.column_stack([np.ones(5), x, x ** 2]))[0]
+    >>> W = hull(U, "cno")
+    >>> W.round(3)
+    array([[1.   , 0.   , 0.   ],
+           [0.5  , 0.5  , 0.   ],
+           [0.167, 0.667, 0.167],
+           [0.   , 0.5  , 0.5  ],
+           [0.   , 0.   , 1.   ]])
+    >>> bool(np.allclose(W.sum(axis=1), 1.0)), bool((W >= 0).all())
+    (True, True)
     """
     U = _check_input(U, kind, tol)
     if kind == "orthonormal":
@@ -151,18 +169,22 @@ def hull(U: np.ndarray, kind: str = "cno", *, tol: float = 1e-12) -> np.ndarray:
                         f"weighting functions, got n = {n}")
     if K == 1:
         return np.ones((n, 1))
-    if K == 2:
-        W = _segment(Y[:, 0])
-    elif kind == "snnn":
-        W = A @ _corner_simplex(Y)
-    else:
-        Q, rows = _mvs(A, Y)
-        if kind == "ino":
-            Q = _ino(A, Q, rows)
-        elif kind == "rno":
-            Q = _rno(A, Q, rows)
-        W = A @ Q
-    return _finish(W)
+    return _finish(_simplex_weights(A, Y, kind))
+
+
+def _simplex_weights(A: np.ndarray, Y: np.ndarray, kind: str) -> np.ndarray:
+    """The barycentric coordinates W = A Q of the samples in the simplex of ``kind``
+    (r' ≥ 2), before :func:`_finish`."""
+    if A.shape[1] == 2:
+        return _segment(Y[:, 0])
+    if kind == "snnn":
+        return A @ _corner_simplex(Y)
+    Q, rows = _mvs(A, Y)
+    if kind == "ino":
+        Q = _ino(A, Q, rows)
+    elif kind == "rno":
+        Q = _rno(A, Q, rows)
+    return A @ Q
 
 
 # -- input and coordinates ---------------------------------------------------------------
@@ -283,101 +305,154 @@ def _hull_2d(Y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return rows, Y[rows]
 
 
+class _EdgeFrames:
+    """The convex polygon V (CCW) seen from each of its h edges at once.
+
+    In the frame of edge e (origin V[e], abscissa along the edge, height along its
+    inward normal) the polygon is bounded by a "right" chain (V[e+1] … antipode) and a
+    "left" chain (V[e] … antipode, backwards), both monotone in height. A chain is
+    addressed by a start index into the polygon repeated three times and a direction
+    (+1 right, −1 left), so its vertex indices never need a modulo; every method takes
+    arrays of one entry per edge.
+    """
+
+    def __init__(self, V: np.ndarray):
+        h = len(V)
+        E = np.roll(V, -1, axis=0) - V
+        self.t = E / np.linalg.norm(E, axis=1)[:, None]
+        self.nx, self.ny = -self.t[:, 1], self.t[:, 0]     # inward normal (CCW polygon)
+        self.tx, self.ty = self.t[:, 0], self.t[:, 1]
+        self.Vx3, self.Vy3 = np.tile(V[:, 0], 3), np.tile(V[:, 1], 3)
+        self.cn = V[:, 0] * self.nx + V[:, 1] * self.ny
+        self.ct = V[:, 0] * self.tx + V[:, 1] * self.ty
+        self.flat = 1e-12 * float(np.abs(V).max())     # edges rising less: horizontal
+        e_idx = np.arange(h)
+        a = self._antipodes(h, e_idx)
+        self.n_r = (a - e_idx - 1) % h + 1       # right chain V[e+1] … V[a]: index e+1+i
+        self.n_l = (e_idx - a) % h + 1           # left chain V[e] … V[a]: index e+h-i
+        self.r0, self.l0 = e_idx + 1, e_idx + h
+
+    def _antipodes(self, h: int, e_idx: np.ndarray) -> np.ndarray:
+        """The antipodal vertex of every edge: the support point in the inward normal
+        direction (an angle search, then polished against round-off)."""
+        theta = np.unwrap(np.arctan2(-self.ny, -self.nx))  # outward normals, increasing
+        ext = np.concatenate([theta, theta + 2 * np.pi, theta + 4 * np.pi])
+        a = np.searchsorted(ext, theta + np.pi) % h
+        for _ in range(2):
+            cand = np.stack([(a - 1) % h, a, (a + 1) % h])
+            a = cand[np.argmax(self.hgt(cand), axis=0), e_idx]
+        return a
+
+    def hgt(self, k: np.ndarray) -> np.ndarray:
+        """Height of vertex k (index into the repeated polygon) above each edge."""
+        return self.Vx3[k] * self.nx + self.Vy3[k] * self.ny - self.cn
+
+    def xat(self, k: np.ndarray) -> np.ndarray:
+        """Abscissa of vertex k along each edge."""
+        return self.Vx3[k] * self.tx + self.Vy3[k] * self.ty - self.ct
+
+    def edge(self, base: np.ndarray, sgn: np.ndarray, i: np.ndarray) -> tuple:
+        """Chain vertex i: height, abscissa; edge i → i+1: top height, slope dx/dy and
+        whether it rises (a horizontal edge can only be the top of a chain)."""
+        k0 = base + sgn * i
+        k1 = k0 + sgn
+        y0, y1, x0, x1 = self.hgt(k0), self.hgt(k1), self.xat(k0), self.xat(k1)
+        dy = y1 - y0
+        up = dy > self.flat
+        return y0, y1, x0, np.where(up, (x1 - x0) / np.where(up, dy, 1.0), 0.0), up
+
+    def locate(self, base: np.ndarray, sgn: np.ndarray, y: np.ndarray, lo: np.ndarray,
+               hi: np.ndarray) -> np.ndarray:
+        """Largest chain edge i in [lo, hi] with height(i) ≤ y (lo qualifies)."""
+        for _ in range(int((hi - lo).max() + 1).bit_length()):
+            mid = (lo + hi + 1) // 2
+            ok = self.hgt(base + sgn * mid) <= y
+            lo = np.where(ok, mid, lo)
+            hi = np.where(ok, hi, mid - 1)
+        return lo
+
+
 def _min_triangle(V: np.ndarray) -> np.ndarray:
     """Q of a minimal-area triangle enclosing the convex polygon V (CCW, h ≥ 4).
 
     For each edge e the least triangle with a side on line(e) has area
     2 max_y y ω_e(y) (ω_e: chord length parallel to e at height y).  The chord is
-    bounded by a "right" chain (V[e+1] … antipode) and a "left" chain (V[e] … antipode,
-    backwards), both monotone in height; g(y) = y ω_e(y) is log-concave, so g'(y+) > 0
-    holds exactly for the breakpoints below its maximiser.  A binary search over the
-    longer chain (each test locating that height on the other chain, within a bracket
-    that shrinks with the outer one) finds the edge of that chain holding the maximiser,
-    a second search the edge of the other; g is a quadratic on their overlap.  All edges
-    are handled at once with vectorised searches: O(h log² h) work, O(log² h) numpy
-    calls.
+    bounded by the right and the left chain of :class:`_EdgeFrames`; g(y) = y ω_e(y) is
+    log-concave, so g'(y+) > 0 holds exactly for the breakpoints below its maximiser.
+    A binary search over the longer chain (each test locating that height on the other
+    chain, within a bracket that shrinks with the outer one) finds the edge of that
+    chain holding the maximiser (:func:`_outer_peak_edge`), a second search the edge of
+    the other (:func:`_inner_peak_edge`); g is a quadratic on their overlap
+    (:func:`_peak_on_overlap`).  All edges are handled at once with vectorised
+    searches: O(h log² h) work, O(log² h) numpy calls.
     """
+    fr = _EdgeFrames(V)
     h = len(V)
-    E = np.roll(V, -1, axis=0) - V
-    t = E / np.linalg.norm(E, axis=1)[:, None]
-    nx, ny = -t[:, 1], t[:, 0]                   # inward normal of a CCW polygon
-    tx, ty = t[:, 0], t[:, 1]
-    # the polygon repeated three times: chain indices never need a modulo
-    Vx3, Vy3 = np.tile(V[:, 0], 3), np.tile(V[:, 1], 3)
-    cn = V[:, 0] * nx + V[:, 1] * ny
-    ct = V[:, 0] * tx + V[:, 1] * ty
-    e_idx = np.arange(h)
-
-    def hgt(k):                                  # height of vertex k (index into Vx3)
-        return Vx3[k] * nx + Vy3[k] * ny - cn
-
-    def xat(k):                                  # abscissa along the edge
-        return Vx3[k] * tx + Vy3[k] * ty - ct
-
-    # antipodal vertex of every edge: support point in the inward normal direction
-    theta = np.unwrap(np.arctan2(-ny, -nx))      # outward normals, increasing
-    ext = np.concatenate([theta, theta + 2 * np.pi, theta + 4 * np.pi])
-    a = np.searchsorted(ext, theta + np.pi) % h
-    for _ in range(2):                           # polish round-off of the angle search
-        cand = np.stack([(a - 1) % h, a, (a + 1) % h])
-        a = cand[np.argmax(hgt(cand), axis=0), e_idx]
-    n_r = (a - e_idx - 1) % h + 1                # right chain V[e+1] … V[a]: index e+1+i
-    n_l = (e_idx - a) % h + 1                    # left chain V[e] … V[a]: index e+h-i
-    r0, l0 = e_idx + 1, e_idx + h
-
-    flat = 1e-12 * float(np.abs(V).max())        # edges rising less are horizontal
-
-    def edge(base, sgn, i):
-        """Chain vertex i: height, abscissa; edge i → i+1: top height, slope dx/dy and
-        whether it rises (a horizontal edge can only be the top of a chain)."""
-        k0 = base + sgn * i
-        k1 = k0 + sgn
-        y0, y1, x0, x1 = hgt(k0), hgt(k1), xat(k0), xat(k1)
-        dy = y1 - y0
-        up = dy > flat
-        return y0, y1, x0, np.where(up, (x1 - x0) / np.where(up, dy, 1.0), 0.0), up
-
-    def locate(base, sgn, y, lo, hi):
-        """Largest chain edge i in [lo, hi] with height(i) ≤ y (lo qualifies)."""
-        for _ in range(int((hi - lo).max() + 1).bit_length()):
-            mid = (lo + hi + 1) // 2
-            ok = hgt(base + sgn * mid) <= y
-            lo = np.where(ok, mid, lo)
-            hi = np.where(ok, hi, mid - 1)
-        return lo
-
-    # 1. the edge of the longer ("outer") chain holding the maximiser: its last vertex
-    # with g'(y+) > 0; each test locates that height on the other ("inner") chain
-    # within a bracket that shrinks with the outer one.  sigma = +1: outer = right.
-    right_outer = n_r >= n_l
+    # sigma = +1: the outer (longer) chain is the right one
+    right_outer = fr.n_r >= fr.n_l
     sigma = np.where(right_outer, 1.0, -1.0)
-    ob, osg, n_o = np.where(right_outer, r0, l0), np.where(right_outer, 1, -1), \
-        np.maximum(n_r, n_l)
-    ib, isg, n_i = np.where(right_outer, l0, r0), -osg, np.minimum(n_r, n_l)
-    zero = np.zeros(h, dtype=int)
+    osg = np.where(right_outer, 1, -1)
+    outer = (np.where(right_outer, fr.r0, fr.l0), osg, np.maximum(fr.n_r, fr.n_l))
+    inner = (np.where(right_outer, fr.l0, fr.r0), -osg, np.minimum(fr.n_r, fr.n_l))
+    lo_o, phi = _outer_peak_edge(fr, outer, inner, sigma)
+    out_edge = fr.edge(outer[0], outer[1], lo_o)
+    lo_i = _inner_peak_edge(fr, inner, out_edge, phi, sigma)
+    in_edge = fr.edge(inner[0], inner[1], lo_i)
+    ystar, area = _peak_on_overlap(out_edge, in_edge, sigma)
+    e = int(np.argmin(area))
+    rchain = (fr.r0[e] + np.arange(fr.n_r[e])) % h
+    lchain = (fr.l0[e] - np.arange(fr.n_l[e])) % h
+    return _triangle_on_edge(V, e, ystar[e], fr.t[e], np.array([fr.nx[e], fr.ny[e]]),
+                             rchain, lchain)
+
+
+def _outer_peak_edge(fr: _EdgeFrames, outer: tuple, inner: tuple,
+                     sigma: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Step 1 of :func:`_min_triangle`: per edge, the edge of the outer chain holding
+    the maximiser of g (its last vertex with g'(y+) > 0; each test locates that height
+    on the inner chain within a bracket that shrinks with the outer one). Returns that
+    outer edge and the upper end of the inner bracket."""
+    ob, osg, n_o = outer
+    ib, isg, n_i = inner
+    zero = np.zeros(len(ob), dtype=int)
     lo, hi = zero, n_o - 2                       # answer in [lo, hi]
     plo, phi = zero, n_i - 2                     # inner edges at heights y(lo), y(hi+1)
     for _ in range(int(n_o.max()).bit_length()):
         mid = (lo + hi + 1) // 2
-        y, _, x, s, up = edge(ob, osg, mid)
-        j = locate(ib, isg, y, plo, phi)
-        yi, _, xi, si, _ = edge(ib, isg, j)
+        y, _, x, s, up = fr.edge(ob, osg, mid)
+        j = fr.locate(ib, isg, y, plo, phi)
+        yi, _, xi, si, _ = fr.edge(ib, isg, j)
         # g'(y+) > 0; never at a horizontal (top) edge, where g has no right derivative
         ok = ((sigma * ((x - xi - si * (y - yi)) + y * (s - si)) > 0) & up) | (mid == lo)
         lo, plo = np.where(ok, mid, lo), np.where(ok, j, plo)
         hi, phi = np.where(ok, hi, mid - 1), np.where(ok, phi, j)
-    yo0, yo1, xo0, so, _ = edge(ob, osg, lo)
-    # 2. the inner edge holding the maximiser; on [yo0, yo1] the outer chain is linear
-    lo, hi = locate(ib, isg, yo0, zero, n_i - 2), phi
+    return lo, phi
+
+
+def _inner_peak_edge(fr: _EdgeFrames, inner: tuple, out_edge: tuple, phi: np.ndarray,
+                     sigma: np.ndarray) -> np.ndarray:
+    """Step 2 of :func:`_min_triangle`: per edge, the edge of the inner chain holding
+    the maximiser, searched over the height range of the outer edge ``out_edge``
+    (where the outer chain is linear)."""
+    ib, isg, n_i = inner
+    yo0, yo1, xo0, so, _ = out_edge
+    lo, hi = fr.locate(ib, isg, yo0, np.zeros(len(ib), dtype=int), n_i - 2), phi
     for _ in range(int((hi - lo).max() + 1).bit_length()):
         mid = (lo + hi + 1) // 2
-        y, _, x, s, up = edge(ib, isg, mid)
+        y, _, x, s, up = fr.edge(ib, isg, mid)
         ok = ((sigma * ((xo0 + so * (y - yo0) - x) + y * (so - s)) > 0) & up
               & (y < yo1)) | (mid == lo)
         lo = np.where(ok, mid, lo)
         hi = np.where(ok, hi, mid - 1)
-    yi0, yi1, xi0, si, _ = edge(ib, isg, lo)
-    # 3. ω(y) = alpha + beta y on the overlap of the two edges; maximise y ω(y)
+    return lo
+
+
+def _peak_on_overlap(out_edge: tuple, in_edge: tuple,
+                     sigma: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Step 3 of :func:`_min_triangle`: on the overlap of the two edges the chord is
+    ω(y) = α + β y; the maximiser y* of y ω(y) and the least area 2 y* ω(y*)."""
+    yo0, yo1, xo0, so, _ = out_edge
+    yi0, yi1, xi0, si, _ = in_edge
     ylo, yhi = np.maximum(yo0, yi0), np.minimum(yo1, yi1)
     ylo = np.minimum(ylo, yhi)                   # empty only by round-off
     beta = sigma * (so - si)
@@ -385,12 +460,7 @@ def _min_triangle(V: np.ndarray) -> np.ndarray:
     neg = beta < 0
     ystat = np.where(neg, -alpha / np.where(neg, 2 * beta, -1.0), yhi)
     ystar = np.clip(ystat, ylo, yhi)
-    area = 2.0 * ystar * (alpha + beta * ystar)
-    e = int(np.argmin(area))
-    rchain = (r0[e] + np.arange(n_r[e])) % h
-    lchain = (l0[e] - np.arange(n_l[e])) % h
-    return _triangle_on_edge(V, e, ystar[e], t[e], np.array([nx[e], ny[e]]),
-                             rchain, lchain)
+    return ystar, 2.0 * ystar * (alpha + beta * ystar)
 
 
 def _triangle_on_edge(V, e, ystar, t, nrm, rchain, lchain) -> np.ndarray:
@@ -699,7 +769,13 @@ def _touch_out(W: np.ndarray) -> np.ndarray:
 
 
 def _finish(W: np.ndarray) -> np.ndarray:
-    """Exact NN repair, renormalisation, round-off clipping, canonical column order."""
+    """Exact NN repair, renormalisation, round-off clipping, canonical column order.
+
+    A facet that round-off left slightly inside a sample is moved out exactly,
+    :math:`W \\leftarrow (W - \\mathbf{1} m^T) / (1 - \\mathbf{1}^T m)` with
+    :math:`m_j = \\min(0, \\min_i W_{ij})`; rows are renormalised and residual
+    round-off negatives (|w| ≤ 1e-12) are set to zero.
+    """
     W = _touch_out(W)
     W = W / W.sum(axis=1, keepdims=True)
     W[(W < 0) & (W >= -1e-12)] = 0.0

@@ -60,6 +60,14 @@ class Inclusion:
         Points checked.
     dimension : int
         Dimension of the vertices' affine span.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> S = lambda P: np.asarray(P)[:, :, None] ** 2          # S(p) = [[p^2]]
+    >>> r = polytope_inclusion(S, np.array([[[0.0]], [[1.0]]]), [(-2.0, 1.0)])
+    >>> r.holds, r.worst_point, r.worst_excess, r.dimension
+    (False, [-2.0], 3.0, 1)
     """
 
     holds: bool
@@ -70,8 +78,20 @@ class Inclusion:
     dimension: int
 
     def to_dict(self) -> dict:
-        """JSON-serialisable; an infinite excess (S not finite at the worst point: the
-        exact sign's p(0) = −∞) is null."""
+        """The result as a JSON-serialisable dict of its attributes; an infinite excess
+        (S not finite at the worst point: the exact sign's p(0) = −∞) is null.
+
+        Returns
+        -------
+        dict
+
+        Examples
+        --------
+        >>> r = Inclusion(holds=False, worst_point=[0.0], worst_excess=float("inf"),
+        ...               worst_excess_rel=float("inf"), points=3, dimension=1)
+        >>> r.to_dict()["worst_excess"] is None
+        True
+        """
         def num(v):
             return v if math.isfinite(v) else None
         return {"holds": self.holds, "worst_point": list(self.worst_point),
@@ -166,14 +186,36 @@ def _extrema_1d(S: Callable, a: float, b: float, grid: np.ndarray) -> list[float
 
 def inclusion_points(S: Callable, domain: Sequence[tuple[float, float]], *,
                      extra: Sequence[Sequence[float]] = (), seed: int = 0) -> np.ndarray:
-    """The points :func:`polytope_inclusion` checks, shape (M, N).
+    """The points :func:`polytope_inclusion` checks.
 
-    One parameter: :data:`DENSE_1D` uniform points, the located extrema of every entry
-    and 0 when it is inside the domain. N parameters: the 2^N corners, the centre, per
-    parameter a dense line through the centre with its located extrema, and
-    :data:`RANDOM_ND` seeded uniform points. ``extra`` points (the model's own grid, the
-    equilibrium) are added last. One parameter: the :data:`DENSE_1D` uniform points
-    come first, then the extrema and 0, then ``extra``.
+    One parameter: :data:`DENSE_1D` uniform points first, then the located extrema of
+    every entry (and the ends), and 0 when it is inside the domain. N parameters: the
+    2^N corners, the centre, :data:`RANDOM_ND` seeded uniform points, then per parameter
+    a dense line of 2001 points through the centre with its located extrema.
+    ``extra`` points (the model's own grid, the equilibrium) are added last.
+
+    Parameters
+    ----------
+    S : callable
+        Vectorised LPV system: ``S(P)`` with P (M, N) gives (M, rows, cols).
+    domain : sequence of (a, b)
+    extra : array_like (K, N), optional
+    seed : int
+        For the random points of an N-parameter domain.
+
+    Returns
+    -------
+    ndarray, shape (M, N)
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> S = lambda P: np.asarray(P)[:, :, None] ** 2          # S(p) = [[p^2]]
+    >>> P = inclusion_points(S, [(-1.0, 2.0)], extra=[[0.5]])
+    >>> P.shape                         # 20001 + the ends, the minimum, 0, the extra
+    (20006, 1)
+    >>> P[DENSE_1D:, 0].round(6) + 0.0
+    array([-1. ,  2. ,  0. ,  0. ,  0.5])
     """
     dom = [(float(lo), float(hi)) for lo, hi in domain]
     N = len(dom)

@@ -47,9 +47,15 @@ _PROBES = 8                        # probe evaluations per parameter and base po
 class TPModel:
     """A TP (polytopic) model: vertex systems and their weighting functions.
 
+    :func:`transform` returns it; :meth:`evaluate` gives the TP approximation
+    :math:`S_{TP}(p) = \\sum_{i_1 \\ldots i_N} \\prod_n w_{n,i_n}(p_n)\\,
+    S_{i_1 \\ldots i_N}` (eq. 11) with the weights interpolated linearly between the
+    grid points.
+
     Attributes
     ----------
     domain : list of (a, b)
+        The parameter box Ω, one interval per mode.
     grid : list of ndarray
         The grid points of every mode.
     singular_values : list of ndarray
@@ -58,16 +64,35 @@ class TPModel:
     ranks : tuple of int
         Singular values kept per mode.
     hull : str
+        The hull kind of the weights (:data:`tpgen.tp.hull.HULL_KINDS`).
     vertices : ndarray, shape (I_1, ..., I_N, rows, cols)
+        The vertex systems :math:`S_{i_1 \\ldots i_N}`.
     grid_weights : list of ndarray, shape (points_n, I_n)
         The discretised weighting functions.
+    bases : list of ndarray, shape (points_n, ranks_n)
+        The HOSVD bases :math:`U_n` (not serialised: :meth:`from_dict` leaves it empty).
     error : dict
         ``{"max", "mean", "points", "seed"}``: spectral norm of S(p) − S_TP(p) at seeded
         uniformly random points of the domain.
+    evaluations : int
+        Calls of S per point (sampling, probing and the error figure).
     states : int or None
         When S returned state-space systems (python-control ``StateSpace``, or anything
         with ``A, B, C, D``): the number of states n, the vertices being the system
         matrices [[A, B], [C, D]] (n rows of A and B first). None for a matrix S.
+    uniform : list of bool
+        Per mode, whether its grid is uniform (derived from ``grid``).
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> m = transform(lambda p: np.array([[p[0] ** 2]]), [(-1.0, 1.0)], 11)
+    >>> m.ranks, m.vertices.shape                   # two vertices, [[1]] and [[0]]
+    ((1,), (2, 1, 1))
+    >>> m.vertices.ravel().round(6) + 0.0
+    array([1., 0.])
+    >>> print(round(float(m.evaluate([0.55])[0, 0]), 6))     # exact: 0.3025
+    0.31
     """
 
     domain: list
@@ -89,7 +114,25 @@ class TPModel:
         self.uniform = [is_uniform(g) for g in self.grid]
 
     def to_dict(self) -> dict:
-        """JSON-serialisable: every field but the HOSVD bases (floats exact in JSON)."""
+        """The model as a JSON-serialisable dict: every field but the HOSVD bases
+        (floats exact in JSON).
+
+        Returns
+        -------
+        dict
+            ``domain``, ``grid``, ``singular_values``, ``ranks``, ``hull``,
+            ``vertex_shape``, ``vertices`` (flattened), ``grid_weights``, ``error``,
+            ``evaluations`` and, for state-space vertices, ``states``.
+
+        Examples
+        --------
+        >>> import json
+        >>> import numpy as np
+        >>> m = transform(lambda p: np.array([[p[0] ** 2]]), [(-1.0, 1.0)], 11)
+        >>> d = json.loads(json.dumps(m.to_dict()))
+        >>> d["ranks"], d["vertex_shape"], d["hull"]
+        ([1], [2, 1, 1], 'cno')
+        """
         return {"domain": [list(map(float, d)) for d in self.domain],
                 "grid": [g.tolist() for g in self.grid],
                 "singular_values": [np.asarray(s).tolist() for s in self.singular_values],
@@ -103,7 +146,25 @@ class TPModel:
     @classmethod
     def from_dict(cls, d: dict) -> "TPModel":
         """The model of :meth:`to_dict` (without the bases: they are not needed to
-        evaluate it)."""
+        evaluate it).
+
+        Parameters
+        ----------
+        d : dict
+            As :meth:`to_dict` writes it.
+
+        Returns
+        -------
+        TPModel
+
+        Examples
+        --------
+        >>> import numpy as np
+        >>> m = transform(lambda p: np.array([[p[0] ** 2]]), [(-1.0, 1.0)], 11)
+        >>> back = TPModel.from_dict(m.to_dict())
+        >>> bool(np.array_equal(back.evaluate([0.3]), m.evaluate([0.3]))), back.bases
+        (True, [])
+        """
         return cls(domain=[tuple(x) for x in d["domain"]],
                    grid=[np.asarray(g, dtype=float) for g in d["grid"]],
                    singular_values=[np.asarray(s, dtype=float) for s in d["singular_values"]],
@@ -115,28 +176,109 @@ class TPModel:
 
     @property
     def n_params(self) -> int:
+        """The number N of parameters (modes)."""
         return len(self.domain)
 
     def weight(self, p: ArrayLike) -> list[np.ndarray]:
-        """Weights at p: one vector per mode, linear interpolation between grid points,
-        clamped at the domain ends."""
+        """The weights at one point p: one vector per mode, linear interpolation between
+        grid points, clamped at the domain ends.
+
+        Parameters
+        ----------
+        p : array_like, shape (N,)
+
+        Returns
+        -------
+        list of ndarray, shape (I_n,)
+            Convex: non-negative, summing to 1.
+
+        Raises
+        ------
+        TransformError
+            p has not N elements (key ``p``).
+
+        Examples
+        --------
+        >>> import numpy as np
+        >>> m = transform(lambda p: np.array([[p[0] ** 2]]), [(-1.0, 1.0)], 11)
+        >>> m.weight([0.5])[0].round(6)         # of the vertices [[1]] and [[0]]
+        array([0.26, 0.74])
+        """
         p = _as_point(p, self.n_params)
         return [_interp_rows(g, W, np.array([pn]), u)[0]
                 for g, W, pn, u in zip(self.grid, self.grid_weights, p, self.uniform)]
 
     def weights_batch(self, P: ArrayLike) -> list[np.ndarray]:
-        """Weights at many points P (M, N): per mode an (M, I_n) array."""
+        """The weights at many points, as :meth:`weight`.
+
+        Parameters
+        ----------
+        P : array_like, shape (M, N)
+
+        Returns
+        -------
+        list of ndarray, shape (M, I_n)
+
+        Examples
+        --------
+        >>> import numpy as np
+        >>> m = transform(lambda p: np.array([[p[0] ** 2]]), [(-1.0, 1.0)], 11)
+        >>> m.weights_batch([[0.0], [0.5], [2.0]])[0].round(6)   # 2.0 is clamped to 1
+        array([[0.  , 1.  ],
+               [0.26, 0.74],
+               [1.  , 0.  ]])
+        """
         P = np.atleast_2d(np.asarray(P, dtype=float))
         return [_interp_rows(g, W, P[:, n], u)
                 for n, (g, W, u) in enumerate(zip(self.grid, self.grid_weights,
                                                   self.uniform))]
 
     def evaluate(self, p: ArrayLike) -> np.ndarray:
-        """The TP approximation S_TP(p) = Σ ∏_n w_{n,i_n}(p_n) S_{i_1…i_N}."""
+        """The TP approximation at one point.
+
+        Parameters
+        ----------
+        p : array_like, shape (N,)
+
+        Returns
+        -------
+        ndarray, shape (rows, cols)
+
+        Notes
+        -----
+        .. math:: S_{TP}(p) = \\sum_{i_1 \\ldots i_N} \\prod_{n=1}^N w_{n,i_n}(p_n)\\,
+                  S_{i_1 \\ldots i_N}  \\quad \\text{(eq. 11)}
+
+        Examples
+        --------
+        >>> import numpy as np
+        >>> def S(p):
+        ...     return np.array([[0.0, 1.0], [-1.0 - p[0] ** 2, -p[1]]])
+        >>> m = transform(S, [(-1.0, 1.0), (0.0, 2.0)], [21, 11])
+        >>> m.evaluate([0.55, 1.0]).round(6) + 0.0     # exact: -1.3025 at (1, 0)
+        array([[ 0.   ,  1.   ],
+               [-1.305, -1.   ]])
+        """
         return self.evaluate_batch(np.asarray(p, dtype=float)[None, :])[0]
 
     def evaluate_batch(self, P: ArrayLike) -> np.ndarray:
-        """S_TP at many points P (M, N) → (M, rows, cols)."""
+        """The TP approximation at many points, as :meth:`evaluate`.
+
+        Parameters
+        ----------
+        P : array_like, shape (M, N)
+
+        Returns
+        -------
+        ndarray, shape (M, rows, cols)
+
+        Examples
+        --------
+        >>> import numpy as np
+        >>> m = transform(lambda p: np.array([[p[0] ** 2]]), [(-1.0, 1.0)], 11)
+        >>> m.evaluate_batch([[0.0], [0.5], [1.0]])[:, 0, 0].round(6) + 0.0
+        array([0.  , 0.26, 1.  ])
+        """
         ws = self.weights_batch(P)
         V = self.vertices
         out = V
@@ -148,17 +290,53 @@ class TPModel:
 
 
 def uniform_grid(a: float, b: float, n: int) -> np.ndarray:
-    """``n`` equally spaced points from a to b; a point that is zero but for rounding
-    (the middle of a symmetric domain with an odd count: ``linspace`` gives ±4e-16) is
-    exactly 0.0, so a model that is singular at 0 is sampled at 0, not beside it."""
+    """``n`` equally spaced points from a to b, both included.
+
+    A point that is zero but for rounding (the middle of a symmetric domain with an odd
+    count: ``linspace`` gives ±1e-16) is exactly 0.0, so a model that is singular at 0
+    is sampled at 0, not beside it.
+
+    Parameters
+    ----------
+    a, b : float
+        The ends, a < b.
+    n : int
+        Points, at least 2.
+
+    Returns
+    -------
+    ndarray, shape (n,)
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> float(np.linspace(-0.9, 0.9, 7)[3]), float(uniform_grid(-0.9, 0.9, 7)[3])
+    (-1.1102230246251565e-16, 0.0)
+    """
     g = np.linspace(a, b, n)
     g[np.abs(g) <= 8 * np.finfo(float).eps * max(abs(a), abs(b))] = 0.0
     return g
 
 
 def is_uniform(g: ArrayLike) -> bool:
-    """Whether the points g are equally spaced (relative tolerance 1e-9 of the mean
-    spacing: :func:`uniform_grid` is, up to rounding)."""
+    """Whether the points g are equally spaced.
+
+    Parameters
+    ----------
+    g : array_like, shape (n,)
+        Increasing points.
+
+    Returns
+    -------
+    bool
+        Every spacing within 1e-9 (relative) of the mean spacing: a
+        :func:`uniform_grid` is, up to rounding. Fewer than 3 points are uniform.
+
+    Examples
+    --------
+    >>> is_uniform(uniform_grid(0.0, 1.0, 11)), is_uniform([0.0, 1.0, 3.0])
+    (True, False)
+    """
     g = np.asarray(g, dtype=float)
     if len(g) < 3:
         return True
@@ -197,41 +375,95 @@ def refined_grid(f: Callable, a: float, b: float, n: int) -> np.ndarray:
 
     A symmetric domain with an odd n gives a symmetric grid (the weight table folds).
 
+    Parameters
+    ----------
+    f : callable
+        ``f(w) -> ndarray``, vectorised over a 1-D array of points.
+    a, b : float
+        The domain, a < b.
+    n : int
+        Points, at least the number of zones + 1.
+
+    Returns
+    -------
+    ndarray, shape (n,)
+        Strictly increasing, from a to b.
+
     Raises
     ------
     TransformError
         f is not finite on [a, b] (key ``S``: e.g. the exact sign's p(0) = −∞), or n is
         below the number of zones + 1 (key ``grid``).
+
+    Examples
+    --------
+    A Lorentzian peak of half-width 0.05 at 0: zones [0, 0.05], [0.05, 0.4], [0.4, 2]
+    on each side, two points each besides 0.
+
+    >>> g = refined_grid(lambda w: 1.0 / (1.0 + (w / 0.05) ** 2), -2.0, 2.0, 11)
+    >>> g.round(3).tolist()
+    [-2.0, -1.2, -0.4, -0.225, -0.05, 0.0, 0.05, 0.225, 0.4, 1.2, 2.0]
     """
     a, b = float(a), float(b)
-    width = b - a
-    z = 0.0 if a < 0.0 < b else None
     with np.errstate(all="ignore"):
-        if z is None:
-            dense = np.linspace(a, b, 4097)
-            fd = np.asarray(f(dense), dtype=float)
-            if not np.all(np.isfinite(fd)):
-                raise TransformError("S", "the refined grid needs a finite function")
-            dev = np.abs(fd - np.median(fd))
-            z = a if dev[0] >= dev[-1] else b
-        sides = [L for L in (z - a, b - z) if L > 0]
-        offs = np.unique(np.concatenate([np.geomspace(1e-12 * width, width, 4001),
-                                         np.linspace(0.0, width, 4001)]))
-        fz = float(np.asarray(f(np.array([z])), dtype=float)[0])
-        c = min(sides)
-        for sgn, L in ((-1.0, z - a), (1.0, b - z)):
-            if L <= 0:
-                continue
-            o = offs[offs <= L]
-            fo = np.asarray(f(z + sgn * o), dtype=float)
-            if not (np.all(np.isfinite(fo)) and math.isfinite(fz)):
-                raise TransformError("S", f"is not finite near {z:g}: the refined grid "
-                                     "needs a finite function (its extremum is a point)")
-            fend = fo[-1]
-            half = np.abs(fo - fend) <= 0.5 * abs(fz - fend)
-            if abs(fz - fend) > 0 and np.any(half & (o > 0)):
-                c = min(c, float(o[np.argmax(half & (o > 0))]))
-    # zone edges (offsets from z) per side
+        z = _refined_anchor(f, a, b)
+        c = _peak_half_width(f, a, b, z)
+    edges = _zone_edges(a, b, z, c)
+    zones = [(s, i) for s in (0, 1) for i in range(len(edges[s]) - 1)]
+    if n < len(zones) + 1:
+        raise TransformError("grid", f"the refined grid on [{a:g}, {b:g}] has {len(zones)}"
+                             f" zones: it needs at least {len(zones) + 1} points, got {n}")
+    cnt = _zone_counts(edges, zones, n, b - a)
+    side_offsets = [[], []]
+    for (s, i), m in zip(zones, cnt):
+        lo, hi = edges[s][i], edges[s][i + 1]
+        side_offsets[s].append(np.linspace(lo, hi, m + 1)[1:])
+    left = z - np.concatenate(side_offsets[0])[::-1] if side_offsets[0] else np.array([])
+    right = z + np.concatenate(side_offsets[1]) if side_offsets[1] else np.array([])
+    g = np.concatenate([left, [z], right])
+    g[0], g[-1] = a, b
+    return g
+
+
+def _refined_anchor(f: Callable, a: float, b: float) -> float:
+    """Step 1 of :func:`refined_grid`: 0 inside the domain, else the end where
+    :math:`|f - \\operatorname{median} f|` is largest on 4097 uniform points."""
+    if a < 0.0 < b:
+        return 0.0
+    fd = np.asarray(f(np.linspace(a, b, 4097)), dtype=float)
+    if not np.all(np.isfinite(fd)):
+        raise TransformError("S", "the refined grid needs a finite function")
+    dev = np.abs(fd - np.median(fd))
+    return a if dev[0] >= dev[-1] else b
+
+
+def _peak_half_width(f: Callable, a: float, b: float, z: float) -> float:
+    """Step 2 of :func:`refined_grid`: the smallest offset c from z (either side) where
+    :math:`|f(z \\pm c) - f_{\\text{end}}|` has fallen to half of
+    :math:`|f(z) - f_{\\text{end}}|`, at most the shorter side."""
+    width = b - a
+    offs = np.unique(np.concatenate([np.geomspace(1e-12 * width, width, 4001),
+                                     np.linspace(0.0, width, 4001)]))
+    fz = float(np.asarray(f(np.array([z])), dtype=float)[0])
+    c = min(L for L in (z - a, b - z) if L > 0)
+    for sgn, L in ((-1.0, z - a), (1.0, b - z)):
+        if L <= 0:
+            continue
+        o = offs[offs <= L]
+        fo = np.asarray(f(z + sgn * o), dtype=float)
+        if not (np.all(np.isfinite(fo)) and math.isfinite(fz)):
+            raise TransformError("S", f"is not finite near {z:g}: the refined grid "
+                                 "needs a finite function (its extremum is a point)")
+        fend = fo[-1]
+        half = np.abs(fo - fend) <= 0.5 * abs(fz - fend)
+        if abs(fz - fend) > 0 and np.any(half & (o > 0)):
+            c = min(c, float(o[np.argmax(half & (o > 0))]))
+    return c
+
+
+def _zone_edges(a: float, b: float, z: float, c: float) -> list[np.ndarray]:
+    """Step 3 of :func:`refined_grid`: per side of z (left, right) the zone edges as
+    offsets from z, 0, c, 8c, 64c, … up to the side's length (empty side: [0])."""
     edges = []
     for L in (z - a, b - z):
         e = [0.0]
@@ -242,10 +474,13 @@ def refined_grid(f: Callable, a: float, b: float, n: int) -> np.ndarray:
                 w *= REFINED_ZONE_RATIO
             e.append(L)
         edges.append(np.array(e))
-    zones = [(s, i) for s in (0, 1) for i in range(len(edges[s]) - 1)]
-    if n < len(zones) + 1:
-        raise TransformError("grid", f"the refined grid on [{a:g}, {b:g}] has {len(zones)}"
-                             f" zones: it needs at least {len(zones) + 1} points, got {n}")
+    return edges
+
+
+def _zone_counts(edges: list[np.ndarray], zones: list[tuple[int, int]], n: int,
+                 width: float) -> np.ndarray:
+    """Step 4 of :func:`refined_grid`: the points of each zone (its far end included),
+    n − 1 in all, shared by count and by width with the largest remainder."""
     share = np.array([REFINED_ZONE_SHARE / len(zones) + (1 - REFINED_ZONE_SHARE)
                       * (edges[s][i + 1] - edges[s][i]) / width for s, i in zones])
     free = n - 1 - len(zones)
@@ -255,16 +490,7 @@ def refined_grid(f: Callable, a: float, b: float, n: int) -> np.ndarray:
     order = sorted(range(len(zones)), key=lambda j: (-(exact[j] - cnt[j]), j))
     for j in order[:rest]:
         cnt[j] += 1
-    cnt += 1                                   # every zone: its far end
-    side_offsets = [[], []]
-    for (s, i), m in zip(zones, cnt):
-        lo, hi = edges[s][i], edges[s][i + 1]
-        side_offsets[s].append(np.linspace(lo, hi, m + 1)[1:])
-    left = z - np.concatenate(side_offsets[0])[::-1] if side_offsets[0] else np.array([])
-    right = z + np.concatenate(side_offsets[1]) if side_offsets[1] else np.array([])
-    g = np.concatenate([left, [z], right])
-    g[0], g[-1] = a, b
-    return g
+    return cnt + 1                             # every zone: its far end
 
 
 def transform(S: Callable, domain: Sequence, grid: Sequence[int] | int, *,
@@ -313,6 +539,17 @@ def transform(S: Callable, domain: Sequence, grid: Sequence[int] | int, *,
     ------
     TransformError
         On a bad argument (names it) or when S returns non-finite values.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> def S(p):                          # one element varies with p_0, one with p_1
+    ...     return np.array([[0.0, 1.0], [-1.0 - p[0] ** 2, -p[1]]])
+    >>> m = transform(S, [(-1.0, 1.0), (0.0, 2.0)], [21, 11])
+    >>> m.ranks, m.vertices.shape          # 2 x 2 vertex systems
+    ((2, 2), (2, 2, 2, 2))
+    >>> print(f"{m.error['max']:.4f}")     # max ‖S − S_TP‖ at 1000 random points
+    0.0025
     """
     dom, sizes, keeps, tol = _check_args(domain, grid, keep, tol, hull)
     if vectorized is None:
@@ -421,8 +658,27 @@ def _is_state_space(v) -> bool:
 
 
 def system_matrix(sys: Any) -> np.ndarray:
-    """The system matrix [[A, B], [C, D]] of a state-space system (python-control
-    ``StateSpace`` or anything with ``A, B, C, D``)."""
+    """The system matrix [[A, B], [C, D]] of a state-space system.
+
+    Parameters
+    ----------
+    sys : object
+        A python-control ``StateSpace`` or anything with ``A, B, C, D``.
+
+    Returns
+    -------
+    ndarray, shape (n + outputs, n + inputs)
+
+    Examples
+    --------
+    >>> from types import SimpleNamespace
+    >>> sys = SimpleNamespace(A=[[0.0, 1.0], [-2.0, -3.0]], B=[[0.0], [1.0]],
+    ...                       C=[[1.0, 0.0]], D=[[0.0]])
+    >>> system_matrix(sys)
+    array([[ 0.,  1.,  0.],
+           [-2., -3.,  1.],
+           [ 1.,  0.,  0.]])
+    """
     A, B, C, D = (np.atleast_2d(np.asarray(getattr(sys, k), dtype=float))
                   for k in ("A", "B", "C", "D"))
     return np.block([[A, B], [C, D]])
@@ -656,8 +912,24 @@ def _mode_factor(blocks, n, sizes) -> np.ndarray:
 
 
 def nonzero_count(s: np.ndarray) -> int:
-    """Number of numerically nonzero singular values of a mode: those above
-    ``NONZERO_RTOL`` times the largest (0 when all are 0). ``s`` is sorted descending."""
+    """The number of numerically nonzero singular values of a mode.
+
+    Parameters
+    ----------
+    s : ndarray
+        Singular values, sorted descending (``TPModel.singular_values[n]``).
+
+    Returns
+    -------
+    int
+        Those above :data:`NONZERO_RTOL` times the largest (0 when all are 0).
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> nonzero_count(np.array([3.0, 0.5, 1e-14, 0.0])), nonzero_count(np.zeros(2))
+    (2, 0)
+    """
     s = np.asarray(s)
     return int(np.sum(s > NONZERO_RTOL * s[0])) if s.size and s[0] > 0 else 0
 
