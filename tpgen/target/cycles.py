@@ -1,4 +1,4 @@
-"""verify stage: worst-case Cortex-M4 cycles of an executed instruction trace.
+"""target stage: worst-case Cortex-M4 cycles of an executed instruction trace.
 
 :data:`TIMINGS` is the cycle table, one row per instruction class of the Cortex-M4
 Technical Reference Manual (ARM DDI 0439, section 3.3 "Processor instruction
@@ -460,45 +460,65 @@ def step_cycles(trace: Sequence[TraceInsn], *, flash: tuple[int, int] | None = N
         addr_regs, writes, n = _decode(insn, row, base)
         nxt = trace[i + 1].address if i + 1 < len(trace) else None
         moved = nxt is None or nxt != insn.address + insn.size
-        writes_pc = _PC in writes
-        kind = row.kind
         conditional = cond is not None and cond != "al"
-        if kind == "table" or (kind == "branch" and not conditional):
-            refill = True                       # always writes the PC
-        elif kind in ("branch", "cbranch"):
-            refill = moved                      # conditional: taken or not
-        else:
-            refill = writes_pc and (moved or not conditional)
+        refill = _refills(row.kind, conditional, moved, _PC in writes)
         stall = 1 if addr_regs & prev_writes else 0
-        if kind == "alu":
-            cyc = 1
-        elif kind == "div":
-            cyc = DIV_MAX
-        elif kind == "sys":
-            cyc = 2
-        elif kind == "load":
-            cyc = 2 + (1 if _PC in addr_regs else 0) + stall
-        elif kind in ("load2", "store2"):
-            cyc = 3 + stall
-        elif kind == "store":
-            cyc = 2 + stall
-        elif kind in ("ldm", "stm"):
-            cyc = 1 + n + stall
-        elif kind == "table":
-            cyc = 3 + stall
-        else:                                   # branch, cbranch, it
-            cyc = 1
+        cyc = _class_cycles(row.kind, n, stall, pc_relative=_PC in addr_regs)
         if refill:
             cyc += P_MAX
-        fetch = 1 if insn.size == 2 else 2
-        fl = (fetch + (1 + PREFETCH_WORDS if refill else 0)
-              + (1 if kind == "cbranch" or (kind == "branch" and conditional) else 0)
-              + _flash_words(insn.reads, flash))
-        out.append(InsnCycles(insn=insn, row=row, cycles=cyc, flash_accesses=fl,
+        out.append(InsnCycles(insn=insn, row=row, cycles=cyc,
+                              flash_accesses=_flash_accesses(insn, row.kind, conditional,
+                                                             refill, flash),
                               refill=refill))
         prev_writes = writes
     return StepCycles(core=sum(c.cycles for c in out),
                       flash_accesses=sum(c.flash_accesses for c in out), insns=tuple(out))
+
+
+def _refills(kind: str, conditional: bool, moved: bool, writes_pc: bool) -> bool:
+    """Does the instruction refill the pipeline?  A table branch or an unconditional
+    branch always writes the PC; a conditional branch when it is taken (``moved``: the
+    next instruction executed is not the one after it); any other instruction when it
+    writes the PC and is not a skipped conditional one."""
+    if kind == "table" or (kind == "branch" and not conditional):
+        return True
+    if kind in ("branch", "cbranch"):
+        return moved
+    return writes_pc and (moved or not conditional)
+
+
+def _class_cycles(kind: str, n: int, stall: int, *, pc_relative: bool) -> int:
+    """The TRM's largest cycles of an instruction class (Table 3-1, 3-2), without the
+    refill: ``n`` registers transferred (LDM/STM), ``stall`` 1 when the address uses a
+    register the previous instruction wrote, ``pc_relative`` a literal load (+1)."""
+    if kind == "alu":
+        return 1
+    if kind == "div":
+        return DIV_MAX
+    if kind == "sys":
+        return 2
+    if kind == "load":
+        return 2 + (1 if pc_relative else 0) + stall
+    if kind in ("load2", "store2"):
+        return 3 + stall
+    if kind == "store":
+        return 2 + stall
+    if kind in ("ldm", "stm"):
+        return 1 + n + stall
+    if kind == "table":
+        return 3 + stall
+    return 1                                    # branch, cbranch, it
+
+
+def _flash_accesses(insn: TraceInsn, kind: str, conditional: bool, refill: bool,
+                    flash: tuple[int, int] | None) -> int:
+    """Flash accesses of one instruction: its fetch words (1 for 16-bit, 2 for 32-bit),
+    ``1 + PREFETCH_WORDS`` per refill, 1 per conditional branch (the target the core
+    fetches speculatively), and its data words read from ``flash``."""
+    fetch = 1 if insn.size == 2 else 2
+    return (fetch + (1 + PREFETCH_WORDS if refill else 0)
+            + (1 if kind == "cbranch" or (kind == "branch" and conditional) else 0)
+            + _flash_words(insn.reads, flash))
 
 
 def worst_case_cycles(trace: Sequence[TraceInsn], wait_states: int = 0, *,

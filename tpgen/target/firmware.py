@@ -518,35 +518,26 @@ def _symbol_value(elf: Path, name: str) -> int | None:
     return None
 
 
-def build_firmware(
-    module_dir: str | os.PathLike,
-    build_dir: str | os.PathLike,
-    *,
-    hal: str = "pil",
-    tick_limit: int | None = None,
-    semihosting: bool | None = None,
-    allow_float: bool = False,
-    extra_cflags: Iterable[str] = (),
-    jobs: int | None = None,
-    key: str = "build_dir",
-    elf_copy: str | os.PathLike | None = None,
-    board: str | Board = DEFAULT_BOARD,
-    board_defs: Iterable[str] = (),
-) -> FirmwareImage:
+def build_firmware(module_dir: str | os.PathLike, build_dir: str | os.PathLike, *,
+                   hal: str = "pil", tick_limit: int | None = None,
+                   semihosting: bool | None = None, allow_float: bool = False,
+                   extra_cflags: Iterable[str] = (), jobs: int | None = None,
+                   key: str = "build_dir", elf_copy: str | os.PathLike | None = None,
+                   board: str | Board = DEFAULT_BOARD,
+                   board_defs: Iterable[str] = ()) -> FirmwareImage:
     """Build the firmware image for a generated controller module.
-
-    The build holds an exclusive lock on ``build_dir``
-    (:func:`tpgen.util.folder_lock`) from the glue header to the image's checks, so
-    concurrent builds into one folder (two ``tpgen pil`` runs on one module) take
-    turns instead of linking over each other.
 
     Parameters
     ----------
     module_dir : path-like
         Directory with ``<name>.c``, ``<name>.h`` and ``manifest.json``.
     build_dir : path-like
-        Output directory (created); receives ``tpgen_glue.h``, the object
-        files and ``<name>_fw.{elf,bin,hex,map}``.
+        Output directory (created, and locked from the glue header to the image's
+        checks, :func:`tpgen.util.folder_lock`: concurrent builds into one folder take
+        turns); receives ``tpgen_glue.h``, the object files,
+        ``<name>_fw.{elf,bin,hex,map}`` and ``firmware.json``, the build's record: the
+        board, the module, the HAL, the outputs with their SHA-256 and the footprint
+        (:func:`read_build_record`).
     hal : {"pil", "skeleton"}
         ``"pil"``: processor-in-the-loop over UART0, host-clocked (for
         :class:`tpgen.target.session.PilSession`).  ``"skeleton"``: SysTick-clocked
@@ -554,14 +545,11 @@ def build_firmware(
     tick_limit : int, optional
         Skeleton self-test: exit (status 0) after this many SysTick periods.
     semihosting : bool, optional
-        Report exit through semihosting.  Default: on for ``"pil"`` and
-        whenever ``tick_limit`` is given, off otherwise (a real board without
-        a debugger would fault on the semihosting breakpoint).
+        Report exit through semihosting.  Default: on for ``"pil"`` and with a
+        ``tick_limit`` where the board allows it (a bare board faults on it), else off.
     allow_float : bool
         Do not raise when floating point is linked (the symbols are still
         listed in ``FirmwareImage.float_symbols``).  For tests.
-    extra_cflags : iterable of str
-        Additional compiler flags (e.g. ``-DFOO``).
     jobs : int, optional
         ``make -j`` value (default: number of CPUs).
     key : str
@@ -571,16 +559,11 @@ def build_firmware(
         Also copy the ELF there before the lock is released: a private image (for a
         PIL session) that a later build into the same folder cannot change.
     board : str or Board
-        The board (:func:`tpgen.target.boards.load_board`), default the MPS2-AN386.
-        Its ``cpu_flags``, ``link.ld`` and C files are used, and semihosting only
-        where its description allows it.
-    board_defs : iterable of str
-        ``-D`` options for the board's C files (``BOARD_DEFS``), e.g.
-        ``-DSTM32_USART=2`` (see the board's ``board.h``).
-
-    The build folder also receives ``firmware.json``, the build's record: the board,
-    the module, the HAL, the outputs with their SHA-256 and the footprint
-    (:func:`read_build_record`).
+        The board (:func:`tpgen.target.boards.load_board`), default the MPS2-AN386:
+        its ``cpu_flags``, ``link.ld`` and C files, and semihosting where it allows it.
+    extra_cflags, board_defs : iterable of str
+        More compiler flags (``-DFOO``), and ``-D`` options for the board's C files only
+        (``BOARD_DEFS``, e.g. ``-DSTM32_USART=2``, see the board's ``board.h``).
 
     Returns
     -------
@@ -604,28 +587,51 @@ def build_firmware(
     require_arm_build_tools()
     src = firmware_source_dir()
     bdir = _prepare_build_dir(build_dir, spec, src, key)
-    if semihosting is None:
-        semihosting = b.semihosting and (hal == "pil" or tick_limit is not None)
-    elif semihosting and not b.semihosting:
-        raise ValueError(f"board {b.name} does not allow semihosting (a bare board "
-                         "faults on it)")
+    semihosting = _semihosting(b, hal, tick_limit, semihosting)
     cmd = _make_command(src, bdir, spec, hal=hal, tick_limit=tick_limit,
                         semihosting=semihosting, extra_cflags=extra_cflags, jobs=jobs,
                         board=b, board_defs=board_defs)
     with folder_lock(bdir, key=key):
-        _write_glue_header(bdir, spec, key, b)
-        outs = _run_make(cmd, bdir / f"{spec.name}_fw")
-        floats = _float_link_check(outs["elf"], allow_float)
-        image = _firmware_image(spec, hal, outs, bdir, floats, b, semihosting)
-        _check_fits(image, b)
-        _write_build_record(image, b, spec, key)
+        image = _link_image(cmd, bdir, spec, b, hal=hal, semihosting=semihosting,
+                            allow_float=allow_float, key=key)
         if elf_copy is not None:
-            try:
-                shutil.copyfile(image.elf, elf_copy)
-            except OSError as exc:
-                raise OutputError(str(elf_copy), f"cannot copy the image "
-                                  f"{image.elf.name}: {exc.strerror or exc}") from None
+            _copy_elf(image.elf, elf_copy)
     return image
+
+
+def _link_image(cmd: list[str], bdir: Path, spec: Module, board: Board, *, hal: str,
+                semihosting: bool, allow_float: bool, key: str) -> FirmwareImage:
+    """The build proper, in a locked build folder: the glue header, ``make``, the
+    float check, the image and its fit on the board, and the build record."""
+    _write_glue_header(bdir, spec, key, board)
+    outs = _run_make(cmd, bdir / f"{spec.name}_fw")
+    floats = _float_link_check(outs["elf"], allow_float)
+    image = _firmware_image(spec, hal, outs, bdir, floats, board, semihosting)
+    _check_fits(image, board)
+    _write_build_record(image, board, spec, key)
+    return image
+
+
+def _semihosting(board: Board, hal: str, tick_limit: int | None,
+                 asked: bool | None) -> bool:
+    """Does the image report its exit through semihosting?  ``asked`` None: where the
+    board allows it, for a PIL image or a skeleton self-test (``tick_limit``);
+    ValueError when asked on a board that does not allow it."""
+    if asked is None:
+        return board.semihosting and (hal == "pil" or tick_limit is not None)
+    if asked and not board.semihosting:
+        raise ValueError(f"board {board.name} does not allow semihosting (a bare board "
+                         "faults on it)")
+    return asked
+
+
+def _copy_elf(elf: Path, dest: str | os.PathLike) -> None:
+    """Copy the built ELF to ``dest`` (OutputError naming ``dest`` when it cannot)."""
+    try:
+        shutil.copyfile(elf, dest)
+    except OSError as exc:
+        raise OutputError(str(dest), f"cannot copy the image "
+                          f"{elf.name}: {exc.strerror or exc}") from None
 
 
 def _checked_module(module_dir: str | os.PathLike, hal: str,

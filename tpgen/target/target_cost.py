@@ -1,4 +1,4 @@
-"""verify stage: target cost of the controller step on the Cortex-M4.
+"""target stage: the controller step's cost on the Cortex-M4, counted in an emulator.
 
 :func:`count_step_instructions` compiles ``<name>.c`` with the firmware's
 code-generation flags (:data:`tpgen.target.firmware.TARGET_CFLAGS`, i.e.
@@ -559,49 +559,19 @@ def count_step_instructions(
         raise ValueError("inputs is empty")
     with tempfile.TemporaryDirectory(prefix="tpgen-cost-") as tmp:
         img = build_cost_image(module_dir, work_dir if work_dir is not None else tmp)
-        nx = img.spec.nx
-        for r in rows:
-            if len(r) != nx or any(not (-(2**31) <= int(v) < 2**31) for v in r):
-                raise ValueError(f"each input needs {nx} int32 values, got {r!r}")
+        _check_inputs(rows, img.spec.nx)
         refs = _checked_references(references, len(rows), img.nr)
         if img.state_bytes > _STATE_MAX:
             raise ValueError(f"state of {img.state_bytes} bytes exceeds {_STATE_MAX}")
-        emu = _Emu(img)
-        name = img.spec.name
-        init, step = img.address(f"{name}_init"), img.address(f"{name}_step")
-        counts, outputs, stack = [], [], 0
-        cycles, flash = [], []
-        listing = disassembly(img.elf)
-        _, init_count, _ = emu.call(init, [_STATE_ADDR])
-        for i, r in enumerate(rows):
-            if not carry_state and i > 0:
-                emu.reset_memory()
-                emu.uc.mem_write(_STATE_ADDR, bytes(img.state_bytes))
-                emu.call(init, [_STATE_ADDR])
-            emu.uc.mem_write(_X_ADDR, _words(r))
-            if refs is None:
-                u, n, used = emu.call(step, [_STATE_ADDR, _X_ADDR])
-            else:
-                emu.uc.mem_write(_R_ADDR, _words(refs[i]))
-                u, n, used = emu.call(step, [_STATE_ADDR, _X_ADDR, _R_ADDR])
-            counts.append(n)
-            outputs.append(u)
-            stack = max(stack, used)
-            c = _trace_cycles(emu.trace, listing, img.flash)
-            cycles.append(c.core)
-            flash.append(c.flash_accesses)
-        su = stack_usage(img, f"{name}_step")
+        calls = _run_steps(img, rows, refs, carry_state)
+        su = stack_usage(img, f"{img.spec.name}_step")
+        counts = calls["counts"]
         result: dict[str, Any] = {
             "n": len(counts),
             "min": min(counts),
             "max": max(counts),
             "mean": sum(counts) / len(counts),
-            "counts": counts,
-            "outputs": outputs,
-            "init_instructions": init_count,
-            "stack_bytes": stack,
-            "cycles": cycles,
-            "flash_accesses": flash,
+            **calls,
             "stack_usage_bytes": su.bytes,
             "stack_usage_qualifier": su.qualifier,
             "stack_usage_callees": list(su.callees),
@@ -609,6 +579,47 @@ def count_step_instructions(
         }
         result.update(_footprint(img))
         return result
+
+
+def _run_steps(img: CostImage, rows: list[list[int]], refs: list[list[int]] | None,
+               carry_state: bool) -> dict[str, Any]:
+    """Call ``<name>_step`` in the emulator once per input row (after ``<name>_init``:
+    once, or before every row unless ``carry_state``), tracing every call.
+
+    Returns
+    -------
+    dict
+        ``counts`` and ``outputs`` (instructions and ``u`` of each call),
+        ``init_instructions``, ``stack_bytes`` (the deepest painted stack use),
+        ``cycles`` and ``flash_accesses`` of each call (:func:`_trace_cycles`), in
+        the key order of :func:`count_step_instructions`'s result.
+    """
+    emu = _Emu(img)
+    name = img.spec.name
+    init, step = img.address(f"{name}_init"), img.address(f"{name}_step")
+    counts, outputs, stack = [], [], 0
+    cycles, flash = [], []
+    listing = disassembly(img.elf)
+    _, init_count, _ = emu.call(init, [_STATE_ADDR])
+    for i, r in enumerate(rows):
+        if not carry_state and i > 0:
+            emu.reset_memory()
+            emu.uc.mem_write(_STATE_ADDR, bytes(img.state_bytes))
+            emu.call(init, [_STATE_ADDR])
+        emu.uc.mem_write(_X_ADDR, _words(r))
+        if refs is None:
+            u, n, used = emu.call(step, [_STATE_ADDR, _X_ADDR])
+        else:
+            emu.uc.mem_write(_R_ADDR, _words(refs[i]))
+            u, n, used = emu.call(step, [_STATE_ADDR, _X_ADDR, _R_ADDR])
+        counts.append(n)
+        outputs.append(u)
+        stack = max(stack, used)
+        c = _trace_cycles(emu.trace, listing, img.flash)
+        cycles.append(c.core)
+        flash.append(c.flash_accesses)
+    return {"counts": counts, "outputs": outputs, "init_instructions": init_count,
+            "stack_bytes": stack, "cycles": cycles, "flash_accesses": flash}
 
 
 def _trace_cycles(trace: list[list], listing: dict[int, tuple[int, str, str]],
@@ -628,6 +639,13 @@ def _trace_cycles(trace: list[list], listing: dict[int, tuple[int, str, str]],
 def _words(values: Sequence[int]) -> bytes:
     """int32 values as little-endian bytes (the step's x[] or r[])."""
     return b"".join(int(v).to_bytes(4, "little", signed=True) for v in values)
+
+
+def _check_inputs(rows: list[list[int]], nx: int) -> None:
+    """ValueError unless every input row is ``nx`` int32 values (the step's x[])."""
+    for r in rows:
+        if len(r) != nx or any(not (-(2**31) <= int(v) < 2**31) for v in r):
+            raise ValueError(f"each input needs {nx} int32 values, got {r!r}")
 
 
 def _checked_references(references: Sequence[Sequence[int]] | None, n: int,
