@@ -46,7 +46,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from typing import Sequence
+from typing import Callable, Sequence
 
 import numpy as np
 from numpy.typing import ArrayLike
@@ -503,150 +503,213 @@ def _clz32(p: np.ndarray) -> np.ndarray:
 def _quantised_table(model: TPModel, inp: InputFormat, L: layout_search.LutLayout, fmt: str,
                      *, cols: int, n_weights: int, rnd32: int, dim: int, weight_tol: float,
                      suffix: str) -> WeightTable:
-    """Layout L as words: the position constants, every side's cells (exact word ranges),
-    their lines refitted for the quantised slopes, then the bit-exact max error."""
-    f_w = inp.frac_bits
-    lsb = 2.0 ** -f_w
-    u_lsb = L.unit / lsb
-    c_q = _q(L.anchor, f_w)
+    """Layout L as words: the position constants (:func:`_position_format`), every
+    side's cells with exact word ranges (:func:`_side_cells`), their lines refitted for
+    the quantised slopes (:func:`_cell_lines`) as row words (:func:`_row_words`), then
+    the bit-exact max error."""
+    lsb = 2.0 ** -inp.frac_bits
+    c_q = _q(L.anchor, inp.frac_bits)
     if L.folded:
         spans = [(1, max(inp.sat_max - c_q, c_q - inp.sat_min - 1))]
     else:
         spans = [(sg, am) for sg, am in ((1, inp.sat_max - c_q), (-1, c_q - inp.sat_min - 1))
                  if am >= 0]
-    # the finest position format: pos_mul < 2^31 and every position inside int32
-    kp = math.floor(math.log2(I32_MAX * u_lsb)) - 32
-    while kp >= 0:
-        M = int(round(2.0 ** (32 + kp) / u_lsb))
-        C = int(round(L.origin * 2.0 ** kp))
-        if M <= I32_MAX and all(((am * M) >> 32) + C <= I32_MAX for _, am in spans):
-            break
-        kp -= 1
-    if kp < 0:
-        raise _SteepCell(f"the input resolution of {inp.name} is too coarse for the "
-                         f"weighting-function table (a cell of {L.unit:g} {inp.unit} is "
-                         "under 2 LSB); use fewer tp.points or a narrower range")
-    m = L.m
+    kp, M, C = _position_format(inp, L, spans)
     grid = np.asarray(model.grid[dim], dtype=float)
-
-    def tp_weights(om):
-        P = np.zeros((len(om), model.n_params))
-        P[:, dim] = om
-        return model.weights_batch(P)[dim][:, :cols]
-
     sides, words, starts, ends, ftab, steps, knots_w = [], [], [], [], [], [], []
     for sign, a_max in spans:
-        p_max = ((a_max * M) >> 32) + C
-        left, width = layout_search.octave_cells(C / 2.0 ** kp, m, p_max / 2.0 ** kp)
-        P_l = np.rint(left * 2.0 ** kp).astype(np.int64)
-        wp = np.rint(width * 2.0 ** kp).astype(np.int64)
-        a_lo = np.array([0 if P <= C else -((-(int(P) - C) << 32) // M) for P in P_l],
-                        dtype=np.int64)
-        a_hi = np.append(a_lo[1:] - 1, a_max)
-        pos_lo = ((a_lo * M) >> 32) + C
-        pos_hi = ((a_hi * M) >> 32) + C
-        n = _clz32(np.maximum(P_l, C))
-        t = ((np.maximum(P_l, C) << n) & 0xFFFFFFFF) >> (31 - m)
-        idx = (n << m) - t
-        if np.any(np.diff(idx) != -1):
-            raise AssertionError("cell indices are not consecutive")      # pragma: no cover
-        odd = (t & 1).astype(bool)
-        f_lo = (pos_lo - P_l) / wp
-        f_hi = (pos_hi - P_l) / wp
-        c_phys = c_q * lsb
-        if sign > 0:
-            def om_of(a, c=c_phys):
-                return c + a
-            knots = grid - c_phys
-        else:
-            def om_of(a, c=c_phys):
-                return c - a - lsb
-            knots = (c_phys - lsb - grid)[::-1]
+        cells = _side_cells(a_max, M, C, kp, L.m)
+        om_of, knots = _side_axis(sign, c_q * lsb, lsb, grid)
 
         def value(a, om_of=om_of):
-            return tp_weights(om_of(a))
-        alpha, beta, _ = layout_search.fit_lines(a_lo * lsb, a_hi * lsb, f_lo, f_hi, knots,
-                                                 value)
-        if fmt == "packed16":
-            scale, top = 2.0 ** PACKED_SLOPE_FRAC, 32767
-        else:
-            scale, top = 2.0 ** 31, I32_MAX
-        D = np.rint(beta * scale)
-        if np.any(np.abs(D) > top):
-            c = int(np.argmax(np.max(np.abs(D), axis=1)))
-            w0, w1 = value(np.array([a_lo[c] * lsb, a_hi[c] * lsb]))[:, 0]
-            o0, o1 = sorted(om_of(np.array([a_lo[c], a_hi[c]]) * lsb))
-            raise _SteepCell(f"a weight steps from {round(w0, 6):g} to {round(w1, 6):g} "
-                             f"between neighbouring table "
-                             f"points ({inp.name} {o0:.4g} to {o1:.4g}): the grid is too "
-                             "coarse for the weighting functions; use more tp.points")
-        D = D.astype(np.int64)
-        qalpha, _, _ = layout_search.fit_lines(a_lo * lsb, a_hi * lsb, f_lo, f_hi, knots,
-                                               value, beta=D / scale)
-        anchor = qalpha + odd[:, None] * (D / scale)
-        # the signed fractions at the cell's first and last word, as the C code forms them
-        s_lo = np.rint((f_lo - odd) * 2.0 ** 31).astype(np.int64)[:, None]
-        s_hi = np.rint((f_hi - odd) * 2.0 ** 31).astype(np.int64)[:, None]
-        one = 1 << WEIGHT_FRAC
-        if fmt == "packed16":
-            Du = D & 0xFFFF
-            base = np.rint((anchor * 2.0 ** 30 - Du) / 65536.0).astype(np.int64)
-            rise = np.stack([(s_lo * D) >> 16, (s_hi * D) >> 16])
-            grain = 65536
-        else:
-            base = np.rint(anchor * 2.0 ** 30).astype(np.int64)
-            rise = np.stack([(s_lo * D + rnd32) >> 32, (s_hi * D + rnd32) >> 32])
-            grain = 1
-        # keep every weight in [0, ONE] across the cell (convex weights), by whole grains
-        lo_w = (Du if fmt == "packed16" else 0) + base * grain + rise.min(axis=0)
-        hi_w = lo_w - rise.min(axis=0) + rise.max(axis=0)
-        base = base + np.where(lo_w < 0, -(lo_w // grain), 0)
-        hi_w = hi_w + np.where(lo_w < 0, -(lo_w // grain) * grain, 0)
-        base = base - np.where(hi_w > one, -((one - hi_w) // grain), 0)
-        if fmt == "packed16":
-            row = Du + (base << 16)
-        else:
-            row = np.stack([base, D], axis=2).reshape(len(base), 2 * cols)
-        if np.any(np.abs(row) > I32_MAX):
-            raise _SteepCell(f"a weight of {inp.name} leaves the table's int32 words")
+            return _tp_weights(model, dim, cols, om_of(a))
+        alpha, beta, qalpha, D, scale = _cell_lines(cells, lsb, knots, value, om_of, fmt,
+                                                    inp)
+        row = _row_words(cells, qalpha, D, scale, fmt, rnd32, cols, inp)
         # block order: idx ascending = from the far end (a_max) to a = 0
-        first = len(words)
-        sides.append(TableSide(sign=sign, a_max=int(a_max), idx_first=int(idx[-1]),
-                               idx_last=int(idx[0]), first=first, offset=0))
-        start_phys = (P_l - C) * 2.0 ** 32 / M * lsb + (0.0 if sign > 0 else lsb)
-        width_phys = wp * 2.0 ** 32 / M * lsb
-        for c in range(len(P_l) - 1, -1, -1):
+        sides.append(TableSide(sign=sign, a_max=int(a_max), idx_first=int(cells.idx[-1]),
+                               idx_last=int(cells.idx[0]), first=len(words), offset=0))
+        start_phys = (cells.P_l - C) * 2.0 ** 32 / M * lsb + (0.0 if sign > 0 else lsb)
+        width_phys = cells.wp * 2.0 ** 32 / M * lsb
+        for c in range(len(cells.P_l) - 1, -1, -1):
             words.append(tuple(int(v) for v in row[c]))
-            starts.append(int(a_lo[c]))
-            ends.append(int(a_hi[c]))
+            starts.append(int(cells.a_lo[c]))
+            ends.append(int(cells.a_hi[c]))
             # the host's lines canonical (BLAS-independent bytes); the start and the
             # width come from integer words and are exact
             ftab.append((float(start_phys[c]), float(1.0 / width_phys[c]))
                         + tuple(v for i in range(cols)
                                 for v in (canonical(alpha[c, i]), canonical(beta[c, i]))))
         steps.append(float(np.max(np.abs(D))) / scale)
-        knots_w.append(om_of(np.concatenate([a_lo, a_hi]) * lsb))
+        knots_w.append(om_of(np.concatenate([cells.a_lo, cells.a_hi]) * lsb))
     rows = len(words)
-    W = np.asarray(model.grid_weights[dim], dtype=float)
-    slope = float(np.max(np.abs(np.diff(W, axis=0)) / np.diff(grid)[:, None]))
-    # Between knots both functions are linear in the parameter but for: the input
-    # rounding and the one's complement (slope × 2 LSB), the truncated position
-    # (rise × 2^-pos_frac) and the interpolation's rounding (2^-30).
-    slack = (slope * 2.0 * lsb + max(steps) * 2.0 ** -kp + 2.0 ** -WEIGHT_FRAC
-             + (2.0 ** -31 if fmt == "wide32" else 0.0))
     lut = WeightTable(
         suffix=suffix, entries=rows, bytes=4 * rows * len(words[0]), weight_tol=weight_tol,
         sides=tuple(sides), folded=bool(L.folded), center_q=c_q, center=float(L.anchor),
-        m=m, t_shift=31 - m, pos_mul=M, pos_add=C, pos_frac=kp, unit=float(L.unit),
+        m=L.m, t_shift=31 - L.m, pos_mul=M, pos_add=C, pos_frac=kp, unit=float(L.unit),
         origin=float(L.origin),
         row_format=fmt, row_words=ROW_WORDS[fmt] * cols, rows=rows, cols=cols,
         n_weights=n_weights, weight_frac=WEIGHT_FRAC, table=tuple(words),
         row_start=tuple(starts), row_end=tuple(ends), float_table=tuple(ftab),
-        grid=(float(grid[0]), float(grid[-1]), int(len(grid))), rounding_slack=slack)
+        grid=(float(grid[0]), float(grid[-1]), int(len(grid))),
+        rounding_slack=_rounding_slack(model, dim, lsb, max(steps), kp, fmt))
     knots = np.concatenate([grid, *knots_w, [c_q * lsb]])
     pts = _error_points(model.domain[dim], knots, inp)
     err = _table_error(model, lut, inp, rnd32, dim, pts)
     return dataclasses.replace(lut, max_weight_error=float(np.max(err)))
+
+
+def _position_format(inp: InputFormat, L: layout_search.LutLayout,
+                     spans: list[tuple[int, int]]) -> tuple[int, int, int]:
+    """The finest position format: ``(kp, pos_mul, pos_add)`` with the position
+    p = ((a · pos_mul) >> 32) + pos_add in Q(kp) cells, pos_mul < 2^31 and every
+    position of the spans' word offsets a inside int32."""
+    u_lsb = L.unit / 2.0 ** -inp.frac_bits
+    kp = math.floor(math.log2(I32_MAX * u_lsb)) - 32
+    while kp >= 0:
+        M = int(round(2.0 ** (32 + kp) / u_lsb))
+        C = int(round(L.origin * 2.0 ** kp))
+        if M <= I32_MAX and all(((am * M) >> 32) + C <= I32_MAX for _, am in spans):
+            return kp, M, C
+        kp -= 1
+    raise _SteepCell(f"the input resolution of {inp.name} is too coarse for the "
+                     f"weighting-function table (a cell of {L.unit:g} {inp.unit} is "
+                     "under 2 LSB); use fewer tp.points or a narrower range")
+
+
+@dataclasses.dataclass(frozen=True)
+class _Cells:
+    """The cells of one side of a weight table, from the centre outwards (arrays of one
+    entry per cell)."""
+
+    a_lo: np.ndarray         # the first and last word offset a from the centre
+    a_hi: np.ndarray
+    P_l: np.ndarray          # the left edge and the width, in position words
+    wp: np.ndarray
+    idx: np.ndarray          # the cell index the C code computes (descending)
+    odd: np.ndarray          # bool: an odd cell (its signed fraction s starts at −1)
+    f_lo: np.ndarray         # the cell's fraction at its first and last word
+    f_hi: np.ndarray
+
+
+def _side_cells(a_max: int, M: int, C: int, kp: int, m: int) -> _Cells:
+    """The octave cells of one side (:func:`tpgen.codegen.lut.octave_cells`) over the
+    word offsets 0 … a_max: each cell's exact word range, its index as the C code's
+    count of leading zeros gives it, and its fractions at both ends."""
+    p_max = ((a_max * M) >> 32) + C
+    left, width = layout_search.octave_cells(C / 2.0 ** kp, m, p_max / 2.0 ** kp)
+    P_l = np.rint(left * 2.0 ** kp).astype(np.int64)
+    wp = np.rint(width * 2.0 ** kp).astype(np.int64)
+    a_lo = np.array([0 if P <= C else -((-(int(P) - C) << 32) // M) for P in P_l],
+                    dtype=np.int64)
+    a_hi = np.append(a_lo[1:] - 1, a_max)
+    pos_lo = ((a_lo * M) >> 32) + C
+    pos_hi = ((a_hi * M) >> 32) + C
+    n = _clz32(np.maximum(P_l, C))
+    t = ((np.maximum(P_l, C) << n) & 0xFFFFFFFF) >> (31 - m)
+    idx = (n << m) - t
+    if np.any(np.diff(idx) != -1):
+        raise AssertionError("cell indices are not consecutive")      # pragma: no cover
+    return _Cells(a_lo=a_lo, a_hi=a_hi, P_l=P_l, wp=wp, idx=idx,
+                  odd=(t & 1).astype(bool), f_lo=(pos_lo - P_l) / wp,
+                  f_hi=(pos_hi - P_l) / wp)
+
+
+def _side_axis(sign: int, c_phys: float, lsb: float,
+               grid: np.ndarray) -> tuple[Callable, np.ndarray]:
+    """The parameter value of a side's word offset a (``om_of(a)``, a in units of the
+    parameter) and the model's grid points as offsets along that side."""
+    if sign > 0:
+        def om_of(a, c=c_phys):
+            return c + a
+        return om_of, grid - c_phys
+
+    def om_of(a, c=c_phys):
+        return c - a - lsb
+    return om_of, (c_phys - lsb - grid)[::-1]
+
+
+def _tp_weights(model: TPModel, dim: int, cols: int, om: np.ndarray) -> np.ndarray:
+    """The TP model's first ``cols`` weights of parameter ``dim`` at the values om."""
+    P = np.zeros((len(om), model.n_params))
+    P[:, dim] = om
+    return model.weights_batch(P)[dim][:, :cols]
+
+
+def _cell_lines(cells: _Cells, lsb: float, knots: np.ndarray, value: Callable,
+                om_of: Callable, fmt: str,
+                inp: InputFormat) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray,
+                                           float]:
+    """Each cell's line per weight (:func:`tpgen.codegen.lut.fit_lines`): the slope
+    quantised to the row format, D = round(β · scale), then the intercepts refitted for
+    it. Returns the float lines' (α, β) (the host's table), the refitted intercepts, D
+    and scale. A slope beyond the format is a grid too coarse (:class:`_SteepCell`)."""
+    lo, hi = cells.a_lo * lsb, cells.a_hi * lsb
+    alpha, beta, _ = layout_search.fit_lines(lo, hi, cells.f_lo, cells.f_hi, knots, value)
+    if fmt == "packed16":
+        scale, top = 2.0 ** PACKED_SLOPE_FRAC, 32767
+    else:
+        scale, top = 2.0 ** 31, I32_MAX
+    D = np.rint(beta * scale)
+    if np.any(np.abs(D) > top):
+        c = int(np.argmax(np.max(np.abs(D), axis=1)))
+        w0, w1 = value(np.array([cells.a_lo[c] * lsb, cells.a_hi[c] * lsb]))[:, 0]
+        o0, o1 = sorted(om_of(np.array([cells.a_lo[c], cells.a_hi[c]]) * lsb))
+        raise _SteepCell(f"a weight steps from {round(w0, 6):g} to {round(w1, 6):g} "
+                         f"between neighbouring table "
+                         f"points ({inp.name} {o0:.4g} to {o1:.4g}): the grid is too "
+                         "coarse for the weighting functions; use more tp.points")
+    D = D.astype(np.int64)
+    qalpha, _, _ = layout_search.fit_lines(lo, hi, cells.f_lo, cells.f_hi, knots, value,
+                                           beta=D / scale)
+    return alpha, beta, qalpha, D, scale
+
+
+def _row_words(cells: _Cells, qalpha: np.ndarray, D: np.ndarray, scale: float, fmt: str,
+               rnd32: int, cols: int, inp: InputFormat) -> np.ndarray:
+    """The table's row words of one side's cells: ``packed16`` R = D_u + (base << 16)
+    (the C adds (s · D) >> 16 to R), ``wide32`` the pairs (A, D); the base rounded so
+    that every weight stays in [0, ONE] across its cell, by whole grains (convex
+    weights at every word, as the C computes them)."""
+    anchor = qalpha + cells.odd[:, None] * (D / scale)
+    # the signed fractions at the cell's first and last word, as the C code forms them
+    s_lo = np.rint((cells.f_lo - cells.odd) * 2.0 ** 31).astype(np.int64)[:, None]
+    s_hi = np.rint((cells.f_hi - cells.odd) * 2.0 ** 31).astype(np.int64)[:, None]
+    one = 1 << WEIGHT_FRAC
+    if fmt == "packed16":
+        Du = D & 0xFFFF
+        base = np.rint((anchor * 2.0 ** 30 - Du) / 65536.0).astype(np.int64)
+        rise = np.stack([(s_lo * D) >> 16, (s_hi * D) >> 16])
+        grain = 65536
+    else:
+        base = np.rint(anchor * 2.0 ** 30).astype(np.int64)
+        rise = np.stack([(s_lo * D + rnd32) >> 32, (s_hi * D + rnd32) >> 32])
+        grain = 1
+    lo_w = (Du if fmt == "packed16" else 0) + base * grain + rise.min(axis=0)
+    hi_w = lo_w - rise.min(axis=0) + rise.max(axis=0)
+    base = base + np.where(lo_w < 0, -(lo_w // grain), 0)
+    hi_w = hi_w + np.where(lo_w < 0, -(lo_w // grain) * grain, 0)
+    base = base - np.where(hi_w > one, -((one - hi_w) // grain), 0)
+    if fmt == "packed16":
+        row = Du + (base << 16)
+    else:
+        row = np.stack([base, D], axis=2).reshape(len(base), 2 * cols)
+    if np.any(np.abs(row) > I32_MAX):
+        raise _SteepCell(f"a weight of {inp.name} leaves the table's int32 words")
+    return row
+
+
+def _rounding_slack(model: TPModel, dim: int, lsb: float, step: float, kp: int,
+                    fmt: str) -> float:
+    """How far the table may leave the TP weights between knots, where both are linear
+    in the parameter but for: the input rounding and the one's complement (the
+    steepest weight slope × 2 LSB), the truncated position (the steepest rise ``step``
+    × 2^-pos_frac) and the interpolation's rounding (2^-30, and 2^-31 for wide32)."""
+    grid = np.asarray(model.grid[dim], dtype=float)
+    W = np.asarray(model.grid_weights[dim], dtype=float)
+    slope = float(np.max(np.abs(np.diff(W, axis=0)) / np.diff(grid)[:, None]))
+    return (slope * 2.0 * lsb + step * 2.0 ** -kp + 2.0 ** -WEIGHT_FRAC
+            + (2.0 ** -31 if fmt == "wide32" else 0.0))
 
 
 def _error_points(domain: tuple[float, float], knots: np.ndarray,
