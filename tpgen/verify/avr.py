@@ -302,6 +302,38 @@ def run_avr(module_dir: str | os.PathLike[str], X: ArrayLike, R: ArrayLike | Non
     m = Module.from_dir(module_dir, target="dsp")
     _check_opt(opt)
     nr = len(m.raw.get("references") or ())
+    rows = _input_rows(m, nr, X, R, U)
+    if not _INT32[0] <= z0 <= _INT32[1]:
+        raise InputError("z0", "must be an int32 word")
+    cap = MAX_TABLE_BYTES // (4 * rows.shape[1])
+    size = cap if batch_size is None else int(batch_size)
+    if not 1 <= size <= cap:
+        raise InputError("batch_size", f"must be in [1, {cap}] for {rows.shape[1]} words "
+                                       "per vector")
+    if len(rows) == 0:
+        raise InputError("X", "no input vectors")
+    starts = range(0, len(rows), size)
+    with tempfile.TemporaryDirectory(prefix="tpgen-avr-") as tmp:
+        root = Path(build_dir) if build_dir is not None else Path(tmp)
+        parts: list[_Batch] = []
+        z = int(z0)
+        for b, s in enumerate(starts):
+            chunk = rows[s:s + size]
+            elf = build_avr_image(m, chunk, root / f"batch{b:03d}", nr=nr, z0=z,
+                                  bumpless=U is not None, mcu=mcu, opt=opt,
+                                  batch=f"{b + 1} of {len(starts)}")
+            part = run_simavr(elf, name=m.name, n=len(chunk), integral=nr > 0, mcu=mcu,
+                              freq_hz=freq_hz, timeout=timeout)
+            parts.append(part)
+            z = part.z_final
+    return _joined(parts, steps=len(rows), integral=nr > 0, mcu=mcu, opt=opt)
+
+
+def _input_rows(m: Module, nr: int, X: ArrayLike, R: ArrayLike | None,
+                U: ArrayLike | None) -> np.ndarray:
+    """The harness's input vectors (M, NX [+ NR [+ 1]]) as int64: the state words, then
+    with integral action the reference words and the bumpless commands; InputError
+    naming X, R or U when one has the wrong shape or a word outside int32."""
     X = np.asarray(X)
     if X.ndim != 2 or X.shape[1] != m.nx or not np.issubdtype(X.dtype, np.integer):
         raise InputError("X", f"must be integer words of shape (M, {m.nx}), not "
@@ -330,33 +362,16 @@ def run_avr(module_dir: str | os.PathLike[str], X: ArrayLike, R: ArrayLike | Non
                    ("U", rows[:, m.nx + nr:])):
         if a.size and (a.min() < _INT32[0] or a.max() > _INT32[1]):
             raise InputError(key, "words must lie in the int32 range")
-    if not _INT32[0] <= z0 <= _INT32[1]:
-        raise InputError("z0", "must be an int32 word")
-    cap = MAX_TABLE_BYTES // (4 * rows.shape[1])
-    size = cap if batch_size is None else int(batch_size)
-    if not 1 <= size <= cap:
-        raise InputError("batch_size", f"must be in [1, {cap}] for {rows.shape[1]} words "
-                                       "per vector")
-    if len(rows) == 0:
-        raise InputError("X", "no input vectors")
-    starts = range(0, len(rows), size)
-    with tempfile.TemporaryDirectory(prefix="tpgen-avr-") as tmp:
-        root = Path(build_dir) if build_dir is not None else Path(tmp)
-        parts: list[_Batch] = []
-        z = int(z0)
-        for b, s in enumerate(starts):
-            chunk = rows[s:s + size]
-            elf = build_avr_image(m, chunk, root / f"batch{b:03d}", nr=nr, z0=z,
-                                  bumpless=U is not None, mcu=mcu, opt=opt,
-                                  batch=f"{b + 1} of {len(starts)}")
-            part = run_simavr(elf, name=m.name, n=len(chunk), integral=nr > 0, mcu=mcu,
-                              freq_hz=freq_hz, timeout=timeout)
-            parts.append(part)
-            z = part.z_final
-    steps = len(rows)
+    return rows
+
+
+def _joined(parts: list[_Batch], *, steps: int, integral: bool, mcu: str,
+            opt: str) -> AvrRun:
+    """The run of all batches: their outputs in order and the cycles of one step (less
+    each batch's reading of an empty interval, ``zero``)."""
     return AvrRun(u=np.concatenate([p.u for p in parts]),
-                  z=np.concatenate([p.z for p in parts]) if nr else None,
-                  z_final=parts[-1].z_final if nr else None,
+                  z=np.concatenate([p.z for p in parts]) if integral else None,
+                  z_final=parts[-1].z_final if integral else None,
                   cycles_min=min(p.cyc_min - p.zero for p in parts),
                   cycles_max=max(p.cyc_max - p.zero for p in parts),
                   cycles_mean=sum(p.cyc_sum - len(p.u) * p.zero for p in parts) / steps,
