@@ -10,13 +10,12 @@ from __future__ import annotations
 
 import hashlib
 import os
-import re
 
 from .. import __version__
 from .emit import EmitResult, emit_files, jinja_env
 from .misra_record import markers, misra_record
 from ..model.config import Config
-from ..model.friction import FRICTION_MODELS
+from ..model.friction import FRICTION_MODELS, friction_c
 from ..control.simulate import rk4_substeps
 
 __all__ = ["PARAM_NAMES", "plant_params", "friction_c", "render_plant", "emit_plant"]
@@ -31,39 +30,6 @@ def plant_params(cfg: Config) -> dict:
             "Fv": f.Fv, "ws": f.ws, "delta": f.delta,
             "sign_gain": f.sign_gain if f.sign_gain is not None else 0.0,
             "Ts": cfg.control.sample_time}
-
-
-def friction_c(model: str, prefix: str = "p->") -> list[str]:
-    """The C statements after the sign ``s`` of the plant's friction function: the
-    law of :data:`tpgen.model.friction.FRICTION_MODELS` written once, its parameters
-    read through ``prefix`` (``p->Fc``); a parameter or the sign the law does not use
-    is cast to void (MISRA C rule 2.7's intent, and no unused-variable warning).
-
-    Examples
-    --------
-    >>> friction_c("stribeck-lorentz")[-1]
-    'return ((p->Fc + ((p->Fs - p->Fc) / (1.0 + ((w / p->ws) * (w / p->ws))))) * s) + (p->Fv * w);'
-    >>> friction_c("viscous")
-    ['(void)s;', 'return p->Fv * w;']
-    """
-    spec = FRICTION_MODELS[model]
-    names = "|".join(spec.params)
-
-    def c(expr: str) -> str:
-        return re.sub(rf"\b({names})\b", lambda m: prefix + m.group(1), expr)
-
-    terms = []
-    if spec.magnitude is not None:
-        g = c(spec.magnitude)
-        terms.append(f"{g} * s" if g == prefix + spec.magnitude else f"({g}) * s")
-    if spec.viscous:
-        terms.append(f"{prefix}Fv * w")
-    body = terms[0] if len(terms) == 1 else " + ".join(f"({t})" for t in terms)
-    unused = [f"(void){prefix}{k};" for k in spec.params
-              if k != "Fv" and not re.search(rf"\b{k}\b", spec.magnitude or "")]
-    if spec.magnitude is None:
-        unused.append("(void)s;")
-    return unused + [f"return {body};"]
 
 
 def render_plant(cfg: Config) -> dict:

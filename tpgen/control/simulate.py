@@ -24,7 +24,6 @@ friction slope of order 10⁴ s⁻¹ at zero velocity):
 from __future__ import annotations
 
 import bisect
-
 import itertools
 import math
 from dataclasses import dataclass, field
@@ -34,7 +33,8 @@ import numpy as np
 from numpy.typing import ArrayLike
 from scipy.integrate import solve_ivp
 
-from .design import TPController
+from .design import Designed, TPController
+from .sampled import GainTable, LoopPlant, SineInput, kernel_available, run_loop
 from ..errors import InputError
 from ..model.config import Config
 from ..model.friction import scalar_friction
@@ -42,8 +42,8 @@ from ..model.servo import SCHED, STATE_NAMES, Servo
 from ..tp.transform import TPModel
 
 __all__ = ["CASES", "SimResult", "plant_function", "lf_controller",
-           "tp_controller", "blended_gains", "Reference", "simulate", "simulate_tracking",
-           "run_case", "REFERENCE_CASES", "case_reference", "rk4_substeps", "MAX_SUBSTEP",
+           "tp_controller", "gain_table", "constant_gains", "blended_gains", "Reference",
+           "simulate", "simulate_tracking", "run_case", "sampled_run", "REFERENCE_CASES", "case_reference", "rk4_substeps", "MAX_SUBSTEP",
            "MAX_RHS_EVALS"]
 
 CASES = ("lm-lf", "nm-lf", "nm-tp", "open-loop", "step", "ramp")
@@ -106,7 +106,9 @@ def plant_function(servo: Servo, linear_A: ArrayLike | None = None,
     """Plant right-hand side ``f(x0, x1, x2, u) -> (dx0, dx1, dx2)`` on floats.
 
     With ``linear_A``/``linear_B`` the linear plant ẋ = A x + B u, otherwise the nonlinear
-    servo with friction.
+    servo with friction. The function carries its
+    :class:`~tpgen.control.sampled.LoopPlant` as ``.loop_plant`` (the compiled loop's
+    plant).
     """
     if linear_A is not None:
         A = [[float(v) for v in row] for row in np.asarray(linear_A)]
@@ -116,6 +118,7 @@ def plant_function(servo: Servo, linear_A: ArrayLike | None = None,
             return (A[0][0] * a + A[0][1] * b + A[0][2] * c + B[0] * u,
                     A[1][0] * a + A[1][1] * b + A[1][2] * c + B[1] * u,
                     A[2][0] * a + A[2][1] * b + A[2][2] * c + B[2] * u)
+        f.loop_plant = LoopPlant(A=tuple(map(tuple, A)), B=tuple(B))
         return f
     m = servo.motor
     tau = scalar_friction(servo.friction)
@@ -124,41 +127,71 @@ def plant_function(servo: Servo, linear_A: ArrayLike | None = None,
 
     def f(theta, omega, current, u):
         return (omega, kj * current - ji * tau(omega), -kel * omega - ral * current + il * u)
+    f.loop_plant = LoopPlant(servo=servo)
     return f
 
 
 def lf_controller(K: ArrayLike, u_max: float) -> _Feedback:
-    """Linear feedback u = sat(−K x)."""
+    """Linear feedback u = sat(−K x) (its gains and bound as ``.loop``)."""
     k0, k1, k2 = (float(v) for v in np.asarray(K).ravel())
 
     def u(a, b, c):
         v = -(k0 * a + k1 * b + k2 * c)
         return u_max if v > u_max else (-u_max if v < -u_max else v)
+    u.loop = (GainTable("constant", (k0, k1, k2), (k0, k1, k2)), u_max)
     return u
 
 
-def blended_gains(model: TPModel, ctrl: TPController) -> Callable[[float], tuple[float, ...]]:
-    """K(ω) of a single-input servo controller as a closure on floats: the gains
-    blended at every grid point, linearly interpolated (exact: the weights are linear
-    between grid points), clamped outside the domain. NaN ω gives the first row (the
-    law then gives NaN through the state). One column per controller state (k, or
-    k + 1 with the integrator)."""
+def gain_table(model: TPModel, ctrl: TPController) -> GainTable:
+    """K(ω) of a single-input servo controller as a table: the gains blended at every
+    grid point and, per grid cell, the left point's row p and the increment q − p.
+
+    The weights are linear between grid points, so K(ω) = p + t (q − p) inside a cell
+    (t its fraction) is exact; outside the domain the end rows. One column per
+    controller state (k, or k + 1 with the integrator). :func:`blended_gains`
+    evaluates it in Python, :func:`tpgen.control.sampled.run_loop` in C.
+    """
     if model.n_params != len(SCHED):
         raise ValueError("the servo controller is scheduled by one parameter (ω)")
     g = model.grid[0]
     # the grid spacing as TPModel.weight computes it: g[1] - g[0] differs in the last
     # bits, which moves the position mid-grid by 2e-11 of a cell for the preset
     n = len(g)
-    a, h = float(g[0]), float((g[-1] - g[0]) / (n - 1))
     Kg = np.einsum("gi,imk->gmk", model.grid_weights[0], ctrl.gains)[:, 0, :]
     Kl = [tuple(float(v) for v in row) for row in Kg]
     # per cell (p, q − p): one multiply-add per gain (the form the reference rounds as)
-    cells = [(p, tuple(y - x for x, y in zip(p, q))) for p, q in zip(Kl, Kl[1:])]
-    first, last, top = Kl[0], Kl[-1], n - 1
-
-    if not model.uniform[0]:                      # non-uniform grid: cell by bisection
+    P = np.array(Kl[:-1]).reshape(-1, Kg.shape[1])
+    D = np.array([tuple(y - x for x, y in zip(p, q)) for p, q in zip(Kl, Kl[1:])]
+                 ).reshape(-1, Kg.shape[1])
+    if not model.uniform[0]:
         gl = [float(v) for v in g]
-        dg = [y - x for x, y in zip(gl, gl[1:])]
+        return GainTable("grid", Kl[0], Kl[-1], P, D, grid=np.array(gl),
+                         dg=np.array([y - x for x, y in zip(gl, gl[1:])]))
+    return GainTable("uniform", Kl[0], Kl[-1], P, D, a=float(g[0]),
+                     h=float((g[-1] - g[0]) / (n - 1)))
+
+
+def constant_gains(K: ArrayLike) -> Callable[[float], tuple[float, ...]]:
+    """The linear controller's K(ω) ≡ K (the LF cases' K¹) as a closure, with its
+    :class:`~tpgen.control.sampled.GainTable` as ``.table``."""
+    k = tuple(float(v) for v in np.asarray(K).ravel())
+
+    def K_of(om):
+        return k
+    K_of.table = GainTable("constant", k, k)
+    return K_of
+
+
+def blended_gains(model: TPModel, ctrl: TPController) -> Callable[[float], tuple[float, ...]]:
+    """K(ω) of a single-input servo controller (:func:`gain_table`) as a closure on
+    floats, linearly interpolated in the grid cell, clamped outside the domain. NaN ω
+    gives the first row (the law then gives NaN through the state). The closure
+    carries its table as ``.table`` (what the compiled loop evaluates)."""
+    tab = gain_table(model, ctrl)
+    cells = [(tuple(p), tuple(d)) for p, d in zip(tab.P.tolist(), tab.D.tolist())]
+    first, last, top = tab.first, tab.last, len(cells)
+    if tab.kind == "grid":                        # non-uniform grid: cell by bisection
+        gl, dg = tab.grid.tolist(), tab.dg.tolist()
         lo, hi = gl[0], gl[-1]
 
         def K(om):
@@ -168,8 +201,9 @@ def blended_gains(model: TPModel, ctrl: TPController) -> Callable[[float], tuple
                 p, d = cells[j]
                 return tuple(x + t * dx for x, dx in zip(p, d))
             return last if om >= hi else first
-        return K
-    if Kg.shape[1] == 3:                          # unrolled: called every sample
+    elif tab.ncol == 3:                           # unrolled: called every sample
+        a, h = tab.a, tab.h
+
         def K(om):
             pos = (om - a) / h
             if 0.0 < pos < top:
@@ -179,6 +213,8 @@ def blended_gains(model: TPModel, ctrl: TPController) -> Callable[[float], tuple
                 return p0 + t * d0, p1 + t * d1, p2 + t * d2
             return last if pos >= top else first
     else:
+        a, h = tab.a, tab.h
+
         def K(om):
             pos = (om - a) / h
             if 0.0 < pos < top:
@@ -187,6 +223,7 @@ def blended_gains(model: TPModel, ctrl: TPController) -> Callable[[float], tuple
                 p, d = cells[j]
                 return tuple(x + t * dx for x, dx in zip(p, d))
             return last if pos >= top else first
+    K.table = tab
     return K
 
 
@@ -216,7 +253,8 @@ def tp_controller(model: TPModel, ctrl: TPController) -> _Feedback:
     The weights are linear between grid points (clamped outside the domain), so K(ω) is
     too: the gains blended at every grid point are interpolated instead of the weights.
     ``tests/test_law.py`` compares it with the reference (inside and outside the domain
-    and on the grid points). A NaN ω gives NaN, as the reference does.
+    and on the grid points). A NaN ω gives NaN, as the reference does. Its gain table
+    and bound are ``.loop`` (the compiled loop's controller).
     """
     K = blended_gains(model, ctrl)
     u_max = ctrl.u_max
@@ -225,6 +263,7 @@ def tp_controller(model: TPModel, ctrl: TPController) -> _Feedback:
         K0, K1, K2 = K(om)
         v = -(K0 * th + K1 * om + K2 * cu)
         return u_max if v > u_max else (-u_max if v < -u_max else v)
+    u.loop = (K.table, u_max)
     return u
 
 
@@ -310,6 +349,46 @@ def _tracking_sampled(f, K, u_max, x0, reference, duration, integral, Ts, case,
                       anti_windup=True):
     steps = int(round(duration / Ts))
     n_sub = rk4_substeps(Ts)
+    run = None
+    if isinstance(reference, Reference):
+        kind = reference.kind if reference.kind in ("step", "ramp") else "zero"
+        run = _compiled(f, getattr(K, "table", None), u_max, x0, Ts, steps, n_sub,
+                        reference=(kind, float(reference.size), float(reference.rate)),
+                        tracking=True, integral=integral, anti_windup=anti_windup)
+    if run is None:
+        run = _tracking_loop(f, K, u_max, x0, reference, Ts, steps, n_sub, integral,
+                             anti_windup)
+    X, U, R, Z = run
+    return SimResult(case=case, t=np.arange(steps + 1) * Ts, x=X, u=U, sampled=True,
+                     sample_time=Ts, info=_rk4_info(Ts, n_sub),
+                     reference=R, integrator=Z if integral else None)
+
+
+def _rk4_info(Ts: float, n_sub: int) -> dict:
+    return {"integrator": f"RK4, {n_sub} substeps of {Ts / n_sub:.3g} s"}
+
+
+def _compiled(f, gains, u_max, x0, Ts, steps, n_sub, **law):
+    """The run in C (:func:`tpgen.control.sampled.run_loop`) when the plant, the
+    controller (or input) and the kernel allow it, else None (the Python loop runs)."""
+    plant = getattr(f, "loop_plant", None)
+    if plant is None or gains is None or not kernel_available():
+        return None
+    if isinstance(gains, GainTable) and (gains.ncol not in (3, 4)
+                                         or law.get("integral") and gains.ncol != 4):
+        return None
+    return run_loop(plant, gains, float(u_max), tuple(float(v) for v in x0), float(Ts),
+                    steps, n_sub, **law)
+
+
+def _tracking_loop(f, K, u_max, x0, reference, Ts, steps, n_sub, integral,
+                   anti_windup=True):
+    """The sampled tracking loop in Python: (X, U, R, Z) at every sample.
+
+    The reference of the compiled loop (:func:`tpgen.control.sampled.run_loop`,
+    which ``tests/test_sampled_kernel.py`` compares with it bit for bit); it also runs
+    any plant or K(ω) that this module did not make.
+    """
     h = Ts / n_sub
     X = np.empty((steps + 1, 3))
     U = np.empty(steps + 1)
@@ -329,9 +408,7 @@ def _tracking_sampled(f, K, u_max, x0, reference, duration, integral, Ts, case,
         if integral and (u == v or not anti_windup):   # no windup: frozen while saturated
             z += Ts * e
         a, b, c = rk4(f, a, b, c, u, h, n_sub)
-    return SimResult(case=case, t=np.arange(steps + 1) * Ts, x=X, u=U, sampled=True,
-                     sample_time=Ts, info={"integrator": f"RK4, {n_sub} substeps of {h:.3g} s"},
-                     reference=R, integrator=Z if integral else None)
+    return X, U, R, Z
 
 
 def rk4_substeps(Ts: float) -> int:
@@ -360,12 +437,7 @@ def simulate(f: _Plant, controller: _Feedback | None, x0: Sequence[float], durat
     """
     x0 = [float(v) for v in x0]
     if sampled:
-        if controller is None:                        # open loop: the input held per sample
-            samples = itertools.count()
-
-            def controller(a, b, c):
-                return input_fn(next(samples) * sample_time)
-        return _simulate_sampled(f, controller, x0, duration, sample_time, case)
+        return _simulate_sampled(f, controller, input_fn, x0, duration, sample_time, case)
 
     def uof(t, y):
         return input_fn(t) if controller is None else controller(y[0], y[1], y[2])
@@ -419,9 +491,31 @@ def _lsoda(rhs: Callable, y0: Sequence[float], duration: float, output_step: flo
     return sol
 
 
-def _simulate_sampled(f, controller, x0, duration, Ts, case):
+def _simulate_sampled(f, controller, input_fn, x0, duration, Ts, case):
     steps = int(round(duration / Ts))
     n_sub = rk4_substeps(Ts)
+    spec = getattr(controller if controller is not None else input_fn, "loop", None)
+    run = None if spec is None else _compiled(f, spec[0], spec[1], x0, Ts, steps, n_sub)
+    if run is None:
+        if controller is None:                        # open loop: the input held per sample
+            samples = itertools.count()
+
+            def controller(a, b, c):
+                return input_fn(next(samples) * Ts)
+        X, U = _regulation_loop(f, controller, x0, Ts, steps, n_sub)
+    else:
+        X, U = run[0], run[1]
+    return SimResult(case=case, t=np.arange(steps + 1) * Ts, x=X, u=U, sampled=True,
+                     sample_time=Ts, info=_rk4_info(Ts, n_sub))
+
+
+def _regulation_loop(f, controller, x0, Ts, steps, n_sub):
+    """The sampled loop under a state feedback in Python: (X, U) at every sample.
+
+    The reference of the compiled loop (:func:`tpgen.control.sampled.run_loop`,
+    which ``tests/test_sampled_kernel.py`` compares with it bit for bit); it also runs
+    any plant or controller that this module did not make.
+    """
     h = Ts / n_sub
     X = np.empty((steps + 1, 3))
     U = np.empty(steps + 1)
@@ -433,9 +527,7 @@ def _simulate_sampled(f, controller, x0, duration, Ts, case):
         a, b, c = rk4(f, a, b, c, u, h, n_sub)
     X[steps] = (a, b, c)
     U[steps] = controller(a, b, c)
-    t = np.arange(steps + 1) * Ts
-    return SimResult(case=case, t=t, x=X, u=U, sampled=True, sample_time=Ts,
-                     info={"integrator": f"RK4, {n_sub} substeps of {h:.3g} s"})
+    return X, U
 
 
 def rk4(f: _Plant, a: float, b: float, c: float, u: float, h: float,
@@ -474,6 +566,7 @@ def run_case(cfg: Config, model: TPModel, ctrl: TPController, case: str, *,
         def input_fn(t):
             v = off + amp * math.sin(2.0 * math.pi * fr * t)
             return max(-umax, min(umax, v))
+        input_fn.loop = (SineInput(float(off), float(amp), 2.0 * math.pi * fr), umax)
         return simulate(plant_function(cfg.servo), None, (0.0, 0.0, 0.0), T,
                         input_fn=input_fn, sampled=sampled, sample_time=Ts, case=case)
     if case == "lm-lf":
@@ -482,14 +575,41 @@ def run_case(cfg: Config, model: TPModel, ctrl: TPController, case: str, *,
         f = plant_function(cfg.servo)
     if ctrl.integral or case in REFERENCE_CASES:
         ref, x0 = case_reference(cfg, case)
-        if case in ("lm-lf", "nm-lf"):
-            k1 = tuple(float(v) for v in K1.ravel())
-
-            def K(om):                             # the linear controller: constant
-                return k1
-        else:
-            K = blended_gains(model, ctrl)
+        # the linear controller: constant
+        K = constant_gains(K1) if case in ("lm-lf", "nm-lf") else blended_gains(model, ctrl)
         return simulate_tracking(f, K, ctrl.u_max, x0, ref, T, integral=ctrl.integral,
                                  sampled=sampled, sample_time=Ts, case=case)
     u = tp_controller(model, ctrl) if case == "nm-tp" else lf_controller(K1, ctrl.u_max)
     return simulate(f, u, sim.x0, T, sampled=sampled, sample_time=Ts, case=case)
+
+
+def sampled_run(d: Designed, case: str, *, duration: float | None = None) -> SimResult:
+    """The sampled run of a published case on a designed servo, simulated once per
+    design: :func:`run_case` (``sampled=True``) the first time, the same result after.
+
+    The range derivation (:func:`tpgen.codegen.fixedpoint.plan_servo`) and the quality
+    checks (:func:`tpgen.control.quality.check_nm_cases`) of one ``tpgen design`` or
+    ``tpgen emit`` share these runs. The runs are kept on ``d`` for as long as its
+    ``cfg``, ``model`` and ``ctrl`` are the same objects; their arrays are read-only.
+
+    Parameters
+    ----------
+    d : Designed
+    case : str
+        One of :data:`CASES`.
+    duration : float, optional
+        Seconds (default ``simulation.duration``).
+    """
+    T = float(d.cfg.simulation.duration if duration is None else duration)
+    memo = getattr(d, "_sampled_runs", None)
+    if memo is None or memo[0] is not d.cfg or memo[1] is not d.model or memo[2] is not d.ctrl:
+        memo = (d.cfg, d.model, d.ctrl, {})
+        d._sampled_runs = memo
+    runs = memo[3]
+    if (case, T) not in runs:
+        res = run_case(d.cfg, d.model, d.ctrl, case, duration=T, sampled=True)
+        for a in (res.t, res.x, res.u, res.reference, res.integrator):
+            if a is not None:
+                a.flags.writeable = False
+        runs[(case, T)] = res
+    return runs[(case, T)]

@@ -21,7 +21,7 @@ import numpy as np
 from numpy.typing import ArrayLike
 
 __all__ = ["FRICTION_MODELS", "FrictionModel", "Friction", "magnitude_function",
-           "scalar_friction", "smooth_sign", "friction_torque",
+           "scalar_friction", "friction_c", "smooth_sign", "friction_torque",
            "equivalent_viscosity"]
 
 
@@ -42,7 +42,7 @@ class FrictionModel:
     ``exp`` and ``pow`` (the C library's, and in Python :mod:`math`'s or numpy's). The
     reference :func:`friction_torque`, the scalar :func:`scalar_law` of the Python
     plant and the C plant (``templates/plant.c.j2``, through
-    :func:`tpgen.codegen.plant.friction_c`) are all made from it, so they cannot
+    :func:`friction_c`) are all made from it, so they cannot
     disagree on a formula.
 
     Attributes
@@ -134,6 +134,39 @@ def magnitude_function(fr: "Friction", *, scalar: bool = False) -> Callable | No
     namespace = {**(_MATH if scalar else _NUMPY), **names, "__builtins__": {}}
     return eval(compile(f"lambda w: {spec.magnitude}", f"<friction {fr.model}>", "eval"),
                 namespace)
+
+
+def friction_c(model: str, prefix: str = "p->") -> list[str]:
+    """The C statements after the sign ``s`` of the plant's friction function: the
+    law of :data:`FRICTION_MODELS` written once, its parameters
+    read through ``prefix`` (``p->Fc``); a parameter or the sign the law does not use
+    is cast to void (MISRA C rule 2.7's intent, and no unused-variable warning).
+
+    Examples
+    --------
+    >>> friction_c("stribeck-lorentz")[-1]
+    'return ((p->Fc + ((p->Fs - p->Fc) / (1.0 + ((w / p->ws) * (w / p->ws))))) * s) + (p->Fv * w);'
+    >>> friction_c("viscous")
+    ['(void)s;', 'return p->Fv * w;']
+    """
+    spec = FRICTION_MODELS[model]
+    names = "|".join(spec.params)
+
+    def c(expr: str) -> str:
+        return re.sub(rf"\b({names})\b", lambda m: prefix + m.group(1), expr)
+
+    terms = []
+    if spec.magnitude is not None:
+        g = c(spec.magnitude)
+        terms.append(f"{g} * s" if g == prefix + spec.magnitude else f"({g}) * s")
+    if spec.viscous:
+        terms.append(f"{prefix}Fv * w")
+    body = terms[0] if len(terms) == 1 else " + ".join(f"({t})" for t in terms)
+    unused = [f"(void){prefix}{k};" for k in spec.params
+              if k != "Fv" and not re.search(rf"\b{k}\b", spec.magnitude or "")]
+    if spec.magnitude is None:
+        unused.append("(void)s;")
+    return unused + [f"return {body};"]
 
 
 # Below this |k w / 2| the series of tanh(x)/x is used: its first dropped term is
