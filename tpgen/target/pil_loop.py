@@ -1,20 +1,23 @@
-"""Verify stage: processor- and hardware-in-the-loop closed loops and the controller's cost
-on the target.
+"""Target stage: processor- and hardware-in-the-loop closed loops and the controller's
+cost on the target.
 
 :func:`run_pil` builds the firmware for an emitted dsp module, starts it in
 ``qemu-system-arm -M mps2-an386`` (:class:`tpgen.target.session.PilSession`) and closes the loop:
 the host integrates the nonlinear plant (the compiled plant when a C compiler is there,
 else Python RK4 — the same integrator), sends the quantised state every sample and
-applies the u the Cortex-M4 computed. Every u is compared with the bit-exact model.
-:func:`run_hil` runs the same loop (the same code) with a board that already runs the
-firmware, over a serial port (:class:`tpgen.target.links.SerialTransport`) instead of
-qemu's socket; both report the link's figures (retries, round trips, target cycles).
-The cases are those of ``tpgen sil``: ``nm-tp``, ``nm-lf`` regulate to 0, ``step`` and
-``ramp`` track the reference of :func:`tpgen.control.simulate.case_reference`, quantised
-per sample as SIL does. A module with integral action receives that reference in every
-STEP frame (``r = 0`` in the regulation cases, as the sweep does) and is checked against
-the bit-exact sequence model with its integrator carried (:func:`tpgen.codegen.bitexact.run`);
-a regulation module tracks with ``x[0] = θ − θ_ref``.
+applies the u the Cortex-M4 computed. :func:`run_hil` runs the same loop with a board
+that already runs the firmware, over a serial port
+(:class:`tpgen.target.links.SerialTransport`) instead of qemu's socket; both report the
+link's figures (retries, round trips, target cycles) in a :class:`PilReport` or
+:class:`HilReport`, which formats what ``tpgen pil`` and ``tpgen hil`` print.
+
+The loop is the verify stage's (:func:`tpgen.verify.loop.prepare_loop`), the one
+``tpgen sil`` runs: the same cases, reference words, quantiser, plant and judgement
+(every u against the bit-exact model — for a module with integral action the sequence
+model with its integrator carried, :func:`tpgen.codegen.bitexact.run` — and the
+verdict); here the target steps the controller. A module with integral action
+receives the reference in every STEP frame (``r = 0`` in the regulation cases, as the
+sweep does); a regulation module tracks with ``x[0] = θ − θ_ref``.
 
 :func:`target_cost` counts the Cortex-M4 instructions of one ``<name>_step``
 (:func:`tpgen.target.target_cost.count_step_instructions`) over a representative input set —
@@ -27,11 +30,10 @@ from __future__ import annotations
 
 import dataclasses
 import hashlib
-import itertools
+import json
 import os
 import sys
 import tempfile
-import time
 from typing import Callable
 from pathlib import Path
 
@@ -39,17 +41,11 @@ import numpy as np
 
 from ..codegen import bitexact
 from ..codegen.manifest import Module, ModuleError
-from ..codegen.plan import FixedPointPlan
-from ..control.design import Designed
-from ..control.simulate import (REFERENCE_CASES, case_reference, plant_function, rk4,
-                                rk4_substeps, run_case)
-from ..errors import BuildError, OutputError
+from ..control.simulate import REFERENCE_CASES, run_case
+from ..errors import OutputError
 from ..util import failpoint
-from ..verify.build import CACHE_KEY, LoadedModule, cache_errors
-from ..verify.compiled import CompiledPlant, plant_module_dir
-from ..verify.loop import LoopRun, closed_loop
-from ..verify.sil import float_control_batch, sil_module
-from ..verify.verdict import judge_module_run
+from ..verify.build import CACHE_KEY, cache_errors
+from ..verify.loop import ClosedLoop, LoopRun, prepare_loop, verdict_lines
 from .firmware import (MODEL_HASH_BYTES, FirmwareImage, build_firmware,
                        check_firmware_module, check_timing, module_references)
 from .boards import DEFAULT_BOARD, Board, board_names, load_board
@@ -61,7 +57,8 @@ from .target_cost import count_step_instructions
 
 __all__ = ["PIL_CASES", "representative_inputs", "target_cost", "recorded_cost",
            "record_cost", "record_run", "run_record", "RUN_RECORD_KEYS", "source_sha256",
-           "firmware_for", "timed_cost", "run_pil", "run_hil", "module_identity"]
+           "firmware_for", "timed_cost", "run_pil", "run_hil", "module_identity", "PilReport",
+           "HilReport"]
 
 PIL_CASES = ("nm-tp", "nm-lf") + REFERENCE_CASES
 #: The cases whose sampled trajectories feed the cost count of a module with integral
@@ -202,7 +199,7 @@ def recorded_cost(module_dir: str | os.PathLike) -> dict | None:
 def _recorded_cost(m: Module) -> dict | None:
     """The recorded cost, only if its ``source_sha256`` is the SHA-256 of the ``.c``
     (read now, and equal to the manifest's, which :meth:`Module.from_dir` verified)."""
-    c = m.raw.get("cortex_m4")
+    c = m.annotation("cortex_m4")
     if (isinstance(c, dict) and isinstance(c.get("instructions_per_step"), dict)
             and c.get("source_sha256") == source_sha256(m)):
         return {k: v for k, v in c.items() if k not in ("flash_bytes", "ram_bytes")}
@@ -230,7 +227,7 @@ def _annotate(module_dir: str | os.PathLike, key: str, what: str, point: str,
             _warn(f"{what} was not recorded in {where}: it was measured for another "
                   f"version of {m.c_file.name} (emitted again meanwhile)")
             return entry
-        if m.raw.get(key) == entry:                  # recorded by a concurrent run
+        if m.annotation(key) == entry:                  # recorded by a concurrent run
             return entry
         try:
             failpoint(point)
@@ -303,7 +300,7 @@ def record_run(module_dir: str | os.PathLike, kind: str, report: dict,
     rec = run_record(report, sample_time_s)
 
     def entry_for(m: Module) -> dict:
-        old = m.raw.get(kind)
+        old = m.annotation(kind)
         kept = {c: r for c, r in old.items() if isinstance(r, dict)
                 and r.get("source_sha256") == measured} if isinstance(old, dict) else {}
         new = {report["case"]: dict(rec, source_sha256=measured)}
@@ -321,7 +318,7 @@ def timed_cost(module_dir: str | os.PathLike, board: Board | None = None) -> dic
     without a fixed-point plan (hand-written: not countable against the bit-exact
     model), checked without a count (reload and loop overhead)."""
     m = Module.from_dir(module_dir, target="dsp")
-    if "plan" not in m.raw:
+    if not m.has_plan:
         check_firmware_module(m, board=board)
         return None
     return _timed_cost(m, board)
@@ -370,7 +367,7 @@ def module_identity(m: Module, board: Board | str | None = None) -> ModuleIdenti
     checked on it), the plan (NX, NR, sample period, the frac bits of x, r and u) and,
     when given, the board."""
     refs = module_references(m)
-    sha = m.raw.get("model_sha256")
+    sha = m.model_sha256
     nhex = 2 * MODEL_HASH_BYTES
     return ModuleIdentity(
         name=m.name, nx=m.nx, nr=len(refs),
@@ -379,113 +376,6 @@ def module_identity(m: Module, board: Board | str | None = None) -> ModuleIdenti
         x_frac=tuple(s.frac_bits for s in m.inputs), r_frac=tuple(s.frac_bits for s in refs),
         u_frac=m.output.frac_bits,
         board=board.name if isinstance(board, Board) else board)
-
-
-@dataclasses.dataclass
-class _Loop:
-    """One case's closed loop around a module, as ``tpgen sil`` runs it, for a controller
-    on a target: what it sends (the quantised state and reference words), and the check
-    of every u against the bit-exact model afterwards."""
-
-    module: LoadedModule          # the loaded module (sil_module)
-    d: Designed                   # its design
-    case: str
-    steps: int
-    nr: int
-    ref: Callable[[float], float]  # theta_ref(t)
-    x0: tuple
-    RW: np.ndarray                # the reference words of every sample
-    quantize: Callable
-
-    @property
-    def plan(self) -> FixedPointPlan:
-        return self.module.module.plan
-
-    def run(self, session: TargetSession, advance: Callable, faults: dict,
-            progress: Callable[[int, int], None] | None) -> tuple[LoopRun, float]:
-        """The loop with ``session.step`` as the controller; (LoopRun, wall seconds)."""
-        sample = itertools.count()
-        nr, RW = self.nr, self.RW
-
-        def step(w):
-            k = next(sample)
-            return session.step(w, (int(RW[k]),) if nr else (), fault=faults.get(k))
-        fu = 2.0 ** -self.plan.output.frac_bits
-        t0 = time.perf_counter()
-        run = closed_loop(step, advance, self.quantize, self.x0, self.steps, fu,
-                          progress=progress, progress_every=500)
-        return run, time.perf_counter() - t0
-
-    def report(self, run: LoopRun, wall: float) -> dict:
-        """Mismatches against the bit-exact model, the verdict, the final state."""
-        plan, cfg, ref = self.plan, self.d.cfg, self.ref
-        Ts = cfg.control.sample_time
-        fu = 2.0 ** -plan.output.frac_bits
-        X, XW, UW = run.x, run.x_words, run.u_words
-        n = run.samples                       # < steps: stopped at a non-finite state
-        steps, nr = self.steps, self.nr
-        x = tuple(X[n])
-        t = np.arange(steps + 1) * Ts
-        R = np.array([ref(v) for v in t[:n + 1]])
-        e = X[:n + 1, 0] - R
-        law_in = np.column_stack([e[:n], X[:n, 1:]])
-        zq = 2.0 ** -plan.inputs[-1].frac_bits
-        zv = None
-        if nr:
-            ref_u, Z = bitexact.run(plan, XW, self.RW[:n])
-            law_in = np.column_stack([law_in, Z * zq])
-            # z before each sample (the sequence model's: the target's when no mismatch)
-            zv = np.append(Z * zq, np.nan)
-        else:
-            ref_u = bitexact.step(plan, XW)
-        du = np.abs(ref_u - UW)
-        uf = float_control_batch(self.d.model, self.d.ctrl, law_in)
-        tracking = self.case in REFERENCE_CASES
-        verdict = judge_module_run(
-            self.module.module, self.case, X[:n + 1], UW * fu, cfg.control.u_max,
-            reference=R if tracking else None, z=zv,
-            scale=max(abs(ref(steps * Ts)), abs(self.x0[0]), 1e-3) if tracking else None)
-        mism = int(np.sum(du != 0))
-        out = {"case": self.case, "module": self.module.name, "steps": steps,
-               "mismatches": mism, "max_abs_du_lsb": int(du.max(initial=0)),
-               "max_abs_du_float_v": float(np.max(np.abs(UW * fu - uf), initial=0.0)),
-               "steps_per_second": steps / wall if wall > 0 else None, "wall_s": wall,
-               "final_state": dict(zip(("theta", "omega", "current"), map(float, x))),
-               "converged": verdict.passed,
-               "convergence": None if verdict.passed else verdict.detail,
-               "verdict": verdict.verdict, "loop": verdict.summary(),
-               "pass": mism == 0 and verdict.passed}
-        if nr or self.case in REFERENCE_CASES:          # beside the final state, as sil
-            out.update({"reference": self.case, "final_theta_ref": float(ref(steps * Ts)),
-                        "final_abs_error": float(abs(e[-1]))})
-        if nr:
-            out["final_integrator"] = (float(Z[n - 1] * 2.0 ** -plan.inputs[-1].frac_bits)
-                                       if n else 0.0)
-        return out
-
-
-def _prepare_loop(module_dir: str | os.PathLike, case: str, duration: float) -> _Loop:
-    if case not in PIL_CASES:
-        raise ValueError(f"case: unknown PIL case {case!r}")
-    module, d = sil_module(module_dir, case)
-    plan = module.module.plan
-    cfg = d.cfg
-    Ts = cfg.control.sample_time
-    steps = int(round(duration / Ts))
-    ref, x0 = case_reference(cfg, case)
-    nr = len(module_references(module.module))     # the module's: the HELLO must agree
-    tracking = nr > 0 or case in REFERENCE_CASES
-    RW = bitexact.to_words([ref(k * Ts) for k in range(steps)],
-                           plan.inputs[plan.integral.error_of if nr else 0].frac_bits)
-    q = bitexact.scalar_quantizer(plan)
-    quantize = q
-    if tracking and not nr:                      # a regulation module: x[0] = θ − θ_ref
-        count = itertools.count()
-
-        def quantize(x):
-            return q((x[0] - ref(next(count) * Ts), x[1], x[2]))
-    return _Loop(module=module, d=d, case=case, steps=steps, nr=nr, ref=ref, x0=x0, RW=RW,
-                 quantize=quantize)
 
 
 def _link_report(session, sample_time_s: float) -> dict:
@@ -508,11 +398,60 @@ def _link_report(session, sample_time_s: float) -> dict:
     return out
 
 
+def _target_run(loop: ClosedLoop, session: TargetSession, advance: Callable,
+                fault_at: dict | None,
+                progress: Callable[[int, int], None] | None) -> LoopRun:
+    """The loop with the target stepping the controller: ``session.step`` with the
+    state words and, with integral action, the reference word; ``fault_at`` corrupts or
+    drops the frames of some samples (tests)."""
+    faults = fault_at or {}
+    return loop.run(lambda k, w, r: session.step(w, r, fault=faults.get(k)), advance,
+                    progress=progress, progress_every=500)
+
+
+def _loop_report(loop: ClosedLoop, run: LoopRun) -> dict:
+    """A PIL or HIL run's loop figures (:meth:`ClosedLoop.judge`): mismatches against
+    the bit-exact model, |u − u_float|, the verdict, the final state, the rate and, for
+    a tracking case or a module with integral action, the reference's figures."""
+    check = loop.judge(run)
+    v, steps, wall = check.verdict, loop.steps, run.wall_s
+    out = {"case": loop.case, "module": loop.module.name, "steps": steps,
+           "mismatches": check.mismatches, "max_abs_du_lsb": check.max_du_exact_lsb,
+           "max_abs_du_float_v": check.max_du_float_v,
+           "steps_per_second": steps / wall if wall > 0 else None, "wall_s": wall,
+           "final_state": dict(zip(("theta", "omega", "current"),
+                                   map(float, run.x[run.samples]))),
+           "converged": v.passed, "convergence": None if v.passed else v.detail,
+           "verdict": v.verdict, "loop": v.summary(),
+           "pass": check.mismatches == 0 and v.passed}
+    out.update(check.info)                          # beside the final state, as sil
+    return out
+
+
+def _pil_firmware(loop: ClosedLoop, module_dir: str | os.PathLike,
+                  build_dir: str | os.PathLike | None, board: Board | None,
+                  private: Path) -> tuple[dict, FirmwareImage]:
+    """The step's cost (checked against the sample time before the build) and the
+    firmware image, built beside the module (as ``tpgen firmware``: not for the
+    linear variant of nm-lf) or in ``build_dir``, with a private copy of the ELF
+    (``private``) taken under the build folder's lock; the cost is recorded."""
+    module = loop.module
+    key = "build_dir"
+    if build_dir is None and loop.case != "nm-lf":   # beside the module, as tpgen firmware
+        build_dir = default_build_dir(module_dir, module.name, board)
+        key = "firmware build folder"
+    cost = _timed_cost(module.module, board)         # refuses before the build
+    image = firmware_for(module.manifest_dir, build_dir, key=key, elf_copy=private,
+                         board=board)
+    record_cost(module.manifest_dir, cost, image)
+    return cost, image
+
+
 def run_pil(module_dir: str | os.PathLike, *, case: str = "nm-tp", duration: float = 0.5,
             build_dir: str | os.PathLike | None = None, timeout: float = 2.0,
             plant: str = "auto", fault_at: dict | None = None,
             progress: Callable[[int, int], None] | None = None,
-            board: Board | None = None, retries: int = 3, record: bool = True) -> dict:
+            board: Board | None = None, retries: int = 3, record: bool = True) -> PilReport:
     """Closed loop with the controller running on the emulated Cortex-M4 of ``board``
     (default the MPS2-AN386; the board's qemu machine runs the image).
 
@@ -524,9 +463,11 @@ def run_pil(module_dir: str | os.PathLike, *, case: str = "nm-tp", duration: flo
         ``step`` and ``ramp`` track the reference of
         :func:`tpgen.control.simulate.case_reference` from rest; the others regulate to
         0 from ``simulation.x0``.
+    plant : {"auto", "compiled", "python"}
+        :meth:`tpgen.verify.loop.ClosedLoop.plant_stepper`.
     fault_at : dict, optional
         ``{step_index: fault}`` frames to corrupt or drop (tests); see
-        :data:`tpgen.target.protocol.FAULTS`.
+        :data:`tpgen.target.codec.FAULTS`.
     retries : int
         Resends allowed per frame after a lost, late or damaged frame or reply.
     record : bool
@@ -535,58 +476,51 @@ def run_pil(module_dir: str | os.PathLike, *, case: str = "nm-tp", duration: flo
 
     Returns
     -------
-    dict
+    PilReport
         ``steps, mismatches, max_abs_du_lsb`` (against the bit-exact model: for a module
         with integral action the sequence model, its integrator carried from z = 0),
         ``max_abs_du_float_v``, ``instructions_per_step``, ``flash_bytes``,
         ``ram_bytes``, ``elf``, ``hex``, ``bin``, ``steps_per_second``, ``final_state``,
-        ``verdict`` and ``loop`` (:func:`tpgen.verify.verdict.judge`, as ``tpgen sil``:
-        the verdict string and its figures), ``converged`` (the verdict passes) and
-        ``convergence`` (None, or the verdict ``LIMIT CYCLE (…)``, …) and ``pass``
-        (no mismatch and converged); the link's figures (``retries``, ``faults``,
-        ``latency_s``, ``target_cycles``, ``target``, ``target_bye``). A tracking case
-        or a module with integral action adds, as ``tpgen sil`` does, ``reference``
-        (the case), ``final_theta_ref``, ``final_abs_error`` and, with integral action,
-        ``final_integrator`` [rad s].
+        ``verdict`` and ``loop`` (:func:`tpgen.verify.verdict.judge`, as ``tpgen sil``),
+        ``converged``, ``convergence`` and ``pass`` (no mismatch and converged); the
+        link's figures (``retries``, ``faults``, ``latency_s``, ``target_cycles``,
+        ``target``, ``target_bye``); for a tracking case or a module with integral
+        action ``reference``, ``final_theta_ref``, ``final_abs_error`` and, with
+        integral action, ``final_integrator`` [rad s].
 
     Notes
     -----
-    Each sample k sends the state words and, with integral action, the reference word
+    The loop is :class:`tpgen.verify.loop.ClosedLoop`'s, as SIL runs it: each sample k
+    sends the state words and, with integral action, the reference word
     r_k = sat32(⌊θ_ref(k Ts) · 2^f_θ + ½⌋) (θ's format); a regulation module tracks by
     x_0 = θ − θ_ref(k Ts) instead.
     """
     measured = source_sha256(Module.from_dir(module_dir, target="dsp"))
-    loop = _prepare_loop(module_dir, case, duration)
-    module = loop.module
-    mdir = module.manifest_dir
-    key = "build_dir"
-    if build_dir is None and case != "nm-lf":      # beside the module, as tpgen firmware
-        build_dir = default_build_dir(module_dir, module.name, board)
-        key = "firmware build folder"
-    b = board or load_board(DEFAULT_BOARD)
+    if case not in PIL_CASES:
+        raise ValueError(f"case: unknown PIL case {case!r}")
+    loop = prepare_loop(module_dir, case, duration)
+    m = loop.module.module
+    nr = len(module_references(m))          # the module's: the HELLO must agree
     with tempfile.TemporaryDirectory(prefix="tpgen-pil-") as tmp:
-        # the session runs a private copy, taken under the build folder's lock: a
-        # concurrent build into that folder cannot change the image under qemu
-        private = Path(tmp) / f"{module.name}_fw.elf"
-        cost = _timed_cost(module.module, board)    # refuses before the build
-        image = firmware_for(mdir, build_dir, key=key, elf_copy=private, board=board)
-        record_cost(mdir, cost, image)
-        advance = _plant_stepper(loop.d.cfg, plant)
-        with PilSession(dataclasses.replace(image, elf=private, nr=loop.nr),
-                        expect=module_identity(module.module, b), timeout=timeout,
-                        retries=retries) as s:
-            run, wall = loop.run(s, advance, fault_at or {}, progress)
+        # the session runs a private copy: a concurrent build into the build folder
+        # cannot change the image under qemu
+        private = Path(tmp) / f"{m.name}_fw.elf"
+        cost, image = _pil_firmware(loop, module_dir, build_dir, board, private)
+        advance, plant_name = loop.plant_stepper(plant)
+        with PilSession(dataclasses.replace(image, elf=private, nr=nr),
+                        expect=module_identity(m, board or load_board(DEFAULT_BOARD)),
+                        timeout=timeout, retries=retries) as s:
+            run = _target_run(loop, s, advance, fault_at, progress)
             sps = s.steps_per_second
-    out = loop.report(run, wall)
+    out = PilReport(_loop_report(loop, run))
     out.update({"board": image.board, "qemu_machine": s.transport.machine,
                 "instructions_per_step": cost["instructions_per_step"],
                 "flash_bytes": image.flash_bytes, "ram_bytes": image.ram_bytes,
                 "elf": str(image.elf), "hex": str(image.hex), "bin": str(image.bin),
-                "target_steps_per_second": sps,
-                "plant": "compiled" if getattr(advance, "compiled", False) else "python-rk4"})
-    out.update(_link_report(s, loop.d.cfg.control.sample_time))
+                "target_steps_per_second": sps, "plant": plant_name})
+    out.update(_link_report(s, loop.sample_time))
     if record:
-        record_run(module_dir, "pil", out, loop.d.cfg.control.sample_time, measured)
+        record_run(module_dir, "pil", out, loop.sample_time, measured)
     return out
 
 
@@ -595,7 +529,7 @@ def run_hil(module_dir: str | os.PathLike, *, port: str, baud: int = DEFAULT_BAU
             timeout: float = 0.5, startup_timeout: float = 5.0, retries: int = 3,
             plant: str = "auto", fault_at: dict | None = None,
             progress: Callable[[int, int], None] | None = None,
-            record: bool = True) -> dict:
+            record: bool = True) -> HilReport:
     """Hardware-in-the-loop: the closed loop of :func:`run_pil` with the controller on
     a board that already runs the module's PIL firmware, over a serial port.
 
@@ -625,7 +559,7 @@ def run_hil(module_dir: str | os.PathLike, *, port: str, baud: int = DEFAULT_BAU
 
     Returns
     -------
-    dict
+    HilReport
         :func:`run_pil`'s loop and link figures (no build, so no image), and
         ``port``, ``baud``, ``wire_rate_hz`` (the lock-step exchanges per second the
         UART's bit rate allows: 10 bits per byte of a STEP frame and its reply),
@@ -641,23 +575,24 @@ def run_hil(module_dir: str | os.PathLike, *, port: str, baud: int = DEFAULT_BAU
         on the board, or more faults in a row than ``retries`` (one line).
     """
     measured = source_sha256(Module.from_dir(module_dir, target="dsp"))
-    loop = _prepare_loop(module_dir, case, duration)
+    if case not in PIL_CASES:
+        raise ValueError(f"case: unknown PIL case {case!r}")
+    loop = prepare_loop(module_dir, case, duration)
     m = loop.module.module
-    advance = _plant_stepper(loop.d.cfg, plant)
-    transport = SerialTransport(port, baud)
-    with TargetSession(transport, expect=module_identity(m, board), timeout=timeout,
-                       startup_timeout=startup_timeout, retries=retries) as s:
-        run, wall = loop.run(s, advance, fault_at or {}, progress)
-    out = loop.report(run, wall)
-    Ts = loop.d.cfg.control.sample_time
+    advance, plant_name = loop.plant_stepper(plant)
+    with TargetSession(SerialTransport(port, baud), expect=module_identity(m, board),
+                       timeout=timeout, startup_timeout=startup_timeout,
+                       retries=retries) as s:
+        run = _target_run(loop, s, advance, fault_at, progress)
+    out = HilReport(_loop_report(loop, run))
+    Ts = loop.sample_time
     link = _link_report(s, Ts)
-    frame_bytes = 6 + 4 * (m.nx + loop.nr)
+    frame_bytes = 6 + 4 * (m.nx + len(module_references(m)))
     reply_bytes = 6 + (8 if s.info.cycle_counter else 4)
     wire = baud / (10.0 * (frame_bytes + reply_bytes))
     rate = min(wire, link["link_rate_hz"]) if link["link_rate_hz"] else None
     cost = _recorded_cost(m)
-    out.update({"port": port, "baud": baud, "board": s.info.board,
-                "plant": "compiled" if getattr(advance, "compiled", False) else "python-rk4",
+    out.update({"port": port, "baud": baud, "board": s.info.board, "plant": plant_name,
                 "instructions_per_step": cost["instructions_per_step"] if cost else None})
     out.update(link)
     out.update({"wire_rate_hz": wire, "link_rate_hz": rate,
@@ -667,19 +602,86 @@ def run_hil(module_dir: str | os.PathLike, *, port: str, baud: int = DEFAULT_BAU
     return out
 
 
-def _plant_stepper(cfg, plant: str):
-    if plant in ("auto", "compiled"):
-        try:
-            adv = CompiledPlant.load(plant_module_dir(cfg)).stepper()
-            adv.compiled = True
-            return adv
-        except BuildError:                     # no C compiler: fall back unless forced
-            if plant == "compiled":
-                raise
-    f = plant_function(cfg.servo)
-    n = rk4_substeps(cfg.control.sample_time)
-    h = cfg.control.sample_time / n
+def _us(seconds: float) -> str:
+    return f"{seconds * 1e6:.0f} us" if seconds < 1e-3 else f"{seconds * 1e3:.3g} ms"
 
-    def advance(x, u):
-        return rk4(f, x[0], x[1], x[2], u, h, n)
-    return advance
+
+def _hz(rate: float) -> str:
+    return f"{rate / 1e3:.3g} kHz" if rate >= 1e3 else f"{rate:.3g} Hz"
+
+
+def _link_line(r: dict) -> str:
+    """``link: 2 retries (timeout 1, corrupt reply 1); round trip median ...`` of a
+    PIL or HIL report."""
+    faults = ", ".join(f"{k} {v}" for k, v in sorted(r["faults"].items()))
+    lat = r["latency_s"]
+    trip = (f"; round trip median {_us(lat['median'])}, 99 % {_us(lat['p99'])}, max "
+            f"{_us(lat['max'])}" if lat else "")
+    return f"  link: {r['retries']} retries" + (f" ({faults})" if faults else "") + trip
+
+
+def _loop_end_lines(r: dict) -> list[str]:
+    """The final state, the reference and the verdict of a PIL or HIL report."""
+    return [f"  final theta {r['final_state']['theta']:.6g} rad", *verdict_lines(r)]
+
+
+class PilReport(dict):
+    """The report of a PIL run (:func:`run_pil`): a dict of its figures (JSON-ready,
+    the keys of :func:`run_pil`'s Returns), with the text ``tpgen pil`` prints."""
+
+    #: The keys ``tpgen pil --json`` prints first.
+    FIRST_KEYS = ("steps", "mismatches", "max_abs_du_lsb", "instructions_per_step",
+                  "flash_bytes", "ram_bytes", "elf", "hex", "bin")
+
+    def to_json(self) -> str:
+        """The report as indented JSON, :attr:`FIRST_KEYS` first."""
+        keys = self.FIRST_KEYS
+        return json.dumps({k: self[k] for k in keys}
+                          | {k: v for k, v in self.items() if k not in keys}, indent=2)
+
+    def format(self) -> str:
+        """The run, the mismatches, the step's cost and image size, the link, the final
+        state and the verdict."""
+        ips = self["instructions_per_step"]
+        return "\n".join([
+            f"PIL {self['case']} ({self['module']}) on {self['board']} (qemu "
+            f"{self['qemu_machine']}): {self['steps']} steps, "
+            f"{self['steps_per_second']:.0f} steps/s",
+            f"  mismatches vs bit-exact model: {self['mismatches']} (max |du| "
+            f"{self['max_abs_du_lsb']} LSB)",
+            f"  step: {ips['min']}/{ips['mean']:.1f}/{ips['max']} instructions; flash "
+            f"{self['flash_bytes']} B, RAM {self['ram_bytes']} B",
+            _link_line(self), *_loop_end_lines(self)])
+
+
+class HilReport(dict):
+    """The report of a HIL run (:func:`run_hil`): a dict of its figures (JSON-ready,
+    the keys of :func:`run_hil`'s Returns), with the text ``tpgen hil`` prints."""
+
+    def to_json(self) -> str:
+        """The report as indented JSON."""
+        return json.dumps(self, indent=2)
+
+    def format(self) -> str:
+        """The run, what the target says it runs, the mismatches, the target's cycles
+        per step, the link and the rate it sustains, the final state and the verdict."""
+        t, cyc = self["target"], self["target_cycles"]
+        out = [f"HIL {self['case']} ({self['module']}) on {self['board']} over "
+               f"{self['port']} ({self['baud']} baud): {self['steps']} steps, "
+               f"{self['steps_per_second']:.0f} steps/s",
+               f"  target: {t['module']} (model {t['model_sha256_prefix']}) on "
+               f"{t['board']}, clock {t['clock']}, " + (
+                   "cycle counter running" if self["cycle_counter"] else "no cycle counter"),
+               f"  mismatches vs bit-exact model: {self['mismatches']} (max |du| "
+               f"{self['max_abs_du_lsb']} LSB)"]
+        if cyc:
+            out.append(f"  step on the target: {cyc['min']}/{cyc['mean']:.1f}/{cyc['max']} "
+                       "cycles (min/mean/max, DWT, the call included)")
+        out.append(_link_line(self))
+        if self["link_rate_hz"]:
+            out.append(f"  the link sustains {_hz(self['link_rate_hz'])} (1 / 99 % round "
+                       f"trip, at most {_hz(self['wire_rate_hz'])} at {self['baud']} baud); "
+                       f"the controller runs at {_hz(self['controller_rate_hz'])}: "
+                       + ("real time" if self["real_time"]
+                          else "not real time (host-clocked run)"))
+        return "\n".join(out + _loop_end_lines(self))

@@ -1,8 +1,10 @@
 """Verify stage: software-in-the-loop — the generated C controller in closed loop.
 
-The nonlinear plant is integrated between samples (RK4 substeps, as
-:func:`tpgen.control.simulate.simulate` does for the sampled reference; or a compiled plant),
-the compiled C controller steps at Ts on the quantised state, and beside it
+The loop is :func:`tpgen.verify.loop.prepare_loop`'s, as PIL and HIL run it, with the
+compiled C controller stepping in this process through cffi at Ts on the quantised
+state. The nonlinear plant is integrated between samples (the compiled plant, or RK4
+substeps in Python as :func:`tpgen.control.simulate.simulate` does for the sampled
+reference), and beside it
 
 * the float sampled controller runs its own closed loop from the same x0 (Δθ);
 * the float controller is evaluated on the C loop's states (Δu, within ``du_bound``);
@@ -13,12 +15,12 @@ the compiled C controller steps at Ts on the quantised state, and beside it
 
 Cases: ``nm-tp`` runs the emitted TP module; ``nm-lf`` and ``lm-lf`` run its linear
 variant (vertex 1, gain K¹; emitted from the same manifest into the build cache) on the
-nonlinear and the linear plant.
+nonlinear and the linear plant; ``step`` and ``ramp`` track a reference. :func:`run_sweep`
+closes the loop on perturbed plants.
 """
 
 from __future__ import annotations
 
-import hashlib
 import json
 import os
 import time
@@ -26,24 +28,19 @@ from dataclasses import dataclass, field
 from typing import Callable
 
 import numpy as np
-from numpy.typing import ArrayLike
 
-from ..codegen import bitexact
-from .build import LoadedModule, cache_dir, cached_module, load_module
-from ..control.design import Designed, TPController, control_law_batch, linear_variant
 from ..codegen.emit import emit_servo
-from ..codegen.fixedpoint import make_plan
 from ..codegen.manifest import Module
-from ..errors import InputError
-from ..model.servo import SCHED
-from ..control.simulate import (REFERENCE_CASES, case_reference, plant_function, rk4,
-                                rk4_substeps, run_case)
-from .compiled import CompiledLoop, CompiledPlant, plant_module_dir
-from .loop import closed_loop
-from .sweep import FRICTION_RANGE, INERTIA_RANGE, Execution, SweepSpec, execute, manifest_sha
-from .verdict import Verdict, judge_module_run
 from ..codegen.plant import plant_params
-from ..tp.transform import TPModel
+from ..control.simulate import run_case
+from ..errors import InputError
+from .build import cache_dir, cached_module
+from .compiled import CompiledLoop, plant_module_dir
+from .loop import (LOOP_CASES, ClosedLoop, LoopCheck, LoopRun, float_control_batch,
+                   prepare_loop, verdict_lines)
+from .loop import case_module as sil_module
+from .sweep import FRICTION_RANGE, INERTIA_RANGE, Execution, SweepSpec, execute, manifest_sha
+from .verdict import Verdict
 
 __all__ = ["SilResult", "SweepResult", "SIL_CASES", "run_sil", "run_sweep", "sweep_spec",
            "sil_module",
@@ -51,7 +48,7 @@ __all__ = ["SilResult", "SweepResult", "SIL_CASES", "run_sil", "run_sweep", "swe
            "THETA_TOL_REL"]
 
 THETA_TOL_REL = 1e-3   # default pass limit of |θ_C − θ_float|, relative to |θ0|
-SIL_CASES = ("nm-tp", "nm-lf", "lm-lf") + REFERENCE_CASES
+SIL_CASES = LOOP_CASES
 
 
 @dataclass
@@ -103,59 +100,25 @@ class SilResult:
                 "verdict": self.verdict.verdict, "loop": self.verdict.summary(),
                 "pass": self.passed, **self.info}
 
+    def to_json(self) -> str:
+        """:meth:`summary` as indented JSON (``tpgen sil --json``)."""
+        return json.dumps(self.summary(), indent=2)
 
-def float_control_batch(model: TPModel, ctrl: TPController, X: ArrayLike) -> np.ndarray:
-    """The servo's float TP controller at many states.
-
-    Parameters
-    ----------
-    model : TPModel
-        The servo's TP model (scheduled as :data:`tpgen.model.servo.SCHED`).
-    ctrl : TPController
-        Single-input gains.
-    X : array_like, shape (M, 3)
-        States (θ, ω, i).
-
-    Returns
-    -------
-    u : ndarray, shape (M,)
-
-    Notes
-    -----
-    .. math:: u = \\operatorname{sat}_{\\pm u_{max}}\\big(-K(p)\\, x\\big),
-              \\quad p_n = x_{\\mathrm{SCHED}[n]}
-
-    :func:`tpgen.control.design.control_law_batch` with the parameters taken from the states.
-    """
-    X = np.asarray(X, dtype=float)
-    return control_law_batch(model, ctrl, X[:, list(SCHED)], X)[:, 0]
-
-
-def sil_module(module_dir: str | os.PathLike[str],
-               case: str) -> tuple[LoadedModule, Designed]:
-    """The loaded C module and the designed controller it implements for ``case``.
-
-    The linear variant (nm-lf, lm-lf) is emitted into the build cache on first use and
-    again when the cached copy is damaged (:func:`tpgen.verify.build.cached_module`)."""
-    m = Module.from_dir(module_dir, target=("dsp", "host"))
-    d = m.designed()
-    if case in ("nm-tp",) + REFERENCE_CASES:
-        return load_module(m), d
-    lf = linear_variant(d)
-    target = m.target or "dsp"
-    # keyed by what the variant derives from (not the whole manifest, which
-    # `tpgen firmware` annotates)
-    key = hashlib.sha256(json.dumps([m.files, m.raw["model_sha256"], m.raw["plan"]],
-                                    sort_keys=True).encode()).hexdigest()[:16]
-    out = cache_dir() / "variants" / f"{lf.cfg.name}-{key}"
-    sha = lf.cfg.sha256()
-
-    def emit(folder):                    # the formats of the module under test
-        plan = make_plan(lf.cfg, lf.model, lf.ctrl, m.declared_ranges())
-        emit_servo(lf, target, folder, force=True, plan=plan)
-    variant = cached_module(out, target, emit,
-                            accept=lambda v: v.raw.get("model_sha256") == sha)
-    return load_module(variant), lf
+    def format(self) -> str:
+        """The report ``tpgen sil`` prints: the run, the checks against the bit-exact
+        model and the float controller, the final θ and the verdict
+        (:func:`tpgen.verify.loop.verdict_lines`)."""
+        s = self.summary()
+        return "\n".join([
+            f"SIL {s['case']} ({s['module']}): {s['steps']} steps, {s['t_end']:g} s plant "
+            f"time, loop {s['loop_wall_s']:.3f} s wall",
+            f"  C vs bit-exact model:  {s['mismatches']} mismatches",
+            f"  max |du| C vs float:   {s['max_abs_du_lsb']:.3g} LSB = "
+            f"{s['max_abs_du_v']:.3g} V (bound {s['du_bound']:.3g} V)",
+            f"  max |dtheta|:          {s['max_abs_dtheta']:.3g} rad (limit "
+            f"{s['theta_tol']:.3g})",
+            f"  final theta: C {s['final_theta_c']:.6g}, float {s['final_theta_float']:.6g}",
+            *verdict_lines(s)])
 
 
 def run_sil(module_dir: str | os.PathLike[str], *, case: str = "nm-tp",
@@ -167,23 +130,33 @@ def run_sil(module_dir: str | os.PathLike[str], *, case: str = "nm-tp",
     ----------
     module_dir : path
         Folder written by ``tpgen emit --target dsp``.
-    case : {"nm-tp", "nm-lf", "lm-lf"}
+    case : {"nm-tp", "nm-lf", "lm-lf", "step", "ramp"}
+        ``nm-tp`` runs the module, ``nm-lf`` and ``lm-lf`` its linear variant on the
+        nonlinear and the linear plant (:func:`tpgen.verify.loop.prepare_loop`).
     duration : float
         Plant time [s].
     theta_tol : float, optional
-        Pass limit of max |θ_C − θ_float| [rad]; default 10⁻³ |θ0| (10⁻⁴ rad for the
-        preset). The other pass conditions: no mismatch with the bit-exact model,
-        |Δu| ≤ ``du_bound`` (both guaranteed properties of a correct module), and the
-        C loop's verdict passes (:func:`tpgen.verify.verdict.judge`: settled in its band
-        over the tail window, no limit cycle, and for a certified module V decaying at
-        0.9 × the certified rate) — C agreeing with its float reference says nothing
-        about a loop that does not settle.
+        Pass limit of max |θ_C − θ_float| [rad]; default 10⁻³ × max(|θ_ref(T)|,
+        |θ0|, 10⁻³) (10⁻⁴ rad for the preset). The other pass conditions: no mismatch
+        with the bit-exact model, |Δu| ≤ ``du_bound`` (both guaranteed properties of
+        a correct module), and the C loop's verdict passes
+        (:func:`tpgen.verify.verdict.judge`: settled in its band over the tail window,
+        no limit cycle, and for a certified module V decaying at 0.9 × the certified
+        rate) — C agreeing with its float reference says nothing about a loop that
+        does not settle.
     plant : {"auto", "compiled", "python"}
-        The plant integrator: the compiled plant (:mod:`tpgen.verify.compiled`, the whole loop in
-        C), or Python RK4 (same integrator, same results). ``auto``: compiled for the
-        nonlinear cases, Python for the linear plant of lm-lf.
+        The plant integrator: the compiled plant (:mod:`tpgen.verify.compiled`: a
+        regulation run is the whole loop in C), or Python RK4 (same integrator, same
+        results). ``auto``: compiled for the nonlinear cases, Python for the linear
+        plant of lm-lf.
     progress : callable, optional
         ``progress(done, total)``.
+
+    Notes
+    -----
+    The C loop is :class:`tpgen.verify.loop.ClosedLoop`'s, as PIL and HIL run it,
+    with the loaded module stepping in this process; with integral action its
+    integrator is read before every step and checked against the sequence model too.
     """
     if case not in SIL_CASES:
         raise ValueError(f"case: unknown SIL case {case!r}")
@@ -192,161 +165,68 @@ def run_sil(module_dir: str | os.PathLike[str], *, case: str = "nm-tp",
     if plant == "compiled" and case == "lm-lf":
         raise ValueError("plant: the compiled plant is the nonlinear servo; lm-lf needs "
                          "the Python (linear) plant")
-    module, d = sil_module(module_dir, case)
-    plan = module.module.plan
-    cfg = d.cfg
-    steps = int(round(duration / cfg.control.sample_time))
-    if module.integral or case in REFERENCE_CASES:
-        return _sil_tracking(module, d, case, plant, steps, theta_tol, progress)
-    if theta_tol is None:
-        theta_tol = THETA_TOL_REL * max(abs(cfg.simulation.x0[0]), 1e-3)
-    run, wall = _run_c_loop(module, d, case, plant, steps, progress)
-    X, XW, UW, n_run = run
-    info = {}
-    if n_run < steps:           # the state became non-finite at sample n_run: stopped
-        X[n_run + 1:] = np.nan
-        XW, UW = XW[:n_run], UW[:n_run]
-        info["steps_run"] = n_run
-    fu = 2.0 ** -plan.output.frac_bits
-    verdict = judge_module_run(module.module, case, X[:n_run + 1], UW * fu,
-                               cfg.control.u_max)
-    n_ok = n_run + 1 if n_run == steps else n_run        # finite states
-    ref = run_case(cfg, d.model, d.ctrl, case, duration=duration, sampled=True)
-    du = np.abs(UW * fu - float_control_batch(d.model, d.ctrl, X[:n_run]))
-    return SilResult(case=case, steps=steps,
-                     t=np.arange(steps + 1) * cfg.control.sample_time, x=X, u_words=UW,
-                     x_words=XW, x_float=ref.x,
-                     mismatches=int(np.sum(bitexact.step(plan, XW) != UW)),
-                     max_du_lsb=float(np.max(du, initial=0.0) / fu),
-                     max_du_v=float(np.max(du, initial=0.0)), du_bound=plan.du_bound,
-                     max_dtheta=float(np.max(np.abs(X[:n_ok, 0] - ref.x[:n_ok, 0]))),
-                     theta_tol=theta_tol, wall_s=wall,
-                     plant="compiled" if plant == "compiled" else "python-rk4",
-                     module=plan.name, verdict=verdict, info=info)
-
-
-def _sil_tracking(module: LoadedModule, d: Designed, case: str, plant: str, steps: int,
-                  theta_tol: float | None,
-                  progress: Callable[[int, int], None] | None) -> SilResult:
-    """SIL of a tracking run (``step``, ``ramp``) or of a controller with integral
-    action: the reference quantised per sample; an integral module gets (x, r) and its
-    integrator is read before every step, a regulation module gets x[0] = θ − θ_ref.
-    The C outputs (and integrator values) are checked against the bit-exact sequence
-    model, u against the float law at the C loop's states (its own z, exactly)."""
-    cfg, plan = d.cfg, module.module.plan
-    Ts = cfg.control.sample_time
-    ref, x0 = case_reference(cfg, case)
-    th = plan.inputs[0]
-    RW = bitexact.to_words([ref(k * Ts) for k in range(steps)], th.frac_bits)
-    q = bitexact.scalar_quantizer(plan)
-    zs: list = []
-    if module.integral:
-        tr = module.tracker()
-
-        def step(w):
-            k = len(zs)
-            zs.append(tr.z())
-            return tr.step(w, (int(RW[k]),))
-        quantize = q
+    loop = prepare_loop(module_dir, case, duration)
+    if plant == "compiled" and not (loop.integral or loop.tracking):
+        run, z, name = _compiled_c_loop(loop), None, "compiled"
     else:
-        fn = module.stepper()
-        count = iter(range(steps))
+        run, z, name = _stepped_c_loop(loop, plant, progress)
+    return _sil_result(loop, run, loop.judge(run, z), theta_tol, name)
 
-        def quantize(x):                 # the regulation module tracks x[0] = θ − θ_ref
-            return q((x[0] - ref(next(count) * Ts), x[1], x[2]))
 
-        def step(w):
-            return fn(w)
-    if plant == "compiled":
-        advance = CompiledPlant.load(plant_module_dir(cfg)).stepper()
-    else:
-        n_sub = rk4_substeps(Ts)
-        V1 = d.model.vertices.reshape((-1,) + d.model.vertices.shape[-2:])[0]
-        f = (plant_function(cfg.servo, V1[:, :3], V1[:, 3:]) if case == "lm-lf" else
-             plant_function(cfg.servo))
-
-        def advance(x, u):
-            return rk4(f, *x, u, Ts / n_sub, n_sub)
-    fu = 2.0 ** -plan.output.frac_bits
+def _compiled_c_loop(loop: ClosedLoop) -> LoopRun:
+    """A regulation run with the whole loop in C (the module and the compiled plant,
+    ``templates/sil_loop.c.j2``), stopped at the first non-finite state."""
+    c_loop = CompiledLoop(loop.module.manifest_dir, plant_module_dir(loop.cfg))
     t0 = time.perf_counter()
-    run = closed_loop(step, advance, quantize, x0, steps, fu, progress=progress)
+    X, _, XW, UW, n = c_loop.run(loop.steps, loop.x0)
     wall = time.perf_counter() - t0
-    n = run.samples
-    X, XW, UW = run.x, run.x_words, run.u_words
-    t = np.arange(steps + 1) * Ts
-    R = np.array([ref(v) for v in t[:n + 1]])
-    e = X[:n + 1, 0] - R
-    law_in = np.column_stack([e[:n], X[:n, 1:]])
-    if module.integral:
-        Z = np.asarray(zs[:n], dtype=np.int64)
-        Ub, Zb = bitexact.run(plan, XW, RW[:n])
-        mism = int(np.sum(Ub != UW) + np.sum(Zb != Z))
-        law_in = np.column_stack([law_in, Z * 2.0 ** -plan.inputs[-1].frac_bits])
-    else:
-        mism = int(np.sum(bitexact.step(plan, XW) != UW))
-    du = np.abs(UW * fu - float_control_batch(d.model, d.ctrl, law_in))
-    fl = run_case(cfg, d.model, d.ctrl, case, duration=steps * Ts, sampled=True)
-    scale = max(abs(ref(steps * Ts)), abs(x0[0]), 1e-3)
-    if module.integral:                  # z at every sample (read before each step)
-        zs.append(tr.z() if n == steps else np.nan)
-    verdict = _judge_tracking(module, case, X[:n + 1], UW * fu, cfg.control.u_max, R, scale,
-                              zs[:n + 1] if module.integral else None)
-    n_ok = n + 1 if n == steps else n
-    info = {"steps_run": n} if n < steps else {}
-    info.update({"reference": case, "final_theta_ref": float(ref(steps * Ts)),
-                 "final_abs_error": float(abs(e[-1]))})
-    if module.integral:
-        info["final_integrator"] = (float(zs[n - 1] * 2.0 ** -plan.inputs[-1].frac_bits)
-                                    if n else 0.0)
-    return SilResult(case=case, steps=steps, t=t, x=X, u_words=UW, x_words=XW, x_float=fl.x,
-                     mismatches=mism, max_du_lsb=float(np.max(du, initial=0.0) / fu),
-                     max_du_v=float(np.max(du, initial=0.0)), du_bound=plan.du_bound,
-                     max_dtheta=float(np.max(np.abs(X[:n_ok, 0] - fl.x[:n_ok, 0]))),
-                     theta_tol=THETA_TOL_REL * scale if theta_tol is None else theta_tol,
-                     wall_s=wall, plant="compiled" if plant == "compiled" else "python-rk4",
-                     module=plan.name, verdict=verdict, info=info)
+    if n < loop.steps:
+        X[n + 1:] = np.nan
+    return LoopRun(x=X, x_words=XW.astype(np.int64)[:n], u_words=UW.astype(np.int64)[:n],
+                   samples=n, wall_s=wall)
 
 
-def _judge_tracking(module: LoadedModule, case: str, X: np.ndarray, U: np.ndarray,
-                    u_max: float, R: np.ndarray, scale: float,
-                    zs: list | None) -> Verdict:
-    """The verdict of a tracking run (or of a module with integral action regulating):
-    ``zs`` the integrator's words at the samples (integral action), else None."""
-    plan = module.module.plan
-    tracking = case in REFERENCE_CASES
-    z = (None if zs is None else
-         np.asarray(zs, dtype=float) * 2.0 ** -plan.inputs[-1].frac_bits)
-    return judge_module_run(module.module, case, X, U, u_max,
-                            reference=R if tracking else None,
-                            scale=scale if tracking else None, z=z)
+def _stepped_c_loop(loop: ClosedLoop, plant: str,
+                    progress: Callable[[int, int], None] | None
+                    ) -> tuple[LoopRun, list | None, str]:
+    """``(run, integrator words, plant name)``: the loaded module stepped by
+    :meth:`ClosedLoop.run` on the plant ``plant``. With integral action the words of
+    its integrator before every step and after the run (NaN when it stopped), else
+    None."""
+    advance, name = loop.plant_stepper(plant)
+    if not loop.integral:
+        fn = loop.module.stepper()
+        return loop.run(lambda k, w, r: fn(w), advance, progress=progress), None, name
+    tr = loop.module.tracker()
+    zs: list = []
+
+    def controller(k, w, r):
+        zs.append(tr.z())
+        return tr.step(w, r)
+    run = loop.run(controller, advance, progress=progress)
+    zs.append(tr.z() if run.samples == loop.steps else np.nan)
+    return run, zs, name
 
 
-def _run_c_loop(module: LoadedModule, d: Designed, case: str, plant: str, steps: int,
-                progress: Callable[[int, int], None] | None
-                ) -> tuple[tuple[np.ndarray, np.ndarray, np.ndarray, int], float]:
-    """``((X, XW, UW, samples run), loop wall time)`` of the C controller in closed loop:
-    the whole loop compiled, or the Python RK4 plant (the linear plant for lm-lf)
-    around the loaded module."""
-    cfg = d.cfg
-    if plant == "compiled":
-        loop = CompiledLoop(module.manifest_dir, plant_module_dir(cfg))
-        t0 = time.perf_counter()
-        X, _, XW, UW, n_run = loop.run(steps, cfg.simulation.x0)
-        return (X, XW.astype(np.int64), UW.astype(np.int64), n_run), time.perf_counter() - t0
-    Ts = cfg.control.sample_time
-    n_sub = rk4_substeps(Ts)
-    h = Ts / n_sub
-    if case == "lm-lf":
-        V1 = d.model.vertices.reshape((-1,) + d.model.vertices.shape[-2:])[0]
-        f = plant_function(cfg.servo, V1[:, :3], V1[:, 3:])
-    else:
-        f = plant_function(cfg.servo)
-    plan = module.module.plan
-    t0 = time.perf_counter()
-    run = closed_loop(module.stepper(), lambda x, u: rk4(f, *x, u, h, n_sub),
-                      bitexact.scalar_quantizer(plan), cfg.simulation.x0, steps,
-                      2.0 ** -plan.output.frac_bits, progress=progress)
-    return (run.x, run.x_words, run.u_words, run.samples), time.perf_counter() - t0
+def _sil_result(loop: ClosedLoop, run: LoopRun, check: LoopCheck, theta_tol: float | None,
+                plant: str) -> SilResult:
+    """The SIL report of a judged C loop, beside the float sampled loop of the case
+    (:func:`tpgen.control.simulate.run_case`) from the same x0."""
+    d, plan = loop.design, loop.plan
+    steps, n, Ts = loop.steps, run.samples, loop.sample_time
+    fl = run_case(d.cfg, d.model, d.ctrl, loop.case, duration=steps * Ts, sampled=True)
+    n_ok = n + 1 if n == steps else n                    # finite states
+    info = {"steps_run": n} if n < steps else {}        # stopped at a non-finite state
+    info.update(check.info)
+    return SilResult(case=loop.case, steps=steps, t=np.arange(steps + 1) * Ts, x=run.x,
+                     u_words=run.u_words, x_words=run.x_words, x_float=fl.x,
+                     mismatches=check.mismatches,
+                     max_du_lsb=check.max_du_float_v / loop.u_scale,
+                     max_du_v=check.max_du_float_v, du_bound=plan.du_bound,
+                     max_dtheta=float(np.max(np.abs(run.x[:n_ok, 0] - fl.x[:n_ok, 0]))),
+                     theta_tol=THETA_TOL_REL * loop.scale if theta_tol is None else theta_tol,
+                     wall_s=run.wall_s, plant=plant, module=plan.name,
+                     verdict=check.verdict, info=info)
 
 
 @dataclass
@@ -414,6 +294,43 @@ class SweepResult:
                 "requested_runs": self.runs if self.requested is None else self.requested,
                 "interrupted": self.interrupted, "backend": self.backend,
                 "workers": self.workers}
+
+    @property
+    def passed(self) -> bool:
+        """Every requested run converged, with no mismatch, and none was interrupted."""
+        return self.all_converged and self.mismatches == 0 and not self.interrupted
+
+    def to_json(self) -> str:
+        """:meth:`summary` and ``pass`` as indented JSON (``tpgen sil --sweep --json``)."""
+        return json.dumps(dict(self.summary(), **{"pass": self.passed}), indent=2)
+
+    def format(self) -> str:
+        """The report ``tpgen sil --sweep`` prints: the runs, the worst differences from
+        the host double build, the mismatches, the verdicts, the first failure and
+        PASS, FAIL or INTERRUPTED."""
+        s = self.summary()
+        where = {"serial": "in this process", "processes": f"{s['workers']} worker processes",
+                 "dask": f"Dask, {s['workers']} workers"}[s["backend"]]
+        out = [f"sweep: {s['runs']} runs of {s['duration']:g} s (friction x[0.7, 1.3], "
+               f"inertia x[0.8, 1.2], seed {s['seed']}), {s['wall_s']:.2f} s wall, {where}",
+               f"  worst |dtheta| C vs host double: {s['worst_abs_dtheta']:.3g} rad",
+               f"  worst |du|     C vs host double: {s['worst_abs_du_v']:.3g} V",
+               f"  C vs bit-exact: {s['mismatches']} mismatches",
+               f"  converged: {s['converged']}/{s['runs']}" + (
+                   " (" + ", ".join(f"{k} {n}" for k, n in s["verdicts"].items()) + ")"
+                   if set(s["verdicts"]) - {"converged"} else "")]
+        f = s["first_failure"]
+        if f is not None:
+            out.append(f"  first failure: run {f['run']} (friction "
+                       f"x{f['friction_factor']:.3f}, inertia x{f['inertia_factor']:.3f}): "
+                       f"{f['reason']}")
+        if s["interrupted"]:
+            out.append(f"  INTERRUPTED: runs 0 to {s['runs'] - 1} of {s['requested_runs']} "
+                       "reported" if s["runs"] else
+                       f"  INTERRUPTED: no run of {s['requested_runs']} finished")
+        else:
+            out.append("  PASS" if self.passed else "  FAIL")
+        return "\n".join(out)
 
 
 def run_sweep(module_dir: str | os.PathLike[str], runs: int, *, duration: float = 1.0,
@@ -497,7 +414,7 @@ def _sweep_setup(module_dir: str | os.PathLike[str], duration: float,
     sha = cfg.sha256()
     hdir = cached_module(hdir, "host",                # the same plan, in double precision
                          lambda out: emit_servo(d, "host", out, force=True, plan=m.plan),
-                         accept=lambda h: h.raw.get("model_sha256") == sha).dir
+                         accept=lambda h: h.model_sha256 == sha).dir
     pdir = plant_module_dir(cfg)
     dirs = (str(mdir), str(hdir), str(pdir))
     steps = int(round(duration / cfg.control.sample_time))
