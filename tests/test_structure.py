@@ -19,7 +19,9 @@ OPTIONAL_EXTRAS = {"cvxpy", "unicorn", "matplotlib", "control", "serial", "pyocd
                    "distributed"}
 # a core dependency imported where it is used, with the reason
 DEFERRED = {"scipy.signal": "0.5 s to import; only multi-input pole placement needs it, "
-                            "and `tpgen design` must start in well under 1 s"}
+                            "and `tpgen design` must start in well under 1 s",
+            "scipy.integrate": "0.3 s to import (it pulls scipy.optimize and scipy.special); "
+                               "only the continuous (LSODA) runs need it, not design/emit"}
 
 
 def _modules():

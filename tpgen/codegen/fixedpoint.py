@@ -55,7 +55,7 @@ from ..errors import FixedPointError
 from . import lut as layout_search
 from ..model.servo import SCHED, STATE_NAMES, STATE_UNITS
 from ..control.design import Designed, TPController
-from ..control.simulate import SimResult, sampled_run
+from ..control.simulate import SimResult, sampled_runs
 from ..model.config import Config
 from ..tp.transform import TPModel
 from .bitexact import table_weights
@@ -132,14 +132,14 @@ def plan_servo(d: Designed) -> FixedPointPlan:
     the sampled loop (zero-order hold at the controller's sample time, fixed-step RK4
     between samples, every sample recorded): the loop the C code runs. Its cost is fixed
     by the number of samples, whatever the friction: the continuous-control LSODA run
-    chatters at ω = 0 with an exact sign and takes minutes. The runs are
-    :func:`tpgen.control.simulate.sampled_run`'s, simulated once per design and shared
-    with the quality checks.
+    chatters at ω = 0 with an exact sign and takes minutes. The runs come from
+    :func:`tpgen.control.simulate.sampled_runs`: simulated once per design, shared with
+    the quality checks.
     """
     sims = []
     cases = ("lm-lf", "nm-lf", "nm-tp") + (("step", "ramp") if d.ctrl.integral else ())
     if any(n not in d.cfg.fixedpoint.ranges for n in STATE_NAMES):
-        sims = [sampled_run(d, c) for c in cases]
+        sims = sampled_runs(d, cases)
     return make_plan(d.cfg, d.model, d.ctrl, default_ranges(d.cfg, sims))
 
 

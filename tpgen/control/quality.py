@@ -37,7 +37,7 @@ import numpy as np
 from ..model.config import Config
 from ..tp.transform import TPModel
 from .design import Designed
-from .simulate import sampled_run
+from .simulate import sampled_runs
 
 __all__ = ["TP_ERROR_RATIO", "DU_RATIO", "PARITY_TOL", "REFINED_PARITY_TOL",
            "tp_error_ratio", "check_tp_error", "check_du_bound", "check_nm_cases",
@@ -88,12 +88,11 @@ NM_WORSE_REL = 0.05     # NM-TP warns only when its error exceeds NM-LF's by 5 %
 
 
 def check_nm_cases(d: Designed, *, duration: float | None = None) -> list[str]:
-    """Sampled NM-TP and NM-LF runs (:func:`tpgen.control.simulate.sampled_run`: the runs
+    """Sampled NM-TP and NM-LF runs (:func:`tpgen.control.simulate.sampled_runs`: the runs
     the fixed-point plan derives its ranges from, simulated once per design); warn when
     the TP controller ends farther from the target than the linear one (by more than
     ``NM_WORSE_REL``), unless it has settled (within ``NM_SETTLED`` |θ0| of the target)."""
-    tp = sampled_run(d, "nm-tp", duration=duration)
-    lf = sampled_run(d, "nm-lf", duration=duration)
+    tp, lf = sampled_runs(d, ("nm-tp", "nm-lf"), duration=duration)
     et, el = tp.summary()["abs_theta_error"], lf.summary()["abs_theta_error"]
     settled = NM_SETTLED * max(abs(float(d.cfg.simulation.x0[0])), 1e-3)
     # both at the target, or equal within NM_WORSE_REL: which is closer is noise

@@ -26,12 +26,12 @@ from __future__ import annotations
 import bisect
 import itertools
 import math
+import threading
 from dataclasses import dataclass, field
 from typing import Callable, Sequence
 
 import numpy as np
 from numpy.typing import ArrayLike
-from scipy.integrate import solve_ivp
 
 from .design import Designed, TPController
 from .sampled import GainTable, LoopPlant, SineInput, kernel_available, run_loop
@@ -43,7 +43,7 @@ from ..tp.transform import TPModel
 
 __all__ = ["CASES", "SimResult", "plant_function", "lf_controller",
            "tp_controller", "gain_table", "constant_gains", "blended_gains", "Reference",
-           "simulate", "simulate_tracking", "run_case", "sampled_run", "REFERENCE_CASES", "case_reference", "rk4_substeps", "MAX_SUBSTEP",
+           "simulate", "simulate_tracking", "run_case", "sampled_runs", "sampled_run", "REFERENCE_CASES", "case_reference", "rk4_substeps", "MAX_SUBSTEP",
            "MAX_RHS_EVALS"]
 
 CASES = ("lm-lf", "nm-lf", "nm-tp", "open-loop", "step", "ramp")
@@ -462,6 +462,8 @@ def _lsoda(rhs: Callable, y0: Sequence[float], duration: float, output_step: flo
         The run stalled (the budget is spent: stiff friction chattering at zero
         velocity) or the solver failed; one line with the time reached.
     """
+    from scipy.integrate import solve_ivp   # deferred: tests/test_structure.py DEFERRED
+
     evals = 0
     warmup = min(STALL_WARMUP, MAX_RHS_EVALS)
 
@@ -583,22 +585,30 @@ def run_case(cfg: Config, model: TPModel, ctrl: TPController, case: str, *,
     return simulate(f, u, sim.x0, T, sampled=sampled, sample_time=Ts, case=case)
 
 
-def sampled_run(d: Designed, case: str, *, duration: float | None = None) -> SimResult:
-    """The sampled run of a published case on a designed servo, simulated once per
+def sampled_runs(d: Designed, cases: Sequence[str], *,
+                 duration: float | None = None) -> list[SimResult]:
+    """The sampled runs of published cases on a designed servo, each simulated once per
     design: :func:`run_case` (``sampled=True``) the first time, the same result after.
 
     The range derivation (:func:`tpgen.codegen.fixedpoint.plan_servo`) and the quality
     checks (:func:`tpgen.control.quality.check_nm_cases`) of one ``tpgen design`` or
-    ``tpgen emit`` share these runs. The runs are kept on ``d`` for as long as its
-    ``cfg``, ``model`` and ``ctrl`` are the same objects; their arrays are read-only.
+    ``tpgen emit`` share these runs. They are kept on ``d`` for as long as its ``cfg``,
+    ``model`` and ``ctrl`` are the same objects; their arrays are read-only. The runs
+    not yet made are made at once, one thread each (the compiled loop releases the
+    GIL), so the cases of one request cost the longest of them on enough cores.
 
     Parameters
     ----------
     d : Designed
-    case : str
-        One of :data:`CASES`.
+    cases : sequence of str
+        Each one of :data:`CASES`.
     duration : float, optional
         Seconds (default ``simulation.duration``).
+
+    Returns
+    -------
+    list of SimResult
+        In the order of ``cases``.
     """
     T = float(d.cfg.simulation.duration if duration is None else duration)
     memo = getattr(d, "_sampled_runs", None)
@@ -606,10 +616,33 @@ def sampled_run(d: Designed, case: str, *, duration: float | None = None) -> Sim
         memo = (d.cfg, d.model, d.ctrl, {})
         d._sampled_runs = memo
     runs = memo[3]
-    if (case, T) not in runs:
-        res = run_case(d.cfg, d.model, d.ctrl, case, duration=T, sampled=True)
-        for a in (res.t, res.x, res.u, res.reference, res.integrator):
+    todo = [c for c in dict.fromkeys(cases) if (c, T) not in runs]
+    done: dict[str, SimResult | BaseException] = {}
+
+    def work(case):
+        try:
+            done[case] = run_case(d.cfg, d.model, d.ctrl, case, duration=T, sampled=True)
+        except BaseException as exc:          # noqa: BLE001 - re-raised below, in order
+            done[case] = exc
+    threads = ([threading.Thread(target=work, args=(c,)) for c in todo[1:]]
+               if len(todo) > 1 and kernel_available() else [])
+    for t in threads:
+        t.start()
+    for c in todo[:len(todo) - len(threads)]:
+        work(c)
+    for t in threads:
+        t.join()
+    for c in todo:
+        if isinstance(done[c], BaseException):
+            raise done[c]
+        for a in (done[c].t, done[c].x, done[c].u, done[c].reference, done[c].integrator):
             if a is not None:
                 a.flags.writeable = False
-        runs[(case, T)] = res
-    return runs[(case, T)]
+        runs[(c, T)] = done[c]
+    return [runs[(c, T)] for c in cases]
+
+
+def sampled_run(d: Designed, case: str, *, duration: float | None = None) -> SimResult:
+    """One run of :func:`sampled_runs`: the sampled ``case`` on ``d``, simulated once per
+    design."""
+    return sampled_runs(d, [case], duration=duration)[0]
