@@ -520,3 +520,25 @@ def test_example_text_report(capsys):
     assert out.startswith("identify --transient friction_transient.csv: 8001 samples")
     assert "electrical check: Ra 0.61" in out and "[motor]" in out
     read_transient(EXAMPLES / "friction_transient.csv")     # the reader alone
+
+
+@pytest.mark.parametrize("model", IDENTIFY_MODELS)
+def test_the_fitted_law_is_the_registry_s(model):
+    # the steady-state fit's curve is FRICTION_MODELS' law (through friction_torque, the
+    # reference), and its complex-step Jacobian agrees with central differences
+    from tpgen.model.identify import _fold_curve, _law_params
+    a = np.geomspace(0.05, 100.0, 9)
+    p = TRUE[model]
+    x = (np.array([p["Fc"], p["Fv"], p["delta"]]) if model == "coulomb-viscous" else
+         np.array([p["Fc"], p["Fs"] - p["Fc"], p["Fv"], p["ws"]]
+                  + ([p["delta"]] if "delta" in p else [])))
+    assert _law_params(model, x) == pytest.approx(p, rel=1e-15)
+    h, dh = _fold_curve(model, a)
+    ref = friction_torque(Friction(model, sign_gain=None, **p), a)
+    assert np.allclose(h(x), ref, rtol=1e-14, atol=0.0)
+    J = dh(x)
+    for k in range(x.size):
+        e = np.zeros(x.size)
+        e[k] = 1e-6 * abs(x[k])
+        fd = (h(x + e) - h(x - e)) / (2 * e[k])
+        assert np.allclose(J[:, k], fd, rtol=1e-6, atol=1e-9 * np.max(np.abs(fd)))

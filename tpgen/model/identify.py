@@ -26,7 +26,7 @@ import csv
 import math
 import os
 import re
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Callable
 
 import numpy as np
@@ -36,7 +36,7 @@ from scipy.optimize import least_squares
 from ..errors import InputError
 from ..util import read_limited
 from .config import LIMITS
-from .friction import FRICTION_MODELS, Friction, friction_torque
+from .friction import FRICTION_MODELS, Friction, friction_torque, magnitude_function
 
 __all__ = ["IDENTIFY_MODELS", "MIN_EXTRA_POINTS", "MIN_PER_DIRECTION", "MAX_DATA_BYTES",
            "RUNS_Z_LIMIT",
@@ -617,24 +617,69 @@ def _check_steady(velocity: np.ndarray, torque: np.ndarray, model: str, where: s
                         "has the velocity's sign; flip the column's sign")
 
 
-def _stribeck_shape(model: str, a: np.ndarray, ws: float, delta: float):
-    """g(a) and its derivatives by ws and delta (exp model), a = |ω| > 0."""
-    q = a / ws
-    if model == "stribeck-lorentz":
-        g = 1.0 / (1.0 + q * q)
-        return g, 2.0 * q * q * g * g / ws, np.zeros_like(a)
-    qd = q ** delta
-    g = np.exp(-qd)
-    return g, g * delta * qd / ws, -g * qd * np.log(q)
+# the registry's functions continued to complex arguments near the real axis, for the
+# complex-step derivative of a law: |z| as z sgn(Re z) (analytic there), exp and pow
+_COMPLEX_FUNCTIONS = {"fabs": lambda z: z * np.sign(np.real(z)), "exp": np.exp,
+                      "pow": np.power}
+_COMPLEX_STEP = 1e-30          # the step h of ∂f/∂x = Im f(x + ih) / h: exact, no difference
+
+
+def _folded_law(model: str) -> Callable[..., np.ndarray]:
+    """The law of :data:`~tpgen.model.friction.FRICTION_MODELS` folded onto a = |ω| > 0
+    with the exact sign: ``h(a, **params) = g(a) [+ Fv a]``, written by the registry's
+    own expression, its parameters free (and allowed complex, for the Jacobian)."""
+    spec = FRICTION_MODELS[model]
+    body = "0.0" if spec.magnitude is None else spec.magnitude
+    if spec.viscous:
+        body = f"({body}) + (Fv * w)"
+    return eval(compile(f"lambda w, {', '.join(spec.params)}: {body}",
+                        f"<identify {model}>", "eval"),
+                {**_COMPLEX_FUNCTIONS, "__builtins__": {}})
+
+
+def _law_params(model: str, x: np.ndarray) -> dict:
+    """The law's parameters from the fit's coordinates x: (Fc, Fv, δᵥ), or
+    (Fc, Fs − Fc, Fv, ωs[, δ]) for the Stribeck models (Fs ≥ Fc as a bound)."""
+    if model == "coulomb-viscous":
+        return {"Fc": x[0], "Fv": x[1], "delta": x[2]}
+    out = {"Fc": x[0], "Fs": x[0] + x[1], "Fv": x[2], "ws": x[3]}
+    if model == "stribeck-exp":
+        out["delta"] = x[4]
+    return out
 
 
 def _to_params(model: str, x: np.ndarray) -> dict:
+    return {k: float(v) for k, v in _law_params(model, x).items()}
+
+
+def _fold_curve(model: str, a: np.ndarray) -> tuple[Callable, Callable]:
+    """h(x) on the speeds a (:func:`_folded_law` at :func:`_law_params`) and its
+    Jacobian ∂h/∂x, one complex step per coordinate (exact to rounding)."""
+    law = _folded_law(model)
+
+    def h(x):
+        return law(a, **_law_params(model, x))
+
+    def dh(x):
+        cols = []
+        for k in range(x.size):
+            xc = x.astype(complex)
+            xc[k] += 1j * _COMPLEX_STEP
+            cols.append(np.imag(law(a, **_law_params(model, xc))) / _COMPLEX_STEP)
+        return np.column_stack(cols)
+    return h, dh
+
+
+def _steady_bounds(model: str) -> tuple[list[float], list[float]]:
+    """Bounds of the fit's coordinates: every result a valid ``[friction]`` table."""
+    ws_lo, ws_hi, _ = LIMITS["friction.ws"]
+    d_lo, d_hi, _ = LIMITS["friction.delta"]
+    big, fv_hi = LIMITS["friction.Fc"][1], LIMITS["friction.Fv"][1]
     if model == "coulomb-viscous":
-        return {"Fc": float(x[0]), "Fv": float(x[1]), "delta": float(x[2])}
-    out = {"Fc": float(x[0]), "Fs": float(x[0] + x[1]), "Fv": float(x[2]), "ws": float(x[3])}
-    if model == "stribeck-exp":
-        out["delta"] = float(x[4])
-    return out
+        return [0.0, 0.0, d_lo], [big, fv_hi, d_hi]
+    exp = model == "stribeck-exp"
+    return ([0.0, 0.0, 0.0, ws_lo] + ([d_lo] if exp else []),
+            [big, big, fv_hi, ws_hi] + ([d_hi] if exp else []))
 
 
 def _propagate(T: np.ndarray, C: np.ndarray) -> np.ndarray:
@@ -736,7 +781,8 @@ def fit_friction(velocity: ArrayLike, torque: ArrayLike, model: str = "stribeck-
     smooth sign of eq. 15 is the controller model's approximation near ω = 0, and
     ``sign_gain`` is a design parameter, not a property of the motor). The model is
     odd, so both directions are folded onto |ω| and fitted together: the residual of
-    run i is sgn(ω_i) τ_i − h(|ω_i|) with h = τ_f on ω > 0.
+    run i is sgn(ω_i) τ_i − h(|ω_i|) with h = τ_f on ω > 0, the law of
+    :data:`~tpgen.model.friction.FRICTION_MODELS` (its Jacobian by complex step).
 
     The Stribeck models are fitted in x = (Fc, Fs − Fc, Fv, ωs[, δ]) with bounds
     Fc ≥ 0, Fs − Fc ≥ 0, Fv ≥ 0, ωs and δ within the config's ranges, so every result
@@ -753,6 +799,48 @@ def fit_friction(velocity: ArrayLike, torque: ArrayLike, model: str = "stribeck-
     independent; it does not include a systematic error of Kt (which scales every
     torque) or of the model.
     """
+    w, tq = _steady_input(velocity, torque, model, where)
+    a = np.abs(w)
+    y = np.sign(w) * tq
+    scale = float(np.sqrt(np.mean(y * y))) or 1.0    # residuals in units of the torque
+    h, dh = _fold_curve(model, a)
+    with np.errstate(over="ignore", under="ignore", invalid="ignore", divide="ignore"):
+        sol = _robust_solve(lambda x: (y - h(x)) / scale, lambda x: -dh(x) / scale,
+                            _starts(model, a, y), *_steady_bounds(model), progress)
+        r = sol.r * scale
+    if not np.all(np.isfinite(sol.x)) or not np.all(np.isfinite(r)):
+        raise DataError(where, f"the {model} fit did not converge to finite values")
+    return _steady_result(model, w, sol, r, scale, sign=sign, sign_gain=sign_gain,
+                          source=source)
+
+
+def _steady_result(model: str, w: np.ndarray, sol: _Solved, r: np.ndarray, scale: float,
+                   *, sign: str | None, sign_gain: float | None, source: str) -> FitResult:
+    """The steady-state fit's result: parameters, σ, warnings, the TOML snippet."""
+    a = np.abs(w)
+    names = FRICTION_MODELS[model].params
+    params = _to_params(model, sol.x)
+    cov, stderr, at_bound = _steady_sigma(model, sol)
+    rms = float(np.sqrt(np.mean(r * r)))
+    warn = (_shape_warnings(model, params, a, r)
+            + _warnings(names, params, stderr, at_bound))
+    head = (f"fitted by tpgen identify{' from ' + source if source else ''}: {w.size} runs,"
+            f"\nresidual RMS {rms:.3g} N m ({100 * rms / scale:.3g} % of the RMS torque)")
+    toml = friction_toml(model, params, stderr=stderr, sign=sign, sign_gain=sign_gain,
+                         comment=head)
+    return FitResult(kind="steady-state", model=model, names=tuple(names), params=params,
+                     stderr=stderr, covariance=cov, residual_rms=rms,
+                     residual_rel=rms / scale, n_points=int(w.size), toml=toml,
+                     by_direction=_by_direction(r, np.sign(w), sol.weights),
+                     at_bound=tuple(at_bound),
+                     outliers=tuple(int(j) for j in np.flatnonzero(sol.outliers)),
+                     warnings=warn, f_scale=sol.f_scale * scale)
+
+
+def _steady_input(velocity: ArrayLike, torque: ArrayLike, model: str,
+                  where: str) -> tuple[np.ndarray, np.ndarray]:
+    """The runs as float arrays, checked (:func:`_check_steady`); InputError for an
+    unknown model, DataError naming ``where`` for data that cannot be fitted."""
     if model not in IDENTIFY_MODELS:
         raise InputError("--model", f"unknown model {model!r}; expected one of "
                          f"{', '.join(IDENTIFY_MODELS)}")
@@ -765,54 +853,14 @@ def fit_friction(velocity: ArrayLike, torque: ArrayLike, model: str = "stribeck-
     if np.any(w == 0):
         raise DataError(where, "a velocity is 0: no constant-velocity run")
     _check_steady(w, tq, model, where)
-    s = np.sign(w)
-    a = np.abs(w)
-    y = s * tq
-    scale = float(np.sqrt(np.mean(y * y))) or 1.0    # residuals in units of the torque
-    ws_lo, ws_hi, _ = LIMITS["friction.ws"]
-    d_lo, d_hi, _ = LIMITS["friction.delta"]
-    big = LIMITS["friction.Fc"][1]
+    return w, tq
 
-    if model == "coulomb-viscous":
-        def h(x):
-            return x[0] + x[1] * a ** x[2]
 
-        def dh(x):
-            ad = a ** x[2]
-            return np.column_stack([np.ones_like(a), ad, x[1] * ad * np.log(a)])
-        lower = [0.0, 0.0, d_lo]
-        upper = [big, LIMITS["friction.Fv"][1], d_hi]
-    else:
-        def h(x):
-            g, _, _ = _stribeck_shape(model, a, x[3], x[4] if x.size > 4 else 1.0)
-            return x[0] + x[1] * g + x[2] * a
-
-        def dh(x):
-            g, gw, gd = _stribeck_shape(model, a, x[3], x[4] if x.size > 4 else 1.0)
-            cols = [np.ones_like(a), g, a, x[1] * gw]
-            if x.size > 4:
-                cols.append(x[1] * gd)
-            return np.column_stack(cols)
-        lower = [0.0, 0.0, 0.0, ws_lo] + ([d_lo] if model == "stribeck-exp" else [])
-        upper = [big, big, LIMITS["friction.Fv"][1], ws_hi] + (
-            [d_hi] if model == "stribeck-exp" else [])
-
-    def fun(x):
-        return (y - h(x)) / scale
-
-    def jac(x):
-        return -dh(x) / scale
-
-    with np.errstate(over="ignore", under="ignore", invalid="ignore", divide="ignore"):
-        sol = _robust_solve(fun, jac, _starts(model, a, y), lower, upper, progress)
-        r = sol.r * scale
-    if not np.all(np.isfinite(sol.x)) or not np.all(np.isfinite(r)):
-        raise DataError(where, f"the {model} fit did not converge to finite values")
-    T = _transform(model)
-    cov = _propagate(T, sol.cov)                 # in the parameters' units
+def _steady_sigma(model: str, sol: _Solved) -> tuple[np.ndarray, dict, list[str]]:
+    """The covariance in the parameters' units (from the fit's coordinates), each
+    parameter's σ and those held at a bound (σ NaN; Fs = Fc + dF inherits dF's)."""
+    cov = _propagate(_transform(model), sol.cov)
     names = FRICTION_MODELS[model].params
-    params = _to_params(model, sol.x)
-    # a parameter held at a bound has no σ; Fs = Fc + dF inherits dF's
     xnames = ("Fc", "dF", "Fv", "ws", "delta") if model != "coulomb-viscous" else names
     at_bound = [{"dF": "Fs"}.get(xnames[i], xnames[i]) for i in np.flatnonzero(sol.active)]
     stderr = {}
@@ -823,35 +871,32 @@ def fit_friction(velocity: ArrayLike, torque: ArrayLike, model: str = "stribeck-
     for i, k in enumerate(names):
         if k in at_bound:
             cov[i, :] = cov[:, i] = np.nan
-    rms = float(np.sqrt(np.mean(r * r)))
-    by_dir = _by_direction(r, np.sign(w), sol.weights)
-    outliers = tuple(int(j) for j in np.flatnonzero(sol.outliers))
-    warn = _warnings(names, params, stderr, at_bound)
-    if model != "coulomb-viscous":
-        g_min, _, _ = _stribeck_shape(model, np.array([a.min()]), params["ws"],
-                                      params.get("delta", 1.0))
-        if g_min[0] < 1e-3 and params["Fs"] > params["Fc"]:
+    return cov, stderr, at_bound
+
+
+def _shape_warnings(model: str, params: dict, a: np.ndarray,
+                    r: np.ndarray) -> tuple[str, ...]:
+    """What the data say of the model's shape: a Stribeck drop below the slowest run
+    (its excess over Fc there under 1e-3 of Fs − Fc: Fs and ωs undetermined), and
+    residuals systematic along the speed (a runs test, z < :data:`RUNS_Z_LIMIT`)."""
+    warn: tuple[str, ...] = ()
+    if model != "coulomb-viscous" and params["Fs"] > params["Fc"]:
+        g = magnitude_function(Friction(model, sign_gain=None, **params))
+        excess = (float(g(np.array([a.min()]))[0]) - params["Fc"]) / (params["Fs"]
+                                                                      - params["Fc"])
+        if excess < 1e-3:
             warn = (f"the Stribeck drop lies below the slowest run (ws = "
                     f"{params['ws']:.3g} rad/s, slowest |velocity| {a.min():.3g} rad/s): Fs "
                     "and ws are not determined by these data; measure slower runs, or fit "
-                    "--model coulomb-viscous",) + warn
-    order = np.argsort(a, kind="stable")
-    z = _runs_z(r[order])
+                    "--model coulomb-viscous",)
+    z = _runs_z(r[np.argsort(a, kind="stable")])
     if z < RUNS_Z_LIMIT:
         others = ", ".join(m for m in IDENTIFY_MODELS if m != model)
         warn = (f"the residuals are systematic along the speed (runs test z = {z:.1f}: "
                 f"long stretches of one sign): the {model} model does not follow the "
                 f"curve's shape and its sigma understate the error; try --model "
                 f"{others.replace(', ', ' or ')}",) + warn
-    head = (f"fitted by tpgen identify{' from ' + source if source else ''}: {w.size} runs,"
-            f"\nresidual RMS {rms:.3g} N m ({100 * rms / scale:.3g} % of the RMS torque)")
-    toml = friction_toml(model, params, stderr=stderr, sign=sign, sign_gain=sign_gain,
-                         comment=head)
-    return FitResult(kind="steady-state", model=model, names=tuple(names), params=params,
-                     stderr=stderr, covariance=cov, residual_rms=rms,
-                     residual_rel=rms / scale, n_points=int(w.size), toml=toml,
-                     by_direction=by_dir, at_bound=tuple(at_bound), outliers=outliers,
-                     warnings=warn, f_scale=sol.f_scale * scale)
+    return warn
 
 
 # -- transient --------------------------------------------------------------------------
@@ -941,12 +986,72 @@ def fit_transient(data: TransientData, Kt: float, friction: Friction, *,
     over every window (La kept): a Ke far from the config's Kt means Kt, and with it J,
     is off (in SI units Kt = Ke for a DC motor).
     """
-    where = data.path
-    t, w, i = data.time, data.velocity, data.current
-    model = friction.model
-    spec = FRICTION_MODELS[model]
-    names = ("J",) + tuple(k for k in ("Fc", "Fv") if k in spec.params)
-    p = len(names)
+    names = ("J",) + tuple(k for k in ("Fc", "Fv")
+                           if k in FRICTION_MODELS[friction.model].params)
+    mo = _motion_windows(data, friction, window, len(names) + MIN_EXTRA_POINTS, names)
+    A, bvec, scale = _window_equations(data, friction, Kt, mo.wins, names)
+    lower, upper = _transient_bounds(friction, names)
+    with np.errstate(over="ignore", under="ignore", invalid="ignore", divide="ignore"):
+        sol = _robust_solve(lambda x: (A @ x - bvec) / scale, lambda x: A / scale,
+                            [_transient_start(A, bvec, lower, upper)], lower, upper,
+                            progress)
+    return _transient_result(data, friction, Kt, motor, source, names, mo, sol, scale)
+
+
+def _transient_result(data: TransientData, friction: Friction, Kt: float,
+                      motor: dict | None, source: str, names: tuple[str, ...],
+                      mo: "_Motion", sol: _Solved, scale: float) -> FitResult:
+    """The transient fit's result: J and the friction in this run, σ, warnings, the
+    ``[motor]`` snippet and the electrical check."""
+    r = sol.r * scale
+    cov = sol.cov                        # in the parameters' units
+    params = {n: float(v) for n, v in zip(names, sol.x)}
+    at_bound = tuple(names[j] for j in np.flatnonzero(sol.active))
+    stderr = {n: (float("nan") if n in at_bound else float(np.sqrt(max(cov[j, j], 0.0)))
+                  if np.isfinite(cov[j, j]) else float("inf")) for j, n in enumerate(names)}
+    rms = float(np.sqrt(np.mean(r * r)))
+    sg = np.array([np.sign(data.velocity[a]) for a, _ in mo.wins])
+    electrical = _electrical(data, mo.W, motor)
+    warn = (_warnings(names, params, stderr, at_bound)
+            + _transient_warnings(mo.dt, motor, electrical, Kt))
+    head = (f"J fitted by tpgen identify --transient{' from ' + source if source else ''}: "
+            f"{len(mo.wins)} windows of {mo.W + 1} samples in motion,\nresidual RMS "
+            f"{rms:.3g} N m ({100 * rms / scale:.3g} % of the RMS drive torque)")
+    fr_note = ", ".join(f"{n} = {params[n]:.4g} {_sigma_text(params[n], stderr[n])}"
+                        for n in names[1:])
+    if fr_note:
+        head += f"\nfriction in this run: {fr_note}"
+    return FitResult(kind="transient", model=friction.model, names=names, params=params,
+                     stderr=stderr, covariance=cov, residual_rms=rms,
+                     residual_rel=rms / scale, n_points=len(mo.wins),
+                     toml=_transient_toml(params["J"], stderr["J"], motor, head),
+                     fixed=_kept(friction, Kt), by_direction=_by_direction(sg * r, sg,
+                                                                           sol.weights),
+                     at_bound=at_bound,
+                     outliers=tuple(int(j) for j in np.flatnonzero(sol.outliers)),
+                     warnings=warn, f_scale=sol.f_scale * scale,
+                     extra={"windows": len(mo.wins), "window_s": float(mo.W * mo.dt),
+                            "min_speed": float(mo.min_speed),
+                            "velocity_noise": mo.sigma_w, "electrical": electrical})
+
+
+@dataclass(frozen=True)
+class _Motion:
+    """Where a transient run moves: its windows and how they were found."""
+
+    wins: list               # (a, b) sample indices, W + 1 samples each
+    W: int                   # samples per window, less one
+    dt: float                # the median sample interval [s]
+    sigma_w: float           # the velocity noise [rad/s]
+    min_speed: float         # |ω| above which a sample is in motion [rad/s]
+
+
+def _motion_windows(data: TransientData, friction: Friction, window: float, need: int,
+                    names: tuple[str, ...]) -> _Motion:
+    """The run's windows in motion (:func:`_windows`): |ω| above ``min_speed`` =
+    max(5 σ_ω, the smooth sign's width 7.6/k), one sign throughout; DataError when
+    fewer than ``need``."""
+    t, w = data.time, data.velocity
     sigma_w = _velocity_noise(w)
     k = friction.sign_gain
     width = 0.0 if k is None else 2.0 * math.atanh(0.999) / k
@@ -955,81 +1060,88 @@ def fit_transient(data: TransientData, Kt: float, friction: Friction, *,
         min_speed = 1e-9 * max(float(np.max(np.abs(w))), 1e-300)
     dt = float(np.median(np.diff(t))) if t.size > 1 else 0.0
     W = max(5, int(round(window / dt))) if dt > 0 else 5
-    moving = np.abs(w) > min_speed
-    wins = _windows(t, moving, np.sign(w), W)
-    need = p + MIN_EXTRA_POINTS
+    wins = _windows(t, np.abs(w) > min_speed, np.sign(w), W)
     if len(wins) < need:
-        raise DataError(where, f"only {len(wins)} windows of {W + 1} samples in motion "
+        raise DataError(data.path, f"only {len(wins)} windows of {W + 1} samples in motion "
                         f"(|velocity| > {min_speed:.3g} rad/s, one sign): the fit of "
                         f"{', '.join(names)} needs at least {need}; record a longer run, or "
                         "one that moves more")
-    # per window: Δω, ∫i, ∫(basis of τ_f), duration
-    stribeck = model in ("stribeck-lorentz", "stribeck-exp")
-    fr_kept = Friction(model=model, Fc=0.0, Fs=friction.Fs if stribeck else 0.0,
-                       Fv=0.0, ws=friction.ws, delta=friction.delta, sign_gain=k)
-    fr_fc = Friction(model=model, Fc=1.0, Fs=0.0, Fv=0.0, ws=friction.ws,
-                     delta=friction.delta, sign_gain=k)
-    fr_fv = Friction(model=model, Fc=0.0, Fs=0.0, Fv=1.0, ws=friction.ws,
-                     delta=friction.delta, sign_gain=k)
-    tau0 = friction_torque(fr_kept, w)                  # the kept (Stribeck) part
-    tau_fc = friction_torque(fr_fc, w) - (friction_torque(
-        Friction(model=model, Fc=0.0, Fs=0.0, Fv=0.0, ws=friction.ws,
-                 delta=friction.delta, sign_gain=k), w))
-    tau_fv = friction_torque(fr_fv, w)
-    rows, rhs, drive = [], [], []
+    return _Motion(wins=wins, W=W, dt=dt, sigma_w=sigma_w, min_speed=min_speed)
+
+
+def _window_equations(data: TransientData, friction: Friction, Kt: float, wins: list,
+                      names: tuple[str, ...]) -> tuple[np.ndarray, np.ndarray, float]:
+    """The linear equations in (J, Fc, Fv) of the windows: per window Δω/T, the mean of
+    each fitted friction term's basis, and on the right the mean drive torque less the
+    kept friction; with the RMS drive torque that scales the residuals.
+
+    The laws are linear in Fc and Fv, so :func:`~tpgen.model.friction.friction_torque`
+    gives each basis: the kept part at Fc = Fv = 0, Fc's with Fc = 1 and Fv's with
+    Fv = 1 (every other parameter 0, ωs and δ kept)."""
+    t, w, i = data.time, data.velocity, data.current
+    stribeck = friction.model in ("stribeck-lorentz", "stribeck-exp")
+
+    def tau(**p):
+        return friction_torque(replace(friction, **{"Fc": 0.0, "Fs": 0.0,
+                                                                "Fv": 0.0, **p}), w)
+    tau0 = tau(Fs=friction.Fs if stribeck else 0.0)      # the kept (Stribeck) part
+    basis = {"Fc": tau(Fc=1.0), "Fv": tau(Fv=1.0)}
 
     def integ(v, a, b):
         seg_t, seg_v = t[a:b + 1], v[a:b + 1]
         return float(np.sum(0.5 * (seg_v[1:] + seg_v[:-1]) * np.diff(seg_t)))
+    rows, rhs, drive = [], [], []
     for a, b in wins:
         T = float(t[b] - t[a])
-        row = [(w[b] - w[a]) / T]
-        if "Fc" in names:
-            row.append(integ(tau_fc, a, b) / T)
-        if "Fv" in names:
-            row.append(integ(tau_fv, a, b) / T)
-        rows.append(row)
+        rows.append([(w[b] - w[a]) / T] + [integ(basis[n], a, b) / T for n in names[1:]])
         ki = Kt * integ(i, a, b) / T
         rhs.append(ki - integ(tau0, a, b) / T)
         drive.append(ki)
-    A = np.array(rows)
-    bvec = np.array(rhs)
-    scale = float(np.sqrt(np.mean(np.square(drive)))) or 1.0
+    return np.array(rows), np.array(rhs), float(np.sqrt(np.mean(np.square(drive)))) or 1.0
 
-    def fun(x):
-        return (A @ x - bvec) / scale
 
-    def jac(x):
-        return A / scale
+def _transient_bounds(friction: Friction,
+                      names: tuple[str, ...]) -> tuple[list[float], list[float]]:
+    """Bounds of (J, Fc, Fv): the config's ranges, and Fc ≤ Fs for the Stribeck laws."""
+    stribeck = friction.model in ("stribeck-lorentz", "stribeck-exp")
+    Fc_hi = friction.Fs if stribeck else LIMITS["friction.Fc"][1]
+    lower = [LIMITS["motor.J"][0]] + [0.0] * (len(names) - 1)
+    upper = [LIMITS["motor.J"][1]] + ([Fc_hi] if "Fc" in names else []) + (
+        [LIMITS["friction.Fv"][1]] if "Fv" in names else [])
+    return lower, upper
+
+
+def _transient_start(A: np.ndarray, bvec: np.ndarray, lower: list[float],
+                     upper: list[float]) -> np.ndarray:
+    """The start: the ordinary least-squares solution (column-scaled), clipped to the
+    bounds, with J off its lower bound."""
     colmax = np.max(np.abs(A), axis=0)
     colmax[colmax == 0] = 1.0
     x_ls, *_ = np.linalg.lstsq(A / colmax, bvec, rcond=None)
     x_ls = x_ls / colmax
-    J_lo = LIMITS["motor.J"][0]
-    Fc_hi = friction.Fs if stribeck else LIMITS["friction.Fc"][1]    # Fc <= Fs
-    lower = [J_lo] + [0.0] * (p - 1)
-    upper = [LIMITS["motor.J"][1]] + ([Fc_hi] if "Fc" in names else []) + (
-        [LIMITS["friction.Fv"][1]] if "Fv" in names else [])
     x0 = np.clip(x_ls, lower, upper)
-    if not x0[0] > J_lo:
-        x0[0] = max(abs(x_ls[0]), 10 * J_lo)
-    with np.errstate(over="ignore", under="ignore", invalid="ignore", divide="ignore"):
-        sol = _robust_solve(fun, jac, [x0], lower, upper, progress)
-    r = sol.r * scale
-    cov = sol.cov                        # in the parameters' units
-    params = {n: float(v) for n, v in zip(names, sol.x)}
-    at_bound = tuple(names[j] for j in np.flatnonzero(sol.active))
-    stderr = {n: (float("nan") if n in at_bound else float(np.sqrt(max(cov[j, j], 0.0)))
-                  if np.isfinite(cov[j, j]) else float("inf")) for j, n in enumerate(names)}
-    rms = float(np.sqrt(np.mean(r * r)))
-    sg = np.array([np.sign(w[a]) for a, _ in wins])
-    by_dir = _by_direction(sg * r, sg, sol.weights)
+    if not x0[0] > lower[0]:
+        x0[0] = max(abs(x_ls[0]), 10 * lower[0])
+    return x0
+
+
+def _kept(friction: Friction, Kt: float) -> dict:
+    """The values the transient fit used but did not fit: Kt, and Fs, ωs, δ of the
+    config's law."""
+    spec = FRICTION_MODELS[friction.model]
+    stribeck = friction.model in ("stribeck-lorentz", "stribeck-exp")
     fixed = {"Kt": float(Kt)}
-    for kk in (("Fs", "ws") if stribeck else ()) + (("delta",) if "delta" in spec.params
-                                                     else ()):
-        fixed[kk] = float(getattr(friction, kk))
-    electrical = _electrical(data, W, motor)
-    warn = list(_warnings(names, params, stderr, at_bound))
+    for k in (("Fs", "ws") if stribeck else ()) + (("delta",) if "delta" in spec.params
+                                                   else ()):
+        fixed[k] = float(getattr(friction, k))
+    return fixed
+
+
+def _transient_warnings(dt: float, motor: dict | None, electrical: dict | None,
+                        Kt: float) -> tuple[str, ...]:
+    """Samples too far apart for the current's integral, and a back-EMF constant that
+    contradicts Kt (J scales with it)."""
+    warn = []
     if motor is not None and dt > 0.5 * motor["La"] / motor["Ra"]:
         tau_e = motor["La"] / motor["Ra"]
         warn.append(f"the samples are {dt:.3g} s apart, more than half the electrical time "
@@ -1041,27 +1153,15 @@ def fit_transient(data: TransientData, Kt: float, friction: Friction, *,
         if abs(ke - Kt) > max(5 * ske, 0.02 * Kt):
             warn.append(f"the run's back-EMF constant Ke = {ke:.4g} V s/rad differs from "
                         f"the config's Kt = {Kt:.4g} N m/A: J scales with Kt, check it")
-    mot = dict(motor) if motor is not None else {"J": params["J"], "Kt": Kt}
-    mot["J"] = params["J"]
-    fr_note = ", ".join(f"{n} = {params[n]:.4g} {_sigma_text(params[n], stderr[n])}"
-                        for n in names[1:])
-    head = (f"J fitted by tpgen identify --transient{' from ' + source if source else ''}: "
-            f"{len(wins)} windows of {W + 1} samples in motion,\nresidual RMS {rms:.3g} N m "
-            f"({100 * rms / scale:.3g} % of the RMS drive torque)" + (
-                f"\nfriction in this run: {fr_note}" if fr_note else ""))
-    toml = (motor_toml(mot, stderr={"J": stderr["J"]}, comment=head) if motor is not None
-            else f"[motor]\n# {head.replace(chr(10), chr(10) + '# ')}\nJ = "
-                 f"{_fmt(params['J'])}    # kg m^2, {_sigma_text(params['J'], stderr['J'])}\n")
-    return FitResult(kind="transient", model=model, names=names, params=params,
-                     stderr=stderr, covariance=cov, residual_rms=rms,
-                     residual_rel=rms / scale, n_points=len(wins), toml=toml, fixed=fixed,
-                     by_direction=by_dir, at_bound=at_bound,
-                     outliers=tuple(int(j) for j in np.flatnonzero(sol.outliers)),
-                     warnings=tuple(warn),
-                     f_scale=sol.f_scale * scale,
-                     extra={"windows": len(wins), "window_s": float(W * dt),
-                            "min_speed": float(min_speed), "velocity_noise": sigma_w,
-                            "electrical": electrical})
+    return tuple(warn)
+
+
+def _transient_toml(J: float, sJ: float, motor: dict | None, head: str) -> str:
+    """The ``[motor]`` snippet: the config's table with J replaced, or J alone."""
+    if motor is None:
+        return (f"[motor]\n# {head.replace(chr(10), chr(10) + '# ')}\nJ = "
+                f"{_fmt(J)}    # kg m^2, {_sigma_text(J, sJ)}\n")
+    return motor_toml(dict(motor, J=J), stderr={"J": sJ}, comment=head)
 
 
 def _electrical(data: TransientData, W: int, motor: dict | None) -> dict | None:
