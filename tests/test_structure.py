@@ -1,6 +1,7 @@
 """The package reads as the pipeline: no module imports from a later stage, and imports
-sit at the top of a module (optional extras excepted); every public function has type
-hints."""
+sit at the top of a module (optional extras and the CLI's per-command stage imports
+excepted); every public function has type hints; ``tpgen --help`` and ``tpgen design``
+import only what they use."""
 
 import ast
 from pathlib import Path
@@ -17,6 +18,10 @@ STAGES = {"tpgen": 0, "tpgen.errors": 0, "tpgen.util": 0, "tpgen.cbuild": 0, "tp
 # the optional extras' packages: imported inside the function that needs them
 OPTIONAL_EXTRAS = {"cvxpy", "unicorn", "matplotlib", "control", "serial", "pyocd", "dask",
                    "distributed"}
+# modules whose functions import tpgen's own stage modules when they run, with the reason
+LAZY_STAGES = {"tpgen.cli": "a command's stage modules are imported when that command runs "
+                            "(its _cmd_/_args_ functions): `tpgen --help` imports no stage, "
+                            "`tpgen design` no verify or target module"}
 # a core dependency imported where it is used, with the reason
 DEFERRED = {"scipy.signal": "0.5 s to import; only multi-input pole placement needs it, "
                             "and `tpgen design` must start in well under 1 s",
@@ -87,6 +92,8 @@ def test_imports_at_the_top(path, name, is_pkg):
     top |= {id(n) for blk in tree.body if _is_type_checking(blk) for n in blk.body}
     for node in ast.walk(tree):
         if isinstance(node, (ast.Import, ast.ImportFrom)) and id(node) not in top:
+            if name in LAZY_STAGES and isinstance(node, ast.ImportFrom) and node.level:
+                continue                     # a stage of tpgen, imported by its command
             mods = [a.name for a in node.names] if isinstance(node, ast.Import) else \
                 [node.module or ""]
             assert all(m.split(".")[0] in OPTIONAL_EXTRAS or m in DEFERRED for m in mods), \
@@ -177,3 +184,27 @@ def test_the_hint_check_catches_a_missing_hint():
     found = {q: _missing_hints(n, m) for q, n, m in _public_functions(tree)}
     assert found == {"f": ["b", "c", "d", "e"], "_C.m": ["return"], "_C.s": [],
                      "_C.k": []}
+
+
+def _imported_by(code: str) -> set[str]:
+    """The modules a fresh interpreter has imported after running ``code``."""
+    import subprocess
+    import sys
+    end = "\nimport sys\nprint(' '.join(sys.modules))"
+    return set(subprocess.run([sys.executable, "-c", code + end], capture_output=True,
+                              text=True, check=True, cwd=PKG.parent).stdout.split())
+
+
+def test_the_cli_imports_a_command_s_stages_only_when_it_runs():
+    # `tpgen --help` declares no command's arguments: no stage, no scipy
+    base = _imported_by("import tpgen.cli\ntpgen.cli._parser(None)")
+    assert {m for m in base if m.startswith("tpgen")} == {"tpgen", "tpgen.cli",
+                                                          "tpgen.errors"}
+    assert "scipy" not in base
+    # a command's arguments import what they name (emit: --unsafe-unstable-plant's flag)
+    emit = _imported_by("import tpgen.cli\ntpgen.cli._parser('emit')")
+    assert "tpgen.control.plantloop" in emit and "tpgen.verify.sil" not in emit
+    design = _imported_by("import tpgen.cli\ntpgen.cli._parser('design').parse_args("
+                          "['design'])")
+    assert {m for m in design if m.startswith("tpgen")} == {"tpgen", "tpgen.cli",
+                                                            "tpgen.errors"}

@@ -1,7 +1,15 @@
-"""Command line: parses arguments and calls the pipeline stages; nothing else.
+"""Command line: parses the arguments and dispatches to the pipeline stages; nothing else.
 
 Bad input (config, data, arguments) ends with exit status 2 and one line on stderr that
-names the key and what is wrong; nothing is written to stdout in that case.
+names the key and what is wrong; nothing is written to stdout in that case. What a
+command prints is made by the result it gets (:mod:`tpgen.report.summary`, the SIL, PIL
+and HIL results).
+
+Imports: each command's stage modules are imported when that command runs — the one
+exception to "imports at the top" (tests/test_structure.py): ``_cmd_<name>`` and the
+``_args_<name>`` that declares its arguments import what they use, and only the
+command given gets its arguments declared. So ``tpgen --help`` imports no stage and
+``tpgen design`` no verify, target or codegen module of its own.
 """
 
 from __future__ import annotations
@@ -9,43 +17,19 @@ from __future__ import annotations
 import argparse
 import contextlib
 import json
+import math
 import os
-import shlex
 import signal
 import sys
 import threading
 import warnings
 from pathlib import Path
-from typing import NoReturn, Sequence
+from typing import Callable, NoReturn, Sequence
 
 import numpy as np
 
 from . import __version__
-from .model.config import LIMITS, MAX_DURATION, check_run, load_config, override_control
-from .model.identify import (IDENTIFY_MODELS, fit_friction, fit_transient, read_steady_state,
-                             read_transient)
-from .control.certify import Certificate
-from .control.design import Designed
 from .errors import InputError
-from .codegen.manifest import Module
-from .target.firmware import check_timing
-from .target.boards import DEFAULT_BOARD, board_names, load_board
-from .target.flash import PROBES, flash
-from .target.links import DEFAULT_BAUD
-from .target.pil_loop import (PIL_CASES, default_build_dir, firmware_for, record_cost,
-                              run_hil, run_pil, target_cost, timed_cost)
-from .control.plantloop import UNSAFE_FLAG
-from .pipeline import (certify_servo, design_servo, emit_servo, plan_servo, quality_warnings,
-                       plant_check, plant_gate, plant_warnings, certificate_record,
-                       stability_gate)
-from .codegen.plant import emit_plant
-from .model.servo import STATE_NAMES
-from .tp.transform import nonzero_count
-from .verify.sil import SIL_CASES, run_sil, run_sweep
-from .control.simulate import CASES, REFERENCE_CASES, run_case
-from .util import atomic_write_text
-from .report.plots import require_matplotlib
-from .report.report import write_plots, write_report
 
 __all__ = ["main"]
 
@@ -56,13 +40,47 @@ class _Parser(argparse.ArgumentParser):
         raise InputError("arguments", message)
 
 
-def _add_module_dir(p):
-    p.add_argument("dir", nargs="?", default=None, metavar="DIR", type=_path,
-                   help="emitted dsp module (default: the only dsp module under build/, "
-                        "else build/dc_servo)")
+#: the subcommands in the order ``tpgen --help`` lists them, with their one-line help
+_HELP = {
+    "design": "TP model and per-vertex gains",
+    "simulate": "simulate a published case",
+    "identify": "fit friction (--transient: J) to measurements",
+    "emit": "generate the controller module",
+    "sil": "software-in-the-loop: C controller in closed loop",
+    "firmware": "build the Cortex-M4 firmware around a module",
+    "pil": "processor-in-the-loop on the emulated Cortex-M4",
+    "hil": "hardware-in-the-loop: the PIL loop with a board over a serial port (extra [hil])",
+    "flash": "program a firmware build into a board",
+    "plot": "the published figures as PNG files (extra [plot])",
+    "report": "one self-contained HTML report (extra [plot])",
+}
 
 
-def _add_config(p):
+def _parser(command: str | None = None) -> argparse.ArgumentParser:
+    """The parser: every subcommand listed, the arguments of ``command`` only (the
+    others' are declared when they are the command)."""
+    ap = _Parser(prog="tpgen", description="TP model transformation of friction servos "
+                 "into fixed-point DSP controllers")
+    ap.add_argument("--version", action="version", version=f"tpgen {__version__}")
+    sub = ap.add_subparsers(dest="command", required=True, parser_class=_Parser)
+    for name, text in _HELP.items():
+        p = sub.add_parser(name, help=text)
+        if name == command:
+            _ARGUMENTS[name](p)
+    return ap
+
+
+def _command_of(argv: Sequence[str]) -> str | None:
+    """The subcommand named in argv: its first word that is not an option (tpgen's own
+    options take no value)."""
+    return next((a for a in argv if not a.startswith("-")), None)
+
+
+def _add_json(p: argparse.ArgumentParser, text: str | None = None) -> None:
+    p.add_argument("--json", action="store_true", help=text)
+
+
+def _add_config(p: argparse.ArgumentParser) -> None:
     p.add_argument("config", nargs="?", default=None,
                    help="TOML config file or preset name (default: the dc-servo preset)")
     p.add_argument("--method", choices=["place", "lmi"], default=None,
@@ -72,17 +90,43 @@ def _add_config(p):
                    help="override control.decay_rate of the LMI design [1/s]")
 
 
-def _parser() -> argparse.ArgumentParser:
-    ap = _Parser(prog="tpgen", description="TP model transformation of friction servos "
-                 "into fixed-point DSP controllers")
-    ap.add_argument("--version", action="version", version=f"tpgen {__version__}")
-    sub = ap.add_subparsers(dest="command", required=True, parser_class=_Parser)
+def _add_module_dir(p: argparse.ArgumentParser) -> None:
+    p.add_argument("dir", nargs="?", default=None, metavar="DIR", type=_path,
+                   help="emitted dsp module (default: the only dsp module under build/, "
+                        "else build/dc_servo)")
 
-    p = sub.add_parser("design", help="TP model and per-vertex gains")
+
+def _add_retries(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--retries", type=_retries, default=3, metavar="N",
+                   help="resends of a frame after a lost, late or damaged frame or reply; "
+                        "N + 1 faults in a row end the run (default 3)")
+
+
+def _add_board(p: argparse.ArgumentParser) -> None:
+    from .target.boards import DEFAULT_BOARD, board_names
+    p.add_argument("--board", default=DEFAULT_BOARD, metavar="B",
+                   help=f"target board: {' | '.join(board_names())} (default {DEFAULT_BOARD})")
+
+
+def _add_loop_run(p: argparse.ArgumentParser, duration: float, timeout: float,
+                  timeout_help: str) -> None:
+    """--case, --duration, --timeout and --retries of ``pil`` and ``hil``."""
+    from .target.pil_loop import PIL_CASES
+    p.add_argument("--case", default="nm-tp", choices=list(PIL_CASES),
+                   help="default nm-tp; step/ramp: tracking from rest, as sil")
+    p.add_argument("--duration", type=_duration, default=duration, metavar="S")
+    p.add_argument("--timeout", type=_timeout, default=timeout, metavar="S",
+                   help=timeout_help)
+    _add_retries(p)
+
+
+def _args_design(p: argparse.ArgumentParser) -> None:
     _add_config(p)
-    p.add_argument("--json", action="store_true", help="print one JSON object")
+    _add_json(p, "print one JSON object")
 
-    p = sub.add_parser("simulate", help="simulate a published case")
+
+def _args_simulate(p: argparse.ArgumentParser) -> None:
+    from .control.simulate import CASES
     _add_config(p)
     p.add_argument("--case", required=True, choices=list(CASES),
                    help="the published cases, open-loop, or step/ramp (tracking from rest)")
@@ -90,9 +134,11 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--sampled", action="store_true",
                    help="zero-order-hold control at the config's sample time")
     p.add_argument("--csv", metavar="FILE", help="write t, states and u to FILE")
-    p.add_argument("--json", action="store_true")
+    _add_json(p)
 
-    p = sub.add_parser("identify", help="fit friction (--transient: J) to measurements")
+
+def _args_identify(p: argparse.ArgumentParser) -> None:
+    from .model.identify import IDENTIFY_MODELS
     p.add_argument("data", metavar="DATA.csv", type=_path,
                    help="steady state: velocity [rad/s] and torque [N m] or current [A] "
                         "per constant-velocity run; --transient: time [s], voltage [V], "
@@ -106,9 +152,11 @@ def _parser() -> argparse.ArgumentParser:
                    help="fit J, Fc, Fv to an open-loop run (the CONFIG's Kt, Fs, ws kept)")
     p.add_argument("-o", "--output", metavar="FILE", type=_path,
                    help="write the TOML snippet ([friction]; --transient: [motor]) to FILE")
-    p.add_argument("--json", action="store_true", help="print one JSON object")
+    _add_json(p, "print one JSON object")
 
-    p = sub.add_parser("emit", help="generate the controller module")
+
+def _args_emit(p: argparse.ArgumentParser) -> None:
+    from .control.plantloop import UNSAFE_FLAG
     _add_config(p)
     p.add_argument("--target", required=True, choices=["dsp", "host", "plant"],
                    help="dsp: fixed-point controller; host: the same in double; plant: "
@@ -125,9 +173,11 @@ def _parser() -> argparse.ArgumentParser:
                    help="write the module even when its frozen loop on the plant is "
                         "unstable at some velocity (it will limit-cycle or diverge there); "
                         "the manifest records the risk")
-    p.add_argument("--json", action="store_true", help="print the manifest")
+    _add_json(p, "print the manifest")
 
-    p = sub.add_parser("sil", help="software-in-the-loop: C controller in closed loop")
+
+def _args_sil(p: argparse.ArgumentParser) -> None:
+    from .verify.sil import SIL_CASES
     _add_module_dir(p)
     p.add_argument("--case", default=None, choices=list(SIL_CASES),
                    help="default nm-tp; step/ramp: tracking from rest (not with --sweep)")
@@ -145,30 +195,29 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--scheduler", default=None, metavar="ADDRESS",
                    help="run the sweep on the Dask cluster of this scheduler (tcp://host:port; "
                         "extra [dask])")
-    p.add_argument("--json", action="store_true")
+    _add_json(p)
 
-    p = sub.add_parser("firmware", help="build the Cortex-M4 firmware around a module")
+
+def _args_firmware(p: argparse.ArgumentParser) -> None:
     _add_module_dir(p)
     p.add_argument("-o", "--output", metavar="BUILD", type=_path,
                    help="build folder (default: <name>_fw beside DIR)")
     p.add_argument("--hal", default="pil", choices=["pil", "skeleton"],
                    help="pil: UART link to tpgen pil; skeleton: a real board's drivers")
     _add_board(p)
-    p.add_argument("--json", action="store_true")
+    _add_json(p)
 
-    p = sub.add_parser("pil", help="processor-in-the-loop on the emulated Cortex-M4")
+
+def _args_pil(p: argparse.ArgumentParser) -> None:
     _add_module_dir(p)
-    p.add_argument("--case", default="nm-tp", choices=list(PIL_CASES),
-                   help="default nm-tp; step/ramp: tracking from rest, as sil")
-    p.add_argument("--duration", type=_duration, default=0.5, metavar="S")
-    p.add_argument("--timeout", type=_timeout, default=2.0, metavar="S",
-                   help="seconds to wait for each reply from the target")
-    _add_retries(p)
+    _add_loop_run(p, 0.5, 2.0, "seconds to wait for each reply from the target")
     _add_board(p)
-    p.add_argument("--json", action="store_true")
+    _add_json(p)
 
-    p = sub.add_parser("hil", help="hardware-in-the-loop: the PIL loop with a board over "
-                                   "a serial port (extra [hil])")
+
+def _args_hil(p: argparse.ArgumentParser) -> None:
+    from .target.boards import board_names
+    from .target.links import DEFAULT_BAUD
     _add_module_dir(p)
     p.add_argument("--port", required=True, type=_path, metavar="DEVICE",
                    help="the board's serial port (/dev/ttyACM0, /dev/ttyUSB0, COM3; qemu "
@@ -178,15 +227,14 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--board", default=None, metavar="B",
                    help=f"the board the firmware must be built for: {' | '.join(board_names())}"
                         " (default: any, as its HELLO says)")
-    p.add_argument("--case", default="nm-tp", choices=list(PIL_CASES),
-                   help="default nm-tp; step/ramp: tracking from rest, as sil")
-    p.add_argument("--duration", type=_duration, default=0.5, metavar="S")
-    p.add_argument("--timeout", type=_timeout, default=0.5, metavar="S",
-                   help="seconds to wait for each reply before sending the frame again")
-    _add_retries(p)
-    p.add_argument("--json", action="store_true")
+    _add_loop_run(p, 0.5, 0.5, "seconds to wait for each reply before sending the frame "
+                  "again")
+    _add_json(p)
 
-    p = sub.add_parser("flash", help="program a firmware build into a board")
+
+def _args_flash(p: argparse.ArgumentParser) -> None:
+    from .target.boards import board_names
+    from .target.flash import PROBES
     p.add_argument("build", nargs="?", default=None, metavar="BUILD", type=_path,
                    help="firmware build folder (default: that of `tpgen firmware` for "
                         "--board: <name>_fw[_<board>] beside the default module)")
@@ -198,7 +246,8 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--dry-run", action="store_true",
                    help="check the build, print the command, run nothing")
 
-    p = sub.add_parser("plot", help="the published figures as PNG files (extra [plot])")
+
+def _args_plot(p: argparse.ArgumentParser) -> None:
     _add_config(p)
     p.add_argument("-o", "--output", metavar="DIR", type=_path,
                    help="output folder (default: build/<name>_plots)")
@@ -206,25 +255,20 @@ def _parser() -> argparse.ArgumentParser:
                    help="emitted dsp module: adds its fixed-point error along a SIL run "
                         "(default: build/<name> if it exists)")
 
-    p = sub.add_parser("report", help="one self-contained HTML report (extra [plot])")
+
+def _args_report(p: argparse.ArgumentParser) -> None:
     _add_config(p)
     p.add_argument("-o", "--output", metavar="FILE", type=_path,
                    help="the HTML file (default: build/<name>_report.html)")
     p.add_argument("--module", metavar="DIR", type=_path, default=None,
                    help="emitted dsp module to describe, with a short SIL run (default: "
                         "build/<name> if it exists)")
-    return ap
 
 
-def _add_retries(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--retries", type=_retries, default=3, metavar="N",
-                   help="resends of a frame after a lost, late or damaged frame or reply; "
-                        "N + 1 faults in a row end the run (default 3)")
-
-
-def _add_board(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--board", default=DEFAULT_BOARD, metavar="B",
-                   help=f"target board: {' | '.join(board_names())} (default {DEFAULT_BOARD})")
+_ARGUMENTS: dict[str, Callable[[argparse.ArgumentParser], None]] = {
+    "design": _args_design, "simulate": _args_simulate, "identify": _args_identify,
+    "emit": _args_emit, "sil": _args_sil, "firmware": _args_firmware, "pil": _args_pil,
+    "hil": _args_hil, "flash": _args_flash, "plot": _args_plot, "report": _args_report}
 
 
 def _parse_number(text: str, kind, ok, what: str):
@@ -239,12 +283,12 @@ def _parse_number(text: str, kind, ok, what: str):
 
 
 def _positive(text: str) -> float:
-    return _parse_number(text, float, lambda v: np.isfinite(v) and v > 0,
+    return _parse_number(text, float, lambda v: math.isfinite(v) and v > 0,
                          "a finite number > 0")
 
 
 def _nonneg(text: str) -> float:
-    return _parse_number(text, float, lambda v: np.isfinite(v) and v >= 0,
+    return _parse_number(text, float, lambda v: math.isfinite(v) and v >= 0,
                          "a finite number >= 0")
 
 
@@ -263,13 +307,14 @@ def _count(text: str) -> int:
 def _duration(text: str) -> float:
     # the bounds of any run; check_run adds those of the sample time (one sample at
     # least, MAX_SAMPLES, MAX_RK4_STEPS) once the sample time is known
+    from .model.config import LIMITS, MAX_DURATION
     lo = LIMITS["simulation.duration"][0]
-    return _parse_number(text, float, lambda v: np.isfinite(v) and lo <= v <= MAX_DURATION,
+    return _parse_number(text, float, lambda v: math.isfinite(v) and lo <= v <= MAX_DURATION,
                          f"a finite number of seconds in [{lo:g}, {MAX_DURATION:g}]")
 
 
 def _timeout(text: str) -> float:
-    return _parse_number(text, float, lambda v: np.isfinite(v) and 0 < v <= MAX_TIMEOUT,
+    return _parse_number(text, float, lambda v: math.isfinite(v) and 0 < v <= MAX_TIMEOUT,
                          f"a finite number of seconds in (0, {MAX_TIMEOUT:g}]")
 
 
@@ -298,8 +343,9 @@ def _seed(text: str) -> int:
 
 
 def _decay_rate(text: str) -> float:
+    from .model.config import LIMITS
     hi = LIMITS["control.decay_rate"][1]
-    return _parse_number(text, float, lambda v: np.isfinite(v) and 0 <= v <= hi,
+    return _parse_number(text, float, lambda v: math.isfinite(v) and 0 <= v <= hi,
                          f"a finite number in [0, {hi:g}] 1/s")
 
 
@@ -368,7 +414,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     command = "arguments"
     try:
         with _signals_end_like_ctrl_c(), _numerics_raise():
-            args = _parser().parse_args(argv)
+            argv = sys.argv[1:] if argv is None else list(argv)
+            args = _parser(_command_of(argv)).parse_args(argv)
             command = args.command
             try:
                 return _COMMANDS[args.command](args)
@@ -393,104 +440,32 @@ def main(argv: Sequence[str] | None = None) -> int:
 # -- commands --------------------------------------------------------------------------
 
 def _config(args):
+    from .model.config import load_config, override_control
     return override_control(load_config(args.config), method=args.method,
                             decay_rate=args.decay_rate)
 
 
-def _designed(args):
-    return design_servo(_config(args))
-
-
-def _poles_json(cl):
-    return [[float(z.real), float(z.imag)] if abs(z.imag) > 0 else float(z.real)
-            for z in cl]
-
-
-def design_report(d: Designed, cert: Certificate | None = None) -> dict:
-    """The JSON object of ``tpgen design --json``."""
-    m, c = d.model, d.ctrl
-    k = m.vertices.shape[-2]
-    flat_v = m.vertices.reshape((-1,) + m.vertices.shape[-2:])
-    flat_k = c.gains.reshape((-1,) + c.gains.shape[-2:])
-    flat_p = c.closed_loop_poles.reshape(-1, c.closed_loop_poles.shape[-1])
-    out = {
-        "model": d.cfg.to_dict(),
-        "singular_values": [s.tolist() for s in m.singular_values],
-        "ranks": list(m.ranks),
-        "nonzero_singular_values": [nonzero_count(s) for s in m.singular_values],
-        "vertices_per_mode": [int(W.shape[1]) for W in m.grid_weights],
-        "hull": m.hull,
-        "vertices": [{"A": V[:, :k].tolist(), "B": V[:, k:].tolist()} for V in flat_v],
-        "gains": [K.tolist() for K in flat_k],
-        "closed_loop_poles": [_poles_json(p) for p in flat_p],
-        "tp_error": {"max": m.error["max"], "mean": m.error["mean"]},
-        "method": c.method,
-    }
-    if c.lmi is not None:
-        out["lmi"] = {"decay_rate": c.lmi.decay_rate, "X": c.lmi.X.tolist(),
-                      "margins": c.lmi.margins, "solver": c.lmi.solver}
-    if d.hulls:
-        out["hulls"] = d.hulls
-    if cert is not None:
-        out["certificate"] = cert.to_dict()
-    return out
+def _warn(lines: Sequence[str]) -> None:
+    for w in lines:
+        print(f"tpgen: warning: {w}", file=sys.stderr)
 
 
 def _cmd_design(args) -> int:
-    d = _designed(args)
-    cert = certify_servo(d)
-    check = plant_check(d)
-    rep = design_report(d, cert)
-    rep["plant"] = check.to_dict()
-    rep["certificate"]["inclusion"] = certificate_record(cert, check)["inclusion"]
-    rep["warnings"] = plant_warnings(d, check) + quality_warnings(d)
-    for w in rep["warnings"]:
-        print(f"tpgen: warning: {w}", file=sys.stderr)
-    if args.json:
-        print(json.dumps(rep, indent=2))
-        return 0
-    m = d.model
-    print(f"model {d.cfg.name}: {d.cfg.servo.friction.model} friction, "
-          f"{m.grid[0].size} grid points on {list(m.domain[0])}, hull {m.hull}")
-    sv = m.singular_values[0]
-    nv = m.grid_weights[0].shape[1]
-    print(f"singular values: {', '.join(f'{s:.6g}' for s in sv[:max(m.ranks[0] + 1, 3)])}"
-          f"  ({rep['nonzero_singular_values'][0]} nonzero of {sv.size}; kept {m.ranks[0]}"
-          f" -> {nv} vertices" + (": the convex hull adds the constant to the kept basis)"
-                                  if nv > m.ranks[0] else ")"))
-    print(f"TP error (spectral norm, {m.error['points']} random points): "
-          f"max {m.error['max']:.4g}, mean {m.error['mean']:.4g}")
-    print(f"{'vertex':>6} {'a22':>12}  {'K':<40} closed-loop poles")
-    for r, (v, K, p) in enumerate(zip(rep["vertices"], rep["gains"],
-                                      rep["closed_loop_poles"]), 1):
-        ks = "[" + ", ".join(f"{x:.4f}" for x in K[0]) + "]"
-        ps = ", ".join(f"{x:.6g}" if not isinstance(x, list) else f"{x[0]:.6g}{x[1]:+.6g}j"
-                       for x in p)
-        print(f"{r:>6} {v['A'][1][1]:>12.6g}  {ks:<40} {ps}")
-    for h in d.hulls:
-        reach = ("infeasible" if h["max_decay_rate"] is None else
-                 f"decay rate up to {h['max_decay_rate']:.4g} 1/s" + (" (search cap)"
-                                                                        if h["capped"] else ""))
-        print(f"hull {h['hull']:<5} {reach}" + ("  <- chosen" if h["hull"] == m.hull else ""))
-    _print_certificate(cert)
+    from .pipeline import design_servo
+    from .report.summary import DesignReport
+    rep = DesignReport.of(design_servo(_config(args)))
+    _warn(rep.warnings)
+    print(json.dumps(rep.to_dict(), indent=2) + "\n" if args.json else rep.format(), end="")
     return 0
 
 
-def _print_certificate(cert) -> None:
-    fz = cert.frozen
-    print(f"frozen loop over {fz.points} grid points: max Re(eig) {fz.continuous_max_real:.6g}"
-          f" 1/s, sampled max |eig| {fz.sampled_max_abs:.8g}")
-    for name, part in (("continuous", cert.continuous), ("sampled", cert.sampled)):
-        if part.certified:
-            print(f"certificate ({name}): common quadratic Lyapunov function, decay rate "
-                  f"{part.decay_rate:.6g} 1/s")
-        else:
-            print(f"certificate ({name}): none ({part.reason})")
-    print(f"stability: {cert.verdict}" + (f", decay rate {cert.decay_rate:.6g} 1/s"
-                                          if cert.certified else ""))
-
-
 def _cmd_simulate(args) -> int:
+    from .control.simulate import run_case
+    from .model.config import check_run
+    from .model.servo import STATE_NAMES
+    from .pipeline import design_servo
+    from .report.summary import simulate_text
+    from .util import atomic_write_text
     cfg = _config(args)
     if args.duration is not None:       # before the design: the run is checked first
         check_run(args.duration, cfg.control.sample_time, "--duration")
@@ -504,110 +479,61 @@ def _cmd_simulate(args) -> int:
         # OutputError (one line naming --csv) when it cannot be written
         atomic_write_text(args.csv, "\n".join(lines) + "\n", key="--csv")
     s = res.summary()
-    if args.json:
-        print(json.dumps(s, indent=2))
-        return 0
-    print(f"case {s['case']}: {'sampled at ' + format(s['sample_time'], 'g') + ' s' if s['sampled'] else 'continuous'}"
-          f" control, t_end {s['t_end']:g} s")
-    for n, v in s["final_state"].items():
-        print(f"  {n:<8} {v: .6e}")
-    print(f"  max |u|  {s['max_abs_u']:.4f} V")
+    print(json.dumps(s, indent=2) + "\n" if args.json else simulate_text(s), end="")
     return 0
 
 
-def _cmd_identify(args) -> int:
-    cfg = load_config(args.config) if args.config is not None else None
+def _fit(args, cfg):
+    """The steady-state or transient fit ``tpgen identify`` asks for: (data, result)."""
+    from .model.identify import (IDENTIFY_MODELS, fit_friction, fit_transient,
+                                 read_steady_state, read_transient)
     name = Path(args.data).name
-    if args.transient:
-        if args.model is not None:
-            raise InputError("--model", "not used with --transient: the CONFIG's friction "
-                             "model is kept (with its Fs, ws, delta); J, Fc, Fv are fitted")
-        if cfg is None:
-            raise InputError("CONFIG", "--transient needs the motor's config: its motor.Kt "
-                             "converts current to torque, and its friction model is kept")
-        data = read_transient(args.data)
-        res = fit_transient(data, cfg.servo.motor.Kt, cfg.servo.friction,
-                            motor=cfg.raw["motor"], source=name,
-                            progress=None if args.json else _progress("identify"))
-    else:
+    progress = None if args.json else _progress("identify")
+    if not args.transient:
         data = read_steady_state(args.data, cfg.servo.motor.Kt if cfg else None)
-        fr = cfg.raw["friction"] if cfg else {}
-        res = fit_friction(data.velocity, data.torque, args.model or IDENTIFY_MODELS[0],
-                           sign=fr.get("sign"), sign_gain=fr.get("sign_gain"),
-                           where=args.data, source=name,
-                           progress=None if args.json else _progress("identify"))
+        fr = cfg.to_dict()["friction"] if cfg else {}
+        return data, fit_friction(data.velocity, data.torque, args.model or IDENTIFY_MODELS[0],
+                                  sign=fr.get("sign"), sign_gain=fr.get("sign_gain"),
+                                  where=args.data, source=name, progress=progress)
+    if args.model is not None:
+        raise InputError("--model", "not used with --transient: the CONFIG's friction "
+                         "model is kept (with its Fs, ws, delta); J, Fc, Fv are fitted")
+    if cfg is None:
+        raise InputError("CONFIG", "--transient needs the motor's config: its motor.Kt "
+                         "converts current to torque, and its friction model is kept")
+    data = read_transient(args.data)
+    return data, fit_transient(data, cfg.servo.motor.Kt, cfg.servo.friction,
+                               motor=cfg.to_dict()["motor"], source=name, progress=progress)
+
+
+def _cmd_identify(args) -> int:
+    from .model.config import load_config
+    from .report.summary import identify_json, identify_text
+    from .util import atomic_write_text
+    cfg = load_config(args.config) if args.config is not None else None
+    data, res = _fit(args, cfg)
     if args.output:                        # OutputError: one line naming -o
         atomic_write_text(args.output, res.toml, key="-o")
-    for w in res.warnings:
-        print(f"tpgen: warning: {w}", file=sys.stderr)
-    lines = (data.lines[list(res.outliers)].tolist() if not args.transient else [])
-    if args.json:
-        out = {"data": args.data, "config": args.config, **res.to_dict()}
-        if not args.transient:
-            out |= {"source": data.source, "Kt": data.Kt, "outlier_lines": lines}
-        out["output"] = args.output
-        print(json.dumps(out, indent=2))
-        return 0
-    units = {"Fc": "N m", "Fs": "N m", "Fv": "N m s/rad", "ws": "rad/s", "delta": "",
-             "J": "kg m^2"}
-    if args.transient:
-        x = res.extra
-        print(f"identify --transient {name}: {data.time.size} samples over "
-              f"{data.time[-1] - data.time[0]:.4g} s; {res.n_points} windows of "
-              f"{x['window_s'] * 1e3:.3g} ms in motion (|w| > {x['min_speed']:.3g} rad/s, "
-              f"velocity noise {x['velocity_noise']:.2g} rad/s)")
-    else:
-        w = data.velocity
-        how = ("torque" if data.source == "torque" else
-               f"current x Kt = {data.Kt:.6g} N m/A of {args.config}")
-        print(f"identify {name}: {res.model} friction from {res.n_points} constant-velocity "
-              f"runs ({how}); {int((w > 0).sum())} with w > 0, {int((w < 0).sum())} with "
-              f"w < 0, |w| {abs(w).min():.3g} to {abs(w).max():.3g} rad/s")
-    print(f"  {'':<6} {'value':>14} {'sigma':>10} {'sigma/value':>12}  unit")
-    for k in res.names:
-        v, s = res.params[k], res.stderr[k]
-        rel = (f"{100 * s / abs(v):.2g} %" if v and np.isfinite(s) else "-")
-        sig = f"{s:.2g}" if np.isfinite(s) else "at bound"
-        print(f"  {k:<6} {v:>14.6g} {sig:>10} {rel:>12}  {units[k]}")
-    if res.fixed:
-        print("  kept from " + str(args.config) + ": " + ", ".join(
-            f"{k} {v:.6g}" for k, v in res.fixed.items()))
-    d = res.by_direction
-    print(f"  residual: RMS {res.residual_rms:.3g} N m ({100 * res.residual_rel:.3g} % of the "
-          f"RMS {'drive ' if args.transient else ''}torque), robust sigma "
-          f"{res.f_scale / 3:.2g} N m per {'window' if args.transient else 'run'}; mean "
-          f"{d['positive']:+.2g} N m (w > 0), {d['negative']:+.2g} N m (w < 0)")
-    if res.outliers:
-        which = (f"line{'s' * (len(lines) > 1)} {', '.join(map(str, lines))}" if lines
-                 else f"{len(res.outliers)} windows")
-        print(f"  outliers (down-weighted by the robust loss): {which}")
-    el = res.extra.get("electrical")
-    if el:
-        cf = el.get("config", {})
-        print(f"  electrical check: Ra {el['Ra']:.4g} +- {el['Ra_sigma']:.2g} ohm (config "
-              f"{cf.get('Ra', float('nan')):.4g}), Ke {el['Ke']:.4g} +- {el['Ke_sigma']:.2g}"
-              f" V s/rad (config {cf.get('Ke', float('nan')):.4g}, Kt "
-              f"{res.fixed['Kt']:.4g})")
-    if args.output:
-        print(f"wrote {args.output}")
-    else:
-        print()
-        print(res.toml, end="")
+    _warn(res.warnings)
+    how = dict(config=args.config, output=args.output, transient=args.transient)
+    print(identify_json(res, data, data_path=args.data, **how) if args.json else
+          identify_text(res, data, name=Path(args.data).name, **how), end="")
     return 0
 
 
 def _cmd_emit(args) -> int:
+    from .codegen.plant import emit_plant
+    from .control.plantloop import UNSAFE_FLAG
+    from .pipeline import (certificate_record, certify_servo, design_servo, emit_servo,
+                           plan_servo, plant_check, plant_gate, quality_warnings,
+                           stability_gate)
+    from .report.summary import emit_json, emit_text
+    from .target.firmware import check_timing
     cfg = _config(args)
     if args.target == "plant":
         out = Path(args.output) if args.output else Path("build") / f"{cfg.name}_plant"
         m = emit_plant(cfg, out, force=args.force).manifest
-        if args.json:
-            print(json.dumps({k: v for k, v in m.items() if k != "model"}, indent=2,
-                             sort_keys=True))
-        else:
-            print(f"wrote {out}/ (plant): " + ", ".join(sorted(m["files"])) +
-                  f", manifest.json; RK4, {m['substeps']} substeps per "
-                  f"{m['sample_time_s']:g} s sample")
+        print(emit_json(m) if args.json else emit_text(m, out), end="")
         return 0
     default = cfg.name if args.target == "dsp" else f"{cfg.name}_{args.target}"
     out = Path(args.output) if args.output else Path("build") / default
@@ -624,29 +550,15 @@ def _cmd_emit(args) -> int:
     res = emit_servo(d, args.target, out, force=args.force,
                      certificate=certificate_record(cert, check, d, plan), plan=plan,
                      warnings=quality, plant_check=plant)
-    for w in warnings + quality:             # only for a module that was written
-        print(f"tpgen: warning: {w}", file=sys.stderr)
-    m = res.manifest
-    if args.json:
-        print(json.dumps({k: v for k, v in m.items() if k not in ("plan", "model")},
-                         indent=2, sort_keys=True))
-        return 0
-    print(f"wrote {out}/ ({args.target}): " + ", ".join(sorted(m["files"])) + ", manifest.json")
-    print(f"{'signal':<10} {'unit':<6} {'Q':>7} {'range':>28}")
-    extra = m.get("references", []) + ([m["integrator"]] if "integrator" in m else [])
-    for s in m["inputs"] + extra + [m["output"]]:
-        q = f"Q{31 - s['frac_bits']}.{s['frac_bits']}"
-        print(f"{s['name']:<10} {s['unit']:<6} {q:>7} [{s['min']:.6g}, {s['max']:.6g}]")
-    lut = m["lut"]
-    print(f"weight table: {lut['points']} points, {lut['bytes']} bytes, max weight error "
-          f"{lut['max_weight_error']:.3g}; |u_C - u_float| <= {m['du_bound']:.3g} V")
-    print(f"stability: {cert.verdict}" + (f", decay rate {cert.decay_rate:.6g} 1/s"
-                                          if cert.certified else ""))
+    _warn(warnings + quality)                # only for a module that was written
+    print(emit_json(res.manifest) if args.json else emit_text(res.manifest, out, cert),
+          end="")
     return 0
 
 
 def _dsp_module(arg):
     """The validated dsp module in ``DIR`` (default: :func:`_default_module_dir`)."""
+    from .codegen.manifest import Module
     return Module.from_dir(arg or _default_module_dir(), target="dsp")
 
 
@@ -654,19 +566,12 @@ def _default_module_dir(root: str = "build") -> str:
     """DIR when none is given: the only dsp module under ``root`` (a folder whose
     manifest.json says target dsp), else ``root/dc_servo`` if it exists, else an
     InputError listing the candidates."""
-    found = []
+    from .codegen.manifest import read_manifest
     try:
         subs = sorted(p for p in Path(root).iterdir() if p.is_dir())
     except OSError:
         subs = []
-    for p in subs:
-        try:
-            with open(p / "manifest.json", "rb") as f:
-                target = json.loads(f.read(1 << 24)).get("target")
-        except (OSError, ValueError, AttributeError):
-            continue
-        if target == "dsp":
-            found.append(str(p))
+    found = [str(p) for p in subs if (read_manifest(p) or {}).get("target") == "dsp"]
     if len(found) == 1:
         return found[0]
     fallback = Path(root) / "dc_servo"
@@ -678,6 +583,8 @@ def _default_module_dir(root: str = "build") -> str:
 
 
 def _cmd_sil(args) -> int:
+    from .model.config import check_run
+    from .verify.sil import run_sil
     m = _dsp_module(args.dir)
     d = str(m.dir)
     steps = check_run(args.duration, m.sample_time_s, "--duration")
@@ -708,6 +615,7 @@ def _cmd_sil(args) -> int:
 
 
 def _sweep(args, d) -> int:
+    from .verify.sil import run_sweep
     bar = None if args.json else _progress("sweep")
     try:
         r = run_sweep(d, args.sweep, duration=args.duration, seed=args.seed, jobs=args.jobs,
@@ -740,42 +648,10 @@ def _progress(label):
     return show
 
 
-def _cmd_firmware(args) -> int:
-    board = load_board(args.board)
-    m = _dsp_module(args.dir)
-    d = str(m.dir)
-    out = Path(args.output) if args.output else default_build_dir(m.dir, m.name, board)
-    cost = timed_cost(d, board)          # the sample time fits the target: before the build
-    img = firmware_for(d, out, hal=args.hal, board=board)
-    cost = record_cost(d, cost or target_cost(d), img)
-    ips = cost["instructions_per_step"]
-    if args.json:
-        print(json.dumps({"elf": str(img.elf), "bin": str(img.bin), "hex": str(img.hex),
-                          "map": str(img.map), "hal": img.hal, "board": img.board,
-                          "load_address": board.flash.origin,
-                          "flash_bytes": img.flash_bytes,
-                          "ram_bytes": img.ram_bytes, **cost}, indent=2))
-        return 0
-    print(f"firmware {img.name} ({img.hal} HAL) for {board.name}: {board.title}, in {out}/")
-    for k in ("elf", "bin", "hex", "map"):
-        print(f"  {k:<4} {getattr(img, k)}")
-    print(f"  flash {img.flash_bytes} B, RAM {img.ram_bytes} B (stack {img.stack_bytes} B)")
-    print(f"  {img.name}_step: {ips['min']}/{ips['mean']:.1f}/{ips['max']} Cortex-M4 "
-          f"instructions (min/mean/max over {ips['n']} inputs), {cost['step_bytes']} B code,"
-          f" {cost['stack_bytes']} B stack")
-    cyc = cost.get("cycles_per_step") or {}
-    bounds = [f"{b['cycles']} cycles ({b['wait_states']} wait states) = "
-              f"{b['microseconds']:.2f} us at {b['clock_hz'] / 1e6:g} MHz on {name}"
-              for name, b in cyc.get("by_board", {}).items()]
-    if bounds:
-        via = "".join(f", with {c}" for c in cost.get("stack_usage_callees", []))
-        via += "".join(f", {c} not counted" for c in cost.get("stack_usage_unbounded", []))
-        print(f"  worst case {'; '.join(bounds)}; stack {cost['stack_usage_bytes']} B "
-              f"(-fstack-usage, {cost['stack_usage_qualifier']}{via})")
-    return 0
-
-
 def _cmd_pil(args) -> int:
+    from .model.config import check_run
+    from .target.boards import load_board
+    from .target.pil_loop import run_pil
     m = _dsp_module(args.dir)
     d = str(m.dir)
     check_run(args.duration, m.sample_time_s, "--duration")
@@ -787,6 +663,9 @@ def _cmd_pil(args) -> int:
 
 
 def _cmd_hil(args) -> int:
+    from .model.config import check_run
+    from .target.boards import load_board
+    from .target.pil_loop import run_hil
     m = _dsp_module(args.dir)
     check_run(args.duration, m.sample_time_s, "--duration")
     board = load_board(args.board) if args.board is not None else None
@@ -797,7 +676,28 @@ def _cmd_hil(args) -> int:
     return 0 if r["pass"] else 1
 
 
+def _cmd_firmware(args) -> int:
+    from .report.summary import firmware_json, firmware_text
+    from .target.boards import load_board
+    from .target.pil_loop import (default_build_dir, firmware_for, record_cost, target_cost,
+                                  timed_cost)
+    board = load_board(args.board)
+    m = _dsp_module(args.dir)
+    d = str(m.dir)
+    out = Path(args.output) if args.output else default_build_dir(m.dir, m.name, board)
+    cost = timed_cost(d, board)          # the sample time fits the target: before the build
+    img = firmware_for(d, out, hal=args.hal, board=board)
+    cost = record_cost(d, cost or target_cost(d), img)
+    print(firmware_json(img, board, cost) if args.json else
+          firmware_text(img, board, cost, out), end="")
+    return 0
+
+
 def _cmd_flash(args) -> int:
+    from .report.summary import flash_text
+    from .target.boards import DEFAULT_BOARD, load_board
+    from .target.flash import flash
+    from .target.pil_loop import default_build_dir
     build = args.build
     if build is None:                     # where `tpgen firmware [--board B]` builds
         board = load_board(args.board or DEFAULT_BOARD)
@@ -809,43 +709,34 @@ def _cmd_flash(args) -> int:
         build = default_build_dir(m.dir, m.name, board)
     r = flash(build, board=args.board, probe=args.probe, verify=args.verify,
               dry_run=args.dry_run)
-    if args.dry_run:
-        print(shlex.join(r.command))
-        return 0
-    img = r.image
-    print(f"flashed {img.bin.name} ({img.size} B at 0x{img.address:08x}) into "
-          f"{img.board.name} through {r.probe}{', verified' if r.verified else ''}; "
-          "the board runs it")
+    print(flash_text(r, args.dry_run), end="")
     return 0
 
 
 def _cmd_plot(args) -> int:
+    from .report.plots import require_matplotlib
+    from .report.report import write_plots
+    from .report.summary import plots_text
     require_matplotlib("plot")             # before any work: exit 2, one line
-    for p in write_plots(_config(args), args.output, module_dir=args.module):
-        print(f"wrote {p.path} ({p.width}x{p.height} px, {len(p.png)} B): {p.title}")
+    print(plots_text(write_plots(_config(args), args.output, module_dir=args.module)),
+          end="")
     return 0
 
 
 def _cmd_report(args) -> int:
+    from .report.plots import require_matplotlib
+    from .report.report import write_report
+    from .report.summary import report_text
     require_matplotlib("report")
     path, ctx = write_report(_config(args), args.output, module_dir=args.module,
                              source=args.config or "dc-servo")
-    mod = ctx["module"]
-    print(f"wrote {path} ({path.stat().st_size} B): {len(ctx['figures'])} figures, "
-          f"stability {ctx['certificate']['verdict']}, {len(ctx['warnings'])} warning"
-          f"{'' if len(ctx['warnings']) == 1 else 's'}, "
-          + (f"module {mod['dir']} (SIL {mod['sil_verdict']})" if mod else "no module"))
+    print(report_text(path, ctx), end="")
     return 0
 
 
-_COMMANDS = {"design": _cmd_design, "simulate": _cmd_simulate, "emit": _cmd_emit,
-             "sil": _cmd_sil, "firmware": _cmd_firmware, "pil": _cmd_pil,
-             "flash": _cmd_flash}
-
-_COMMANDS["identify"] = _cmd_identify
-_COMMANDS["plot"] = _cmd_plot
-_COMMANDS["report"] = _cmd_report
-_COMMANDS["hil"] = _cmd_hil
+_COMMANDS = {"design": _cmd_design, "simulate": _cmd_simulate, "identify": _cmd_identify,
+             "emit": _cmd_emit, "sil": _cmd_sil, "firmware": _cmd_firmware, "pil": _cmd_pil,
+             "hil": _cmd_hil, "flash": _cmd_flash, "plot": _cmd_plot, "report": _cmd_report}
 
 
 if __name__ == "__main__":

@@ -312,11 +312,29 @@ class Module:
 
     @cached_property
     def references(self) -> tuple[Signal, ...]:
-        """The reference inputs r[] of integral action (their formats; () without)."""
-        refs = self.raw.get("references") or []
-        if not isinstance(refs, list):
-            raise ModuleError(str(self.dir / "manifest.json"), "'references' must be a list")
-        return tuple(_signal(r, self.dir / "manifest.json") for r in refs)
+        """The reference inputs r[] of integral action (their formats; () without).
+
+        Raises
+        ------
+        ModuleError
+            ``references`` is not a non-empty list of signals, or is there without the
+            ``integrator`` (or the integrator without it): a step takes a reference
+            exactly when it integrates the tracking error.
+        """
+        mpath = self.dir / "manifest.json"
+        refs = self.raw.get("references")
+        if refs is None:
+            if "integrator" in self.raw:
+                raise ModuleError(str(mpath), "'integrator' without 'references': the step "
+                                  "of a module with integral action takes the reference")
+            return ()
+        if not isinstance(refs, list) or not refs:
+            raise ModuleError(str(mpath), f"'references' must be a non-empty list, got "
+                              f"{refs!r}")
+        if "integrator" not in self.raw:
+            raise ModuleError(str(mpath), "'references' without 'integrator': only a module "
+                              "with integral action takes a reference")
+        return tuple(_signal(r, mpath) for r in refs)
 
     @property
     def du_bound(self) -> float | None:
