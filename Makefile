@@ -1,14 +1,15 @@
-# tpgen: `make demo` sets up and runs the main job, `make test` the whole test suite.
+# tpgen: `make demo` sets up and runs the main job, `make test` the whole test suite (with the
+# doctests of the package), `make docs` the documentation site (warnings are errors).
 PYTHON ?= python3
 VENV   ?= .venv
 PY      = $(VENV)/bin/python
 
-.PHONY: demo test bench install clean
+.PHONY: demo test bench docs install clean
 
 $(VENV)/.installed: pyproject.toml
 	$(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install --quiet --upgrade pip
-	$(PY) -m pip install --quiet -e '.[dev,target,lmi,hil,flash,control,plot,dask]'
+	$(PY) -m pip install --quiet -e '.[dev,target,lmi,hil,flash,control,plot,dask,docs]'
 	touch $@
 
 install: $(VENV)/.installed
@@ -22,9 +23,15 @@ demo: install
 
 test: install
 	$(PY) -m pytest -q -n auto --dist loadgroup
+	$(PY) -m pytest -q --doctest-modules tpgen          # the docstrings' Examples
+
+# the figures the pages quote are measured first (docs/figures.py -> docs/_generated/)
+docs: install
+	$(PY) docs/figures.py
+	$(VENV)/bin/sphinx-build -W --keep-going -q -b html docs build/docs
 
 bench: install
 	$(PY) benchmarks/run.py
 
 clean:
-	rm -rf build .pytest_cache
+	rm -rf build .pytest_cache docs/_generated docs/api/_autosummary

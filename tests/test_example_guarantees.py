@@ -1,8 +1,8 @@
 """Every shipped example that emits holds on the plant (issue 20, "Done when"): the plant
 inside its TP polytope, a 30 s C loop on the nonlinear plant that settles with no limit
 cycle, and for a certified module a measured decay of V on the plant of at least 0.9 x
-the certified rate above the floor. The README's table is printed by the same function
-(examples/plant_guarantees.py). Before the plant gate the preset emitted and its 30 s
+the certified rate above the floor. The docs' table (docs/verification.md) is printed
+by the same function (examples/plant_guarantees.py, through docs/figures.py). Before the plant gate the preset emitted and its 30 s
 loop was a limit cycle; before the every-pair certificate dc_servo_lmi claimed 0.50 1/s
 and decayed at 0.34."""
 

@@ -1,6 +1,6 @@
-"""The README's config reference and manifest table are checked against the code: every
-key the config accepts has a row (with its default where the code has one), and every
-field an emitted manifest holds is described."""
+"""The docs' config reference (docs/config.md) and manifest table (docs/c_api.md) are
+checked against the code: every key the config accepts has a row (with its default where
+the code has one), and every field an emitted manifest holds is described."""
 
 import json
 import re
@@ -14,13 +14,15 @@ from tpgen.pipeline import design_servo, emit_servo
 
 from .conftest import ROOT
 
-README = (ROOT / "README.md").read_text(encoding="utf-8")
+DOCS = ROOT / "docs"
 
 
-def _section(title: str) -> str:
-    start = README.index(f"### {title}\n")
-    end = re.compile(r"\n##+ ").search(README, start + 4).start()
-    return README[start:end]
+def _section(page: str, title: str) -> str:
+    """The text of the section ``## title`` of ``docs/<page>`` up to the next heading."""
+    text = (DOCS / page).read_text(encoding="utf-8")
+    start = text.index(f"\n## {title}\n")
+    end = re.compile(r"\n#+ ").search(text, start + 4)
+    return text[start:end.start() if end else len(text)]
 
 
 def _table(text: str) -> dict[str, list[str]]:
@@ -41,7 +43,7 @@ def _table(text: str) -> dict[str, list[str]]:
     return rows
 
 
-CONFIG = _table(_section("Config reference"))
+CONFIG = _table(_section("config.md", "Every key"))
 
 ACCEPTED = ({"name", "motor.J", "motor.Kt", "motor.Ke", "motor.Ra", "motor.La",
              "friction.model", "friction.sign", "friction.sign_gain",
@@ -62,7 +64,7 @@ def test_every_config_key_has_a_row():
 
 def test_every_accepted_key_is_accepted():
     """The list above is the code's: a config that writes each key loads (so a key the
-    README documents but the code refuses would fail here)."""
+    the docs document but the code refuses would fail here)."""
     cfg = load_config("dc-servo")
     raw = {k: dict(v) if isinstance(v, dict) else v for k, v in cfg.raw.items()}
     raw["simulation"] = {"x0": [-0.1, 0, 0], "duration": 8.0, "amplitude": 12.0,
@@ -93,7 +95,7 @@ def test_simulation_defaults_are_the_code_s():
 
 
 def test_every_manifest_field_is_described(preset, plan, dsp_dir, tmp_path):
-    text = _section("C API and manifest fields")
+    text = _section("c_api.md", "C API and manifest fields")
     described = set()
     for line in text.splitlines():
         if line.startswith("| `"):

@@ -1,0 +1,253 @@
+"""Every figure the documentation quotes, measured on the code it documents.
+
+``make docs`` (and so CI) runs this before ``sphinx-build``; nothing in ``docs/`` writes
+a figure by hand. It writes ``docs/_generated/`` (git-ignored):
+
+* ``figures.json``: the inline figures, which ``docs/conf.py`` hands to MyST as
+  substitutions (``{{ name }}`` in a page);
+* ``*.txt``: what a command prints (``tpgen design``, ``emit``, ``sil``), for
+  ``literalinclude``;
+* ``*.md``: tables (the firmware images, what holds on the plant), for ``include``.
+
+The jobs run the real functions (the CLI's ``main`` in-process where a page quotes a
+command's output) on two worker processes::
+
+    python docs/figures.py [OUT_DIR]
+"""
+
+from __future__ import annotations
+
+import contextlib
+import io
+import json
+import re
+import sys
+import tempfile
+from concurrent.futures import ProcessPoolExecutor
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+EXAMPLES = ROOT / "examples"
+OUT = ROOT / "docs" / "_generated"
+sys.path.insert(0, str(ROOT))
+
+#: every inline figure the pages may quote ({{ name }}); tests/test_docs.py checks that
+#: the pages use no other name and that each job fills its own
+KEYS = {
+    "design": ("preset_sv_line", "preset_tp_error_max", "lmi_gains", "lmi_decay_rate"),
+    "module": ("fp_steps", "fp_max_du", "fp_max_du_lsb", "fp_du_bound",
+               "demo_du_bound", "stm32f4_flash", "stm32f4_ram", "mps2_flash", "mps2_ram"),
+    "guarantees": (),
+}
+
+
+def cli(*args: str) -> str:
+    """What ``tpgen ARGS`` prints (stdout, then stderr), run in this process; a non-zero
+    status is an error of the docs build."""
+    from tpgen.cli import main
+    out, err = io.StringIO(), io.StringIO()
+    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+        status = main(list(args))
+    if status not in (0, 1):
+        raise RuntimeError(f"tpgen {' '.join(args)} exited {status}: {err.getvalue()}")
+    return out.getvalue() + err.getvalue()
+
+
+def _line(text: str, start: str) -> str:
+    return next(ln for ln in text.splitlines() if ln.startswith(start))
+
+
+# -- jobs: each returns ({file name: text}, {figure name: value}) ------------------------
+
+def design_job() -> tuple[dict[str, str], dict[str, str]]:
+    """``tpgen design`` of the preset and of examples/dc_servo_lmi.toml."""
+    preset = cli("design")
+    lmi = cli("design", str(EXAMPLES / "dc_servo_lmi.toml"))
+    gains = re.findall(r"^\s+\d+\s+\S+\s+(\[[^\]]+\])", lmi, re.M)
+    rate = re.search(r"stability: certified, decay rate (\S+) 1/s", lmi)
+    values = {
+        "preset_sv_line": _line(preset, "singular values:"),
+        "preset_tp_error_max": re.search(r"TP error .*: max (\S+),", preset)[1],
+        "lmi_gains": " = ".join(dict.fromkeys(gains)),     # one gain when both agree
+        "lmi_decay_rate": rate[1],
+    }
+    return {"design_preset.txt": f"$ tpgen design\n{preset}",
+            "design_lmi.txt": f"$ tpgen design examples/dc_servo_lmi.toml\n{lmi}"}, values
+
+
+def _fixed_point_error(module_dir: Path) -> dict[str, str]:
+    """The fixed-point figure of ``tpgen plot`` (its SIL run and its |u_C - u_float|)."""
+    import numpy as np
+    from tpgen.codegen.manifest import Module
+    from tpgen.report.plots import SIL_DURATION
+    from tpgen.verify.sil import float_control_batch, run_sil
+    module = Module.from_dir(module_dir)
+    sil = run_sil(module_dir, case="nm-tp", duration=SIL_DURATION)
+    d = module.designed()
+    lsb = 2.0 ** -module.output.frac_bits
+    n = len(sil.u_words)
+    du = np.abs(np.asarray(sil.u_words, float) * lsb
+                - float_control_batch(d.model, d.ctrl, sil.x[:n]))
+    worst = float(du.max())
+    return {"fp_steps": f"{n:,}".replace(",", " "), "fp_max_du": f"{worst:.3g}",
+            "fp_max_du_lsb": f"{worst / lsb:.3g}", "fp_du_bound": f"{module.plan.du_bound:.3g}"}
+
+
+def _images(modules: dict[str, Path], build: Path) -> tuple[str, dict[str, str]]:
+    """Flash and RAM of the PIL image of each module on each board."""
+    from tpgen.target.boards import board_names
+    from tpgen.target.firmware import build_firmware
+    rows = ["| image | " + " | ".join(f"{b} flash / RAM" for b in board_names()) + " |",
+            "| --- |" + " --- |" * len(board_names())]
+    sizes = {}
+    for label, mdir in modules.items():
+        cells = []
+        for board in board_names():
+            img = build_firmware(mdir, build / f"{mdir.name}_{board}", board=board)
+            sizes[(label, board)] = img
+            cells.append(f"{img.flash_bytes:,} B / {img.ram_bytes:,} B".replace(",", " "))
+        rows.append(f"| {label} | " + " | ".join(cells) + " |")
+    demo = next(iter(modules))
+    values = {"stm32f4_flash": str(sizes[(demo, "stm32f4")].flash_bytes),
+              "stm32f4_ram": str(sizes[(demo, "stm32f4")].ram_bytes),
+              "mps2_flash": str(sizes[(demo, "mps2-an386")].flash_bytes),
+              "mps2_ram": str(sizes[(demo, "mps2-an386")].ram_bytes)}
+    return "\n".join(rows) + "\n", values
+
+
+def module_job() -> tuple[dict[str, str], dict[str, str]]:
+    """``make demo``'s module (examples/dc_servo.toml): emit, sil, the fixed-point
+    figure, and the firmware images of it and of the integral example."""
+    with tempfile.TemporaryDirectory() as tmp:
+        demo, integral = Path(tmp) / "dc_servo", Path(tmp) / "dc_servo_i"
+        emit = cli("emit", str(EXAMPLES / "dc_servo.toml"), "--target", "dsp", "-o", str(demo))
+        cli("emit", str(EXAMPLES / "dc_servo_integral.toml"), "--target", "dsp",
+            "-o", str(integral))
+        sil = cli("sil", str(demo), "--duration", "30")          # as make demo
+        values = _fixed_point_error(demo)
+        table, sizes = _images({"`examples/dc_servo.toml`": demo,
+                                "`examples/dc_servo_integral.toml`": integral}, Path(tmp))
+    emit = emit.replace(tmp, "build")
+    values |= sizes | {"demo_du_bound": re.search(r"\|u_C - u_float\| <= (\S+) V", emit)[1]}
+    return {"emit_dc_servo.txt": "$ tpgen emit examples/dc_servo.toml --target dsp\n" + emit,
+            "sil_dc_servo.txt": "$ tpgen sil build/dc_servo --duration 30\n"
+                                + sil.replace(tmp, "build"),
+            "image_sizes.md": table}, values
+
+
+#: the budgets of the weight-table page, and the preset's declared ranges (its [fixedpoint]
+#: table, as tests/test_weight_tol.py takes them)
+WEIGHT_TOLS = (1e-2, 3e-3, 1e-3, 3e-4, 1e-4, 3e-5, 1e-5)
+PRESET_RANGES = {"theta": [-0.2, 0.2], "omega": [-4.0, 4.0], "current": [-12.35, 12.35]}
+
+
+def weight_table_job() -> tuple[dict[str, str], dict[str, str]]:
+    """The weight table and ``du_bound`` of the preset and of examples/small_servo.toml
+    for each ``[fixedpoint] weight_tol`` (``make_plan``, as emit plans them)."""
+    from tpgen.codegen.fixedpoint import make_plan
+    from tpgen.errors import InputError
+    from tpgen.model.config import PRESETS, config_from_dict, load_config
+    from tpgen.pipeline import design_servo
+    small = load_config(EXAMPLES / "small_servo.toml").raw
+    cases = [(PRESETS["dc-servo"], PRESET_RANGES), (small, None)]
+    cols = []
+    for raw, ranges in cases:
+        d = design_servo(config_from_dict(raw))
+        cells = []
+        for tol in WEIGHT_TOLS:
+            r = dict(raw, fixedpoint=dict(raw.get("fixedpoint", {}), weight_tol=tol))
+            try:
+                p = make_plan(config_from_dict(r), d.model, d.ctrl, ranges)
+            except InputError as exc:
+                cells.append(f"refused (`{exc.key}`)")
+                continue
+            cells.append(f"{p.lut.bytes} B ({p.lut.rows} rows, {p.lut.row_format}), "
+                         f"{p.lut.max_weight_error:.2g}, {p.du_bound:.2g} V")
+        cols.append(cells)
+    rows = ["| `[fixedpoint] weight_tol` | preset: table, max weight error, du_bound "
+            "| `examples/small_servo.toml` |", "| --- | --- | --- |"]
+    rows += [f"| {tol:g}{' (default)' if tol == 1e-3 else ''} | {a} | {b} |"
+             for tol, a, b in zip(WEIGHT_TOLS, *cols)]
+    return {"weight_tol.md": "\n".join(rows) + "\n"}, {}
+
+
+def guarantee_job(config: str) -> dict:
+    """One row of examples/plant_guarantees.py's table."""
+    return _plant_guarantees().example_row(config)
+
+
+def _plant_guarantees():
+    import importlib.util
+    spec = importlib.util.spec_from_file_location("plant_guarantees",
+                                                  EXAMPLES / "plant_guarantees.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+#: the commands of the performance table, with the targets of issue 21
+TIMED = (("tpgen design", ("design",), "≤ 0.6 s"),
+         ("tpgen emit examples/dc_servo.toml --target dsp", ("emit", "EX/dc_servo.toml",
+                                                             "--target", "dsp", "-o", "TMP"),
+          "≤ 1 s"),
+         ("tpgen sil build/dc_servo --duration 8", ("sil", "TMP", "--duration", "8"), "≤ 1 s"))
+
+
+def timing_table() -> str:
+    """Wall time of each whole ``tpgen`` process (interpreter start and imports
+    included), measured here and now, before the other jobs start."""
+    import os
+    import subprocess
+    import time
+    rows = ["| command (whole process) | wall time here | target |", "| --- | --- | --- |"]
+    with tempfile.TemporaryDirectory() as tmp:
+        for label, args, target in TIMED:
+            argv = [a.replace("EX", str(EXAMPLES)).replace("TMP", f"{tmp}/dc_servo")
+                    for a in args]
+            t = time.perf_counter()
+            subprocess.run([sys.executable, "-m", "tpgen.cli", *argv], check=False,
+                           capture_output=True, cwd=tmp)
+            rows.append(f"| `{label}` | {time.perf_counter() - t:.2f} s | {target} |")
+    load = os.getloadavg()[0]
+    return ("\n".join(rows) + f"\n\n(Measured by `docs/figures.py` on {os.cpu_count()} cores "
+            f"at a load average of {load:.1f}, one run each.)\n")
+
+
+# -- main ---------------------------------------------------------------------------------
+
+def _run(job):
+    fn, *args = job
+    try:
+        return fn(*args)
+    except Exception as exc:                  # tpgen's errors do not pickle back: say it here
+        raise RuntimeError(f"{fn.__name__}{tuple(args)}: {type(exc).__name__}: {exc}") from None
+
+
+def generate(out: Path = OUT, workers: int = 2) -> dict[str, str]:
+    """Run every job and write ``out``; returns the inline figures."""
+    timing = timing_table()
+    pg = _plant_guarantees()
+    jobs = [(guarantee_job, c) for c in pg.CONFIGS] + [(module_job,), (design_job,),
+                                                            (weight_table_job,)]
+    with ProcessPoolExecutor(workers) as ex:
+        results = list(ex.map(_run, jobs))
+    n = len(pg.CONFIGS)
+    files = {"plant_guarantees.md": pg.table(results[:n]) + "\n", "timing.md": timing}
+    values: dict[str, str] = {}
+    for f, v in results[n:]:
+        files |= f
+        values |= v
+    missing = {k for ks in KEYS.values() for k in ks} - set(values)
+    if missing:
+        raise RuntimeError(f"figures not produced: {sorted(missing)}")
+    out.mkdir(parents=True, exist_ok=True)
+    for name, text in files.items():
+        (out / name).write_text(text, encoding="utf-8")
+    (out / "figures.json").write_text(json.dumps(values, indent=1, sort_keys=True) + "\n",
+                                      encoding="utf-8")
+    return values
+
+
+if __name__ == "__main__":
+    for k, v in sorted(generate(Path(sys.argv[1]) if len(sys.argv) > 1 else OUT).items()):
+        print(f"{k} = {v}")
