@@ -115,7 +115,8 @@ def hull_excess(vertices: ArrayLike, X: ArrayLike) -> tuple[np.ndarray, float, i
     excess : ndarray (M,)
         ≥ 0; 0 inside the hull.
     size : float
-        The hull's size: max(diameter, |centroid|, 1e-300).
+        The hull's size: the largest of its diameter, the norm of its centroid and
+        1e-300.
     dimension : int
         The dimension d of the vertices' affine span.
 
