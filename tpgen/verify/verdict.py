@@ -422,7 +422,7 @@ def judge(x: ArrayLike, u: ArrayLike, sample_time: float, *, u_max: float,
         lc = None                        # the command's last bits dither: no cycle
     if lc is not None:
         a = lc["amplitude"]
-        return Verdict("limit cycle", f"a sustained oscillation in the tail: "
+        return Verdict("limit cycle", "a sustained oscillation in the tail: "
                        + ", ".join(f"{_LABEL[k]} +-{v:.3g} {_UNIT[k]}" for k, v in a.items())
                        + f", period {lc['period']:.3g} s", amplitude=a,
                        period=lc["period"], **base)
