@@ -285,7 +285,7 @@ def test_three_pils_at_once_on_one_module(module):
         _passes(r)
     assert qemu_pids() <= before                          # no qemu left behind
     m = Module.from_dir(module)
-    assert m.raw["cortex_m4"]["source_sha256"] == m.files["dc_servo.c"]
+    assert m.annotation("cortex_m4")["source_sha256"] == m.files["dc_servo.c"]
     assert _strays(module, module.parent / "dc_servo_fw") == []
 
 
@@ -361,7 +361,7 @@ def test_the_recorded_cost_is_reused_only_for_the_files_sha(module, tmp_path):
     assert recorded_cost(hand) is None
     # a cost counted for another version of the file is not recorded
     entry = record_cost(module, dict(fake, source_sha256="1" * 64))
-    assert Module.from_dir(module).raw["cortex_m4"]["source_sha256"] != entry["source_sha256"]
+    assert Module.from_dir(module).annotation("cortex_m4")["source_sha256"] != entry["source_sha256"]
 
 
 @pytest.mark.parametrize("args", [("sil",), ("sil", "--case", "nm-lf"),

@@ -176,7 +176,7 @@ def test_misra_findings_are_the_manifest_record(modules, case, target):
     rule (a finding not in it fails, an entry not found fails)."""
     d = modules[(case, target)]
     m = Module.from_dir(d, target=target)
-    record = m.raw["misra"]
+    record = m.misra
     assert record["checker"] == CHECKER
     files = {p.name: p.read_bytes() for p in _sources(d)}
     assert record == misra_record(files)                       # what emit counted
@@ -201,7 +201,7 @@ def test_with_its_callers_nothing_else_is_reported(modules, case, target, tmp_pa
         shutil.copy(p, work)
     loop = work / "sil_loop.c"
     loop.write_bytes(render_sil_loop(m, pm))
-    integral = "integrator" in m.raw
+    integral = m.integral
     driver = work / "driver.c"
     driver.write_text(DRIVER.format(name=m.name, pname=pm.name,
                                     bumpless=BUMPLESS[target].format(name=m.name)
@@ -218,11 +218,11 @@ def test_with_its_callers_nothing_else_is_reported(modules, case, target, tmp_pa
         h.mkdir()
         for p in _sources(d):
             shutil.copy(p, h)
-        (h / "harness.c").write_bytes(render_harness(m.raw))
+        (h / "harness.c").write_bytes(render_harness(m.to_dict()))
         files = _sources(h)
         record = misra_record({p.name: p.read_bytes() for p in files})
         assert [r["id"] for r in record["deviations"]] == \
-            [r["id"] for r in m.raw["misra"]["deviations"]] + ["D5"]
+            [r["id"] for r in m.misra["deviations"]] + ["D5"]
         assert [str(f) for f in _check(files, record, BOTH)] == []
         assert scan_build([p for p in files if p.suffix == ".c"], include_dirs=[h]) == []
 
@@ -267,7 +267,7 @@ def test_a_violation_is_caught(modules, tmp_path):
     d = modules[("preset", "dsp")]
     for p in _sources(d):
         shutil.copy(p, tmp_path)
-    record = Module.from_dir(d).raw["misra"]
+    record = Module.from_dir(d).misra
     c = tmp_path / "dc_servo.c"
     src = c.read_text()
     bad = src.replace("u = (u > 1441792) ? 1441792 : ((u < -1441792) ? -1441792 : u);",

@@ -21,7 +21,7 @@ import jinja2
 from .. import __version__
 from ..errors import EmitError, OutputError
 from ..util import publish_files
-from .manifest import seal, seal_ok
+from .manifest import read_manifest, seal, seal_ok
 from .misra_record import markers, misra_record
 from .fixedpoint import WEIGHT_FRAC, FixedPointPlan, plan_servo
 from ..control.design import Designed
@@ -345,13 +345,10 @@ def _dumps(obj) -> bytes:
     return (json.dumps(obj, indent=2, sort_keys=True) + "\n").encode()
 
 
-def _read_manifest(out_dir: Path) -> dict | None:
+def _tpgen_manifest(out_dir: Path) -> dict | None:
     """The manifest in out_dir if it is a tpgen manifest, else None."""
-    try:
-        m = json.loads((out_dir / "manifest.json").read_text())
-    except (OSError, ValueError):
-        return None
-    return m if isinstance(m, dict) and m.get("generator") == "tpgen" else None
+    m = read_manifest(out_dir)
+    return m if m is not None and m.get("generator") == "tpgen" else None
 
 
 def _owned(old: dict | None) -> dict:
@@ -363,7 +360,7 @@ def _check_ownership(out: Path, blobs: dict, manifest: dict) -> None:
     """Refuse (EmitError naming the file) to overwrite what tpgen did not write: a
     foreign or edited file, a hand-edited manifest, another model's or another target's
     module. Runs under the folder's lock (:func:`tpgen.util.publish_files`)."""
-    old = _read_manifest(out)
+    old = _tpgen_manifest(out)
     mpath = out / "manifest.json"
     if old is not None:
         if seal_ok(old) is False:
@@ -421,7 +418,7 @@ def emit_files(out_dir: str | os.PathLike[str], files: dict, manifest: dict, *,
     try:
         publish_files(out, blobs,
                       check=None if force else lambda d: _check_ownership(d, blobs, manifest),
-                      remove=lambda d: sorted(_owned(_read_manifest(d))) if force else ())
+                      remove=lambda d: sorted(_owned(_tpgen_manifest(d))) if force else ())
     except OutputError as exc:
         if isinstance(exc, EmitError):
             raise

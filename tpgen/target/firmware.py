@@ -31,7 +31,7 @@ from typing import Any, Iterable, Mapping
 
 from ..errors import (ConfigError, FirmwareBuildError, FloatLinkedError, InputError,
                       OutputError, TargetToolError)
-from ..codegen.manifest import Module, ModuleError, Signal, _signal
+from ..codegen.manifest import Module, ModuleError, Signal
 from ..codegen.emit import c_ulong, jinja_env
 from ..codegen.misra_record import markers
 from ..util import folder_lock, write_output
@@ -463,7 +463,7 @@ MODEL_HASH_BYTES = 8
 def _model_hash_context(spec: Module) -> dict[str, Any]:
     """The glue's model hash: the first :data:`MODEL_HASH_BYTES` bytes of the manifest's
     ``model_sha256`` as C byte constants (zeros for a module that records none)."""
-    sha = spec.raw.get("model_sha256")
+    sha = spec.model_sha256
     ok = isinstance(sha, str) and len(sha) >= 2 * MODEL_HASH_BYTES
     try:
         raw = bytes.fromhex(sha[:2 * MODEL_HASH_BYTES]) if ok else bytes(MODEL_HASH_BYTES)
@@ -651,30 +651,8 @@ def _checked_module(module_dir: str | os.PathLike, hal: str,
 
 
 def module_references(m: Module) -> tuple[Signal, ...]:
-    """The reference inputs ``r[]`` of a module's step, from its manifest's
-    ``references`` (a module with integral action: ``theta_ref`` in theta's format);
-    ``()`` for a regulation module.
-
-    Raises
-    ------
-    ModuleError
-        ``references`` is not a list of signals, or is there without the
-        ``integrator`` (or the integrator without it): a step takes a reference
-        exactly when it integrates the tracking error.
-    """
-    mpath = m.dir / "manifest.json"
-    raw = m.raw.get("references")
-    if raw is None:
-        if "integrator" in m.raw:
-            raise ModuleError(str(mpath), "'integrator' without 'references': the step "
-                              "of a module with integral action takes the reference")
-        return ()
-    if not isinstance(raw, list) or not raw:
-        raise ModuleError(str(mpath), f"'references' must be a non-empty list, got {raw!r}")
-    if "integrator" not in m.raw:
-        raise ModuleError(str(mpath), "'references' without 'integrator': only a module "
-                          "with integral action takes a reference")
-    return tuple(_signal(s, mpath) for s in raw)
+    """The reference inputs ``r[]`` of a module's step (:attr:`Module.references`)."""
+    return m.references
 
 
 def check_firmware_module(m: Module, *, cost: bool = True, board: Board | None = None) -> None:
@@ -684,7 +662,7 @@ def check_firmware_module(m: Module, *, cost: bool = True, board: Board | None =
     cannot fit even without the step (:func:`check_timing` without a count;
     ``cost=False``: the reload only, for a caller that counts the step and checks
     again with it)."""
-    words = m.nx + len(module_references(m))
+    words = m.nx + len(m.references)
     if 4 * words > _PIL_MAX_PAYLOAD:
         raise ModuleError(str(m.dir), f"{m.nx} state and {words - m.nx} reference words "
                           f"are {4 * words} bytes, more than a PIL frame carries "
@@ -813,7 +791,7 @@ def _write_build_record(image: FirmwareImage, board: Board, spec: Module, key: s
                 "sha256": hashlib.sha256(data).hexdigest()}
 
     rec = {"format": 1, "board": board.to_dict(), "module": spec.name,
-           "module_dir": str(spec.dir), "model_sha256": spec.raw.get("model_sha256"),
+           "module_dir": str(spec.dir), "model_sha256": spec.model_sha256,
            "hal": image.hal, "semihosting": image.semihosting, "nx": image.nx,
            "nr": image.nr, "sample_time_s": image.sample_time_s,
            "load_address": board.flash.origin,

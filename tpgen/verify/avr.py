@@ -301,7 +301,7 @@ def run_avr(module_dir: str | os.PathLike[str], X: ArrayLike, R: ArrayLike | Non
     """
     m = Module.from_dir(module_dir, target="dsp")
     _check_opt(opt)
-    nr = len(m.raw.get("references") or ())
+    nr = len(m.references)
     rows = _input_rows(m, nr, X, R, U)
     if not _INT32[0] <= z0 <= _INT32[1]:
         raise InputError("z0", "must be an int32 word")
