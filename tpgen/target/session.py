@@ -71,10 +71,12 @@ class TargetSession:
 
     Examples
     --------
-    >>> from tpgen.target.links import SerialTransport      # doctest: +SKIP
-    >>> with TargetSession(SerialTransport("/dev/ttyACM0"), retries=3) as s:
-    ...     u = s.step([x0, x1, x2])
-    ...     print(s.stats.latency())
+    A board on a serial port (not run as a doctest: it needs the board)::
+
+        from tpgen.target.links import SerialTransport
+        with TargetSession(SerialTransport("/dev/ttyACM0"), retries=3) as s:
+            u = s.step([x0, x1, x2])
+            print(s.stats.latency())
     """
 
     def __init__(self, transport: Transport, *, expect: ModuleIdentity | None = None,
@@ -353,10 +355,12 @@ class PilSession(TargetSession):
 
     Examples
     --------
-    >>> with PilSession(image, timeout=1.0) as s:       # doctest: +SKIP
-    ...     u = s.step([x0, x1, x2])              # a regulation module
-    ...     u = s.step([x0, x1, x2], [theta_ref])  # integral action (NR = 1)
-    ...     print(s.steps_per_second)
+    A firmware image under qemu (not run as a doctest: it needs a built image)::
+
+        with PilSession(image, timeout=1.0) as s:
+            u = s.step([x0, x1, x2])              # a regulation module
+            u = s.step([x0, x1, x2], [theta_ref])  # integral action (NR = 1)
+            print(s.steps_per_second)
     """
 
     _close_label = "PIL"
