@@ -29,6 +29,7 @@ extensions = [
     "sphinx.ext.autodoc",
     "sphinx.ext.autosummary",
     "sphinx.ext.mathjax",
+    "sphinx-mathjax-offline",                # MathJax shipped with the site: no CDN
     "numpydoc",
     "docstring_rest",                        # docs/docstring_rest.py
 ]
