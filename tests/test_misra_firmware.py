@@ -22,9 +22,12 @@ from .conftest import run_cli
 ROOT = Path(__file__).resolve().parents[1]
 EXAMPLE = ROOT / "examples" / "dc_servo_integral.toml"
 
-pytestmark = pytest.mark.skipif(
-    any(shutil.which(t) is None for t in ("cppcheck", "scan-build", "clang", "make")),
-    reason="cppcheck, scan-build (clang-tools), clang or make not on PATH")
+pytestmark = [
+    pytest.mark.skipif(
+        any(shutil.which(t) is None for t in ("cppcheck", "scan-build", "clang", "make")),
+        reason="cppcheck, scan-build (clang-tools), clang or make not on PATH"),
+    # one worker: the union test (last) reuses the configurations' analyses
+    pytest.mark.xdist_group("misra_firmware")]
 
 #: (board, HAL, SEMIHOSTING, TICK_LIMIT, BOARD_DEFS, module): every way the firmware is
 #: built. The STM32F4 never uses semihosting; the skeleton self-test is TICK_LIMIT;
@@ -123,9 +126,19 @@ def modules(dsp_dir, tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def analysis(modules, tmp_path_factory):
+    """config id -> (findings, scan-build bugs), each configuration analysed on first
+    use: a per-configuration test pays for its own (about 3 s), the union test after
+    them (last in this module, which runs on one worker) finds them all done."""
     fw = firmware_source_dir().resolve()
     glue = tmp_path_factory.mktemp("misra_glue")
-    return {config_id(c): analyse(fw, c, modules, glue, scan=True) for c in CONFIGS}
+    done: dict = {}
+
+    def of(config):
+        key = config_id(config)
+        if key not in done:
+            done[key] = analyse(fw, config, modules, glue, scan=True)
+        return done[key]
+    return of
 
 
 # ------------------------------------------------------------------ tests
@@ -140,26 +153,15 @@ def test_the_record_parses():
         assert d["count"] > 0 and len(d["reason"]) > 20
 
 
-def test_misra_findings_are_the_deviation_record(analysis):
-    """Every configuration's findings, together (a line found in several counts once),
-    are exactly the record: rule by rule (compare_record) and file by file."""
-    fw = firmware_source_dir().resolve()
-    record = deviation_record(fw / "README.md")
-    union = sorted({f for findings, _ in analysis.values() for f in findings
-                    if f.rule is not None})
-    assert compare_record(union, record) == []
-    assert compare_record_by_file(union, record, fw) == []
-
-
 @pytest.mark.parametrize("config", CONFIGS, ids=config_id)
 def test_no_other_cppcheck_finding(analysis, config):
-    findings, _ = analysis[config_id(config)]
+    findings, _ = analysis(config)
     assert [str(f) for f in findings if f.rule is None] == []
 
 
 @pytest.mark.parametrize("config", CONFIGS, ids=config_id)
 def test_no_clang_analyzer_bug(analysis, config):
-    _, bugs = analysis[config_id(config)]
+    _, bugs = analysis(config)
     assert bugs == []
 
 
@@ -216,3 +218,13 @@ def test_the_check_can_fail(modules, tmp_path):
     old, _ = analyse(fw, config, modules, tmp_path / "glue")
     assert any(f.id == "comparePointers" and f.file.endswith("startup.c") for f in old), \
         [str(f) for f in old if f.rule is None]
+
+
+def test_misra_findings_are_the_deviation_record(analysis):
+    """Every configuration's findings, together (a line found in several counts once),
+    are exactly the record: rule by rule (compare_record) and file by file."""
+    fw = firmware_source_dir().resolve()
+    record = deviation_record(fw / "README.md")
+    union = sorted({f for c in CONFIGS for f in analysis(c)[0] if f.rule is not None})
+    assert compare_record(union, record) == []
+    assert compare_record_by_file(union, record, fw) == []
