@@ -329,6 +329,66 @@ def case_sweep_parallel():
             "all_converged": r2.all_converged, "mismatches": r2.mismatches}
 
 
+# -- whole commands (issue 21, item 2) ------------------------------------------------
+#: (name, argv after `tpgen`, baseline seconds, target seconds). Baselines: `time` of the
+#: whole process on the 2-core machine, quiet, warm cache, 2026-12-24, before the
+#: compiled sampled loop (Python RK4; each case simulated up to twice per emit).
+#: "{module}" is the dc_servo module the bench emits first (untimed); the refined grids
+#: are examples/dc_servo.toml and examples/my_motor_tuned.toml (an LMI design, certified;
+#: examples/my_motor.toml's own sampled loop is unstable and emit refuses it).
+COMMANDS = (
+    ("design (preset)", ["design"], 2.0, 0.6),
+    ("emit --target dsp (preset)", ["emit", "--target", "dsp", "-o", "{tmp}/e1",
+                                    "--force"], 2.6, 1.0),
+    ("emit examples/dc_servo.toml", ["emit", "examples/dc_servo.toml", "--target", "dsp",
+                                     "-o", "{tmp}/e2", "--force"], 4.4, 2.0),
+    ("emit examples/my_motor_tuned.toml", ["emit", "examples/my_motor_tuned.toml",
+                                           "--target", "dsp", "-o", "{tmp}/e3", "--force"],
+     None, 2.0),
+    ("sil --duration 8", ["sil", "{module}", "--duration", "8"], 1.6, 1.0),
+)
+BASELINE_DATE = "2026-12-24"
+
+
+def _command_times(argv: list[str], repeat: int = 5) -> tuple[float, float, int]:
+    """(best wall seconds, best CPU seconds of the child, exit status) over ``repeat``
+    runs of ``python -m tpgen.cli argv`` after one untimed run (the warm cache)."""
+    cmd = [sys.executable, "-m", "tpgen.cli", *argv]
+    rc = subprocess.run(cmd, capture_output=True, cwd=ROOT).returncode
+    wall, cpu = float("inf"), float("inf")
+    for _ in range(repeat):
+        r0 = resource.getrusage(resource.RUSAGE_CHILDREN)
+        t = time.perf_counter()
+        subprocess.run(cmd, capture_output=True, cwd=ROOT)
+        wall = min(wall, time.perf_counter() - t)
+        r1 = resource.getrusage(resource.RUSAGE_CHILDREN)
+        cpu = min(cpu, r1.ru_utime + r1.ru_stime - r0.ru_utime - r0.ru_stime)
+    return wall, cpu, rc
+
+
+def case_commands():
+    """Each command of :data:`COMMANDS`, whole process, best of 5, warm cache: the
+    figure, its ratio to the baseline and the target. The CPU seconds depend far less
+    on what else the machine runs than the wall time (on a loaded machine compare
+    those)."""
+    out = {"what": f"whole commands, best of 5, warm cache (baselines of {BASELINE_DATE}, "
+                   f"{os.cpu_count()} cores)", "load_average_before": os.getloadavg()[0]}
+    with tempfile.TemporaryDirectory() as tmp:
+        module = f"{tmp}/sil_module"
+        subprocess.run([sys.executable, "-m", "tpgen.cli", "emit", "examples/dc_servo.toml",
+                        "--target", "dsp", "-o", module, "--force"], check=True,
+                       capture_output=True, cwd=ROOT)
+        for name, argv, base, target in COMMANDS:
+            args = [a.format(tmp=tmp, module=module) for a in argv]
+            wall, cpu, rc = _command_times(args)
+            ratio = "no baseline" if base is None else f"{wall / base:.2f} x {base:g} s"
+            met = "met" if wall <= target else "not met"
+            out[name] = (f"{wall:.3f} s (cpu {cpu:.3f} s, exit {rc}); {ratio}; "
+                         f"target {target:g} s: {met}")
+    out["load_average_after"] = os.getloadavg()[0]
+    return out
+
+
 CASES = {n[5:]: f for n, f in dict(globals()).items() if n.startswith("case_")}
 
 

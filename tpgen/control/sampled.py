@@ -173,7 +173,8 @@ def run_loop(plant: LoopPlant, gains: GainTable | SineInput, u_max: float,
     -----
     Per sample k: r = θ_ref(k Ts), u_k = sat(−K(ω_k) (x_k − r e₁[, z_k])); z_{k+1} =
     z_k + Ts e_k when u_k is not saturated (or without anti-windup); then n_sub RK4
-    steps of Ts/n_sub with u_k held.
+    steps of Ts/n_sub with u_k held. Where the Python loop raises (``math.pow`` or
+    ``math.exp`` out of range on a diverging state), C goes on with inf or NaN.
     """
     ffi, lib = load_kernel().ffi, load_kernel().lib
     c = ffi.new("tpsim_loop_t *")

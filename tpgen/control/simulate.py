@@ -19,6 +19,13 @@ friction slope of order 10⁴ s⁻¹ at zero velocity):
   with classical RK4 in fixed substeps h ≤ 25 µs (h·|λ|max < 0.2, well inside RK4's
   stability region), so the step is reproducible sample for sample — the reference that
   generated C controllers are compared against.
+
+A sampled run of the plants and controllers this module makes runs in C
+(:func:`tpgen.control.sampled.run_loop`, about 40 ns per plant evaluation: 0.06 s for the
+preset's 8 s case); the Python loops (``_regulation_loop``, ``_tracking_loop``) are its
+reference, give the same doubles (``tests/test_sampled_kernel.py``) and run any other
+plant or controller, or everything where no C compiler is found. :func:`sampled_runs`
+runs each case once per design.
 """
 
 from __future__ import annotations
