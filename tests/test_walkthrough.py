@@ -28,37 +28,65 @@ def test_the_walkthrough_names_every_step():
                     "firmware", "pil", "flash", "hil", "report"]
 
 
+#: what each step must print (or leave behind), by its index in the block
+def _check(i: int, args: list[str], r, work) -> None:
+    out, cmd = r.stdout, args[0]
+    if i == 0:                                                  # identify friction
+        friction = (work / "friction.toml").read_text()
+        assert friction.startswith("[friction]") or "\n[friction]" in friction
+    elif cmd == "identify":
+        assert "J" in out
+    elif cmd == "design":
+        assert r.stderr == "" and "stability: certified" in out   # no design warning
+    elif cmd == "plot":
+        assert len(list((work / "build" / "second_motor_plots").glob("*.png"))) >= 6
+    elif cmd == "sil":
+        assert ("converged: 20/20" if "--sweep" in args else "PASS") in out
+    elif cmd == "firmware":
+        assert "for stm32f4" in out
+    elif cmd == "pil":
+        assert "mismatches vs bit-exact model: 0" in out
+    elif cmd == "flash":
+        assert out.startswith("openocd ") and "verify" in out
+    elif cmd == "hil":
+        assert "PASS" in out
+    elif cmd == "report":
+        assert (work / "build" / "second_motor_report.html").stat().st_size > 100_000
+
+
+class Walk:
+    """The block's commands run in order in a copy of examples/, each once: a step's
+    test runs every earlier step not run yet (in order, only its own)."""
+
+    def __init__(self, work):
+        self.work, self.cmds, self.results = work, walkthrough_commands(), []
+
+    def upto(self, i: int):
+        while len(self.results) <= i:
+            args = self.cmds[len(self.results)]
+            self.results.append(self._run(args))
+        return self.cmds[i], self.results[i]
+
+    def _run(self, args):
+        if args[0] != "hil":
+            return run_cli(*args, cwd=self.work)
+        elf = self.work / "build" / "second_motor_fw_stm32f4" / "second_motor_fw.elf"
+        with qemu_on_a_pty(elf, "stm32f4") as (_, dev):
+            return run_cli(*[dev if a == "/dev/ttyACM0" else a for a in args],
+                           cwd=self.work)
+
+
 @pytest.fixture(scope="module")
-def work(tmp_path_factory):
+def walk(tmp_path_factory):
     d = tmp_path_factory.mktemp("walk")
     shutil.copytree(ROOT / "examples", d / "examples")
-    return d
-
-
-def test_the_walkthrough_runs(work):
     before = qemu_pids()
-    out = {}
-    for args in walkthrough_commands():
-        if args[0] == "hil":
-            elf = work / "build" / "second_motor_fw_stm32f4" / "second_motor_fw.elf"
-            with qemu_on_a_pty(elf, "stm32f4") as (_, dev):
-                args = [dev if a == "/dev/ttyACM0" else a for a in args]
-                r = run_cli(*args, cwd=work)
-        else:
-            r = run_cli(*args, cwd=work)
-        assert r.returncode == 0, f"tpgen {' '.join(args)}:\n{r.stdout}\n{r.stderr}"
-        out.setdefault(args[0], []).append(r)
-    # the steps said what the README says they say
-    friction = (work / "friction.toml").read_text()
-    assert friction.startswith("[friction]") or "\n[friction]" in friction
-    assert "J" in out["identify"][1].stdout
-    assert out["design"][0].stderr == ""                        # no design warning
-    assert "stability: certified" in out["design"][0].stdout
-    assert len(list((work / "build" / "second_motor_plots").glob("*.png"))) >= 6
-    assert "PASS" in out["sil"][0].stdout and "converged: 20/20" in out["sil"][1].stdout
-    assert "for stm32f4" in out["firmware"][0].stdout
-    assert "mismatches vs bit-exact model: 0" in out["pil"][0].stdout
-    assert out["flash"][0].stdout.startswith("openocd ") and "verify" in out["flash"][0].stdout
-    assert "PASS" in out["hil"][0].stdout
-    assert (work / "build" / "second_motor_report.html").stat().st_size > 100_000
-    assert qemu_pids() <= before
+    yield Walk(d)
+    assert qemu_pids() <= before                    # hil left no qemu behind
+
+
+@pytest.mark.parametrize("i", range(len(walkthrough_commands())))
+def test_the_walkthrough_step_runs(walk, i):
+    args, r = walk.upto(i)
+    assert r.returncode == 0, f"tpgen {' '.join(args)}:\n{r.stdout}\n{r.stderr}"
+    _check(i, args, r, walk.work)
