@@ -6,6 +6,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+import tpgen._blas  # noqa: F401  (before numpy: one BLAS thread, as the CLI runs)
+
 import numpy as np
 import pytest
 

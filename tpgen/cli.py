@@ -14,6 +14,8 @@ command given gets its arguments declared. So ``tpgen --help`` imports no stage 
 
 from __future__ import annotations
 
+from . import _blas  # noqa: F401  (first: one BLAS thread, set before numpy loads)
+
 import argparse
 import contextlib
 import json
