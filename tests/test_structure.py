@@ -4,6 +4,9 @@ excepted); every public function has type hints; ``tpgen --help`` and ``tpgen de
 import only what they use."""
 
 import ast
+import os
+import subprocess
+import sys
 from pathlib import Path
 
 import pytest
@@ -199,7 +202,7 @@ def test_the_cli_imports_a_command_s_stages_only_when_it_runs():
     # `tpgen --help` declares no command's arguments: no stage, no scipy
     base = _imported_by("import tpgen.cli\ntpgen.cli._parser(None)")
     assert {m for m in base if m.startswith("tpgen")} == {"tpgen", "tpgen.cli",
-                                                          "tpgen.errors"}
+                                                          "tpgen._blas", "tpgen.errors"}
     assert "scipy" not in base
     # a command's arguments import what they name (emit: --unsafe-unstable-plant's flag)
     emit = _imported_by("import tpgen.cli\ntpgen.cli._parser('emit')")
@@ -207,4 +210,20 @@ def test_the_cli_imports_a_command_s_stages_only_when_it_runs():
     design = _imported_by("import tpgen.cli\ntpgen.cli._parser('design').parse_args("
                           "['design'])")
     assert {m for m in design if m.startswith("tpgen")} == {"tpgen", "tpgen.cli",
-                                                            "tpgen.errors"}
+                                                            "tpgen._blas", "tpgen.errors"}
+
+
+def test_the_cli_runs_blas_on_one_thread_unless_told_otherwise():
+    """tpgen/_blas.py sets the thread variables before numpy loads; a user's own
+    setting is kept."""
+    code = ("import os, tpgen.cli, numpy\n"
+            "print(os.environ['OPENBLAS_NUM_THREADS'], os.environ['OMP_NUM_THREADS'])")
+    env = {k: v for k, v in os.environ.items()
+           if k not in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS")}
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True,
+                         text=True, check=True).stdout.split()
+    assert out == ["1", "1"]
+    env["OPENBLAS_NUM_THREADS"] = "2"
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True,
+                         text=True, check=True).stdout.split()
+    assert out == ["2", "1"]
