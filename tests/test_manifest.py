@@ -35,7 +35,10 @@ def test_generated_module_is_typed(dsp_dir):
     assert set(m.files) == {"dc_servo.c", "dc_servo.h"}
 
 
-def test_the_recorded_fields_are_typed(dsp_dir, preset):
+def test_the_recorded_fields_are_typed(preset, plan, tmp_path):
+    from tpgen.pipeline import emit_servo
+    dsp_dir = tmp_path / "dc_servo"          # its own: other tests annotate the shared one
+    emit_servo(preset, "dsp", dsp_dir, plan=plan)
     m = Module.from_dir(dsp_dir, target="dsp")
     assert m.format == MANIFEST_FORMAT == 3 and m.to_dict()["plan"]["format"] == PLAN_FORMAT
     assert m.generator == f"tpgen {__version__}" and m.has_plan
