@@ -22,7 +22,7 @@ Every manifest tpgen writes carries ``format`` = :data:`MANIFEST_FORMAT` (stampe
 :func:`seal`), and its plan its own :data:`tpgen.codegen.plan.PLAN_FORMAT`. Each number
 changes whenever its format changes (a field added, removed or given another meaning):
 1 was tpgen 0.1.0, 2 tpgen 0.2.0 (integral action's error format, the plant check),
-3 the number itself recorded. A manifest of another number — or a tpgen manifest
+3 tpgen 0.3.0 (the number itself recorded). A manifest of another number — or a tpgen manifest
 without one — is refused on read (:class:`ModuleFormatError`, a
 :class:`tpgen.errors.FormatVersionError`: the file, both numbers, "emit the module
 again"); the build cache emits such a module again by itself. A hand-written manifest

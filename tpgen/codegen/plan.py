@@ -10,7 +10,7 @@ raises :class:`PlanFormatError` on a malformed one and
 
 The serialised plan carries its format number (``format``). It changes whenever the
 plan's fields or their meaning change (1: tpgen 0.1.0; 2: 0.2.0, integral action's
-error format; 3: the number itself recorded), so a module emitted by another tpgen is
+error format; 3: 0.3.0, the number itself recorded), so a module emitted by another tpgen is
 refused with one line saying to emit it again, never read with other meanings.
 
 Every number is an integer word or shift unless its name says otherwise; Q(f) means
