@@ -185,32 +185,28 @@ def _plant_guarantees():
     return module
 
 
-#: the commands of the performance table, with the targets of issue 21
-TIMED = (("tpgen design", ("design",), "≤ 0.6 s"),
-         ("tpgen emit examples/dc_servo.toml --target dsp", ("emit", "EX/dc_servo.toml",
-                                                             "--target", "dsp", "-o", "TMP"),
-          "≤ 1 s"),
-         ("tpgen sil build/dc_servo --duration 8", ("sil", "TMP", "--duration", "8"), "≤ 1 s"))
-
-
 def timing_table() -> str:
-    """Wall time of each whole ``tpgen`` process (interpreter start and imports
-    included), measured here and now, before the other jobs start."""
+    """The commands of ``make bench`` (:data:`benchmarks.run.COMMANDS`), whole process,
+    best of 3 after a warm-up run, measured here and now before the other jobs start:
+    the wall time, its ratio to the 0.2.0 baseline and the target."""
     import os
-    import subprocess
-    import time
-    rows = ["| command (whole process) | wall time here | target |", "| --- | --- | --- |"]
-    with tempfile.TemporaryDirectory() as tmp:
-        for label, args, target in TIMED:
-            argv = [a.replace("EX", str(EXAMPLES)).replace("TMP", f"{tmp}/dc_servo")
-                    for a in args]
-            t = time.perf_counter()
-            subprocess.run([sys.executable, "-m", "tpgen.cli", *argv], check=False,
-                           capture_output=True, cwd=tmp)
-            rows.append(f"| `{label}` | {time.perf_counter() - t:.2f} s | {target} |")
+    import tempfile as tf
+    from benchmarks.run import BASELINE_DATE, COMMANDS, _command_times
+    rows = [f"| command (whole process) | wall time here | CPU time | 0.2.0 "
+            f"({BASELINE_DATE}) | target |", "| --- | --- | --- | --- | --- |"]
     load = os.getloadavg()[0]
-    return ("\n".join(rows) + f"\n\n(Measured by `docs/figures.py` on {os.cpu_count()} cores "
-            f"at a load average of {load:.1f}, one run each.)\n")
+    with tf.TemporaryDirectory() as tmp:
+        module = f"{tmp}/sil_module"
+        _command_times(["emit", "examples/dc_servo.toml", "--target", "dsp", "-o", module],
+                       repeat=0)
+        for name, argv, base, target in COMMANDS:
+            wall, cpu, _ = _command_times([a.format(tmp=tmp, module=module) for a in argv],
+                                          repeat=3)
+            was = "—" if base is None else f"{base:g} s ({wall / base:.2f} ×)"
+            rows.append(f"| `tpgen {name}` | {wall:.2f} s | {cpu:.2f} s | {was} | "
+                        f"≤ {target:g} s |")
+    return ("\n".join(rows) + f"\n\n(Measured by `docs/figures.py` on {os.cpu_count()} "
+            f"cores at a load average of {load:.1f}, best of 3 runs after a warm-up.)\n")
 
 
 # -- main ---------------------------------------------------------------------------------

@@ -12,6 +12,7 @@ with its limit at :math:`\\omega = 0` evaluated in closed form (never 0/0).
 
 from __future__ import annotations
 
+import functools
 import math
 import re
 from dataclasses import dataclass, field
@@ -132,8 +133,14 @@ def magnitude_function(fr: "Friction", *, scalar: bool = False) -> Callable | No
         return None
     names = {k: float(getattr(fr, k)) for k in spec.params}
     namespace = {**(_MATH if scalar else _NUMPY), **names, "__builtins__": {}}
-    return eval(compile(f"lambda w: {spec.magnitude}", f"<friction {fr.model}>", "eval"),
-                namespace)
+    return eval(_magnitude_code(fr.model), namespace)
+
+
+@functools.lru_cache(maxsize=None)
+def _magnitude_code(model: str):
+    """The compiled ``lambda w: g`` of a model (compiled once per process)."""
+    return compile(f"lambda w: {FRICTION_MODELS[model].magnitude}", f"<friction {model}>",
+                   "eval")
 
 
 def friction_c(model: str, prefix: str = "p->") -> list[str]:
