@@ -16,9 +16,10 @@ from .emit import EmitResult, emit_files, jinja_env
 from .misra_record import markers, misra_record
 from ..model.config import Config
 from ..model.friction import FRICTION_MODELS, friction_c
+from ..control.sampled import rk4_c
 from ..control.simulate import rk4_substeps
 
-__all__ = ["PARAM_NAMES", "plant_params", "friction_c", "render_plant", "emit_plant"]
+__all__ = ["PARAM_NAMES", "plant_params", "render_plant", "emit_plant"]
 
 PARAM_NAMES = ("J", "Kt", "Ke", "Ra", "La", "Fc", "Fs", "Fv", "ws", "delta", "sign_gain", "Ts")
 
@@ -35,11 +36,14 @@ def plant_params(cfg: Config) -> dict:
 def render_plant(cfg: Config) -> dict:
     """``<name>_plant.h`` and ``<name>_plant.c`` as bytes."""
     fr = cfg.servo.friction
+    substeps = rk4_substeps(cfg.control.sample_time)
     ctx = {"name": cfg.name, "NAME": cfg.name.upper(), "generator_version": __version__,
            "model_sha256": cfg.sha256(), "sample_time_s": cfg.control.sample_time,
-           "substeps": rk4_substeps(cfg.control.sample_time), "friction_model": fr.model,
+           "substeps": substeps, "friction_model": fr.model,
            "friction_doc": FRICTION_MODELS[fr.model].formula,
            "friction_c": friction_c(fr.model),
+           "rk4_c": rk4_c(f"{cfg.name}_plant_f(&pl->p, ", "pl->x", str(substeps),
+                          f"pl->p.Ts / {substeps}.0"),
            "smooth_sign": fr.sign_gain is not None, "misra": markers(),
            "p": {k: repr(float(v)) for k, v in plant_params(cfg).items()}}
     env = jinja_env()
