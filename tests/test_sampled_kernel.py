@@ -57,6 +57,22 @@ def _no_python_loop(monkeypatch):
     monkeypatch.setattr(S, "_tracking_loop", boom)
 
 
+def _tracking_both_ways(monkeypatch, args, kw):
+    """simulate_tracking(*args, **kw) in C (the Python loop forbidden) and in Python:
+    the same x, u and integrator, bit for bit; returns the C run."""
+    with monkeypatch.context() as m:
+        _no_python_loop(m)
+        c = S.simulate_tracking(*args, **kw)
+    with monkeypatch.context() as m:
+        _python_only(m)
+        p = S.simulate_tracking(*args, **kw)
+    _same(c.x, p.x)
+    _same(c.u, p.u)
+    if kw.get("integral"):
+        _same(c.integrator, p.integrator)
+    return c
+
+
 def test_the_kernel_builds_here_with_every_law():
     assert kernel_available()
     src = kernel_headers()["sampled_friction.h"].decode()
@@ -123,16 +139,7 @@ def test_gains_inside_on_and_outside_the_grid_match(preset, refined, which, monk
             KK = K if d.ctrl.integral == integral else _padded(K, integral)
             args = (f, KK, d.ctrl.u_max, (0.0, w, 0.0), ref, 40 * TS)
             kw = dict(integral=integral, sampled=True, sample_time=TS, anti_windup=anti)
-            with monkeypatch.context() as m:
-                _no_python_loop(m)
-                c = S.simulate_tracking(*args, **kw)
-            with monkeypatch.context() as m:
-                _python_only(m)
-                p = S.simulate_tracking(*args, **kw)
-            np.testing.assert_array_equal(c.x, p.x)
-            np.testing.assert_array_equal(c.u, p.u)
-            if integral:
-                np.testing.assert_array_equal(c.integrator, p.integrator)
+            _tracking_both_ways(monkeypatch, args, kw)
 
 
 def _padded(K, integral):
@@ -159,13 +166,7 @@ def test_a_saturating_run_matches(preset, monkeypatch):
         args = (f, K, d.ctrl.u_max, (0.0, 0.0, 0.0), S.Reference("step", size=1.0),
                 300 * TS)
         kw = dict(integral=True, sampled=True, sample_time=TS, anti_windup=anti)
-        c = S.simulate_tracking(*args, **kw)
-        with monkeypatch.context() as m:
-            _python_only(m)
-            p = S.simulate_tracking(*args, **kw)
-        np.testing.assert_array_equal(c.x, p.x)
-        np.testing.assert_array_equal(c.u, p.u)
-        np.testing.assert_array_equal(c.integrator, p.integrator)
+        c = _tracking_both_ways(monkeypatch, args, kw)
         assert np.sum(np.abs(c.u) == d.ctrl.u_max) > 20
 
 
