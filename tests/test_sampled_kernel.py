@@ -66,10 +66,10 @@ def _tracking_both_ways(monkeypatch, args, kw):
     with monkeypatch.context() as m:
         _python_only(m)
         p = S.simulate_tracking(*args, **kw)
-    _same(c.x, p.x)
-    _same(c.u, p.u)
+    np.testing.assert_array_equal(c.x, p.x)          # NaN where both are NaN (ω = NaN)
+    np.testing.assert_array_equal(c.u, p.u)
     if kw.get("integral"):
-        _same(c.integrator, p.integrator)
+        np.testing.assert_array_equal(c.integrator, p.integrator)
     return c
 
 
