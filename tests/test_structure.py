@@ -227,3 +227,21 @@ def test_the_cli_runs_blas_on_one_thread_unless_told_otherwise():
     out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True,
                          text=True, check=True).stdout.split()
     assert out == ["2", "1"]
+
+
+#: the stage each package's module docstrings name first ("Verify stage: ..."); a module
+#: below or above every stage names what it is instead
+STAGE_NAMES = {"tpgen.tp": ("TP transform stage",),
+               "tpgen.model": ("Friction/servo model stage", "Config stage"),
+               "tpgen.control": ("Design stage", "Simulate stage"),
+               "tpgen.codegen": ("Fixed-point plan stage", "Emit stage"),
+               "tpgen.verify": ("Verify stage",), "tpgen.target": ("Target stage",),
+               "tpgen.report": ("Report stage",)}
+
+
+@pytest.mark.parametrize("path,name", [(p, n) for p, n, pkg in _modules()
+                                       if not pkg and n.rsplit(".", 1)[0] in STAGE_NAMES],
+                         ids=lambda v: v if isinstance(v, str) else "")
+def test_a_module_docstring_names_its_stage(path, name):
+    first = (ast.get_docstring(ast.parse(path.read_text())) or "").splitlines()[0]
+    assert first.startswith(STAGE_NAMES[name.rsplit(".", 1)[0]]), first

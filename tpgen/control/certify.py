@@ -1,4 +1,4 @@
-"""Verify stage: a stability certificate for the blended TP state feedback, valid for the
+"""Design stage: a stability certificate for the blended TP state feedback, valid for the
 plant under any mismatch between its convex coordinates and the controller's weights.
 
 For vertex systems (A_r, B_r) and vertex gains K_s (pole placement or LMI, any N: the

@@ -1,4 +1,5 @@
-"""Design quality checks: warnings, with guidance, for a design that works but is poor.
+"""Design stage: quality checks — warnings, with guidance, for a design that works but is
+poor.
 
 Each check is a plain function returning a list of strings (empty: nothing to say);
 every string says what is wrong and what to change. ``tpgen design`` and ``tpgen emit``

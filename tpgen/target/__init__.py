@@ -1,4 +1,4 @@
-"""target stage: the controller on a processor, the last stage of the pipeline.
+"""Target stage: the controller on a processor, the last stage of the pipeline.
 
 What runs on the board and what it costs there:
 

@@ -1,4 +1,4 @@
-"""target stage: the boards the firmware runs on, as data.
+"""Target stage: the boards the firmware runs on, as data.
 
 A board is one folder ``firmware/boards/<board>/`` holding its description,
 ``board.toml``, and its C files: ``board.h`` (register map, clock, UART, the

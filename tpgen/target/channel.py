@@ -1,4 +1,4 @@
-"""target stage: PIL/HIL frames over a link, and what the link did.
+"""Target stage: PIL/HIL frames over a link, and what the link did.
 
 The layer between the bytes and the protocol: a :class:`FrameChannel` sends encoded
 frames over a :class:`~tpgen.target.links.Transport` and receives the target's frames

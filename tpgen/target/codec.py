@@ -1,4 +1,4 @@
-"""target stage: the PIL/HIL wire format (protocol v3), as pure functions over bytes.
+"""Target stage: the PIL/HIL wire format (protocol v3), as pure functions over bytes.
 
 The firmware built with ``hal="pil"`` (:func:`tpgen.target.firmware.build_firmware`)
 speaks frames over its UART: every STEP carries the state ``x`` (the controller's

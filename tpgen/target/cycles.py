@@ -1,4 +1,4 @@
-"""target stage: worst-case Cortex-M4 cycles of an executed instruction trace.
+"""Target stage: worst-case Cortex-M4 cycles of an executed instruction trace.
 
 :data:`TIMINGS` is the cycle table, one row per instruction class of the Cortex-M4
 Technical Reference Manual (ARM DDI 0439, section 3.3 "Processor instruction

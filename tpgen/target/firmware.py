@@ -1,4 +1,4 @@
-"""target stage: build the Cortex-M4 firmware image around a generated controller.
+"""Target stage: build the Cortex-M4 firmware image around a generated controller.
 
 The generated controller module (``DIR/<name>.c``, ``DIR/<name>.h``,
 ``DIR/manifest.json``) is compiled together with the firmware sources of the

@@ -1,4 +1,4 @@
-"""target stage: program a firmware build into a board through OpenOCD or pyOCD.
+"""Target stage: program a firmware build into a board through OpenOCD or pyOCD.
 
 A firmware build folder (``tpgen firmware``, :func:`tpgen.target.firmware.build_firmware`)
 holds ``<name>_fw.{elf,hex,bin}`` and its record ``firmware.json``. Before anything is

@@ -1,4 +1,4 @@
-"""target stage: the links (transports) that carry the PIL/HIL frames' bytes.
+"""Target stage: the links (transports) that carry the PIL/HIL frames' bytes.
 
 :class:`QemuTransport` starts ``qemu-system-arm`` (the board's machine) with a firmware
 image and carries the emulated UART over a TCP socket on 127.0.0.1.  qemu always

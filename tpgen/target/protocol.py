@@ -1,4 +1,4 @@
-"""target stage: the host side of the PIL/HIL frame protocol (v3), over any link.
+"""Target stage: the host side of the PIL/HIL frame protocol (v3), over any link.
 
 The host is the clock: one STEP frame is one sample.  The protocol is a state machine
 over a :class:`~tpgen.target.channel.FrameChannel` (frames over a

@@ -1,4 +1,4 @@
-"""target stage: a session with the firmware, over qemu (PIL) or a serial port (HIL).
+"""Target stage: a session with the firmware, over qemu (PIL) or a serial port (HIL).
 
 A session runs a firmware image built with ``hal="pil"``
 (:func:`tpgen.target.firmware.build_firmware`) and exchanges frames with it: every

@@ -1,4 +1,4 @@
-"""target stage: the controller step's cost on the Cortex-M4, counted in an emulator.
+"""Target stage: the controller step's cost on the Cortex-M4, counted in an emulator.
 
 :func:`count_step_instructions` compiles ``<name>.c`` with the firmware's
 code-generation flags (:data:`tpgen.target.firmware.TARGET_CFLAGS`, i.e.
