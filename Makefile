@@ -22,8 +22,7 @@ demo: install
 	$(VENV)/bin/tpgen sil build/dc_servo --duration 30
 
 test: install
-	$(PY) -m pytest -q -n auto --dist loadgroup
-	$(PY) -m pytest -q --doctest-modules tpgen          # the docstrings' Examples
+	$(PY) -m pytest -q -n auto --dist loadgroup --durations=10 tests --doctest-modules tpgen
 
 # the figures the pages quote are measured first (docs/figures.py -> docs/_generated/)
 docs: install

@@ -40,7 +40,7 @@ QEMU_MODULES = frozenset({
 
 def pytest_collection_modifyitems(config, items):
     for item in items:
-        if item.module.__name__.rsplit(".", 1)[-1] in QEMU_MODULES:
+        if Path(str(item.path)).stem in QEMU_MODULES:      # a doctest item has no .module
             item.add_marker(pytest.mark.xdist_group("qemu"))
 
 

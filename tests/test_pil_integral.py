@@ -20,7 +20,7 @@ from tpgen.codegen.manifest import Module
 from tpgen.target import pil_loop
 from tpgen.target.codec import encode_step, max_window
 from tpgen.target.firmware import (build_firmware, check_no_float, firmware_source_dir,
-                                   missing_tools, module_references, render_glue_header)
+                                   missing_tools, render_glue_header)
 from tpgen.target.protocol import PilError, PilProtocol
 from tpgen.verify.sil import run_sil
 from tests.conftest import ROOT, qemu_pids, run_cli
@@ -58,7 +58,7 @@ def imod(tmp_path_factory):
 
 def test_the_glue_of_an_integral_module_passes_the_reference(imod, dsp_dir):
     m = Module.from_dir(imod)
-    refs = module_references(m)
+    refs = m.references
     assert [(s.name, s.frac_bits) for s in refs] == [("theta_ref", 29)]
     text = render_glue_header(m)
     assert "#define CTRL_NR DC_SERVO_I_NR\n" in text
@@ -67,7 +67,7 @@ def test_the_glue_of_an_integral_module_passes_the_reference(imod, dsp_dir):
     assert "#if CTRL_NR != 1\n#error " in text
     # a regulation module's glue takes ctrl.h's defaults (NR 0, a call without r)
     reg = render_glue_header(Module.from_dir(dsp_dir))
-    assert module_references(Module.from_dir(dsp_dir)) == ()
+    assert Module.from_dir(dsp_dir).references == ()
     assert "CTRL_NR" not in reg and "CTRL_STEP_CALL" not in reg
     ctrl = (firmware_source_dir() / "ctrl.h").read_text()
     assert "#define CTRL_STEP_CALL(st, x, r) CTRL_STEP((st), (x))" in ctrl

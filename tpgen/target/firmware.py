@@ -31,7 +31,7 @@ from typing import Any, Iterable, Mapping
 
 from ..errors import (ConfigError, FirmwareBuildError, FloatLinkedError, InputError,
                       OutputError, TargetToolError)
-from ..codegen.manifest import Module, ModuleError, Signal
+from ..codegen.manifest import Module, ModuleError
 from ..codegen.emit import c_ulong, jinja_env
 from ..codegen.misra_record import markers
 from ..util import folder_lock, write_output
@@ -64,7 +64,6 @@ __all__ = [
     "step_cycles_on",
     "check_timing",
     "check_firmware_module",
-    "module_references",
     "read_build_record",
     "BUILD_RECORD",
 ]
@@ -429,7 +428,7 @@ def render_glue_header(spec: Module, board: Board | None = None) -> str:
     """
     env = jinja_env()
     u_lo, u_hi = spec.output.q_range()
-    refs = module_references(spec)
+    refs = spec.references
     ctx = {
         "manifest_path": f"{spec.name}/manifest.json",
         "name": spec.name,
@@ -650,14 +649,9 @@ def _checked_module(module_dir: str | os.PathLike, hal: str,
     return m
 
 
-def module_references(m: Module) -> tuple[Signal, ...]:
-    """The reference inputs ``r[]`` of a module's step (:attr:`Module.references`)."""
-    return m.references
-
-
 def check_firmware_module(m: Module, *, cost: bool = True, board: Board | None = None) -> None:
     """Refuse, before any work, a module the firmware cannot take: malformed
-    reference inputs (:func:`module_references`), more state and reference words than
+    reference inputs (:attr:`Module.references`), more state and reference words than
     a PIL frame holds, or a sample time the SysTick reload cannot hold or the tick
     cannot fit even without the step (:func:`check_timing` without a count;
     ``cost=False``: the reload only, for a caller that counts the step and checks
@@ -759,7 +753,7 @@ def _firmware_image(spec: Module, hal: str, outs: dict[str, Path], bdir: Path,
     sizes = image_size(elf)
     sstack, estack = _symbol_value(elf, "_sstack"), _symbol_value(elf, "_estack")
     return FirmwareImage(
-        name=spec.name, nx=spec.nx, nr=len(module_references(spec)), hal=hal, elf=elf, bin=outs["bin"], hex=outs["hex"],
+        name=spec.name, nx=spec.nx, nr=len(spec.references), hal=hal, elf=elf, bin=outs["bin"], hex=outs["hex"],
         map=outs["map"], flash_bytes=sizes["flash"], ram_bytes=sizes["ram"],
         stack_bytes=(estack - sstack) if sstack is not None and estack is not None else 0,
         sample_time_s=spec.sample_time_s, build_dir=bdir, module_dir=spec.dir,

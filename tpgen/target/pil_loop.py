@@ -47,7 +47,7 @@ from ..util import failpoint
 from ..verify.build import CACHE_KEY, cache_errors
 from ..verify.loop import ClosedLoop, LoopRun, prepare_loop, verdict_lines
 from .firmware import (MODEL_HASH_BYTES, FirmwareImage, build_firmware,
-                       check_firmware_module, check_timing, module_references)
+                       check_firmware_module, check_timing)
 from .boards import DEFAULT_BOARD, Board, board_names, load_board
 from .cycles import cycles_record
 from .links import DEFAULT_BAUD, SerialTransport
@@ -88,7 +88,7 @@ def _representative_inputs(m: Module, *, n_random: int = 200, stride: int = 400,
     plan = m.plan
     d = m.designed()
     cfg = d.cfg
-    refs = module_references(m)
+    refs = m.references
     if refs:
         return _representative_tracking_inputs(m, refs, n_random, stride, seed)
     rows = []
@@ -149,7 +149,7 @@ def target_cost(module_dir: str | os.PathLike) -> dict:
 def _target_cost(m: Module) -> dict:
     sha = source_sha256(m)
     W = _representative_inputs(m)
-    nr = len(module_references(m))
+    nr = len(m.references)
     X, R = W[:, :m.nx], W[:, m.nx:]
     if nr:
         r = count_step_instructions(m.dir, X.tolist(), references=R.tolist(),
@@ -366,7 +366,7 @@ def module_identity(m: Module, board: Board | str | None = None) -> ModuleIdenti
     its model's SHA-256 (the manifest's ``model_sha256``; a module without one is not
     checked on it), the plan (NX, NR, sample period, the frac bits of x, r and u) and,
     when given, the board."""
-    refs = module_references(m)
+    refs = m.references
     sha = m.model_sha256
     nhex = 2 * MODEL_HASH_BYTES
     return ModuleIdentity(
@@ -500,7 +500,7 @@ def run_pil(module_dir: str | os.PathLike, *, case: str = "nm-tp", duration: flo
         raise ValueError(f"case: unknown PIL case {case!r}")
     loop = prepare_loop(module_dir, case, duration)
     m = loop.module.module
-    nr = len(module_references(m))          # the module's: the HELLO must agree
+    nr = len(m.references)          # the module's: the HELLO must agree
     with tempfile.TemporaryDirectory(prefix="tpgen-pil-") as tmp:
         # the session runs a private copy: a concurrent build into the build folder
         # cannot change the image under qemu
@@ -587,7 +587,7 @@ def run_hil(module_dir: str | os.PathLike, *, port: str, baud: int = DEFAULT_BAU
     out = HilReport(_loop_report(loop, run))
     Ts = loop.sample_time
     link = _link_report(s, Ts)
-    frame_bytes = 6 + 4 * (m.nx + len(module_references(m)))
+    frame_bytes = 6 + 4 * (m.nx + len(m.references))
     reply_bytes = 6 + (8 if s.info.cycle_counter else 4)
     wire = baud / (10.0 * (frame_bytes + reply_bytes))
     rate = min(wire, link["link_rate_hz"]) if link["link_rate_hz"] else None

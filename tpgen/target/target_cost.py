@@ -41,7 +41,6 @@ from .firmware import (
     FirmwareBuildError,
     TargetToolError,
     first_error_line,
-    module_references,
     require_arm_build_tools,
     require_tools,
 )
@@ -176,7 +175,7 @@ def build_cost_image(module_dir: str | os.PathLike, work_dir: str | os.PathLike)
         The module does not compile or link on its own.
     """
     spec = Module.from_dir(module_dir)
-    nr = len(module_references(spec))
+    nr = len(spec.references)
     require_arm_build_tools()
     wdir = Path(work_dir).resolve()
     wdir.mkdir(parents=True, exist_ok=True)
