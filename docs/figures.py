@@ -38,6 +38,9 @@ KEYS = {
     "module": ("fp_steps", "fp_max_du", "fp_max_du_lsb", "fp_du_bound",
                "demo_du_bound", "stm32f4_flash", "stm32f4_ram", "mps2_flash", "mps2_ram"),
     "guarantees": (),
+    "cost": ("int_insn_min", "int_insn_mean", "int_insn_max", "int_tick_mps2", "int_inputs", "int_cycles_min",
+             "int_cycles_max", "int_us_mps2", "int_cycles_stm32", "int_us_stm32",
+             "int_stack"),
 }
 
 
@@ -135,6 +138,34 @@ def module_job() -> tuple[dict[str, str], dict[str, str]]:
             "image_sizes.md": table}, values
 
 
+def cost_job() -> tuple[dict[str, str], dict[str, str]]:
+    """The step's cost on the Cortex-M4: ``tpgen firmware``'s two cost lines for make
+    demo's module, and the integral example's figures (``target_cost``)."""
+    from tpgen.target.firmware import LOOP_OVERHEAD_CYCLES
+    from tpgen.target.pil_loop import target_cost
+    with tempfile.TemporaryDirectory() as tmp:
+        demo, integral = Path(tmp) / "dc_servo", Path(tmp) / "dc_servo_i"
+        cli("emit", str(EXAMPLES / "dc_servo.toml"), "--target", "dsp", "-o", str(demo))
+        cli("emit", str(EXAMPLES / "dc_servo_integral.toml"), "--target", "dsp",
+            "-o", str(integral))
+        fw = cli("firmware", str(demo), "-o", f"{tmp}/fw")
+        c = target_cost(integral)
+    lines = [ln for ln in fw.splitlines() if "_step: " in ln or ln.lstrip().startswith(
+        "worst case ")]
+    text = ("$ tpgen emit examples/dc_servo.toml --target dsp\n"
+            "$ tpgen firmware build/dc_servo\n  ...\n" + "\n".join(lines) + "\n")
+    ins, cyc = c["instructions_per_step"], c["cycles_per_step"]
+    mps2, stm = cyc["by_board"]["mps2-an386"], cyc["by_board"]["stm32f4"]
+    values = {"int_insn_min": str(ins["min"]), "int_insn_max": str(ins["max"]),
+              "int_insn_mean": f"{ins['mean']:.1f}",
+              "int_tick_mps2": str(cyc["max"] + LOOP_OVERHEAD_CYCLES),
+              "int_inputs": str(ins["n"]), "int_cycles_min": str(cyc["min"]),
+              "int_cycles_max": str(cyc["max"]), "int_us_mps2": f"{mps2['microseconds']:.2f}",
+              "int_cycles_stm32": str(stm["cycles"]), "int_us_stm32": f"{stm['microseconds']:.2f}",
+              "int_stack": str(c["stack_usage_bytes"])}
+    return {"firmware_cost.txt": text}, values
+
+
 #: the budgets of the weight-table page, and the preset's declared ranges (its [fixedpoint]
 #: table, as tests/test_weight_tol.py takes them)
 WEIGHT_TOLS = (1e-2, 3e-3, 1e-3, 3e-4, 1e-4, 3e-5, 1e-5)
@@ -224,7 +255,7 @@ def generate(out: Path = OUT, workers: int = 2) -> dict[str, str]:
     timing = timing_table()
     pg = _plant_guarantees()
     jobs = [(guarantee_job, c) for c in pg.CONFIGS] + [(module_job,), (design_job,),
-                                                            (weight_table_job,)]
+                                                            (weight_table_job,), (cost_job,)]
     with ProcessPoolExecutor(workers) as ex:
         results = list(ex.map(_run, jobs))
     n = len(pg.CONFIGS)
