@@ -7,7 +7,7 @@ from tpgen import errors
 
 
 def test_every_user_error_is_an_input_error():
-    from tpgen.verify.build import BuildError
+    from tpgen.errors import BuildError
     from tpgen.target.firmware import FirmwareBuildError, FloatLinkedError, TargetToolError
     from tpgen.tp.hull import HullError
     from tpgen.target.protocol import PilError

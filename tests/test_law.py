@@ -22,7 +22,7 @@ import subprocess
 import numpy as np
 import pytest
 
-from tpgen.verify.build import CFLAGS
+from tpgen.cbuild import CFLAGS
 from tpgen.model.config import PRESETS, config_from_dict, load_config
 from tpgen.control.design import TPController, control_law, control_law_batch
 from tpgen.errors import ConfigError

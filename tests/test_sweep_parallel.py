@@ -19,7 +19,7 @@ import pytest
 
 from tpgen.errors import InputError
 from tpgen.verify import sweep
-from tpgen.verify.build import cache_dir
+from tpgen.cbuild import cache_dir
 from tpgen.verify.sil import run_sweep, sweep_spec
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -44,7 +44,7 @@ from ..codegen.manifest import Module, ModuleError
 from ..control.simulate import REFERENCE_CASES, run_case
 from ..errors import OutputError
 from ..util import failpoint
-from ..verify.build import CACHE_KEY, cache_errors
+from ..cbuild import CACHE_KEY, cache_errors
 from ..verify.loop import ClosedLoop, LoopRun, prepare_loop, verdict_lines
 from .firmware import (MODEL_HASH_BYTES, FirmwareImage, build_firmware,
                        check_firmware_module, check_timing)

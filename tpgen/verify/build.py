@@ -43,15 +43,14 @@ import cffi
 import numpy as np
 from numpy.typing import ArrayLike
 
-from ..cbuild import CACHE_KEY, CFLAGS, cache_dir, cache_errors, load_extension
+from ..cbuild import CFLAGS, cache_errors, load_extension
 from ..cbuild import compile_c as _compile
 from ..errors import BuildError
 from ..codegen.manifest import Module, ModuleError
 from ..codegen.emit import render_harness
 
-__all__ = ["CFLAGS", "BuildError", "LoadedModule", "load_module", "load_extension",
-           "compile_check", "module_files", "cached_module", "cache_errors", "CACHE_KEY",
-           "build_harness", "run_harness", "cache_dir"]
+__all__ = ["LoadedModule", "load_module", "compile_check", "module_files", "cached_module",
+           "build_harness", "run_harness"]
 
 
 @dataclass

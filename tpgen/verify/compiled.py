@@ -20,7 +20,8 @@ from typing import Callable, Iterable, Sequence
 import numpy as np
 
 from .. import __version__
-from .build import cache_dir, cached_module, load_extension, module_files
+from ..cbuild import cache_dir, load_extension
+from .build import cached_module, module_files
 from ..codegen.emit import jinja_env
 from ..codegen.manifest import Module
 from ..codegen.plant import PARAM_NAMES, emit_plant

@@ -48,7 +48,8 @@ from ..errors import BuildError
 from ..model.config import Config
 from ..model.servo import SCHED
 from ..tp.transform import TPModel
-from .build import LoadedModule, cache_dir, cached_module, load_module
+from ..cbuild import cache_dir
+from .build import LoadedModule, cached_module, load_module
 from .compiled import CompiledPlant, plant_module_dir
 from .verdict import Verdict, judge_module_run
 

@@ -34,7 +34,8 @@ from ..codegen.manifest import Module
 from ..codegen.plant import plant_params
 from ..control.simulate import run_case
 from ..errors import InputError
-from .build import cache_dir, cached_module
+from ..cbuild import cache_dir
+from .build import cached_module
 from .compiled import CompiledLoop, plant_module_dir
 from .loop import (LOOP_CASES, ClosedLoop, LoopCheck, LoopRun, float_control_batch,
                    prepare_loop, verdict_lines)

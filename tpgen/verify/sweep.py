@@ -46,7 +46,8 @@ from ..codegen import bitexact
 from ..codegen.manifest import Module
 from ..errors import InputError
 from ..util import publish_files
-from .build import CACHE_KEY, cache_dir, cached_module
+from ..cbuild import CACHE_KEY, cache_dir
+from .build import cached_module
 from .compiled import CompiledLoop
 from .verdict import judge
 
