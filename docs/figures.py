@@ -38,6 +38,8 @@ KEYS = {
     "module": ("fp_steps", "fp_max_du", "fp_max_du_lsb", "fp_du_bound",
                "demo_du_bound", "stm32f4_flash", "stm32f4_ram", "mps2_flash", "mps2_ram"),
     "guarantees": (),
+    "verdicts": ("verdict_cost_s", "preset_limit_cycle", "preset_1s_loop", "preset_1s_reason",
+                 "refined_30s_loop", "refined_sweep", "integral_sweep", "lmi_decay_line"),
     "cost": ("int_insn_min", "int_insn_mean", "int_insn_max", "int_tick_mps2", "int_inputs", "int_cycles_min",
              "int_cycles_max", "int_us_mps2", "int_cycles_stm32", "int_us_stm32",
              "int_stack"),
@@ -172,6 +174,127 @@ WEIGHT_TOLS = (1e-2, 3e-3, 1e-3, 3e-4, 1e-4, 3e-5, 1e-5)
 PRESET_RANGES = {"theta": [-0.2, 0.2], "omega": [-4.0, 4.0], "current": [-12.35, 12.35]}
 
 
+#: the runs of the verdict examples (docs/verification.md): (config, its changes
+#: (section.key = value on a copy of its raw dict), emitted with --unsafe-unstable-plant,
+#: the ``tpgen sil`` arguments of each run); the config is a file in examples/ or "preset"
+VERDICT_RUNS = (
+    ("preset", {}, True, ("--duration 30", "--duration 1")),
+    ("preset", {"tp.grid": "refined"}, False,
+     ("--duration 30", "--duration 10", "--duration 1", "--sweep 4 --duration 30 --jobs 1")),
+    ("preset", {"tp.grid": "refined", "control.u_max": 0.05, "fixedpoint": PRESET_RANGES},
+     False, ("--duration 5",)),
+    ("small_servo.toml", {"friction.sign_gain": 500.0, "tp.grid": "uniform",
+                          "tp.points": 101}, True, ("--duration 1",)),
+    ("small_servo.toml", {"friction.sign_gain": 500.0, "tp.grid": "uniform"}, False,
+     ("--duration 1",)),
+    ("small_servo.toml", {"friction.sign_gain": 500.0}, False, ("--duration 4",)),
+    ("dc_servo_integral.toml", {"tp.grid": "uniform"}, True,
+     ("--case step --duration 5", "--case step --duration 0.05",
+      "--case step --duration 0.1", "--case step --duration 0.2")),
+    ("dc_servo_integral.toml", {}, False,
+     ("--case step --duration 3", "--case ramp --duration 8",
+      "--sweep 3 --duration 4 --jobs 1")),
+    ("dc_servo_lmi.toml", {}, False, ("--duration 30",)),
+)
+
+
+def _varied(config: str, changes: dict) -> dict:
+    """The raw dict of ``config`` (a copy) with ``changes`` applied."""
+    import copy
+    from tpgen.model.config import PRESETS, load_config
+    raw = copy.deepcopy(PRESETS["dc-servo"] if config == "preset"
+                        else load_config(EXAMPLES / config).raw)
+    for key, value in changes.items():
+        section, _, name = key.partition(".")
+        if name:
+            raw.setdefault(section, {})[name] = value
+        else:
+            raw[section] = copy.deepcopy(value)
+    return raw
+
+
+def _emit_dsp(raw: dict, out: Path, unsafe: bool) -> None:
+    """``tpgen emit --target dsp`` of a raw config dict (as the CLI's emit does)."""
+    from tpgen.control.plantloop import UNSAFE_FLAG
+    from tpgen.model.config import config_from_dict
+    from tpgen.pipeline import (certificate_record, certify_servo, design_servo,
+                                emit_servo, plan_servo, plant_check, plant_gate,
+                                quality_warnings, stability_gate)
+    d = design_servo(config_from_dict(raw))
+    cert = certify_servo(d)
+    stability_gate(d, cert)
+    plan = plan_servo(d)
+    check = plant_check(d, plan)
+    plant_gate(d, check, unsafe=unsafe)
+    plant = check.to_dict() | ({"override": UNSAFE_FLAG} if not check.stable else {})
+    emit_servo(d, "dsp", out, plan=plan, certificate=certificate_record(cert, check, d, plan),
+               warnings=quality_warnings(d, plan.du_bound), plant_check=plant)
+
+
+def _verdict_lines(text: str) -> list[str]:
+    """What ``tpgen sil`` prints from its verdict on: the settling figures of a tracking
+    case, the ``loop:`` line and its reason, the decay check, a sweep's counts and first
+    failure, PASS/FAIL."""
+    lines = [ln.strip() for ln in text.splitlines() if ln.strip()]
+    first = next(i for i, ln in enumerate(lines)
+                 if ln.startswith(("settling time", "loop:", "converged:")))
+    return lines[first:]
+
+
+def _config_cell(config: str, changes: dict, unsafe: bool) -> str:
+    name = "the preset" if config == "preset" else f"`examples/{config}`"
+    sets = [f"`{k} = {json.dumps(v)}`" if "." in k else f"`[{k}]` " + ", ".join(
+            f"`{n} = {json.dumps(r)}`" for n, r in v.items()) for k, v in changes.items()]
+    return ", ".join([name] + sets + (["emitted with `--unsafe-unstable-plant`"]
+                                      if unsafe else []))
+
+
+def _cell(lines: list[str]) -> str:
+    return "<br>".join("`" + ln.replace("|", "\\|") + "`" for ln in lines)
+
+
+def _verdict_cost(module_dir: Path, duration: float) -> str:
+    """CPU seconds of the verdict (``judge_module_run``) of a ``duration`` SIL run."""
+    import time
+    import numpy as np
+    from tpgen.codegen.manifest import Module
+    from tpgen.verify.sil import run_sil
+    from tpgen.verify.verdict import judge_module_run
+    sil = run_sil(module_dir, case="nm-tp", duration=duration)
+    module = Module.from_dir(module_dir)
+    u, lsb = module.designed().cfg.control.u_max, 2.0 ** -module.output.frac_bits
+    t0 = time.process_time()
+    judge_module_run(module, "nm-tp", sil.x, np.asarray(sil.u_words, float) * lsb, u)
+    return f"{time.process_time() - t0:.2g}"
+
+
+def verdict_job() -> tuple[dict[str, str], dict[str, str]]:
+    """The verdict examples: each run of :data:`VERDICT_RUNS` emitted and run by
+    ``tpgen sil`` (compiled plant), its verdict lines as printed."""
+    rows = ["| config | `tpgen sil` | what it prints |", "| --- | --- | --- |"]
+    out: dict[tuple, list[str]] = {}
+    with tempfile.TemporaryDirectory() as tmp:
+        for i, (config, changes, unsafe, runs) in enumerate(VERDICT_RUNS):
+            mdir = Path(tmp) / f"m{i}"
+            _emit_dsp(_varied(config, changes), mdir, unsafe)
+            for args in runs:
+                out[i, args] = _verdict_lines(cli("sil", str(mdir), *args.split()))
+                rows.append(f"| {_config_cell(config, changes, unsafe)} | `{args}` | "
+                            f"{_cell(out[i, args])} |")
+        cost = _verdict_cost(Path(tmp) / "m0", 30.0)
+    loop = {k: next(ln for ln in v if ln.startswith(("loop:", "converged:")))
+            for k, v in out.items()}
+    lines = {"preset_limit_cycle": loop[0, "--duration 30"].removeprefix("loop: "),
+             "preset_1s_loop": loop[0, "--duration 1"],
+             "preset_1s_reason": out[0, "--duration 1"][1],
+             "refined_30s_loop": loop[1, "--duration 30"],
+             "refined_sweep": loop[1, "--sweep 4 --duration 30 --jobs 1"],
+             "integral_sweep": loop[7, "--sweep 3 --duration 4 --jobs 1"],
+             "lmi_decay_line": out[8, "--duration 30"][1]}
+    values = {"verdict_cost_s": cost} | {k: f"`{v}`" for k, v in lines.items()}  # verbatim
+    return {"verdicts.md": "\n".join(rows) + "\n"}, values
+
+
 def weight_table_job() -> tuple[dict[str, str], dict[str, str]]:
     """The weight table and ``du_bound`` of the preset and of examples/small_servo.toml
     for each ``[fixedpoint] weight_tol`` (``make_plan``, as emit plans them)."""
@@ -254,14 +377,14 @@ def generate(out: Path = OUT, workers: int = 2) -> dict[str, str]:
     """Run every job and write ``out``; returns the inline figures."""
     timing = timing_table()
     pg = _plant_guarantees()
-    jobs = [(guarantee_job, c) for c in pg.CONFIGS] + [(module_job,), (design_job,),
-                                                            (weight_table_job,), (cost_job,)]
+    jobs = [(verdict_job,)] + [(guarantee_job, c) for c in pg.CONFIGS] + [
+        (module_job,), (design_job,), (weight_table_job,), (cost_job,)]   # longest first
     with ProcessPoolExecutor(workers) as ex:
         results = list(ex.map(_run, jobs))
     n = len(pg.CONFIGS)
-    files = {"plant_guarantees.md": pg.table(results[:n]) + "\n", "timing.md": timing}
+    files = {"plant_guarantees.md": pg.table(results[1:n + 1]) + "\n", "timing.md": timing}
     values: dict[str, str] = {}
-    for f, v in results[n:]:
+    for f, v in results[:1] + results[n + 1:]:
         files |= f
         values |= v
     missing = {k for ks in KEYS.values() for k in ks} - set(values)
