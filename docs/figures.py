@@ -40,6 +40,7 @@ KEYS = {
     "guarantees": (),
     "verdicts": ("verdict_cost_s", "preset_limit_cycle", "preset_1s_loop", "preset_1s_reason",
                  "refined_30s_loop", "refined_sweep", "integral_sweep", "lmi_decay_line"),
+    "identify": ("exp_delta", "exp_robust_sigma", "lorentz_robust_sigma", "cv_unexplained"),
     "cost": ("int_insn_min", "int_insn_mean", "int_insn_max", "int_tick_mps2", "int_inputs", "int_cycles_min",
              "int_cycles_max", "int_us_mps2", "int_cycles_stm32", "int_us_stm32",
              "int_stack"),
@@ -166,6 +167,48 @@ def cost_job() -> tuple[dict[str, str], dict[str, str]]:
               "int_cycles_stm32": str(stm["cycles"]), "int_us_stm32": f"{stm['microseconds']:.2f}",
               "int_stack": str(c["stack_usage_bytes"])}
     return {"firmware_cost.txt": text}, values
+
+
+def _truth() -> dict[str, float]:
+    """The true motor and friction of examples/make_friction_measurements.py."""
+    import importlib.util
+    spec = importlib.util.spec_from_file_location(
+        "make_friction_measurements", EXAMPLES / "make_friction_measurements.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module.MOTOR | {k: v for k, v in module.FRICTION.items() if k != "model"}
+
+
+def identify_job() -> tuple[dict[str, str], dict[str, str]]:
+    """``tpgen identify`` of the two files of examples/ (the second motor): what it
+    prints, and its fits against the true values."""
+    data, motor = "examples/friction_measurements.csv", "examples/second_motor.toml"
+    transient = "examples/friction_transient.csv"
+    steady = cli("identify", str(ROOT / data), str(ROOT / motor))
+    trans = cli("identify", "--transient", str(ROOT / transient), str(ROOT / motor))
+    exp = cli("identify", str(ROOT / data), str(ROOT / motor), "--model", "stribeck-exp")
+    cv = cli("identify", str(ROOT / data), str(ROOT / motor), "--model", "coulomb-viscous")
+    fits = {"steady-state": json.loads(cli("identify", str(ROOT / data), str(ROOT / motor),
+                                           "--json")),
+            "transient": json.loads(cli("identify", "--transient", str(ROOT / transient),
+                                        str(ROOT / motor), "--json"))}
+    truth = _truth()
+    rows = ["| fit | parameter | true | fitted ± σ | (fitted − true) / σ |",
+            "| --- | --- | --- | --- | --- |"]
+    for kind, fit in fits.items():
+        for name in fit["names"]:
+            v, sd = fit["params"][name], fit["stderr"][name]
+            rows.append(f"| {kind} | {name} | {truth[name]:g} | {v:.5g} ± {sd:.2g} | "
+                        f"{(v - truth[name]) / sd:+.1f} |")
+    text = "\n".join([f"$ tpgen identify {data} {motor}", steady.rstrip(),
+                      f"$ tpgen identify --transient {transient} {motor}", trans])
+    values = {"exp_delta": " ± ".join(re.search(r"^\s+delta\s+(\S+)\s+(\S+)", exp, re.M)
+                                      .groups()),
+              "exp_robust_sigma": re.search(r"robust sigma (\S+) N m", exp)[1],
+              "lorentz_robust_sigma": re.search(r"robust sigma (\S+) N m", steady)[1],
+              "cv_unexplained": re.search(r"RMS \S+ N m \((\S+ %) of", cv)[1]}
+    return {"identify.txt": text.replace(str(ROOT) + "/", ""),
+            "identify_truth.md": "\n".join(rows) + "\n"}, values
 
 
 #: the budgets of the weight-table page, and the preset's declared ranges (its [fixedpoint]
@@ -378,7 +421,8 @@ def generate(out: Path = OUT, workers: int = 2) -> dict[str, str]:
     timing = timing_table()
     pg = _plant_guarantees()
     jobs = [(verdict_job,)] + [(guarantee_job, c) for c in pg.CONFIGS] + [
-        (module_job,), (design_job,), (weight_table_job,), (cost_job,)]   # longest first
+        (module_job,), (design_job,), (weight_table_job,), (cost_job,),
+        (identify_job,)]                                                  # longest first
     with ProcessPoolExecutor(workers) as ex:
         results = list(ex.map(_run, jobs))
     n = len(pg.CONFIGS)
