@@ -38,8 +38,9 @@ KEYS = {
     "module": ("fp_steps", "fp_max_du", "fp_max_du_lsb", "fp_du_bound",
                "demo_du_bound", "stm32f4_flash", "stm32f4_ram", "mps2_flash", "mps2_ram"),
     "guarantees": (),
-    "verdicts": ("verdict_cost_s", "preset_limit_cycle", "preset_1s_loop", "preset_1s_reason",
-                 "refined_30s_loop", "refined_sweep", "integral_sweep", "lmi_decay_line"),
+    "verdicts": ("verdict_cost_s", "preset_limit_cycle", "preset_1s_loop",
+                 "preset_1s_reason", "refined_30s_loop", "refined_sweep", "integral_sweep",
+                 "lmi_decay_line", "small101_omega", "small101_re_eig"),
     "identify": ("exp_delta", "exp_robust_sigma", "lorentz_robust_sigma", "cv_unexplained"),
     "cost": ("int_insn_min", "int_insn_mean", "int_insn_max", "int_tick_mps2", "int_inputs", "int_cycles_min",
              "int_cycles_max", "int_us_mps2", "int_cycles_stm32", "int_us_stm32",
@@ -256,8 +257,9 @@ def _varied(config: str, changes: dict) -> dict:
     return raw
 
 
-def _emit_dsp(raw: dict, out: Path, unsafe: bool) -> None:
-    """``tpgen emit --target dsp`` of a raw config dict (as the CLI's emit does)."""
+def _emit_dsp(raw: dict, out: Path, unsafe: bool) -> list[str]:
+    """``tpgen emit --target dsp`` of a raw config dict (as the CLI's emit does); returns
+    the plant gate's warnings (the module emitted anyway)."""
     from tpgen.control.plantloop import UNSAFE_FLAG
     from tpgen.model.config import config_from_dict
     from tpgen.pipeline import (certificate_record, certify_servo, design_servo,
@@ -268,10 +270,11 @@ def _emit_dsp(raw: dict, out: Path, unsafe: bool) -> None:
     stability_gate(d, cert)
     plan = plan_servo(d)
     check = plant_check(d, plan)
-    plant_gate(d, check, unsafe=unsafe)
+    gate = plant_gate(d, check, unsafe=unsafe)
     plant = check.to_dict() | ({"override": UNSAFE_FLAG} if not check.stable else {})
     emit_servo(d, "dsp", out, plan=plan, certificate=certificate_record(cert, check, d, plan),
                warnings=quality_warnings(d, plan.du_bound), plant_check=plant)
+    return gate
 
 
 def _verdict_lines(text: str) -> list[str]:
@@ -316,10 +319,11 @@ def verdict_job() -> tuple[dict[str, str], dict[str, str]]:
     ``tpgen sil`` (compiled plant), its verdict lines as printed."""
     rows = ["| config | `tpgen sil` | what it prints |", "| --- | --- | --- |"]
     out: dict[tuple, list[str]] = {}
+    gate: dict[int, list[str]] = {}
     with tempfile.TemporaryDirectory() as tmp:
         for i, (config, changes, unsafe, runs) in enumerate(VERDICT_RUNS):
             mdir = Path(tmp) / f"m{i}"
-            _emit_dsp(_varied(config, changes), mdir, unsafe)
+            gate[i] = _emit_dsp(_varied(config, changes), mdir, unsafe)
             for args in runs:
                 out[i, args] = _verdict_lines(cli("sil", str(mdir), *args.split()))
                 rows.append(f"| {_config_cell(config, changes, unsafe)} | `{args}` | "
@@ -334,8 +338,12 @@ def verdict_job() -> tuple[dict[str, str], dict[str, str]]:
              "refined_sweep": loop[1, "--sweep 4 --duration 30 --jobs 1"],
              "integral_sweep": loop[7, "--sweep 3 --duration 4 --jobs 1"],
              "lmi_decay_line": out[8, "--duration 30"][1]}
-    values = {"verdict_cost_s": cost} | {k: f"`{v}`" for k, v in lines.items()}  # verbatim
-    return {"verdicts.md": "\n".join(rows) + "\n"}, values
+    small = re.search(r"unstable at omega = -?(\S+) rad/s \(max Re\(eig\) = (\S+) 1/s",
+                      gate[3][0])                 # small_servo, 101 uniform points
+    values = {"verdict_cost_s": cost, "small101_omega": f"{float(small[1]):.2g}",
+              "small101_re_eig": small[2]}
+    return {"verdicts.md": "\n".join(rows) + "\n"}, values | {
+        k: f"`{v}`" for k, v in lines.items()}                   # the lines verbatim
 
 
 def weight_table_job() -> tuple[dict[str, str], dict[str, str]]:
