@@ -118,3 +118,51 @@ def test_unsigned_long_literals():
     for bad in (-1, 2**32, 1.0, True):
         with pytest.raises(ValueError, match="sample_time_ns must be an int"):
             c_ulong(bad, "sample_time_ns")
+
+
+def test_same_name_other_model_is_refused_then_force(cli, tmp_path):
+    """Two configs that share a ``name`` (examples/my_motor.toml and
+    my_motor_tuned.toml do) are two models: ownership is the config hash, so the
+    second emit into the first's folder is refused; the same model again is not."""
+    out = tmp_path / "m"
+    assert cli("emit", "--unsafe-unstable-plant", "--target", "dsp", "-o", out).returncode == 0
+    first = {p.name: p.read_bytes() for p in out.iterdir()}
+    tuned = tmp_path / "tuned.toml"
+    tuned.write_text(toml_of(dict(PRESET, control=dict(PRESET["control"], u_max=21.0))))
+    r = cli("emit", tuned, "--unsafe-unstable-plant", "--target", "dsp", "-o", out)
+    assert r.returncode == 2 and r.stdout == "", r.stderr
+    line, = r.stderr.strip().splitlines()
+    old_sha = json.loads(first["manifest.json"])["model_sha256"]
+    assert str(out) in line and "another model" in line and "--force" in line
+    assert old_sha[:12] in line and line.count("'dc_servo' (config sha256 ") == 2
+    assert {p.name: p.read_bytes() for p in out.iterdir()} == first
+    # the same model again replaces its own module silently
+    assert cli("emit", "--unsafe-unstable-plant", "--target", "dsp", "-o", out).returncode == 0
+    assert {p.name: p.read_bytes() for p in out.iterdir()} == first
+    r = cli("emit", tuned, "--unsafe-unstable-plant", "--target", "dsp", "-o", out, "--force")
+    assert r.returncode == 0, r.stderr
+    assert json.loads((out / "manifest.json").read_text())["model_sha256"] != old_sha
+
+
+def test_ownership_is_the_model_hash(tmp_path):
+    """Through emit_files: same name and another model_sha256 is refused (the module
+    and its records stay), the same hash is replaced, a hash-less module (hand-made
+    manifests) is judged by its name as before."""
+    out = tmp_path / "m"
+    files = {"a.c": b"c", "a.h": b"h"}
+
+    def manifest(sha, **extra):
+        return {"generator": "tpgen", "name": "a", "target": "dsp", "model_sha256": sha,
+                "files": {n: hashlib.sha256(b).hexdigest() for n, b in files.items()}} | extra
+
+    emit_files(out, files, manifest("1" * 64, pil={"verdict": "PASS"}))
+    with pytest.raises(EmitError, match=r"another model, 'a' \(config sha256 1{12}\), "
+                                        r"not 'a' \(config sha256 2{12}\)"):
+        emit_files(out, files, manifest("2" * 64))
+    assert json.loads((out / "manifest.json").read_text())["pil"] == {"verdict": "PASS"}
+    emit_files(out, files, manifest("1" * 64))
+    assert "pil" not in json.loads((out / "manifest.json").read_text())
+    emit_files(out, files, manifest(None))
+    emit_files(out, files, manifest("2" * 64))
+    emit_files(out, files, manifest("3" * 64), force=True)
+    assert json.loads((out / "manifest.json").read_text())["model_sha256"] == "3" * 64

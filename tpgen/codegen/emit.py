@@ -356,6 +356,23 @@ def _owned(old: dict | None) -> dict:
     return {n: h for n, h in ((old or {}).get("files") or {}).items() if isinstance(h, str)}
 
 
+def _other_model(old: dict, new: dict) -> bool:
+    """Whether the module ``old`` is of another model than ``new``: another name, or
+    the same name with another config hash (``model_sha256``, :meth:`Config.sha256`;
+    two configs that share a ``name``). Ownership is the model, not its name."""
+    if old.get("name") != new.get("name"):
+        return True
+    a, b = old.get("model_sha256"), new.get("model_sha256")
+    return a is not None and b is not None and a != b
+
+
+def _model_of(manifest: dict) -> str:
+    """A model as a refusal names it: its name and the head of its config hash."""
+    sha = manifest.get("model_sha256")
+    return f"{manifest.get('name')!r}" + (f" (config sha256 {sha[:12]})"
+                                          if isinstance(sha, str) else "")
+
+
 def _check_ownership(out: Path, blobs: dict, manifest: dict) -> None:
     """Refuse (EmitError naming the file) to overwrite what tpgen did not write: a
     foreign or edited file, a hand-edited manifest, another model's or another target's
@@ -366,9 +383,10 @@ def _check_ownership(out: Path, blobs: dict, manifest: dict) -> None:
         if seal_ok(old) is False:
             raise EmitError(str(mpath), "was edited by hand since tpgen wrote it; use "
                             "--force to overwrite")
-        if old.get("name") != manifest.get("name"):
-            raise EmitError(str(out), f"holds the module of another model "
-                            f"({old.get('name')!r}); use another -o or --force")
+        if _other_model(old, manifest):
+            raise EmitError(str(out), f"holds the module of another model, "
+                            f"{_model_of(old)}, not {_model_of(manifest)}; use "
+                            "another -o or --force")
         if old.get("target") != manifest.get("target"):
             raise EmitError(str(out), f"holds the {old.get('target')} module of "
                             f"{old.get('name')!r}, not {manifest.get('target')}; use "
