@@ -297,6 +297,21 @@ def check_run(duration: float, sample_time: float, key: str = "simulation.durati
     return steps
 
 
+def _check_own_run(duration: float, sample_time: float, duration_set: bool) -> None:
+    """:func:`check_run` for the config's own run. When ``[simulation] duration`` is not
+    set, a limit that its default reaches is the sample time's doing: the error names
+    ``control.sample_time``, the limit (``MAX_SAMPLES`` samples a run) and both ways out,
+    not a key the user never wrote."""
+    steps = int(round(duration / sample_time))
+    if not duration_set and steps > MAX_SAMPLES:
+        raise ConfigError("control.sample_time", f"{sample_time:g} s makes the default "
+                          f"{duration:g} s run (simulation.duration, not set) {steps} "
+                          f"samples, more than a run may have ({MAX_SAMPLES}): choose "
+                          f"control.sample_time >= {duration / MAX_SAMPLES:g} s, or set "
+                          f"simulation.duration <= {MAX_SAMPLES * sample_time:g} s")
+    check_run(duration, sample_time, "simulation.duration")
+
+
 def override_control(cfg: Config, *, method: str | None = None,
                      decay_rate: float | None = None) -> Config:
     """The config with ``control.method`` and/or ``control.decay_rate`` replaced (the
@@ -346,7 +361,8 @@ def config_from_dict(data: dict) -> Config:
     raw["fixedpoint"] = fp
     sim = _simulation(_table(data, "simulation", optional=True))
     raw["simulation"] = sim
-    check_run(sim["duration"], raw["control"]["sample_time"], "simulation.duration")
+    _check_own_run(sim["duration"], raw["control"]["sample_time"],
+                   "duration" in (data.get("simulation") or {}))
 
     f = raw["friction"]
     friction = Friction(model=f["model"], Fc=f.get("Fc", 0.0), Fs=f.get("Fs", f.get("Fc", 0.0)),
