@@ -467,10 +467,12 @@ def _cmd_simulate(args) -> int:
     from .model.servo import STATE_NAMES
     from .pipeline import design_servo
     from .report.summary import simulate_text
-    from .util import atomic_write_text
+    from .util import atomic_write_text, check_output
     cfg = _config(args)
     if args.duration is not None:       # before the design: the run is checked first
         check_run(args.duration, cfg.control.sample_time, "--duration")
+    if args.csv:                        # a folder, a read-only file: before the work
+        check_output(args.csv, key="--csv")
     d = design_servo(cfg)
     res = run_case(d.cfg, d.model, d.ctrl, args.case, duration=args.duration,
                    sampled=args.sampled)
@@ -511,7 +513,9 @@ def _fit(args, cfg):
 def _cmd_identify(args) -> int:
     from .model.config import load_config
     from .report.summary import identify_json, identify_text
-    from .util import atomic_write_text
+    from .util import atomic_write_text, check_output
+    if args.output:                        # a folder, a read-only file: before the fit
+        check_output(args.output, key="-o")
     cfg = load_config(args.config) if args.config is not None else None
     data, res = _fit(args, cfg)
     if args.output:                        # OutputError: one line naming -o
@@ -729,7 +733,10 @@ def _cmd_report(args) -> int:
     from .report.plots import require_matplotlib
     from .report.report import write_report
     from .report.summary import report_text
+    from .util import check_output
     require_matplotlib("report")
+    if args.output:                        # a folder, a read-only file: before the work
+        check_output(args.output, key="-o")
     path, ctx = write_report(_config(args), args.output, module_dir=args.module,
                              source=args.config or "dc-servo")
     print(report_text(path, ctx), end="")

@@ -5,8 +5,11 @@ Every output goes through this module:
 * :func:`write_output` — one file (a CSV, a manifest annotation, a cache record): a
   unique temporary name in the same folder, fsync, an atomic rename, fsync of the
   folder. An existing symlink is written *through* (its target is replaced, the link
-  kept); a special file (a pipe, ``/dev/stdout``, ``/dev/null``, ``/dev/full``) is
-  written through, never replaced; a folder is refused.
+  kept); a pipe with a reader and a character device (``/dev/stdout``, ``/dev/null``,
+  ``/dev/full``) are written through, never replaced; a folder, a FIFO that no process
+  reads (it would block forever), a block device, a socket and a read-only file (as
+  shell redirection refuses it) are refused. :func:`check_output` makes the checks
+  that can be made before the work.
 * :func:`publish_files` — several files of one folder that must change together (an
   emitted module): under an exclusive lock on the folder, every file is staged under a
   unique name and fsynced and the old files kept under a second name, then a journal
@@ -41,7 +44,8 @@ from .errors import OutputError
 
 __all__ = ["write_output", "atomic_write_bytes", "atomic_write_text", "publish_files",
            "recover_folder", "interrupted", "folder_lock", "flock_wait", "failpoint", "JOURNAL", "STAGED_SUFFIX",
-           "private_folder", "remove_abandoned", "install_file", "read_limited", "file_kind"]
+           "private_folder", "remove_abandoned", "install_file", "read_limited", "file_kind",
+           "check_output"]
 
 JOURNAL = ".tpgen-switch.json"      # the renames of a module switch in progress
 STAGED_SUFFIX = ".tpgen-tmp"        # staged files: .<name>.<token>.tpgen-tmp
@@ -81,8 +85,44 @@ def write_output(path: str | os.PathLike[str], data: bytes, *, key: str = "-o") 
     Raises
     ------
     OutputError
-        ``path`` is a folder, or cannot be written (read-only, full, no permission):
-        one line naming ``key`` and the path.
+        ``path`` is refused (:func:`check_output`), is a FIFO that no process reads, or
+        cannot be written (read-only, full, no permission): one line naming ``key``
+        and the path.
+    """
+    p = Path(path)
+    st = check_output(p, key=key)
+    try:
+        if st is not None and not stat.S_ISREG(st.st_mode):
+            _write_through(p, data)        # a pipe, a terminal, /dev/null, /dev/full
+        else:
+            _replace_atomically(p.resolve() if p.is_symlink() else p, data)
+    except OSError as exc:
+        if exc.errno == errno.ENXIO and st is not None and stat.S_ISFIFO(st.st_mode):
+            raise OutputError(key, f"{p} is a FIFO that no process reads (the write "
+                              "would wait forever): start its reader first") from None
+        raise OutputError(key, f"cannot write {p}: {exc.strerror or exc}") from None
+
+
+def check_output(path: str | os.PathLike[str], *, key: str = "-o") -> os.stat_result | None:
+    """Refuse an output path that :func:`write_output` must not write, before the work.
+
+    Refused: an empty path, a path that cannot be looked up (too long, under a file, in
+    a folder that cannot be entered), a folder, a block device, a socket, and an
+    existing regular file that is read-only: one that this user may not write, or with
+    no write permission bit at all (so root, whom the kernel lets write anything, is
+    refused it too, as ``chmod a-w`` means). A symlink is judged by its target. A FIFO
+    and a character device pass; whether a FIFO has a reader is known only when it is
+    opened (:func:`write_output`).
+
+    Returns
+    -------
+    os.stat_result or None
+        The existing file's status (None: there is none yet).
+
+    Raises
+    ------
+    OutputError
+        One line naming ``key`` and the path.
     """
     p = Path(path)
     if str(path) == "":
@@ -90,23 +130,25 @@ def write_output(path: str | os.PathLike[str], data: bytes, *, key: str = "-o") 
     try:
         st = os.stat(p)                    # follows symlinks: the target decides
     except FileNotFoundError:
-        st = None
+        return None
     except OSError as exc:
         raise OutputError(key, f"cannot write {p}: {exc.strerror}") from None
-    if st is not None and stat.S_ISDIR(st.st_mode):
+    mode = st.st_mode
+    if stat.S_ISDIR(mode):
         raise OutputError(key, f"{p} is a folder, not a file")
-    try:
-        if st is not None and not stat.S_ISREG(st.st_mode):
-            _write_through(p, data)        # a pipe, a terminal, /dev/null, /dev/full
-        else:
-            _replace_atomically(p.resolve() if p.is_symlink() else p, data)
-    except OSError as exc:
-        raise OutputError(key, f"cannot write {p}: {exc.strerror or exc}") from None
+    if stat.S_ISBLK(mode) or stat.S_ISSOCK(mode):
+        raise OutputError(key, f"{p} is {file_kind(mode)}, not a file")
+    if stat.S_ISREG(mode) and (not mode & 0o222 or not os.access(p, os.W_OK)):
+        raise OutputError(key, f"{p} is read-only (mode {stat.S_IMODE(mode):04o}): "
+                          "make it writable (chmod u+w) or name another file")
+    return st
 
 
 def _write_through(p: Path, data: bytes) -> None:
-    fd = os.open(p, os.O_WRONLY | os.O_NOCTTY)
+    # O_NONBLOCK: a FIFO without a reader fails at once (ENXIO) instead of waiting
+    fd = os.open(p, os.O_WRONLY | os.O_NOCTTY | os.O_NONBLOCK)
     try:
+        os.set_blocking(fd, True)          # a reader is there: wait for it as a pipe does
         view = memoryview(data)
         while view:
             view = view[os.write(fd, view):]
