@@ -512,12 +512,17 @@ def _fit(args, cfg):
 
 def _cmd_identify(args) -> int:
     from .model.config import load_config
+    from .model.identify import refusal_message
     from .report.summary import identify_json, identify_text
     from .util import atomic_write_text, check_output
     if args.output:                        # a folder, a read-only file: before the fit
         check_output(args.output, key="-o")
     cfg = load_config(args.config) if args.config is not None else None
     data, res = _fit(args, cfg)
+    refused = refusal_message(res, data)   # an absurd fit: one line, exit 1, no snippet
+    if refused is not None:
+        print(f"tpgen: identify: {refused}", file=sys.stderr)
+        return 1
     if args.output:                        # OutputError: one line naming -o
         atomic_write_text(args.output, res.toml, key="-o")
     _warn(res.warnings)

@@ -39,7 +39,7 @@ from .config import LIMITS
 from .friction import FRICTION_MODELS, Friction, friction_torque, magnitude_function
 
 __all__ = ["IDENTIFY_MODELS", "MIN_EXTRA_POINTS", "MIN_PER_DIRECTION", "MAX_DATA_BYTES",
-           "RUNS_Z_LIMIT",
+           "RUNS_Z_LIMIT", "RESIDUAL_LIMIT", "fit_refusal", "refusal_message", "best_model",
            "TRANSIENT_WINDOW", "DataError", "SteadyStateData", "TransientData", "FitResult",
            "read_steady_state", "read_transient", "min_points", "fit_friction",
            "fit_transient", "friction_toml", "motor_toml"]
@@ -54,6 +54,12 @@ MIN_PER_DIRECTION = 2
 MAX_DATA_BYTES = 64 << 20          # a measurement file is at most 64 MiB
 TRANSIENT_WINDOW = 0.02            # s: the integration window of the transient fit
 _MAX_NFEV = 2000                   # function evaluations per least_squares start
+#: A fit is refused (:func:`fit_refusal`) when its residual RMS exceeds this share of
+#: the RMS measured torque (steady state) or drive torque (transient).
+RESIDUAL_LIMIT = 0.5
+_RANGE_TOL = 1e-3                  # within 0.1 % of a range limit counts as on it
+_RANGE_KEYS = {"Fc": "friction.Fc", "Fs": "friction.Fs", "Fv": "friction.Fv",
+               "ws": "friction.ws", "delta": "friction.delta", "J": "motor.J"}
 
 # units a column header may carry in brackets, e.g. "velocity [rad/s]"
 _UNITS = {"velocity": ("rad/s",), "torque": ("n m", "nm", "n*m", "n·m", "n.m"),
@@ -398,7 +404,9 @@ def _robust_solve(fun, jac, starts, lower, upper,
     ρ(u) = ln(1 + u²), u = r/c, with c = ``f_scale`` = 3 s, from there. Cauchy is
     redescending: a gross outlier's influence falls to zero (with ``soft_l1`` it stays
     at c, which moves the fit and inflates σ); residuals within c count almost as in
-    ordinary least squares. The covariance is the M-estimator (Huber) form of
+    ordinary least squares. Should the robust stage end at a higher robust cost than it
+    started from (an uphill step on a badly scaled Jacobian), its start is kept. The
+    covariance is the M-estimator (Huber) form of
     s²(JᵀJ)⁻¹ at the solution, over the parameters not held at a bound.
     ``progress(done, total)`` is called after each start and after the robust stage.
     """
@@ -421,6 +429,11 @@ def _robust_solve(fun, jac, starts, lower, upper,
     c = 3.0 * s
     res = least_squares(fun, best.x, jac=jac, bounds=(lower, upper), x_scale="jac",
                         method="trf", loss="cauchy", f_scale=c, max_nfev=_MAX_NFEV)
+    if not res.cost <= 0.5 * c * c * float(np.sum(np.log1p((r1 / c) ** 2))):
+        # the robust stage went uphill (scipy's trf can, on a badly scaled Jacobian: a
+        # coulomb-viscous fit at delta = 10, Fv ~ 1e-23 jumped to a residual of 1e10
+        # times the torque): keep its start, the best ordinary fit
+        res = best
     if progress is not None:
         progress(total, total)
     x = res.x
@@ -897,6 +910,104 @@ def _shape_warnings(model: str, params: dict, a: np.ndarray,
                 f"curve's shape and its sigma understate the error; try --model "
                 f"{others.replace(', ', ' or ')}",) + warn
     return warn
+
+
+# -- the verdict on a fit -------------------------------------------------------------
+
+def _shapes_curve(res: FitResult, k: str) -> bool:
+    """Whether parameter ``k`` shapes the fitted curve: ωs and δ of a Stribeck term
+    with Fs = Fc (to 1e-9) do not, nor δᵥ of coulomb-viscous with Fv = 0."""
+    p = res.params
+    if res.kind != "steady-state":
+        return True
+    if res.model != "coulomb-viscous" and k in ("ws", "delta"):
+        return p["Fs"] - p["Fc"] > 1e-9 * p["Fs"]
+    if res.model == "coulomb-viscous" and k == "delta":
+        return p["Fv"] > 0          # however small: Fv |w|^10 bends the fast runs
+    return True
+
+
+def fit_refusal(res: FitResult) -> str | None:
+    """Why a fit must not be used, or None.
+
+    Parameters
+    ----------
+    res : FitResult
+
+    Returns
+    -------
+    str or None
+        The first reason that holds:
+
+        * the residual RMS is above :data:`RESIDUAL_LIMIT` (50 %) of the RMS torque
+          (not finite included): the model does not follow the data;
+        * a parameter that shapes the curve ended within 0.1 % of a limit of the
+          config's range (LIMITS: ωs 1e-6 to 1e6 rad/s, δ 0.01 to 10, Fc, Fs, Fv up to
+          1e6, J 1e-9 to 1e4 kg m²): the range holds it, not the data. A physical zero
+          (Fc = 0, Fv = 0, Fs = Fc) is no refusal, and neither is ωs or δ of a Stribeck
+          term that vanished (Fs = Fc), or δᵥ with Fv = 0: they stay warnings;
+        * the Jacobian is singular in a level parameter: Fc, Fv or J not at a bound
+          with an infinite σ (a singular value of the column-scaled Jacobian below
+          1e-10 of the largest, :func:`_robust_solve`). ωs and δ undetermined on a
+          small hump are a warning only.
+    """
+    rel = res.residual_rel
+    what = "torque" if res.kind == "steady-state" else "drive torque"
+    if not (math.isfinite(rel) and rel <= RESIDUAL_LIMIT):
+        return (f"its residual RMS {res.residual_rms:.3g} N m is {100 * rel:.3g} % of the "
+                f"RMS {what} (the limit is {100 * RESIDUAL_LIMIT:.0f} %): the model does "
+                "not follow these data")
+    for k in res.names:
+        lo, hi, unit = LIMITS[_RANGE_KEYS[k]]
+        v = res.params[k]
+        if any(e > 0 and abs(v - e) <= _RANGE_TOL * e for e in (lo, hi)) and \
+                _shapes_curve(res, k):
+            return (f"{k} = {v:.6g} ended at a limit of its range [{lo:g}, {hi:g}]"
+                    f"{' ' + unit if unit else ''}: the range holds it there, not the data")
+    for k in ("Fc", "Fv", "J"):
+        if k in res.names and k not in res.at_bound and math.isinf(res.stderr[k]):
+            return f"the fit's Jacobian is singular: {k} is not determined by these data"
+    return None
+
+
+def best_model(velocity: ArrayLike, torque: ArrayLike, *, exclude: str = "",
+               where: str = "data") -> FitResult | None:
+    """The fit of steady-state runs, among :data:`IDENTIFY_MODELS` other than
+    ``exclude``, with the smallest relative residual that :func:`fit_refusal` accepts
+    (None: no model fits; a model the runs are too few for is skipped)."""
+    best = None
+    for model in IDENTIFY_MODELS:
+        if model == exclude:
+            continue
+        try:
+            res = fit_friction(velocity, torque, model, where=where)
+        except DataError:
+            continue
+        if fit_refusal(res) is None and (best is None
+                                         or res.residual_rel < best.residual_rel):
+            best = res
+    return best
+
+
+def refusal_message(res: FitResult, data: SteadyStateData | TransientData) -> str | None:
+    """The one line ``tpgen identify`` ends with (exit 1) when :func:`fit_refusal`
+    refuses ``res``: the model, the reason and, for steady-state runs, the model of
+    :func:`best_model` that fits them. None when the fit is accepted."""
+    why = fit_refusal(res)
+    if why is None:
+        return None
+    head = f"the {res.model} fit of {data.path} is refused, nothing written: {why}"
+    if isinstance(data, TransientData):
+        return (head + "; check the CONFIG's motor.Kt and its [friction] (fit the "
+                "steady-state runs first), and that the run moves in both directions")
+    best = best_model(data.velocity, data.torque, exclude=res.model, where=data.path)
+    if best is None:
+        others = ", ".join(m for m in IDENTIFY_MODELS if m != res.model)
+        return (head + f"; no other model ({others}) fits these data either: check the "
+                "columns (velocity [rad/s]; torque [N m] with the velocity's sign, or "
+                "current [A] and the CONFIG's Kt)")
+    return (head + f"; --model {best.model} fits them (residual "
+            f"{100 * best.residual_rel:.3g} % of the RMS torque)")
 
 
 # -- transient --------------------------------------------------------------------------
