@@ -167,13 +167,15 @@ def test_cli_design_prints_warnings(tmp_path):
     r = run_cli("design", MY_MOTOR)
     assert r.returncode == 0, r.stderr
     lines = [ln for ln in r.stderr.splitlines() if ln]
-    # the plant gate's finding first (emit refuses this design), then the quality checks
-    assert len(lines) == 4 and all(ln.startswith("tpgen: warning: ") for ln in lines)
-    assert "plant's closed loop is unstable" in lines[0] and lines[0].endswith("[tp.grid]")
+    # the unstable sampled loop first, then the plant gate's finding (emit refuses this
+    # design for both), then the quality checks
+    assert len(lines) == 5 and all(ln.startswith("tpgen: warning: ") for ln in lines)
+    assert "sampled loop" in lines[0] and lines[0].endswith("[control.sample_time]")
+    assert "plant's closed loop is unstable" in lines[1] and lines[1].endswith("[tp.grid]")
     r = run_cli("design", MY_MOTOR, "--json")
     assert r.returncode == 0
     ws = json.loads(r.stdout)["warnings"]
-    assert len(ws) == 4 and any("parity" in w for w in ws)
+    assert len(ws) == 5 and any("parity" in w for w in ws)
     r = run_cli("design", "--json")           # the preset: only the plant gate's finding
     assert r.returncode == 0
     (w,) = json.loads(r.stdout)["warnings"]

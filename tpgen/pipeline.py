@@ -24,8 +24,9 @@ from .model.servo import servo_lpv
 from .tp.transform import TPModel, refined_grid, transform
 
 __all__ = ["Designed", "AUTO_HULLS", "design_servo", "certify_servo", "stability_gate",
-           "plant_check", "plant_gate", "plant_warnings", "certificate_record",
-           "linear_variant", "plan_servo", "emit_servo", "quality_warnings"]
+           "stability_warnings", "plant_check", "plant_gate", "plant_warnings",
+           "certificate_record", "linear_variant", "plan_servo", "emit_servo",
+           "quality_warnings"]
 
 AUTO_HULLS = ("snnn", "cno", "ino", "rno")     # the convex hulls ``hull = "auto"`` tries
 
@@ -102,18 +103,9 @@ def stability_gate(d: Designed, cert: Certificate, *,
         sampled (key ``control.sample_time``); or ``require_certificate`` and the loop
         is not certified.
     """
-    fz = cert.frozen
-    if not fz.continuous_stable:
-        key = "control.poles" if d.ctrl.method == "place" else "control.method"
-        raise DesignError(key, f"the closed loop is unstable: max Re(eig) = "
-                          f"{max([fz.continuous_max_real] + fz.vertex_continuous_max_real):.4g}"
-                          f" 1/s (worst frozen blend at omega = {_at(fz.continuous_at)})")
-    if not fz.sampled_stable:
-        ts = d.cfg.control.sample_time
-        rho = max([fz.sampled_max_abs] + fz.vertex_sampled_max_abs)
-        raise DesignError("control.sample_time", f"the sampled loop at {ts:g} s is "
-                          f"unstable: max |eig| = {rho:.6g} >= 1 (worst frozen blend at "
-                          f"omega = {_at(fz.sampled_at)}); sample faster")
+    found = _frozen_finding(d, cert)
+    if found is not None:
+        raise DesignError(*found)
     if cert.certified:
         return []
     why = cert.continuous.reason or cert.sampled.reason
@@ -122,6 +114,33 @@ def stability_gate(d: Designed, cert: Certificate, *,
                           f"frozen parameter but not certified: {why}")
     return [f"the controller is stable at every frozen parameter but its stability is not "
             f"certified: {why}"]
+
+
+def stability_warnings(d: Designed, cert: Certificate) -> list[str]:
+    """What :func:`stability_gate` refuses, as a warning (``tpgen design``, which reports
+    the design whatever it is): the unstable frozen loop, continuous or sampled, with the
+    key that fixes it in brackets; empty when every frozen loop is stable."""
+    found = _frozen_finding(d, cert)
+    return [] if found is None else [f"{found[1]} [{found[0]}]"]
+
+
+def _frozen_finding(d: Designed, cert: Certificate) -> tuple[str, str] | None:
+    """(key, one line) for a vertex loop or frozen blend of the TP model that is unstable:
+    in continuous time (``control.poles``, ``control.method`` for an LMI design), else
+    only when sampled (``control.sample_time``); None when all are stable."""
+    fz = cert.frozen
+    if not fz.continuous_stable:
+        key = "control.poles" if d.ctrl.method == "place" else "control.method"
+        return key, (f"the closed loop is unstable: max Re(eig) = "
+                     f"{max([fz.continuous_max_real] + fz.vertex_continuous_max_real):.4g}"
+                     f" 1/s (worst frozen blend at omega = {_at(fz.continuous_at)})")
+    if not fz.sampled_stable:
+        ts = d.cfg.control.sample_time
+        rho = max([fz.sampled_max_abs] + fz.vertex_sampled_max_abs)
+        return "control.sample_time", (f"the sampled loop at {ts:g} s is unstable: max "
+                                       f"|eig| = {rho:.6g} >= 1 (worst frozen blend at "
+                                       f"omega = {_at(fz.sampled_at)}); sample faster")
+    return None
 
 
 def certificate_record(cert: Certificate, check: PlantCheck, d: Designed | None = None,

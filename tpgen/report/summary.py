@@ -22,7 +22,7 @@ from ..control.certify import Certificate
 from ..control.design import Designed
 from ..control.plantloop import PlantCheck
 from ..pipeline import (certificate_record, certify_servo, plant_check, plant_warnings,
-                        quality_warnings)
+                        quality_warnings, stability_warnings)
 from ..tp.transform import nonzero_count
 
 if TYPE_CHECKING:            # for the hints only: a command imports only what it runs
@@ -64,7 +64,8 @@ class DesignReport:
         cert = certify_servo(d)
         check = plant_check(d)
         return cls(d, cert, check, certificate_record(cert, check)["inclusion"],
-                   tuple(plant_warnings(d, check) + quality_warnings(d)))
+                   tuple(stability_warnings(d, cert) + plant_warnings(d, check)
+                         + quality_warnings(d)))
 
     def to_dict(self) -> dict:
         """The JSON object of ``tpgen design --json``."""
