@@ -31,3 +31,53 @@ def test_a_too_fine_sample_time_names_control_sample_time():
     with pytest.raises(ConfigError) as exc:
         config_from_dict(raw)
     assert exc.value.key == "simulation.duration"
+
+
+def _report(raw):
+    from tpgen.pipeline import design_servo
+    from tpgen.report.summary import DesignReport
+    return DesignReport.of(design_servo(config_from_dict(raw)))
+
+
+def test_design_names_an_unstable_frozen_loop_first():
+    """A pole at +20 1/s on the refined-grid motor (sign_gain 20, clean otherwise): the
+    first warning of ``tpgen design`` is the unstable loop with control.poles, before
+    the plant gate's and any blend advice."""
+    raw = _raw("examples/my_motor.toml")
+    raw["tp"]["grid"], raw["friction"]["sign_gain"] = "refined", 20.0
+    assert _report(raw).warnings == ()
+    raw["control"]["poles"] = [20.0, -200.0, -1000.0]
+    ws = _report(raw).warnings
+    assert ws[0] == ("the closed loop is unstable: max Re(eig) = 20 1/s (worst frozen "
+                     "blend at omega = 50) [control.poles]")
+
+
+def test_design_names_an_unstable_sampled_loop_first():
+    """The 24 V motor of examples/my_motor.toml (sign_gain 500, 1001 uniform points):
+    its sampled loop at 1e-4 s has |eig| 1.257; design says so first, with the key."""
+    ws = _report(_raw("examples/my_motor.toml")).warnings
+    assert ws[0].startswith("the sampled loop at 0.0001 s is unstable: max |eig| = 1.2569")
+    assert ws[0].endswith("sample faster [control.sample_time]")
+    assert not any("[control.sample_time]" in w for w in ws[1:])
+
+
+def test_parity_is_judged_per_entry():
+    """The preset at sign_gain 240 on 100 uniform points: vertex a22 is -677 there and
+    -4531 at 99 or 101 points, a change of 5.7 times the entry, though less than the
+    largest vertex entry (Ke/La = 4600): the old whole-matrix measure said 0.84 and did
+    not warn."""
+    from tpgen.control import quality
+    from tpgen.pipeline import _transform
+    raw = _raw()
+    raw["friction"]["sign_gain"], raw["tp"]["points"] = 240.0, 100
+    cfg = config_from_dict(raw)
+    m = _transform(cfg, cfg.tp.hull)
+    assert round(float(m.vertices[..., 1, 1].min()), 1) == -677.1
+    assert quality.parity_change(cfg, m, _transform) == pytest.approx(5.693, abs=1e-3)
+    (w,) = quality.check_parity(cfg, m, _transform)
+    assert "tp.points = 100 ± 1 changes a vertex entry by 5.69 times its size" in w
+    # the published preset (a22 -6239 at 1370 points, -9426 at 1369 or 1371) stays under
+    cfg = load_config("dc-servo")
+    m = _transform(cfg, cfg.tp.hull)
+    assert quality.parity_change(cfg, m, _transform) == pytest.approx(0.5108, abs=1e-4)
+    assert quality.check_parity(cfg, m, _transform) == []

@@ -20,10 +20,11 @@ NM-TP against NM-LF
     the sampled nonlinear-plant runs of the TP controller and of the linear controller
     of vertex 1: warns when :math:`|\\theta_{TP}(T)| > |\\theta_{LF}(T)|`.
 Grid parity
-    the transform at ``points − 1`` and ``points + 1`` (same grid kind, same hull):
-    :math:`\\max |V_{n\\pm1} - V_n| / \\min(\\max |V_n|, \\max |V_{n\\pm1}|) >`
-    :data:`PARITY_TOL` (100 %: a vertex moves by more than the smaller model's largest
-    vertex entry). ``grid = "refined"`` always samples the
+    the transform at ``points − 1`` and ``points + 1`` (same grid kind, same hull),
+    judged entry by entry: :math:`\\max_{r,i,j} |V'_{rij} - V_{rij}| / \\min(|V_{rij}|,
+    |V'_{rij}|) >` :data:`PARITY_TOL` (100 %: some vertex entry changes by more than its
+    own size; entries under :data:`PARITY_FLOOR` of the largest are judged against that
+    floor). ``grid = "refined"`` always samples the
     extremum of the equivalent viscosity, so its vertices do not depend on the parity
     (:data:`REFINED_PARITY_TOL`, 1e-6, is what the tests hold it to).
 """
@@ -40,13 +41,15 @@ from ..tp.transform import TPModel
 from .design import Designed
 from .simulate import sampled_runs
 
-__all__ = ["TP_ERROR_RATIO", "DU_RATIO", "PARITY_TOL", "REFINED_PARITY_TOL",
-           "tp_error_ratio", "check_tp_error", "check_du_bound", "check_nm_cases",
-           "parity_change", "check_parity", "design_warnings", "emit_warnings"]
+__all__ = ["TP_ERROR_RATIO", "DU_RATIO", "PARITY_TOL", "PARITY_FLOOR",
+           "REFINED_PARITY_TOL", "tp_error_ratio", "check_tp_error", "check_du_bound",
+           "check_nm_cases", "parity_change", "check_parity", "design_warnings",
+           "emit_warnings"]
 
 TP_ERROR_RATIO = 0.05       # TP error max / sigma_1
 DU_RATIO = 0.02             # du_bound / u_max
-PARITY_TOL = 1.0            # max |V(n±1) - V(n)| / max |V(n)|
+PARITY_TOL = 1.0            # max over entries of |V(n±1) - V(n)| / min(|V(n)|, |V(n±1)|)
+PARITY_FLOOR = 1e-3         # entries below this fraction of the largest: judged against it
 REFINED_PARITY_TOL = 1e-6   # what grid = "refined" keeps (tests)
 
 
@@ -109,10 +112,19 @@ def check_nm_cases(d: Designed, *, duration: float | None = None) -> list[str]:
 
 def parity_change(cfg: Config, model: TPModel,
                   transform_fn: Callable[[Config, str], TPModel]) -> float:
-    """:math:`\\max_{\\pm} \\max |V_{n\\pm1} - V_n| / \\min(\\max|V_n|, \\max|V_{n\\pm1}|)`: how much the vertices move
-    when ``tp.points`` is one less or one more (``transform_fn(cfg, hull)`` is the
-    pipeline's transform). A count that leaves the config's range is skipped; a
-    transform that fails at n ± 1 counts as infinite change."""
+    """How much the vertices move when ``tp.points`` is one less or one more, entry by
+    entry (``transform_fn(cfg, hull)`` is the pipeline's transform).
+
+    .. math::
+
+       \\max_{\\pm} \\max_{r,i,j} \\frac{|V'_{rij} - V_{rij}|}
+       {\\max(\\min(|V_{rij}|, |V'_{rij}|),\\; \\epsilon \\min(\\max|V|, \\max|V'|))}
+
+    with :math:`V'` the vertices at ``points ± 1`` and :math:`\\epsilon` =
+    :data:`PARITY_FLOOR` (an entry smaller than that fraction of the largest one is judged
+    against the floor, so zeros and rounding do not count). A count that leaves the
+    config's range is skipped; a transform that fails at n ± 1 counts as infinite
+    change."""
     V = model.vertices
     worst = 0.0
     for dn in (-1, 1):
@@ -126,8 +138,9 @@ def parity_change(cfg: Config, model: TPModel,
             return float("inf")
         if V2.shape != V.shape:
             return float("inf")
-        scale = min(float(np.max(np.abs(V))), float(np.max(np.abs(V2)))) or 1.0
-        worst = max(worst, float(np.max(np.abs(V2 - V))) / scale)
+        floor = PARITY_FLOOR * min(float(np.max(np.abs(V))), float(np.max(np.abs(V2))))
+        scale = np.maximum(np.minimum(np.abs(V), np.abs(V2)), floor or 1.0)
+        worst = max(worst, float(np.max(np.abs(V2 - V) / scale)))
     return worst
 
 
@@ -141,7 +154,7 @@ def check_parity(cfg: Config, model: TPModel,
            'viscosity, so the vertices no longer depend on the parity'
            if cfg.tp.grid == "uniform" else "raise tp.points")
     return [f"the design depends on the grid's parity: tp.points = {cfg.tp.points} ± 1 "
-            f"moves the vertices by {ch:.3g} of their largest entry (over {PARITY_TOL:g}): "
+            f"changes a vertex entry by {ch:.3g} times its size (over {PARITY_TOL:g}): "
             f"the uniform grid misses the extremum of the equivalent viscosity near "
             f"omega = 0; {how}"]
 
