@@ -146,8 +146,9 @@ def _args_identify(p: argparse.ArgumentParser) -> None:
                         "per constant-velocity run; --transient: time [s], voltage [V], "
                         "velocity [rad/s], current [A] of an open-loop run")
     p.add_argument("config", nargs="?", default=None, metavar="CONFIG",
-                   help="the motor's config: motor.Kt (current data, --transient), the "
-                        "friction's sign and sign_gain for the snippet (no preset default)")
+                   help="the motor's config, of which only [motor] is read (motor.Kt for "
+                        "current data) and [friction] if there (its sign and sign_gain for "
+                        "the snippet; needed by --transient); no preset default")
     p.add_argument("--model", default=None, choices=list(IDENTIFY_MODELS),
                    help=f"friction model of the steady-state fit (default {IDENTIFY_MODELS[0]})")
     p.add_argument("--transient", action="store_true",
@@ -488,14 +489,15 @@ def _cmd_simulate(args) -> int:
 
 
 def _fit(args, cfg):
-    """The steady-state or transient fit ``tpgen identify`` asks for: (data, result)."""
+    """The steady-state or transient fit ``tpgen identify`` asks for: (data, result).
+    ``cfg`` is the CONFIG's :class:`~tpgen.model.config.MotorConfig` (or None)."""
     from .model.identify import (IDENTIFY_MODELS, fit_friction, fit_transient,
                                  read_steady_state, read_transient)
     name = Path(args.data).name
     progress = None if args.json else _progress("identify")
     if not args.transient:
-        data = read_steady_state(args.data, cfg.servo.motor.Kt if cfg else None)
-        fr = cfg.to_dict()["friction"] if cfg else {}
+        data = read_steady_state(args.data, cfg.motor["Kt"] if cfg else None)
+        fr = (cfg.friction if cfg else None) or {}
         return data, fit_friction(data.velocity, data.torque, args.model or IDENTIFY_MODELS[0],
                                   sign=fr.get("sign"), sign_gain=fr.get("sign_gain"),
                                   where=args.data, source=name, progress=progress)
@@ -505,19 +507,23 @@ def _fit(args, cfg):
     if cfg is None:
         raise InputError("CONFIG", "--transient needs the motor's config: its motor.Kt "
                          "converts current to torque, and its friction model is kept")
+    if cfg.friction is None:
+        raise InputError(f"{args.config}: friction", "missing: --transient keeps the "
+                         "config's friction model (its Fs, ws, delta) and fits J, Fc, Fv; "
+                         "fit the steady-state runs first and add their [friction] table")
     data = read_transient(args.data)
-    return data, fit_transient(data, cfg.servo.motor.Kt, cfg.servo.friction,
-                               motor=cfg.to_dict()["motor"], source=name, progress=progress)
+    return data, fit_transient(data, cfg.motor["Kt"], cfg.friction_model(),
+                               motor=dict(cfg.motor), source=name, progress=progress)
 
 
 def _cmd_identify(args) -> int:
-    from .model.config import load_config
+    from .model.config import load_motor_config
     from .model.identify import refusal_message
     from .report.summary import identify_json, identify_text
     from .util import atomic_write_text, check_output
     if args.output:                        # a folder, a read-only file: before the fit
         check_output(args.output, key="-o")
-    cfg = load_config(args.config) if args.config is not None else None
+    cfg = load_motor_config(args.config) if args.config is not None else None  # [motor]
     data, res = _fit(args, cfg)
     refused = refusal_message(res, data)   # an absurd fit: one line, exit 1, no snippet
     if refused is not None:

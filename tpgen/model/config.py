@@ -48,8 +48,8 @@ INTEGRAL_RANGE = "integral"   # fixedpoint.integral: the integrator's range [rad
 
 __all__ = ["Config", "TPConfig", "ControlConfig", "FixedPointConfig", "SimulationConfig",
            "PRESETS", "load_config", "config_from_dict", "override_control", "C_KEYWORDS",
-           "CONTROL_METHODS", "LIMITS", "MAX_CONFIG_BYTES", "MAX_DURATION", "MAX_SAMPLES",
-           "MAX_RK4_STEPS", "check_run"]
+           "MotorConfig", "load_motor_config", "CONTROL_METHODS", "LIMITS",
+           "MAX_CONFIG_BYTES", "MAX_DURATION", "MAX_SAMPLES", "MAX_RK4_STEPS", "check_run"]
 
 C_KEYWORDS = frozenset("""auto break case char const continue default do double else enum
 extern float for goto if inline int long register restrict return short signed sizeof
@@ -227,6 +227,12 @@ def load_config(source: str | Path | None = None) -> Config:
     ConfigError
         The file is missing or unreadable, is not TOML, or any value is invalid.
     """
+    return config_from_dict(_config_data(source))
+
+
+def _config_data(source: str | Path | None) -> dict:
+    """The parsed TOML of a config file, or a copy of a preset's dict (``None``:
+    ``dc-servo``); ConfigError for an empty path, an unreadable file or bad TOML."""
     if source is None:
         source = "dc-servo"
     if str(source) == "":
@@ -236,16 +242,58 @@ def load_config(source: str | Path | None = None) -> Config:
     if not path.exists():                       # dc_servo: the preset's model name
         source = PRESET_ALIASES.get(str(source), source)
     if str(source) in PRESETS and not path.exists():
-        return config_from_dict(copy.deepcopy(PRESETS[str(source)]))
+        return copy.deepcopy(PRESETS[str(source)])
     text = _read_config_file(str(source))
     try:
-        data = tomllib.loads(text)
+        return tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(str(source), f"not valid TOML: {exc}") from None
     except RecursionError:
         raise ConfigError(str(source), "not valid TOML: arrays or tables nested too "
                           "deeply") from None
-    return config_from_dict(data)
+
+
+@dataclass(frozen=True)
+class MotorConfig:
+    """What ``tpgen identify`` reads of a config: its ``[motor]``, and its
+    ``[friction]`` when it has one. The other sections (name, tp, control, ...) are
+    neither needed nor checked, beyond their names.
+
+    Attributes
+    ----------
+    motor : dict
+        J, Kt, Ke, Ra, La (SI), validated as :func:`load_config` does.
+    friction : dict or None
+        The resolved ``[friction]`` table (sign and sign_gain filled in), or None.
+    """
+
+    motor: dict
+    friction: dict | None = None
+
+    def friction_model(self) -> Friction | None:
+        """The ``[friction]`` as a :class:`~tpgen.model.friction.Friction` (None
+        without one)."""
+        return None if self.friction is None else _friction_object(self.friction)
+
+
+def load_motor_config(source: str | Path) -> MotorConfig:
+    """Load the motor part of a config (a TOML file or a preset): ``[motor]``
+    required, ``[friction]`` optional, every other section ignored.
+
+    Raises
+    ------
+    ConfigError
+        As :func:`load_config`, for the file, an unknown section, and the keys of
+        ``[motor]`` and ``[friction]``.
+    """
+    data = _config_data(source)
+    for key in data:
+        if key not in _SECTIONS:
+            raise ConfigError(key, f"unknown section or key; expected one of "
+                              f"{', '.join(_SECTIONS)}")
+    return MotorConfig(motor=_motor(_table(data, "motor")),
+                       friction=(_friction(_table(data, "friction"))
+                                 if "friction" in data else None))
 
 
 def _read_config_file(name: str) -> str:
@@ -347,10 +395,7 @@ def config_from_dict(data: dict) -> Config:
         if key not in data:
             raise ConfigError(key, "missing")
     raw: dict = {"name": _name(data["name"])}
-    motor_d = _table(data, "motor")
-    raw["motor"] = {k: _number(motor_d, "motor", k, positive=True)
-                    for k in _only(motor_d, "motor", ("J", "Kt", "Ke", "Ra", "La"),
-                                   required=("J", "Kt", "Ke", "Ra", "La"))}
+    raw["motor"] = _motor(_table(data, "motor"))
     raw["friction"] = _friction(_table(data, "friction"))
     raw["tp"] = _tp(_table(data, "tp"), raw["friction"]["sign"])
     raw["control"] = _control(_table(data, "control"))
@@ -364,11 +409,7 @@ def config_from_dict(data: dict) -> Config:
     _check_own_run(sim["duration"], raw["control"]["sample_time"],
                    "duration" in (data.get("simulation") or {}))
 
-    f = raw["friction"]
-    friction = Friction(model=f["model"], Fc=f.get("Fc", 0.0), Fs=f.get("Fs", f.get("Fc", 0.0)),
-                        Fv=f.get("Fv", 0.0), ws=f.get("ws", 1.0), delta=f.get("delta", 1.0),
-                        sign_gain=None if f["sign"] == "exact" else f["sign_gain"])
-    servo = Servo(Motor(**raw["motor"]), friction)
+    servo = Servo(Motor(**raw["motor"]), _friction_object(raw["friction"]))
     t = raw["tp"]
     tp = TPConfig(domain=tuple(t["domain"]), points=t["points"], hull=t["hull"],
                   keep=t.get("keep"), tol=t.get("tol"), grid=t["grid"])
@@ -489,6 +530,20 @@ def _choice(table: dict, section: str, key: str, choices, default=None) -> str:
         raise ConfigError(name, f"unknown value {value!r}; expected one of "
                           f"{', '.join(choices)}")
     return value
+
+
+def _motor(t: dict) -> dict:
+    """The [motor] table: J, Kt, Ke, Ra, La, each > 0 and within LIMITS."""
+    return {k: _number(t, "motor", k, positive=True)
+            for k in _only(t, "motor", ("J", "Kt", "Ke", "Ra", "La"),
+                           required=("J", "Kt", "Ke", "Ra", "La"))}
+
+
+def _friction_object(f: dict) -> Friction:
+    """The resolved [friction] table as a Friction (Fs defaults to Fc)."""
+    return Friction(model=f["model"], Fc=f.get("Fc", 0.0), Fs=f.get("Fs", f.get("Fc", 0.0)),
+                    Fv=f.get("Fv", 0.0), ws=f.get("ws", 1.0), delta=f.get("delta", 1.0),
+                    sign_gain=None if f["sign"] == "exact" else f["sign_gain"])
 
 
 def _friction(t: dict) -> dict:

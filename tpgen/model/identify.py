@@ -212,9 +212,9 @@ def read_steady_state(path: str | os.PathLike[str], Kt: float | None = None, *,
     ----------
     path : path
         CSV with a header line naming the columns ``velocity`` [rad/s] and either
-        ``torque`` [N·m] or ``current`` [A] (other columns are ignored; a header may
-        carry the unit in brackets, ``velocity [rad/s]``, which is then checked). Lines
-        starting with ``#`` and blank lines are skipped.
+        ``torque`` [N·m] or ``current`` [A] (other columns are ignored, but ``time``
+        is refused; a header may carry the unit in brackets, ``velocity [rad/s]``,
+        which is then checked). Lines starting with ``#`` and blank lines are skipped.
     Kt : float, optional
         Torque constant [N·m/A]: needed when the file gives ``current``
         (torque = Kt · current).
@@ -228,12 +228,18 @@ def read_steady_state(path: str | os.PathLike[str], Kt: float | None = None, *,
     Raises
     ------
     DataError
-        The file does not exist or is no CSV table; a column is missing (or both
+        The file does not exist or is no CSV table; it has a ``time`` column (an
+        open-loop run: :func:`read_transient`); a column is missing (or both
         ``torque`` and ``current`` are given); a value is not a finite number (the line
         and column are named); a velocity is 0; current without Kt.
     """
     p = str(path)
     names, rows = _read_table(p, _STEADY_COLUMNS)
+    if "time" in names:
+        raise DataError(p, "a 'time' column: this looks like an open-loop run (one row per "
+                        "sample, a transient), not constant-velocity runs; fit it with "
+                        "--transient and the CONFIG, or remove the column if each row is "
+                        "a run")
     if "velocity" not in names:
         raise DataError(p, f"no column 'velocity' (the header has: {', '.join(names)}); "
                         f"expected {_STEADY_COLUMNS}")
