@@ -39,19 +39,22 @@ def preset_designed():
     return design_servo(load_config("dc-servo"))
 
 
-def test_preset_has_no_warning(preset_designed):
+def test_preset_warns_only_of_its_tp_error(preset_designed):
+    """The preset's uniform grid of 1370 points misses the peak of p(omega) at 0 (the
+    plant gate's finding too): its TP error max, 3125, is 58.6 % of the RMS norm of S(p)
+    over the grid (5335), the only quality warning; parity 0.51, NM-TP settles better."""
     d = preset_designed
-    assert quality.tp_error_ratio(d.model) < quality.TP_ERROR_RATIO      # 1.6 %
+    assert quality.tp_error_ratio(d.model) == pytest.approx(0.586, abs=1e-3)
     assert quality.parity_change(d.cfg, d.model, _transform) < quality.PARITY_TOL  # 0.51
     assert quality.check_nm_cases(d) == []
     plan = plan_servo(d)
-    assert quality_warnings(d, plan.du_bound) == []
+    assert quality_warnings(d, plan.du_bound) == quality.check_tp_error(d.model, d.cfg)
 
 
 def test_tp_error_and_parity_warn_for_the_motor(motor):
     for n in (1000, 1001):
         d = design_servo(_with(motor, points=n))
-        assert quality.tp_error_ratio(d.model) > 0.3                  # 33 % and 50 %
+        assert quality.tp_error_ratio(d.model) > 5                    # 1580 % and 880 %
         (w,) = quality.check_tp_error(d.model, d.cfg)
         assert 'tp.grid = "refined"' in w and "sign_gain" in w
         assert quality.parity_change(d.cfg, d.model, _transform) > 10  # a22 -5940 / -75000
@@ -176,10 +179,11 @@ def test_cli_design_prints_warnings(tmp_path):
     assert r.returncode == 0
     ws = json.loads(r.stdout)["warnings"]
     assert len(ws) == 5 and any("parity" in w for w in ws)
-    r = run_cli("design", "--json")           # the preset: only the plant gate's finding
+    r = run_cli("design", "--json")    # the preset: the plant gate's finding, the TP error
     assert r.returncode == 0
-    (w,) = json.loads(r.stdout)["warnings"]
-    assert w.endswith("[tp.grid]") and r.stderr == f"tpgen: warning: {w}\n"
+    w, e = json.loads(r.stdout)["warnings"]
+    assert w.endswith("[tp.grid]") and "TP model is poor" in e and "58.6 %" in e
+    assert r.stderr == f"tpgen: warning: {w}\ntpgen: warning: {e}\n"
 
 
 def test_cli_refined_emit_and_sil_are_clean(tmp_path):

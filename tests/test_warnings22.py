@@ -81,3 +81,36 @@ def test_parity_is_judged_per_entry():
     m = _transform(cfg, cfg.tp.hull)
     assert quality.parity_change(cfg, m, _transform) == pytest.approx(0.5108, abs=1e-4)
     assert quality.check_parity(cfg, m, _transform) == []
+
+
+@pytest.mark.parametrize("name", ["examples/my_motor_tuned.toml", "dc-servo"])
+def test_tp_error_warning_does_not_depend_on_the_point_count(name):
+    """One singular value (tp.keep = 1) is a poor model at any point count: it warns at
+    101, 1001 and 10001 points (the tuned motor's ratio 66 to 67.5 %, the preset's 170 to
+    174 %); the ratio against sigma_1 fell as 1/sqrt(points) and went silent at 1001 and
+    10001 (the tuned motor: 6.8 %, 2.2 %, 0.69 %). The good model (keep from tp.tol) on
+    the tuned motor's refined grid warns at none (3.0 %, 0.019 %, 0.0003 %)."""
+    import dataclasses
+    from tpgen.control import quality
+    from tpgen.pipeline import _transform
+    base = load_config(name)
+    hull = "cno" if base.tp.hull == "auto" else base.tp.hull
+    ratios = {}
+    for keep in (1, None):
+        for n in (101, 1001, 10001):
+            cfg = dataclasses.replace(base, tp=dataclasses.replace(base.tp, points=n,
+                                                                   keep=keep))
+            m = _transform(cfg, hull)
+            ratios[keep, n] = quality.tp_error_ratio(m)
+            warns = quality.check_tp_error(m, cfg)
+            if keep == 1:
+                (w,) = warns
+                assert "of the RMS norm of S(p) over the grid" in w
+            elif base.tp.grid == "refined":
+                assert warns == []
+    one = [ratios[1, n] for n in (101, 1001, 10001)]
+    assert max(one) / min(one) < 1.05                # invariant, not 1/sqrt(points)
+    if name == "dc-servo":
+        assert 1.6 < min(one)
+    else:
+        assert 0.6 < min(one) < 0.7 and ratios[None, 101] < 0.035

@@ -9,10 +9,12 @@ carry them as ``"warnings"``.
 Checks and thresholds
 ---------------------
 TP error
-    :math:`e_{max}/\\sigma_1 >` :data:`TP_ERROR_RATIO` (5 %), with
+    :math:`e_{max}/\\bar S >` :data:`TP_ERROR_RATIO` (5 %), with
     :math:`e_{max} = \\max_p \\|S(p) - S_{TP}(p)\\|_2` at the transform's random points
-    (``TPModel.error["max"]``) and :math:`\\sigma_1` the largest singular value of the
-    sampled tensor (the model's size as the HOSVD sees it).
+    (``TPModel.error["max"]``) and :math:`\\bar S` (:func:`model_size`) the root mean
+    square of :math:`\\|S(p)\\|_F` over the grid points: the model's size per point,
+    so the ratio does not depend on the point count (the largest singular value
+    :math:`\\sigma_1`, used before, grows as the square root of the point count).
 Fixed-point deviation
     :math:`du_{bound}/u_{max} >` :data:`DU_RATIO` (2 %), with ``du_bound`` the plan's proven
     bound on :math:`|u_C - u_{float}|` (emit only: the plan exists there).
@@ -42,23 +44,40 @@ from .design import Designed
 from .simulate import sampled_runs
 
 __all__ = ["TP_ERROR_RATIO", "DU_RATIO", "PARITY_TOL", "PARITY_FLOOR",
-           "REFINED_PARITY_TOL", "tp_error_ratio", "check_tp_error", "check_du_bound",
-           "check_nm_cases", "parity_change", "check_parity", "design_warnings",
-           "emit_warnings"]
+           "REFINED_PARITY_TOL", "model_size", "tp_error_ratio", "check_tp_error",
+           "check_du_bound", "check_nm_cases", "parity_change", "check_parity",
+           "design_warnings", "emit_warnings"]
 
-TP_ERROR_RATIO = 0.05       # TP error max / sigma_1
+TP_ERROR_RATIO = 0.05       # TP error max / RMS norm of S(p) over the grid
 DU_RATIO = 0.02             # du_bound / u_max
 PARITY_TOL = 1.0            # max over entries of |V(n±1) - V(n)| / min(|V(n)|, |V(n±1)|)
 PARITY_FLOOR = 1e-3         # entries below this fraction of the largest: judged against it
 REFINED_PARITY_TOL = 1e-6   # what grid = "refined" keeps (tests)
 
 
+def model_size(model: TPModel) -> float:
+    """The root mean square of :math:`\\|S(p)\\|_F` over the transform's grid points,
+
+    .. math::
+
+       \\bar S = \\sqrt{\\textstyle\\sum_k \\sigma_k^2 / N}
+       = \\sqrt{\\textstyle\\frac{1}{N}\\sum_{i=1}^{N} \\|S(p_i)\\|_F^2},
+
+    with :math:`\\sigma_k` the singular values of the first mode's unfolding (their
+    squares sum to the squared Frobenius norm of the sampled tensor) and :math:`N` the
+    number of grid points. It does not grow with the point count (:math:`\\sigma_1`
+    grows as :math:`\\sqrt N`); 0 for an empty model."""
+    s = np.asarray(model.singular_values[0], dtype=float)
+    n = int(np.prod([len(g) for g in model.grid]))
+    return float(np.sqrt(np.sum(s * s) / n)) if n > 0 and s.size else 0.0
+
+
 def tp_error_ratio(model: TPModel) -> float:
-    """:math:`e_{max}/\\sigma_1`: the TP error max over the largest singular value of the
-    first mode (0 when the model records no error)."""
+    """:math:`e_{max}/\\bar S`: the TP error max over :func:`model_size`, the RMS norm of
+    S(p) over the grid (0 when the model records no error)."""
     e = model.error.get("max")
-    s1 = float(model.singular_values[0][0]) if len(model.singular_values[0]) else 0.0
-    return 0.0 if e is None or s1 <= 0 else float(e) / s1
+    size = model_size(model)
+    return 0.0 if e is None or size <= 0 else float(e) / size
 
 
 def check_tp_error(model: TPModel, cfg: Config) -> list[str]:
@@ -69,9 +88,10 @@ def check_tp_error(model: TPModel, cfg: Config) -> list[str]:
     hint = ('set tp.grid = "refined" (points where the equivalent viscosity changes fast)'
             if cfg.tp.grid == "uniform" else "raise tp.points")
     return [f"the TP model is poor: its error max {model.error['max']:.4g} is "
-            f"{100 * r:.3g} % of sigma_1 = {model.singular_values[0][0]:.4g} (over "
-            f"{100 * TP_ERROR_RATIO:g} %): the grid misses where the equivalent viscosity "
-            f"changes fast; {hint}, or lower friction.sign_gain (a wider peak at omega = 0)"]
+            f"{100 * r:.3g} % of the RMS norm of S(p) over the grid ({model_size(model):.4g};"
+            f" over {100 * TP_ERROR_RATIO:g} %): the grid misses where the equivalent "
+            f"viscosity changes fast; {hint}, or lower friction.sign_gain (a wider peak at "
+            f"omega = 0)"]
 
 
 def check_du_bound(du_bound: float, u_max: float) -> list[str]:
