@@ -133,3 +133,16 @@ def test_the_shipped_examples_fit(model):
         res = fit_transient(run, cfg.servo.motor.Kt, cfg.servo.friction,
                             motor=cfg.to_dict()["motor"])
         assert fit_refusal(res) is None
+
+
+def test_a_suggestion_that_fails_numerically_is_skipped(monkeypatch):
+    import tpgen.model.identify as identify
+    w, tau = _stribeck_runs(10.0)
+    real = identify.fit_friction
+
+    def fit(velocity, torque, model, **kw):
+        if model == "stribeck-lorentz":
+            raise FloatingPointError("overflow encountered in square")
+        return real(velocity, torque, model, **kw)
+    monkeypatch.setattr(identify, "fit_friction", fit)
+    assert best_model(w, tau, exclude="coulomb-viscous").model == "stribeck-exp"

@@ -980,14 +980,15 @@ def best_model(velocity: ArrayLike, torque: ArrayLike, *, exclude: str = "",
                where: str = "data") -> FitResult | None:
     """The fit of steady-state runs, among :data:`IDENTIFY_MODELS` other than
     ``exclude``, with the smallest relative residual that :func:`fit_refusal` accepts
-    (None: no model fits; a model the runs are too few for is skipped)."""
+    (None: no model fits; a model the runs are too few for, or whose fit fails
+    numerically, is skipped)."""
     best = None
     for model in IDENTIFY_MODELS:
         if model == exclude:
             continue
         try:
             res = fit_friction(velocity, torque, model, where=where)
-        except DataError:
+        except (DataError, ArithmeticError, RuntimeWarning):   # no suggestion from it
             continue
         if fit_refusal(res) is None and (best is None
                                          or res.residual_rel < best.residual_rel):
