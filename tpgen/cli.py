@@ -31,7 +31,7 @@ from typing import Callable, NoReturn, Sequence
 import numpy as np
 
 from . import __version__
-from .errors import InputError
+from .errors import InputError, OutputError
 
 __all__ = ["main"]
 
@@ -372,11 +372,17 @@ _END_SIGNALS = tuple(getattr(signal, n) for n in ("SIGTERM", "SIGHUP") if hasatt
 
 
 @contextlib.contextmanager
-def _signals_end_like_ctrl_c():
-    """While a command runs, SIGTERM and SIGHUP raise :class:`Terminated` (the first
-    one: a second signal during the cleanup is ignored); the previous handlers are
-    restored afterwards. Nothing is installed off the main thread (Python allows signal
-    handlers only there) or over SIG_IGN (``nohup`` keeps ignoring SIGHUP)."""
+def _signals_end_like_ctrl_c(program: bool = False):
+    """While a command runs, SIGTERM and SIGHUP raise :class:`Terminated` and SIGINT
+    KeyboardInterrupt; the first signal only: later ones are ignored, so a second
+    signal cuts neither the cleanup nor main's exit status (130, 128 + signum).
+
+    The previous handlers are restored afterwards, except when ``program`` (main runs
+    as the process itself) and a signal ended the command: then the three stay ignored
+    until the process exits, which it does at once — a restored default handler would
+    let a second signal in those last milliseconds kill the process by the signal.
+    Nothing is installed off the main thread (Python allows signal handlers only there)
+    or over SIG_IGN (``nohup`` keeps ignoring SIGHUP)."""
     if threading.current_thread() is not threading.main_thread():
         yield
         return
@@ -385,18 +391,19 @@ def _signals_end_like_ctrl_c():
     def handler(signum, frame):
         if not fired:
             fired.append(signum)
-            raise Terminated(signum)
+            raise KeyboardInterrupt() if signum == signal.SIGINT else Terminated(signum)
 
     old = {}
     try:
-        for s in _END_SIGNALS:
+        for s in (signal.SIGINT, *_END_SIGNALS):
             prev = signal.getsignal(s)
             if prev is not signal.SIG_IGN:
                 old[s] = signal.signal(s, handler)
         yield
     finally:
         for s, prev in old.items():
-            signal.signal(s, signal.SIG_DFL if prev is None else prev)
+            signal.signal(s, signal.SIG_IGN if fired and program else
+                          signal.SIG_DFL if prev is None else prev)
 
 
 @contextlib.contextmanager
@@ -413,15 +420,98 @@ def _one_line(text: str) -> str:
     return ' '.join(str(text).split())[:500]
 
 
+def _short_path(name: object) -> str:
+    """A path for a one-line message: a very long one shortened, its length given."""
+    text = os.fsdecode(name) if isinstance(name, (str, bytes, os.PathLike)) else str(name)
+    if len(text) <= 120:
+        return text
+    return f"{text[:60]}...{text[-40:]} ({len(text)} characters)"
+
+
+def _os_error_line(exc: OSError, command: str) -> str:
+    """An OSError that reached main (a path too long, under a file, in a folder that
+    cannot be entered, an I/O error) as one line: the path and the system's reason."""
+    what = exc.strerror or type(exc).__name__
+    if exc.filename is not None:
+        return f"{_short_path(exc.filename)}: {what}"
+    return f"{command}: {what}" + (f" ({exc})" if not exc.strerror else "")
+
+
+class _GuardedStdout:
+    """``sys.stdout`` while a command runs.
+
+    A reader that went away (EPIPE: ``tpgen sil | head``, ``| true``) is no error of
+    the command: the rest of its output is dropped and it ends with its own exit status
+    (1 for a failing verdict). Any other write error (stdout on a full device) raises
+    OutputError (one line, exit 2). Either way the descriptor is pointed at /dev/null,
+    so the interpreter's last flush at exit is silent.
+    """
+
+    def __init__(self, stream) -> None:
+        self.stream = stream
+        self.broken = False
+
+    def write(self, text: str) -> int:
+        if not self.broken:
+            try:
+                return self.stream.write(text)
+            except OSError as exc:
+                self._failed(exc)
+        return len(text)
+
+    def flush(self) -> None:
+        if not self.broken:
+            try:
+                self.stream.flush()
+            except OSError as exc:
+                self._failed(exc)
+
+    def _failed(self, exc: OSError) -> None:
+        self.broken = True
+        with contextlib.suppress(OSError, ValueError, AttributeError):
+            fd = os.open(os.devnull, os.O_WRONLY)
+            try:
+                os.dup2(fd, self.stream.fileno())
+            finally:
+                os.close(fd)
+        if not isinstance(exc, BrokenPipeError):
+            raise OutputError("stdout", f"cannot write: {exc.strerror or exc}") from None
+
+    def __getattr__(self, name: str):
+        return getattr(self.stream, name)
+
+
 def main(argv: Sequence[str] | None = None) -> int:
+    """Run the command ``argv`` (default: the process's arguments); its exit status.
+
+    0 done, 1 a failing verdict, 2 an error the user can fix (one line on stderr:
+    :class:`~tpgen.errors.InputError`, or an OSError of the environment), 130 Ctrl-C,
+    128 + signum SIGTERM/SIGHUP. A closed stdout (``| head``) keeps the command's own
+    status.
+    """
+    out = sys.stdout = _GuardedStdout(sys.stdout)
+    try:
+        rc = _run(argv)
+        out.flush()
+        return rc
+    except InputError as exc:             # stdout failed in the last flush
+        print(f"tpgen: error: {_one_line(exc)}", file=sys.stderr)
+        return 2
+    finally:
+        sys.stdout = out.stream
+
+
+def _run(argv: Sequence[str] | None) -> int:
     command = "arguments"
     try:
-        with _signals_end_like_ctrl_c(), _numerics_raise():
+        with _signals_end_like_ctrl_c(program=argv is None), _numerics_raise():
             argv = sys.argv[1:] if argv is None else list(argv)
             args = _parser(_command_of(argv)).parse_args(argv)
             command = args.command
             try:
-                return _COMMANDS[args.command](args)
+                rc = _COMMANDS[args.command](args)
+                sys.stdout.flush()        # a full stdout is this command's error
+                return rc
             except (FloatingPointError, OverflowError, RuntimeWarning) as exc:
                 raise InputError(f"numerical failure in {command}",
                                  f"{exc} ({type(exc).__name__}; a value of the config "
@@ -435,9 +525,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("tpgen: interrupted", file=sys.stderr)
         return 130
-    except BrokenPipeError:               # e.g. `tpgen design --json | head`
-        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
-        return 0
+    except OSError as exc:                # the environment, not a bug: one line, exit 2
+        print(f"tpgen: error: {_one_line(_os_error_line(exc, command))}", file=sys.stderr)
+        return 2
 
 
 # -- commands --------------------------------------------------------------------------

@@ -341,7 +341,12 @@ def _switch(d: Path, key: str) -> None:
         _roll_back(d, plan)
         raise OutputError(key, f"cannot write {d / name}: {exc.strerror or exc}; the "
                           "module is as it was") from None
-    failpoint("emit.journal")
+    try:
+        failpoint("emit.journal")
+    except OSError as exc:                   # the switch is done; only its journal is left
+        raise OutputError(key, f"cannot remove the journal {d / JOURNAL}: "
+                          f"{exc.strerror or exc}; the new files are in place, and the "
+                          "next tpgen run on the folder finishes the switch") from None
     _finish(d, plan)
 
 

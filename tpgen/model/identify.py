@@ -64,6 +64,10 @@ _RANGE_KEYS = {"Fc": "friction.Fc", "Fs": "friction.Fs", "Fv": "friction.Fv",
 # units a column header may carry in brackets, e.g. "velocity [rad/s]"
 _UNITS = {"velocity": ("rad/s",), "torque": ("n m", "nm", "n*m", "n·m", "n.m"),
           "current": ("a",), "time": ("s",), "voltage": ("v",)}
+# the largest magnitude a measured value may have (the config's own limits: a velocity
+# within tp.domain's 1e6 rad/s, a torque within friction's 1e6 N m): larger is a broken
+# file, and 1e308 would overflow the fit's squares
+_MAX_ABS = {"velocity": 1e6, "torque": 1e6, "current": 1e6, "voltage": 1e6, "time": 1e10}
 _UNIT_TEXT = {"velocity": "rad/s", "torque": "N m", "current": "A", "time": "s",
               "voltage": "V"}
 # the unit of each friction parameter, for reports and the TOML comments
@@ -153,12 +157,16 @@ def _read_table(path: str, expected: str) -> tuple[list[str], list[tuple[int, li
     text = _read_text(path)
     rows: list[tuple[int, list[str]]] = []
     lines = text.splitlines()
-    for lineno, fields in enumerate(csv.reader(lines), 1):
-        if not fields or all(not f.strip() for f in fields):
-            continue
-        if fields[0].lstrip().startswith("#"):
-            continue
-        rows.append((lineno, fields))
+    lineno = 0
+    try:
+        for lineno, fields in enumerate(csv.reader(lines), 1):
+            if not fields or all(not f.strip() for f in fields):
+                continue
+            if fields[0].lstrip().startswith("#"):
+                continue
+            rows.append((lineno, fields))
+    except csv.Error as exc:               # a field over csv.field_size_limit(), a NUL
+        raise DataError(path, f"line {lineno + 1}: not a CSV row ({exc})") from None
     if not rows:
         raise DataError(path, f"empty: no header line (expected the columns {expected})")
     hline, hfields = rows[0]
@@ -181,7 +189,7 @@ def _read_table(path: str, expected: str) -> tuple[list[str], list[tuple[int, li
 
 def _column(path: str, names: list[str], rows, name: str) -> np.ndarray:
     """Column ``name`` as finite floats; DataError naming the line and column of a value
-    that is not a finite number."""
+    that is not a finite number, or larger in magnitude than ``_MAX_ABS`` allows."""
     j = names.index(name)
     out = np.empty(len(rows))
     for k, (lineno, fields) in enumerate(rows):
@@ -196,6 +204,10 @@ def _column(path: str, names: list[str], rows, name: str) -> np.ndarray:
         if not math.isfinite(v):
             raise DataError(path, f"line {lineno}, column {name}: {s!r} is not a finite "
                             "number")
+        if abs(v) > _MAX_ABS.get(name, 1e10):
+            raise DataError(path, f"line {lineno}, column {name}: {s[:40]} is larger in "
+                            f"magnitude than a measurement may be ({_MAX_ABS.get(name, 1e10):g}"
+                            f"{' ' + _UNIT_TEXT[name] if name in _UNIT_TEXT else ''})")
         out[k] = v
     return out
 
