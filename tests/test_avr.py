@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from tpgen.codegen import bitexact
-from tpgen.codegen.manifest import Module, seal
+from tpgen.codegen.manifest import SEAL_KEY, Module
 from tpgen.errors import BuildError, InputError
 from tpgen.verify import avr
 from tests.conftest import ROOT
@@ -184,8 +184,9 @@ def test_avr_bumpless_equals_the_bit_exact_model(integral_dir):
 # -- the check can fail ---------------------------------------------------------------------
 
 def _altered(src_dir, dst, old, new):
-    """A copy of the module with ``old`` replaced by ``new`` in its .c, the manifest's
-    hash and seal updated (as if tpgen had written it so)."""
+    """A copy of the module with ``old`` replaced by ``new`` in its .c, passed off as
+    hand-written C (the manifest's hash updated, its generator and plan dropped: a
+    generated module must be what its plan renders)."""
     shutil.copytree(src_dir, dst)
     m = Module.from_dir(dst)
     c = m.c_file
@@ -194,7 +195,9 @@ def _altered(src_dir, dst, old, new):
     c.write_text(text.replace(old, new))
     raw = json.loads((dst / "manifest.json").read_text())
     raw["files"][c.name] = hashlib.sha256(c.read_bytes()).hexdigest()
-    (dst / "manifest.json").write_text(json.dumps(seal(raw), indent=2))
+    for key in ("generator", "generator_version", "format", "plan", SEAL_KEY):
+        raw.pop(key)
+    (dst / "manifest.json").write_text(json.dumps(raw, indent=2))
     return dst
 
 
@@ -205,7 +208,7 @@ def test_a_silent_16_bit_int_dependence_is_found(dsp_dir, tmp_path):
     either compiler) but INT_MIN on the AVR (−32768: every weight's slope is wrong)."""
     from tpgen.verify.build import build_harness, run_harness
     bad = _altered(dsp_dir, tmp_path / "dc_servo", " - 32768;", " - (1 << 15);")
-    plan = Module.from_dir(bad).plan
+    plan = Module.from_dir(dsp_dir).plan
     rng = np.random.default_rng(3)
     lo = np.array([s.sat_min for s in plan.inputs])
     hi = np.array([s.sat_max for s in plan.inputs])

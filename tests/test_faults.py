@@ -33,6 +33,7 @@ m = json.loads((src / "manifest.json").read_text())
 files = {n: (src / n).read_bytes() + f"/* {tag} */\n".encode() for n in sorted(m["files"])}
 m["files"] = {n: hashlib.sha256(b).hexdigest() for n, b in files.items()}
 m.pop("manifest_sha256", None)
+m.pop("plan")          # another body is not what the plan renders: a plan-less module
 emit_files(out, files, m)
 """
 

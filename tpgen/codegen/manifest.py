@@ -40,11 +40,15 @@ from dataclasses import dataclass
 from functools import cached_property
 from pathlib import Path
 
+import jinja2
+
+from .. import __version__
 from ..model.config import config_from_dict
 from ..control.design import Designed, TPController
 from ..errors import FormatVersionError, InputError
 from ..tp.transform import TPModel
 from .plan import FixedPointPlan, Format, PlanFormatError
+from .render import render_plan
 from ..util import folder_lock, interrupted, recover_folder, write_output
 
 __all__ = ["Signal", "Module", "ModuleError", "ModuleFormatError", "TARGETS", "seal",
@@ -189,7 +193,9 @@ class Module:
             No or invalid manifest; a name that is not a C identifier; the wrong target;
             missing or malformed signals; a non-positive sample time; a missing file; a
             file whose SHA-256 differs from the manifest's (edited since emit); a header
-            whose ``<NAME>_NX`` disagrees with the inputs.
+            whose ``<NAME>_NX`` disagrees with the inputs; a ``.c`` or ``.h`` that is
+            not what the manifest's ``plan`` renders (:func:`_check_rendered`: edited
+            and resealed, or written by a tpgen that renders it otherwise).
         """
         d = Path(path).resolve()
         mpath = d / "manifest.json"
@@ -205,12 +211,13 @@ class Module:
                 raise ModuleError(str(mpath), f"not a readable JSON manifest: {exc}") from None
             mod = _parse(d, path, data, target)
             _check_files(mod)
-        if "plan" in data:                # parsed and validated once, here
-            plan = mod.plan
-            if plan.name != mod.name or plan.n_measured != mod.nx:
-                raise ModuleError(str(mpath), f"'plan' is for {plan.name!r} with "
-                                  f"{plan.n_measured} inputs, the manifest for "
-                                  f"{mod.name!r} with {mod.nx}")
+            if "plan" in data:            # parsed and validated once, here
+                plan = mod.plan
+                if plan.name != mod.name or plan.n_measured != mod.nx:
+                    raise ModuleError(str(mpath), f"'plan' is for {plan.name!r} with "
+                                      f"{plan.n_measured} inputs, the manifest for "
+                                      f"{mod.name!r} with {mod.nx}")
+            _check_rendered(mod)
         return mod
 
     def annotate(self, key: str, value: object) -> Module:
@@ -482,6 +489,45 @@ def _check_files(m: Module) -> None:
         if nx and int(nx.group(1)) != m.nx:
             raise ModuleError(str(m.h_file), f"{up}_NX = {nx.group(1)} but the "
                               f"manifest lists {m.nx} inputs")
+
+
+def _check_rendered(m: Module) -> None:
+    """A generated controller's ``.c`` and ``.h`` are what its own plan renders.
+
+    Emission is deterministic (:func:`tpgen.codegen.render.render_plan`), so the files
+    of a dsp or host module that tpgen wrote are exactly the rendering of the manifest's
+    ``plan`` for its ``target`` and ``model_sha256``. The file hashes and the seal are
+    unkeyed SHA-256s that anyone can recompute after an edit; the rendering is not: a
+    table word changed in the ``.c`` and resealed by hand is refused here. Every module
+    that records a ``plan`` is checked, whoever its ``generator``; one without a plan
+    (a hand-written controller, or a plant module: its own renderer) is not, and
+    nothing then claims its C is a tpgen law: SIL, the sweeps, PIL and HIL need the
+    plan and refuse it (``'plan' missing``), the firmware builds it as the user's C.
+
+    Notes
+    -----
+    Costs one rendering with the templates the process compiled once: about 1.2 ms a
+    load of the preset's module, plus about 40 ms to compile them on a process's first.
+    """
+    if m.target == "plant" or not m.has_plan:
+        return
+    try:
+        rendered = render_plan(m.plan, m.target or "dsp", m.model_sha256)
+    except (ArithmeticError, LookupError, TypeError, ValueError,
+            jinja2.TemplateError) as exc:
+        raise ModuleError(str(m.dir / "manifest.json"), f"its 'plan' cannot be rendered "
+                          f"({exc}): emit it again") from None
+    for name, text in sorted(rendered.items()):
+        p = m.dir / name
+        try:
+            same = p.read_bytes() == text
+        except OSError:
+            raise ModuleError(str(p), "missing: the module is incomplete") from None
+        if not same:
+            version = m.raw.get("generator_version")
+            why = ("" if version in (None, __version__) else
+                   f" (written by tpgen {version}, rendered by tpgen {__version__})")
+            raise ModuleError(str(p), f"does not match its plan{why}: emit it again")
 
 
 def _signal(s, mpath) -> Signal:
