@@ -102,13 +102,17 @@ def _zero_unreached_row(module):
     return c
 
 
-def _break_and_reseal(module):
+def _break_and_reseal(module, *, plan: bool = True):
     """A generated module whose .c does not compile, with a manifest that agrees with
-    it (hashes and seal updated, as if written so)."""
+    it (hashes and seal updated, as if written so); ``plan=False`` drops the plan, so
+    the module is the user's own C (what the plan renders is not checked) and the
+    compiler is what finds the error."""
     c = module / "dc_servo.c"
     c.write_text(c.read_text() + "#error this module does not compile\n")
     m = json.loads((module / "manifest.json").read_text())
     m["files"]["dc_servo.c"] = hashlib.sha256(c.read_bytes()).hexdigest()
+    if not plan:
+        m.pop("plan")
     (module / "manifest.json").write_text(json.dumps(seal(m), indent=2))
     return c
 
@@ -332,10 +336,19 @@ def test_a_hand_written_c_that_does_not_compile_is_one_line(cli, tmp_path):
 
 
 @pytest.mark.parametrize("command", ["sil", "pil", "firmware"])
-def test_a_generated_c_that_does_not_compile_is_one_line(module, cli, command):
+def test_a_resealed_c_that_is_not_its_plan_is_one_line(module, cli, command):
     _break_and_reseal(module)
     r = cli(command, module, *(SHORT if command != "firmware" else ()))
+    _one_error(r, "dc_servo.c", "does not match its plan")
+
+
+def test_a_plan_less_c_that_does_not_compile_is_one_line(module, cli):
+    """The user's own C (no plan): firmware compiles it, and the compiler's first
+    error is the one line."""
+    _break_and_reseal(module, plan=False)
+    r = cli("firmware", module)
     _one_error(r, "dc_servo.c", "error")
+    assert "does not match its plan" not in r.stderr
 
 
 def test_the_recorded_cost_is_reused_only_for_the_files_sha(module, tmp_path):
