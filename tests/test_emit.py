@@ -5,7 +5,8 @@ import json
 
 import pytest
 
-from tpgen.codegen.emit import c_ulong, emit_files
+from tpgen.codegen.emit import emit_files
+from tpgen.codegen.render import c_ulong
 from tpgen.errors import EmitError
 from tpgen.model.config import PRESETS
 

@@ -19,7 +19,8 @@ from pathlib import Path
 
 import pytest
 
-from tpgen.codegen.emit import emit_files, manifest_for_plan, render_harness, render_plan
+from tpgen.codegen.emit import emit_files, manifest_for_plan, render_harness
+from tpgen.codegen.render import render_plan
 from tpgen.codegen.manifest import Module
 from tpgen.codegen.misra_record import CHECKER, DEVIATIONS, marker_lines, misra_record
 from tpgen.codegen.plant import emit_plant, render_plant

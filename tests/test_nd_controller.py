@@ -12,7 +12,8 @@ import pytest
 from tpgen.codegen import bitexact
 from tpgen.verify.build import compile_check, load_module
 from tpgen.control.design import design
-from tpgen.codegen.emit import emit_files, manifest_for_plan, render_plan
+from tpgen.codegen.emit import emit_files, manifest_for_plan
+from tpgen.codegen.render import render_plan
 from tpgen.codegen.fixedpoint import plan_controller, weight_errors
 from tpgen.tp.transform import transform
 

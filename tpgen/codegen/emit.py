@@ -22,14 +22,12 @@ from ..util import publish_files
 from .manifest import read_manifest, seal, seal_ok
 from .misra_record import markers, misra_record
 from .fixedpoint import FixedPointPlan, plan_servo
-from .render import (TARGET_TEMPLATES, TARGETS, c_ulong, context_for, jinja_env,
-                     render_plan, template_dir)
+from .render import jinja_env, render_plan
 from ..control.design import Designed
 from ..model.config import Config
 
-__all__ = ["TARGETS", "TARGET_TEMPLATES", "EmitResult", "template_dir", "jinja_env", "render", "render_plan", "emit_files",
-           "emit_servo", "c_ulong", "context_for",
-           "manifest_for", "manifest_for_plan"]
+__all__ = ["EmitResult", "render", "emit_files", "emit_servo", "manifest_for",
+           "manifest_for_plan"]
 
 
 @dataclass

@@ -12,7 +12,8 @@ import hashlib
 import os
 
 from .. import __version__
-from .emit import EmitResult, emit_files, jinja_env
+from .emit import EmitResult, emit_files
+from .render import jinja_env
 from .misra_record import markers, misra_record
 from ..model.config import Config
 from ..model.friction import FRICTION_MODELS, friction_c

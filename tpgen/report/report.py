@@ -23,7 +23,7 @@ import jinja2
 import numpy as np
 
 from .. import __version__
-from ..codegen.emit import template_dir
+from ..codegen.render import template_dir
 from ..codegen.manifest import Module
 from ..control.certify import Certificate, zoh
 from ..control.design import Designed

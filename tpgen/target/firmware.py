@@ -32,7 +32,7 @@ from typing import Any, Iterable, Mapping
 from ..errors import (ConfigError, FirmwareBuildError, FloatLinkedError, InputError,
                       OutputError, TargetToolError)
 from ..codegen.manifest import Module, ModuleError
-from ..codegen.emit import c_ulong, jinja_env
+from ..codegen.render import c_ulong, jinja_env
 from ..codegen.misra_record import markers
 from ..util import folder_lock, write_output
 from .boards import DEFAULT_BOARD, Board, firmware_source_dir, load_board

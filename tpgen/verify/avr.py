@@ -42,7 +42,7 @@ import numpy as np
 from numpy.typing import ArrayLike
 
 from .. import __version__
-from ..codegen.emit import jinja_env
+from ..codegen.render import jinja_env
 from ..codegen.manifest import Module
 from ..errors import BuildError, InputError
 

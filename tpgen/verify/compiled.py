@@ -22,7 +22,7 @@ import numpy as np
 from .. import __version__
 from ..cbuild import cache_dir, load_extension
 from .build import cached_module, module_files
-from ..codegen.emit import jinja_env
+from ..codegen.render import jinja_env
 from ..codegen.manifest import Module
 from ..codegen.plant import PARAM_NAMES, emit_plant
 from ..model.config import Config
