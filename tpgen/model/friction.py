@@ -21,7 +21,7 @@ from typing import Callable
 import numpy as np
 from numpy.typing import ArrayLike
 
-__all__ = ["FRICTION_MODELS", "FrictionModel", "Friction", "magnitude_function",
+__all__ = ["FRICTION_MODELS", "FrictionModel", "Friction", "magnitude_function", "folded_law",
            "scalar_friction", "friction_c", "smooth_sign", "friction_torque",
            "equivalent_viscosity"]
 
@@ -134,6 +134,34 @@ def magnitude_function(fr: "Friction", *, scalar: bool = False) -> Callable | No
     names = {k: float(getattr(fr, k)) for k in spec.params}
     namespace = {**(_MATH if scalar else _NUMPY), **names, "__builtins__": {}}
     return eval(_magnitude_code(fr.model), namespace)
+
+
+def folded_law(model: str, functions: dict | None = None) -> Callable[..., np.ndarray]:
+    """The law folded onto ω > 0 with the exact sign, its parameters free:
+    ``h(w, **params) = g(w) [+ Fv w]``, for a fit that varies the parameters
+    (:mod:`tpgen.model.identify`).
+
+    Parameters
+    ----------
+    model : str
+        One of :data:`FRICTION_MODELS`.
+    functions : dict, optional
+        ``fabs``, ``exp`` and ``pow`` to evaluate it with (default numpy's; a fit's
+        complex-step Jacobian passes analytic ones).
+
+    Examples
+    --------
+    >>> h = folded_law("coulomb-viscous")
+    >>> float(h(np.array(2.0), Fc=0.1, Fv=0.05, delta=1.0))
+    0.2
+    """
+    spec = FRICTION_MODELS[model]
+    body = "0.0" if spec.magnitude is None else spec.magnitude
+    if spec.viscous:
+        body = f"({body}) + (Fv * w)"
+    code = compile(f"lambda w, {', '.join(spec.params)}: {body}", f"<friction {model}>",
+                   "eval")
+    return eval(code, {**(_NUMPY if functions is None else functions), "__builtins__": {}})
 
 
 @functools.lru_cache(maxsize=None)

@@ -36,7 +36,7 @@ from scipy.optimize import least_squares
 from ..errors import InputError
 from ..util import read_limited
 from .config import LIMITS
-from .friction import FRICTION_MODELS, Friction, friction_torque, magnitude_function
+from .friction import FRICTION_MODELS, Friction, folded_law, friction_torque, magnitude_function
 
 __all__ = ["IDENTIFY_MODELS", "MIN_EXTRA_POINTS", "MIN_PER_DIRECTION", "MAX_DATA_BYTES",
            "RUNS_Z_LIMIT", "RESIDUAL_LIMIT", "fit_refusal", "refusal_message", "best_model",
@@ -655,19 +655,6 @@ _COMPLEX_FUNCTIONS = {"fabs": lambda z: z * np.sign(np.real(z)), "exp": np.exp,
 _COMPLEX_STEP = 1e-30          # the step h of ∂f/∂x = Im f(x + ih) / h: exact, no difference
 
 
-def _folded_law(model: str) -> Callable[..., np.ndarray]:
-    """The law of :data:`~tpgen.model.friction.FRICTION_MODELS` folded onto a = |ω| > 0
-    with the exact sign: ``h(a, **params) = g(a) [+ Fv a]``, written by the registry's
-    own expression, its parameters free (and allowed complex, for the Jacobian)."""
-    spec = FRICTION_MODELS[model]
-    body = "0.0" if spec.magnitude is None else spec.magnitude
-    if spec.viscous:
-        body = f"({body}) + (Fv * w)"
-    return eval(compile(f"lambda w, {', '.join(spec.params)}: {body}",
-                        f"<identify {model}>", "eval"),
-                {**_COMPLEX_FUNCTIONS, "__builtins__": {}})
-
-
 def _law_params(model: str, x: np.ndarray) -> dict:
     """The law's parameters from the fit's coordinates x: (Fc, Fv, δᵥ), or
     (Fc, Fs − Fc, Fv, ωs[, δ]) for the Stribeck models (Fs ≥ Fc as a bound)."""
@@ -684,9 +671,9 @@ def _to_params(model: str, x: np.ndarray) -> dict:
 
 
 def _fold_curve(model: str, a: np.ndarray) -> tuple[Callable, Callable]:
-    """h(x) on the speeds a (:func:`_folded_law` at :func:`_law_params`) and its
-    Jacobian ∂h/∂x, one complex step per coordinate (exact to rounding)."""
-    law = _folded_law(model)
+    """h(x) on the speeds a (:func:`tpgen.model.friction.folded_law` at
+    :func:`_law_params`) and its Jacobian ∂h/∂x, one complex step per coordinate (exact to rounding)."""
+    law = folded_law(model, _COMPLEX_FUNCTIONS)
 
     def h(x):
         return law(a, **_law_params(model, x))
