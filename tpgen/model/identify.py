@@ -672,7 +672,8 @@ def _to_params(model: str, x: np.ndarray) -> dict:
 
 def _fold_curve(model: str, a: np.ndarray) -> tuple[Callable, Callable]:
     """h(x) on the speeds a (:func:`tpgen.model.friction.folded_law` at
-    :func:`_law_params`) and its Jacobian ∂h/∂x, one complex step per coordinate (exact to rounding)."""
+    :func:`_law_params`) and its Jacobian ∂h/∂x, one complex step per coordinate (exact
+    to rounding)."""
     law = folded_law(model, _COMPLEX_FUNCTIONS)
 
     def h(x):
