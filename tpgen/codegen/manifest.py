@@ -519,11 +519,9 @@ def _check_rendered(m: Module) -> None:
                           f"({exc}): emit it again") from None
     for name, text in sorted(rendered.items()):
         p = m.dir / name
-        try:
-            same = p.read_bytes() == text
-        except OSError:
-            raise ModuleError(str(p), "missing: the module is incomplete") from None
-        if not same:
+        # the files were just hashed against the manifest (_check_files): compare the
+        # rendering with those hashes instead of reading the files again
+        if m.files.get(name) != hashlib.sha256(text).hexdigest():
             version = m.raw.get("generator_version")
             why = ("" if version in (None, __version__) else
                    f" (written by tpgen {version}, rendered by tpgen {__version__})")
