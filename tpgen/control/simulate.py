@@ -33,7 +33,7 @@ from __future__ import annotations
 import bisect
 import itertools
 import math
-import threading
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from typing import Callable, Sequence
 
@@ -624,28 +624,19 @@ def sampled_runs(d: Designed, cases: Sequence[str], *,
         d._sampled_runs = memo
     runs = memo[3]
     todo = [c for c in dict.fromkeys(cases) if (c, T) not in runs]
-    done: dict[str, SimResult | BaseException] = {}
 
     def work(case):
-        try:
-            done[case] = run_case(d.cfg, d.model, d.ctrl, case, duration=T, sampled=True)
-        except BaseException as exc:          # noqa: BLE001 - re-raised below, in order
-            done[case] = exc
-    threads = ([threading.Thread(target=work, args=(c,)) for c in todo[1:]]
-               if len(todo) > 1 and kernel_available() else [])
-    for t in threads:
-        t.start()
-    for c in todo[:len(todo) - len(threads)]:
-        work(c)
-    for t in threads:
-        t.join()
-    for c in todo:
-        if isinstance(done[c], BaseException):
-            raise done[c]
-        for a in (done[c].t, done[c].x, done[c].u, done[c].reference, done[c].integrator):
+        return run_case(d.cfg, d.model, d.ctrl, case, duration=T, sampled=True)
+    if len(todo) > 1 and kernel_available():
+        with ThreadPoolExecutor(len(todo)) as pool:   # the first error raises, in order
+            results = list(pool.map(work, todo))
+    else:
+        results = [work(c) for c in todo]
+    for c, r in zip(todo, results):
+        for a in (r.t, r.x, r.u, r.reference, r.integrator):
             if a is not None:
                 a.flags.writeable = False
-        runs[(c, T)] = done[c]
+        runs[(c, T)] = r
     return [runs[(c, T)] for c in cases]
 
 
