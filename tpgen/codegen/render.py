@@ -44,19 +44,15 @@ def template_dir() -> Path:
     raise FileNotFoundError("tpgen templates not found (broken installation)")
 
 
+@lru_cache(maxsize=1)
 def jinja_env() -> jinja2.Environment:
-    """The Jinja2 environment of every generated file (strict undefined, no escaping)."""
+    """The Jinja2 environment of every generated file (strict undefined, no escaping):
+    one per process, so it keeps the compiled templates (compiling the controller's
+    takes ~40 ms, rendering a plan with them ~1 ms; the loader still reloads a
+    template whose file changed). Nobody changes it after it is made."""
     return jinja2.Environment(loader=jinja2.FileSystemLoader(str(template_dir())),
                               undefined=jinja2.StrictUndefined, keep_trailing_newline=True,
                               autoescape=False)
-
-
-@lru_cache(maxsize=1)
-def _render_env() -> jinja2.Environment:
-    """The process's one environment of :func:`render_plan`: it keeps the compiled
-    templates (compiling them takes ~40 ms, rendering a plan with them ~1 ms; the
-    loader still reloads a template whose file changed)."""
-    return jinja_env()
 
 
 def c_ulong(value: int, name: str = "value") -> str:
@@ -263,7 +259,7 @@ def render_plan(plan: FixedPointPlan, target: str, model_sha256: str) -> dict:
     if target not in TARGETS:
         raise EmitError("--target", f"unknown target {target!r}; expected one of "
                         f"{', '.join(TARGETS)}")
-    env = _render_env()
+    env = jinja_env()
     ctx = context_for(plan, target, model_sha256)
     return {out.format(name=plan.name): env.get_template(tpl).render(ctx).encode()
             for tpl, out in TARGET_TEMPLATES[target]}
