@@ -67,7 +67,8 @@ _UNITS = {"velocity": ("rad/s",), "torque": ("n m", "nm", "n*m", "n·m", "n.m"),
 # the largest magnitude a measured value may have (the config's own limits: a velocity
 # within tp.domain's 1e6 rad/s, a torque within friction's 1e6 N m): larger is a broken
 # file, and 1e308 would overflow the fit's squares
-_MAX_ABS = {"velocity": 1e6, "torque": 1e6, "current": 1e6, "voltage": 1e6, "time": 1e10}
+_MAX_ABS = {"velocity": LIMITS["tp.domain"][1], "torque": LIMITS["friction.Fs"][1],
+            "current": 1e6, "voltage": 1e6, "time": 1e10}
 _UNIT_TEXT = {"velocity": "rad/s", "torque": "N m", "current": "A", "time": "s",
               "voltage": "V"}
 # the unit of each friction parameter, for reports and the TOML comments
