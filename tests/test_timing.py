@@ -108,13 +108,13 @@ def test_preset_shortest_sample_time_per_board():
     mps2, st = BOARDS
     check_timing(1.33e-5, PRESET, board=mps2)                  # 333 cycles, 166.5 of budget
     with pytest.raises(ConfigError, match=r"330 cycles per tick .* \(165 cycles; .*"
-                       r"sample time >= 1.33e-05 s$"):
+                       r"sample time >= 1.33e-05 s on the mps2-an386$"):
         check_timing(1.32e-5, PRESET, board=mps2)
     check_timing(6.21e-6, PRESET, board=st)                    # 1043 cycles, 521.5
     check_timing(6.2e-6, PRESET, board=st)                     # 1042 cycles, 521: just fits
     with pytest.raises(ConfigError, match=r"1040 cycles per tick at 168 MHz: the step needs "
                        r"421 cycles \(worst case, 5 wait states\) .* = 521 cycles, .*"
-                       r"\(520 cycles; .*sample time >= 6.21e-06 s$"):
+                       r"\(520 cycles; .*sample time >= 6.21e-06 s on the stm32f4$"):
         check_timing(6.19e-6, PRESET, board=st)
 
 
@@ -127,7 +127,7 @@ def test_preset_at_10_us_is_refused_on_the_mps2():
         "0 wait states) + 100 cycles of loop overhead = 166 cycles, more than the 50% of "
         "the tick it may use (125 cycles; the rest is the margin for lower-priority "
         "interrupts, the real HAL's drivers and the ART off/on difference); "
-        "sample time >= 1.33e-05 s")
+        "sample time >= 1.33e-05 s on the mps2-an386")
 
 
 def test_the_stm32f4_budget_has_its_wait_states():
@@ -141,7 +141,7 @@ def test_the_stm32f4_budget_has_its_wait_states():
     with pytest.raises(ConfigError, match=r"840 cycles per tick at 168 MHz: the step needs "
                        r"421 cycles \(worst case, 5 wait states\) \+ 100 cycles of loop "
                        r"overhead = 521 cycles, more than the 50% of the tick it may use "
-                       r"\(420 cycles; .*\); sample time >= 6.21e-06 s$"):
+                       r"\(420 cycles; .*\); sample time >= 6.21e-06 s on the stm32f4$"):
         check_timing(5e-6, PRESET, board=st)
     zero = dataclasses.replace(st, flash_wait_states=0)
     assert check_timing(5e-6, PRESET, board=zero)["needed_cycles"] == 166
@@ -196,7 +196,7 @@ def test_a_tick_too_short_is_refused_with_the_shortest_that_fits(ts, rec, board)
         n = rec["by_board"][board]["cycles"]
         assert f"needs {n} cycles (worst case, {b.flash_wait_states} wait states)" in msg
         assert f"= {n + 100} cycles" in msg
-    shortest = float(re.search(r"sample time >= ([0-9.e+-]+) s$", msg).group(1))
+    shortest = float(re.search(rf"sample time >= ([0-9.e+-]+) s on the {board}$", msg).group(1))
     check_timing(shortest, rec, board=b)          # the bound printed holds
     # (step + 100) / 50 % / clock, rounded up to 3 digits: 166, 227 and 100 cycles at
     # 25 MHz; 521, 952 and 100 at 168 MHz

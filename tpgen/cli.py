@@ -176,6 +176,10 @@ def _args_emit(p: argparse.ArgumentParser) -> None:
                    help="write the module even when its frozen loop on the plant is "
                         "unstable at some velocity (it will limit-cycle or diverge there); "
                         "the manifest records the risk")
+    p.add_argument("--board", default=None, metavar="B",
+                   help="--target dsp: check the sample time against this board's clock "
+                        "(default mps2-an386; `tpgen firmware --board` checks the step's "
+                        "counted cycles)")
     _add_json(p, "print the manifest")
 
 
@@ -635,6 +639,7 @@ def _cmd_emit(args) -> int:
                            plan_servo, plant_check, plant_gate, quality_warnings,
                            stability_gate)
     from .report.summary import emit_json, emit_text
+    from .target.boards import load_board
     from .target.firmware import check_timing
     cfg = _config(args)
     if args.target == "plant":
@@ -644,8 +649,12 @@ def _cmd_emit(args) -> int:
         return 0
     default = cfg.name if args.target == "dsp" else f"{cfg.name}_{args.target}"
     out = Path(args.output) if args.output else Path("build") / default
+    if args.board is not None and args.target != "dsp":
+        raise InputError("--board", f"checks a fixed-point controller's timing: use it "
+                         f"with --target dsp, not {args.target}")
     if args.target == "dsp":             # SysTick reload and loop overhead, before the design
-        check_timing(cfg.control.sample_time)
+        check_timing(cfg.control.sample_time,
+                     board=load_board(args.board) if args.board is not None else None)
     d = design_servo(cfg)
     cert = certify_servo(d)
     warnings = stability_gate(d, cert, require_certificate=args.require_certificate)

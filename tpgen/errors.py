@@ -13,7 +13,7 @@ from typing import Iterable
 from . import __version__
 
 __all__ = ["InputError", "ConfigError", "TransformError", "HullError", "DesignError",
-           "FixedPointError", "OutputError", "EmitError", "BuildError", "TargetToolError",
+           "UncontrollableError", "FixedPointError", "OutputError", "EmitError", "BuildError", "TargetToolError",
            "FirmwareBuildError", "FloatLinkedError", "PilError", "FormatVersionError"]
 
 
@@ -36,6 +36,16 @@ class TransformError(InputError):
 
 class DesignError(InputError):
     """A vertex system cannot be given the requested closed-loop poles."""
+
+
+class UncontrollableError(DesignError):
+    """A vertex system ``(A, B)`` is not controllable (numerically: the PBH test), so no
+    gain places its poles. ``A`` and ``B`` are kept for a caller that can say why (the
+    servo pipeline names the friction parameters that make the vertex so stiff)."""
+
+    def __init__(self, key: str, message: str, A=None, B=None) -> None:
+        super().__init__(key, message)
+        self.A, self.B = A, B
 
 
 class FixedPointError(InputError):

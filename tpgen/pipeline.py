@@ -13,14 +13,14 @@ from .model.config import Config
 from .control.design import (Designed, design, design_lmi, integral_model, linear_variant,
                              lmi_spec)
 from .codegen.emit import emit_servo
-from .errors import ConfigError, DesignError, TransformError
+from .errors import ConfigError, DesignError, TransformError, UncontrollableError
 from .codegen.fixedpoint import plan_servo
 from .control.lmi import max_decay_rate
 from .control.plantloop import UNSAFE_FLAG, PlantCheck, plant_loop_check
 from .codegen.bitexact import quantised_gains
 from .codegen.plan import FixedPointPlan
 from .tp.inclusion import hull_excess
-from .model.servo import servo_lpv
+from .model.servo import check_breakaway, friction_stiffness, servo_lpv
 from .tp.transform import TPModel, refined_grid, transform
 
 __all__ = ["Designed", "AUTO_HULLS", "design_servo", "certify_servo", "stability_gate",
@@ -37,7 +37,27 @@ def design_servo(cfg: Config) -> Designed:
     ``control.method = "lmi"`` designs the PDC gains by :func:`tpgen.control.design.design_lmi`;
     with ``tp.hull = "auto"`` on each hull of :data:`AUTO_HULLS`, keeping the one whose
     LMI conditions reach the largest decay rate (the requested one or more).
+
+    A servo whose friction at rest the motor cannot overcome is refused first
+    (:func:`tpgen.model.servo.check_breakaway`); a vertex found uncontrollable is
+    reported with the friction keys that make it so stiff
+    (:func:`tpgen.model.servo.friction_stiffness`): the friction term is the only entry
+    of A(ω) that changes from vertex to vertex.
     """
+    check_breakaway(cfg.servo, cfg.control.u_max)
+    try:
+        return _design(cfg)
+    except UncontrollableError as exc:
+        p, w, keys = friction_stiffness(cfg.servo, cfg.tp.domain)
+        a22 = exc.A[1, 1] if exc.A is not None else p
+        raise DesignError(exc.key, f"{exc.message}: its friction term a22 = {a22:.4g} 1/s "
+                          f"(the equivalent viscosity reaches {p:.4g} 1/s at omega = "
+                          f"{w:.4g} rad/s) against the motor's Kt/J = "
+                          f"{cfg.servo.motor.Kt / cfg.servo.motor.J:.4g} 1/s; check "
+                          f"{', '.join(keys)}") from None
+
+
+def _design(cfg: Config) -> Designed:
     c = cfg.control
     if c.method == "place":
         model = _transform(cfg, cfg.tp.hull)

@@ -16,7 +16,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.typing import ArrayLike
 
-from ..errors import DesignError
+from ..errors import DesignError, UncontrollableError
 from .lmi import LMIDesign, LMISpec, flat_vertices, lmi_design, state_scaling
 from ..model.config import Config, ControlConfig
 from ..tp.transform import TPModel
@@ -188,7 +188,8 @@ def place(A: ArrayLike, B: ArrayLike, poles: ArrayLike, *,
         raise DesignError("poles", f"{label} has {k} states, got {poles.size} poles")
     rank = _controllability_rank(A, B)
     if rank < k:
-        raise DesignError(label, f"uncontrollable (controllable rank {rank} of {k})")
+        raise UncontrollableError(label, f"uncontrollable (controllable rank {rank} of {k})",
+                                  A, B)
     if not np.allclose(np.sort_complex(poles), np.sort_complex(poles.conj())):
         raise DesignError("poles", "complex poles must come in conjugate pairs")
     mb = np.linalg.matrix_rank(B)

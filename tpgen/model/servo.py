@@ -18,16 +18,18 @@ and its LPV form (eq. 16) with the equivalent viscosity p(ω) = −τ_f(ω)/(Jω
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 from typing import Callable
 
 import numpy as np
 from numpy.typing import ArrayLike
 
-from .friction import Friction, equivalent_viscosity
+from ..errors import DesignError
+from .friction import FRICTION_MODELS, Friction, equivalent_viscosity, magnitude_function
 
 __all__ = ["Motor", "Servo", "STATE_NAMES", "STATE_UNITS", "SCHED", "servo_matrices",
-           "servo_lpv"]
+           "servo_lpv", "stall_torque", "check_breakaway", "friction_stiffness"]
 
 STATE_NAMES = ("theta", "omega", "current")
 STATE_UNITS = ("rad", "rad/s", "A")
@@ -114,3 +116,67 @@ def servo_lpv(servo: Servo) -> Callable[[ArrayLike], np.ndarray]:
     S.depends = {(1, 1): (0,)}
     return S
 
+
+
+def stall_torque(motor: Motor, u_max: float) -> float:
+    """The largest torque the motor gives at rest, :math:`K_t u_{max}/R_a` [N·m]
+    (the whole supply across the winding, no back-EMF)."""
+    return motor.Kt * float(u_max) / motor.Ra
+
+
+def check_breakaway(servo: Servo, u_max: float) -> None:
+    """Refuse a servo that cannot break away: a friction torque at rest
+    :math:`g(0)` (``Fs`` of the Stribeck laws, ``Fc`` of Coulomb's) not below
+    :func:`stall_torque`. Such a motor never leaves rest whatever the controller does.
+
+    Raises
+    ------
+    DesignError
+        Naming ``friction.Fs`` (or ``friction.Fc``), with both torques.
+    """
+    fr = servo.friction
+    g = magnitude_function(fr)
+    if g is None:
+        return
+    at_rest = float(np.ravel(g(np.zeros(1)))[0])
+    stall = stall_torque(servo.motor, u_max)
+    if at_rest >= stall:
+        key = "friction.Fs" if "Fs" in FRICTION_MODELS[fr.model].magnitude else "friction.Fc"
+        raise DesignError(key, f"the friction at rest, {at_rest:.4g} N m, is not below the "
+                          f"motor's stall torque Kt u_max / Ra = {stall:.4g} N m: the motor "
+                          f"cannot break away; check the friction fit, motor.Kt, motor.Ra "
+                          f"and control.u_max")
+
+
+def friction_stiffness(servo: Servo, domain: tuple[float, float],
+                       points: int = 2001) -> tuple[float, float, tuple[str, ...]]:
+    """Where the equivalent viscosity is stiffest over ``domain``, and which
+    ``[friction]`` keys make it so.
+
+    Returns
+    -------
+    (p, w, keys)
+        :math:`p(\\omega^*)` [1/s] of largest magnitude over ``points`` uniform
+        velocities and ω = 0 (when in the domain), its :math:`\\omega^*`, and the keys
+        of the larger of its two parts there: the sign part (``Fc``, ``Fs``,
+        ``sign_gain``) or the viscous part (``Fv``, and ``delta`` of
+        ``coulomb-viscous``).
+    """
+    lo, hi = domain
+    w = np.linspace(lo, hi, points)
+    if lo < 0.0 < hi:
+        w = np.append(w, 0.0)
+    fr, J = servo.friction, servo.motor.J
+    p = np.asarray(equivalent_viscosity(fr, J, w))
+    i = int(np.nanargmax(np.abs(np.where(np.isfinite(p), p, np.inf))))
+    spec = FRICTION_MODELS[fr.model]
+    sign_keys = tuple(k for k in ("Fc", "Fs") if k in spec.params)
+    if fr.sign_gain is not None and sign_keys:
+        sign_keys += ("sign_gain",)
+    visc_keys = ("Fv", "delta") if fr.model == "coulomb-viscous" else \
+        (("Fv",) if spec.viscous else ())
+    sign_only = dataclasses.replace(fr, Fv=0.0)
+    p_sign = abs(float(np.asarray(equivalent_viscosity(sign_only, J, w[i:i + 1]))[0]))
+    p_all = abs(float(p[i]))
+    keys = sign_keys if (p_sign >= p_all - p_sign or not visc_keys) else visc_keys
+    return float(p[i]), float(w[i]), tuple(f"friction.{k}" for k in keys)

@@ -329,7 +329,8 @@ def check_timing(sample_time_s: float, cycles_per_step: Mapping[str, Any] | None
                           f"more than the {TICK_BUDGET:.0%} of the tick it may use "
                           f"({budget:g} cycles; the rest is the margin for lower-priority "
                           f"interrupts, the real HAL's drivers and the ART off/on "
-                          f"difference); sample time >= {shortest:g} s")
+                          f"difference); sample time >= {shortest:g} s on the "
+                          f"{DEFAULT_BOARD if board is None else board.name}")
     return {"clock_hz": clock, "cycles_per_tick": ticks, "reload": ticks - 1,
             "budget_cycles": budget, "needed_cycles": needed,
             "step_cycles": step if counted else None, "wait_states": w}
