@@ -245,7 +245,7 @@ def _config_data(source: str | Path | None) -> dict:
         return copy.deepcopy(PRESETS[str(source)])
     text = _read_config_file(str(source))
     try:
-        return tomllib.loads(text)
+        return _check_integers(tomllib.loads(text))
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(str(source), f"not valid TOML: {exc}") from None
     except RecursionError:
@@ -394,6 +394,7 @@ def config_from_dict(data: dict) -> Config:
     for key in _REQUIRED:
         if key not in data:
             raise ConfigError(key, "missing")
+    _check_integers(data)
     raw: dict = {"name": _name(data["name"])}
     raw["motor"] = _motor(_table(data, "motor"))
     raw["friction"] = _friction(_table(data, "friction"))
@@ -454,6 +455,26 @@ def _name(value) -> str:
 
 def _tname(v) -> str:
     return type(v).__name__
+
+
+def _check_integers(data: dict, prefix: str = "") -> dict:
+    """``data`` (parsed TOML) as it is, or ConfigError naming the key of an integer too
+    large for a float (TOML integers have no size limit: ``J = 1`` and 400 zeros), so
+    no later ``float()`` or ``math.isfinite`` overflows without naming it."""
+    for k, v in data.items():
+        key = f"{prefix}{k}"
+        for item in (v if isinstance(v, list) else [v]):
+            if isinstance(item, dict):
+                _check_integers(item, f"{key}.")
+            elif isinstance(item, int) and not isinstance(item, bool) and \
+                    abs(item) > _MAX_FLOAT_INT:
+                raise ConfigError(key, f"an integer of {len(str(abs(item)))} digits is "
+                                  f"too large for a number (at most {_FLOAT_MAX:g})")
+    return data
+
+
+_FLOAT_MAX = 1.7976931348623157e308
+_MAX_FLOAT_INT = int(_FLOAT_MAX)        # the largest integer float() takes
 
 
 def _table(data: dict, key: str, optional: bool = False) -> dict:
