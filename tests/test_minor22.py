@@ -10,9 +10,10 @@ from pathlib import Path
 import pytest
 
 from tpgen.errors import ConfigError
-from tpgen.model.config import PRESETS, config_from_dict, load_config
+from tpgen.model.config import PRESETS, config_from_dict, firmware_names, load_config
 
 ROOT = Path(__file__).resolve().parents[1]
+FIRMWARE = ROOT / "firmware"
 
 
 def _preset(**changes) -> dict:
@@ -45,3 +46,31 @@ def test_an_integer_too_large_for_a_float_names_its_key(tmp_path):
     with pytest.raises(ConfigError) as e:
         config_from_dict(_preset(motor__J=int(1.7976931348623157e308)))
     assert e.value.key == "motor.J" and "outside the accepted range" in str(e.value)
+
+
+# -- names the firmware build uses are refused ------------------------------------------
+
+@pytest.mark.parametrize("name", ["hal", "board", "ctrl"])
+def test_a_name_of_the_firmware_is_refused_with_the_reserved_list(name):
+    with pytest.raises(ConfigError) as e:
+        config_from_dict(_preset(name=name))
+    assert e.value.key == "name"
+    msg = str(e.value)
+    assert f"{name!r} is reserved" in msg
+    listed = msg.split("reserved names: ")[1].split(", ")
+    assert listed == sorted(firmware_names()) and name in listed
+
+
+def test_the_reserved_names_are_read_from_the_firmware_sources():
+    # each reserved name is the prefix of an identifier the firmware's sources hold and
+    # the module's header would declare again: <name>_init, <NAME>_NR, the guard <NAME>_H
+    text = "\n".join(p.read_text() for p in [*FIRMWARE.glob("*.[ch]"),
+                                             *FIRMWARE.glob("boards/*/*.[ch]")])
+    names = firmware_names()
+    for n in ("hal", "board", "ctrl", "pil_uart", "board_uart", "tpgen_hal"):
+        assert n in names
+    for n in names:
+        assert re.search(rf"\b({n}_(init|step|state_t)|{n.upper()}_(H|NX|NR|NV))\b", text), n
+    # the names of the examples and presets are not reserved
+    assert "dc_servo" not in names and "my_motor" not in names
+    config_from_dict(_preset(name="main"))      # a firmware file's stem alone does not clash

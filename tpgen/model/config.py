@@ -29,6 +29,7 @@ them overflows); a run (``simulation.duration`` here, ``--duration`` in the CLI)
 from __future__ import annotations
 
 import copy
+import functools
 import hashlib
 import json
 import math
@@ -47,7 +48,7 @@ from .servo import STATE_NAMES, Motor, Servo
 INTEGRAL_RANGE = "integral"   # fixedpoint.integral: the integrator's range [rad s]
 
 __all__ = ["Config", "TPConfig", "ControlConfig", "FixedPointConfig", "SimulationConfig",
-           "PRESETS", "load_config", "config_from_dict", "override_control", "C_KEYWORDS",
+           "PRESETS", "firmware_names", "load_config", "config_from_dict", "override_control", "C_KEYWORDS",
            "MotorConfig", "load_motor_config", "CONTROL_METHODS", "LIMITS",
            "MAX_CONFIG_BYTES", "MAX_DURATION", "MAX_SAMPLES", "MAX_RK4_STEPS", "check_run"]
 
@@ -450,7 +451,49 @@ def _name(value) -> str:
     if value.startswith("_") or len(value) > 31:
         raise ConfigError("name", f"{value!r}: must not start with '_' and must have at "
                           "most 31 characters (reserved or non-portable C identifier)")
+    reserved = firmware_names()
+    if value in reserved:
+        raise ConfigError("name", f"{value!r} is reserved: the firmware build has its own "
+                          f"{value}.c/.h or {value}_init, with which the module's would "
+                          f"clash; reserved names: {', '.join(sorted(reserved))}")
     return value
+
+
+@functools.lru_cache(maxsize=1)
+def firmware_names() -> frozenset[str]:
+    """The model names the firmware build reserves, read from its sources.
+
+    A module ``name`` declares in its header the functions and type ``name_init``,
+    ``name_step``, ``name_state_t`` and the macros ``NAME_H``, ``NAME_NX``, ``NAME_NR``,
+    ``NAME_NV`` (:data:`_MODULE_SYMBOLS`), and the firmware compiles that header with
+    its own: a name is reserved when one of those is an identifier of the firmware's
+    sources (``hal_init``, ``board_init``, ``CTRL_NR`` of ``ctrl.h``, the include guard
+    ``TPGEN_HAL_H``). The sources are looked up in the installed package
+    (``tpgen/firmware_src``), then the checkout's ``firmware/``; none: no name is
+    reserved (no firmware can be built).
+    """
+    here = Path(__file__).resolve().parents[1]
+    for d in (here / "firmware_src", here.parent / "firmware"):
+        if (d / "main.c").is_file() and (d / "hal.h").is_file():
+            break
+    else:
+        return frozenset()
+    ids: set[str] = set()
+    for p in sorted([*d.glob("*.[ch]"), *d.glob("boards/*/*.[ch]")]):
+        ids.update(re.findall(r"\b[A-Za-z]\w*", p.read_text(encoding="utf-8",
+                                                             errors="replace")))
+    names = set()
+    for ident in ids:
+        for suffix in _MODULE_SYMBOLS:
+            prefix = ident[:-len(suffix) - 1]
+            if ident.endswith("_" + suffix) and prefix and \
+                    (prefix.islower() if suffix.islower() else prefix.isupper()):
+                names.add(prefix.lower())
+    return frozenset(names)
+
+
+#: The suffixes of the symbols a module's header declares (``name_init``, ``NAME_NX``).
+_MODULE_SYMBOLS = ("init", "step", "state_t", "H", "NX", "NR", "NV")
 
 
 def _tname(v) -> str:
