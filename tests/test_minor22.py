@@ -74,3 +74,21 @@ def test_the_reserved_names_are_read_from_the_firmware_sources():
     # the names of the examples and presets are not reserved
     assert "dc_servo" not in names and "my_motor" not in names
     config_from_dict(_preset(name="main"))      # a firmware file's stem alone does not clash
+
+
+# -- identify --transient: a 1e-300 s step gives a readable sample count ------------------
+
+def test_a_transient_run_with_tiny_steps_says_its_window_in_g_format(tmp_path):
+    from tpgen.errors import InputError
+    from tpgen.model.config import load_motor_config
+    from tpgen.model.identify import fit_transient, read_transient
+    f = tmp_path / "tiny.csv"
+    f.write_text("time,voltage,velocity,current\n" + "".join(
+        f"{k * 1e-300!r},{12.0 if k > 5 else 0.0},{0.001 * k},0.1\n" for k in range(200)))
+    cfg = load_motor_config(ROOT / "examples" / "dc_servo.toml")
+    with pytest.raises(InputError) as e:
+        fit_transient(read_transient(f), cfg.motor["Kt"], cfg.friction_model(),
+                      motor=dict(cfg.motor), source=f.name)
+    msg = str(e.value)
+    assert "only 0 windows of 2e+298 samples (0.02 s at the median step 1e-300 s)" in msg
+    assert not re.search(r"\d{12}", msg) and len(msg) < 400

@@ -1134,7 +1134,7 @@ def _transient_result(data: TransientData, friction: Friction, Kt: float,
     warn = (_warnings(names, params, stderr, at_bound)
             + _transient_warnings(mo.dt, motor, electrical, Kt))
     head = (f"J fitted by tpgen identify --transient{' from ' + source if source else ''}: "
-            f"{len(mo.wins)} windows of {mo.W + 1} samples in motion,\nresidual RMS "
+            f"{len(mo.wins)} windows of {_count(mo.W + 1)} samples in motion,\nresidual RMS "
             f"{rms:.3g} N m ({100 * rms / scale:.3g} % of the RMS drive torque)")
     fr_note = ", ".join(f"{n} = {params[n]:.4g} {_sigma_text(params[n], stderr[n])}"
                         for n in names[1:])
@@ -1165,6 +1165,12 @@ class _Motion:
     min_speed: float         # |ω| above which a sample is in motion [rad/s]
 
 
+def _count(n: int) -> str:
+    """A sample count for a message: exact up to a billion, else %g (a window of
+    0.02 s at 1e-300 s steps is 2e+298 samples, not a 299-digit number)."""
+    return str(n) if n < 10 ** 9 else f"{float(n):.3g}"
+
+
 def _motion_windows(data: TransientData, friction: Friction, window: float, need: int,
                     names: tuple[str, ...]) -> _Motion:
     """The run's windows in motion (:func:`_windows`): |ω| above ``min_speed`` =
@@ -1181,7 +1187,8 @@ def _motion_windows(data: TransientData, friction: Friction, window: float, need
     W = max(5, int(round(window / dt))) if dt > 0 else 5
     wins = _windows(t, np.abs(w) > min_speed, np.sign(w), W)
     if len(wins) < need:
-        raise DataError(data.path, f"only {len(wins)} windows of {W + 1} samples in motion "
+        raise DataError(data.path, f"only {len(wins)} windows of {_count(W + 1)} samples "
+                        f"({window:g} s at the median step {dt:.3g} s) in motion "
                         f"(|velocity| > {min_speed:.3g} rad/s, one sign): the fit of "
                         f"{', '.join(names)} needs at least {need}; record a longer run, or "
                         "one that moves more")
