@@ -92,3 +92,23 @@ def test_a_transient_run_with_tiny_steps_says_its_window_in_g_format(tmp_path):
     msg = str(e.value)
     assert "only 0 windows of 2e+298 samples (0.02 s at the median step 1e-300 s)" in msg
     assert not re.search(r"\d{12}", msg) and len(msg) < 400
+
+
+# -- an output path with a trailing '/' names a folder: refused ---------------------------
+
+def test_an_output_path_ending_with_a_slash_is_refused_before_the_work(tmp_path, capsys):
+    from tpgen.cli import main
+    from tpgen.errors import OutputError
+    from tpgen.util import check_output
+    new = tmp_path / "new.csv"
+    assert main(["simulate", "--case", "nm-tp", "--csv", f"{new}/"]) == 2
+    err = capsys.readouterr().err
+    assert err == f"tpgen: error: --csv: {new}/ ends with '/', which names a folder: " \
+        "give a file name\n"
+    assert not new.exists()
+    old = tmp_path / "old.csv"
+    old.write_text("kept\n")
+    with pytest.raises(OutputError) as e:
+        check_output(f"{old}/", key="-o")
+    assert e.value.key == "-o" and old.read_text() == "kept\n"
+    assert check_output(str(old)) is not None          # without the slash: the file

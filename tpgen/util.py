@@ -106,7 +106,8 @@ def write_output(path: str | os.PathLike[str], data: bytes, *, key: str = "-o") 
 def check_output(path: str | os.PathLike[str], *, key: str = "-o") -> os.stat_result | None:
     """Refuse an output path that :func:`write_output` must not write, before the work.
 
-    Refused: an empty path, a path that cannot be looked up (too long, under a file, in
+    Refused: an empty path, a path ending with '/' (a folder's name, which ``Path``
+    would drop), a path that cannot be looked up (too long, under a file, in
     a folder that cannot be entered), a folder, a block device, a socket, and an
     existing regular file that is read-only: one that this user may not write, or with
     no write permission bit at all (so root, whom the kernel lets write anything, is
@@ -127,6 +128,9 @@ def check_output(path: str | os.PathLike[str], *, key: str = "-o") -> os.stat_re
     p = Path(path)
     if str(path) == "":
         raise OutputError(key, "the output path is empty")
+    if os.fsdecode(path).endswith(("/", os.sep)):   # Path() drops it: new.csv/ -> new.csv
+        raise OutputError(key, f"{os.fsdecode(path)} ends with '/', which names a folder: "
+                          "give a file name")
     try:
         st = os.stat(p)                    # follows symlinks: the target decides
     except FileNotFoundError:
