@@ -197,8 +197,8 @@ def _args_sil(p: argparse.ArgumentParser) -> None:
                    help="run N loops with friction ±30 %% and inertia ±20 %% variations")
     p.add_argument("--seed", type=_seed, default=0, help="seed of the sweep's variations")
     p.add_argument("--jobs", type=_jobs, default=None, metavar="N",
-                   help="worker processes of the sweep (default: every core; the results "
-                        "are the same for any N)")
+                   help="worker processes of the sweep (default: every core; at most 4 per core "
+                        "and 100 MiB of memory each; the results are the same for any N)")
     p.add_argument("--scheduler", default=None, metavar="ADDRESS",
                    help="run the sweep on the Dask cluster of this scheduler (tcp://host:port; "
                         "extra [dask])")
@@ -303,7 +303,6 @@ MAX_SWEEP_RUNS = 100_000
 MAX_SWEEP_STEPS = 2_000_000_000   # runs x samples of a sweep (~30 min at 1.1 M steps/s)
 MAX_TIMEOUT = 3600.0              # s: the longest wait for one PIL reply
 MAX_SEED = 2 ** 63 - 1
-MAX_JOBS = 1024                   # worker processes of a sweep
 
 
 def _count(text: str) -> int:
@@ -326,8 +325,8 @@ def _timeout(text: str) -> float:
 
 
 def _jobs(text: str) -> int:
-    return _parse_number(text, int, lambda v: 1 <= v <= MAX_JOBS,
-                         f"an integer between 1 and {MAX_JOBS}")
+    from .verify.sweep import jobs_bound, max_jobs    # the cores and memory of this machine
+    return _parse_number(text, int, lambda v: 1 <= v <= max_jobs(), jobs_bound())
 
 
 MAX_RETRIES = 100                 # resends of one PIL/HIL frame

@@ -52,13 +52,17 @@ from .compiled import CompiledLoop
 from .verdict import judge
 
 __all__ = ["FRICTION_RANGE", "INERTIA_RANGE", "SweepSpec", "SweepChunk", "Execution",
-           "perturbation", "run_chunk", "execute", "default_jobs", "chunk_bounds", "bundle_of",
+           "perturbation", "run_chunk", "execute", "default_jobs", "max_jobs", "jobs_bound",
+           "chunk_bounds", "bundle_of",
            "manifest_sha", "SCHEDULER_MISSING"]
 
 FRICTION_RANGE = (0.7, 1.3)      # factor on Fc, Fs and Fv together (Fs >= Fc holds)
 INERTIA_RANGE = (0.8, 1.2)       # factor on J
 CHUNK_STEPS = 400_000            # loop samples per chunk (~0.4 s of work on this machine)
 SERIAL_BELOW = 5_000_000         # runs x samples under which jobs=None stays serial (~5 s)
+WORKERS_PER_CORE = 4             # --jobs may oversubscribe the cores this much, no more
+WORKER_BYTES = 100 << 20         # a worker's resident memory (94 MB measured: Python, numpy,
+                                 # the loops' cffi extensions)
 SCHEDULER_MISSING = "dask.distributed not installed: pip install tpgen[dask]"
 _TARGETS = ("dsp", "host", "plant")
 
@@ -230,6 +234,30 @@ def default_jobs() -> int:
     return max(1, os.cpu_count() or 1)
 
 
+def _memory_bytes() -> int:
+    """This machine's physical memory, or the cgroup's limit (v2, then v1) when lower."""
+    total = os.sysconf("SC_PHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
+    for limit in ("/sys/fs/cgroup/memory.max", "/sys/fs/cgroup/memory/memory.limit_in_bytes"):
+        with contextlib.suppress(OSError, ValueError):
+            total = min(total, int(Path(limit).read_text().strip()))
+    return max(total, 0)
+
+
+def max_jobs() -> int:
+    """The most worker processes a sweep may start: :data:`WORKERS_PER_CORE` per core this
+    process may use (:func:`default_jobs`), and no more than the memory holds at
+    :data:`WORKER_BYTES` each (at least 1). More workers than cores add no speed, only
+    memory: ``--jobs 1024`` would take about 94 GB."""
+    return max(1, min(WORKERS_PER_CORE * default_jobs(), _memory_bytes() // WORKER_BYTES))
+
+
+def jobs_bound() -> str:
+    """``--jobs``'s range and where its bound comes from, for the refusal."""
+    return (f"an integer between 1 and {max_jobs()} ({WORKERS_PER_CORE} per core of the "
+            f"{default_jobs()} this process may use, at most one per "
+            f"{WORKER_BYTES >> 20} MiB of the {_memory_bytes() / 2**30:.1f} GiB of memory)")
+
+
 def chunk_bounds(runs: int, steps: int, workers: int) -> list[tuple[int, int]]:
     """``(start, stop)`` of each chunk: about :data:`CHUNK_STEPS` loop samples per
     chunk, and at least 4 chunks per worker where there are runs enough. The chunking
@@ -248,7 +276,7 @@ def execute(spec: SweepSpec, runs: int, *, jobs: int | None = None,
     spec : SweepSpec
     runs : int
     jobs : int, optional
-        Worker processes (1: in this process). Default: every core
+        Worker processes (1: in this process), at most :func:`max_jobs`. Default: every core
         (:func:`default_jobs`), except that a sweep of fewer than
         :data:`SERIAL_BELOW` loop samples in all runs in this process (starting the
         workers would cost more than it saves).
@@ -270,12 +298,12 @@ def execute(spec: SweepSpec, runs: int, *, jobs: int | None = None,
     Raises
     ------
     InputError
-        ``--scheduler``: dask.distributed is not installed, the scheduler cannot be
-        reached or has no workers; and what a worker raises (a module that changed, a
-        build error).
+        ``--jobs`` outside 1 to :func:`max_jobs`; ``--scheduler``: dask.distributed is
+        not installed, the scheduler cannot be reached or has no workers; and what a
+        worker raises (a module that changed, a build error).
     """
-    if jobs is not None and jobs < 1:
-        raise InputError("--jobs", f"must be an integer >= 1, got {jobs!r}")
+    if jobs is not None and not 1 <= jobs <= max_jobs():
+        raise InputError("--jobs", f"must be {jobs_bound()}, got {jobs!r}")
     done: dict[int, SweepChunk] = {}
     count = [0]
 
