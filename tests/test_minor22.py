@@ -112,3 +112,27 @@ def test_an_output_path_ending_with_a_slash_is_refused_before_the_work(tmp_path,
         check_output(f"{old}/", key="-o")
     assert e.value.key == "-o" and old.read_text() == "kept\n"
     assert check_output(str(old)) is not None          # without the slash: the file
+
+
+# -- emit -o FILE and firmware -o FILE: one refusal, one wording ----------------------------
+
+def test_emit_and_firmware_refuse_a_file_for_a_folder_in_the_same_words(tmp_path, capsys,
+                                                                      dsp_dir):
+    from tpgen.cli import main
+    from tpgen.errors import OutputError
+    from tpgen.util import output_folder
+    f = tmp_path / "afile"
+    f.write_text("mine\n")
+    want = f"tpgen: error: -o: {f} is a file, not a folder: name a folder (or remove the file)\n"
+    for argv in (["emit", "--target", "dsp", "-o", str(f)],
+                 ["emit", "--target", "plant", "-o", str(f)],
+                 ["firmware", str(dsp_dir), "-o", str(f)]):
+        assert main(argv) == 2, argv
+        out, err = capsys.readouterr()
+        assert (out, err) == ("", want), argv
+    # the one place that says it: the plots' and the firmware build's folder too
+    with pytest.raises(OutputError) as e:
+        output_folder(f, key="-o")
+    assert str(e.value) == want[len("tpgen: error: "):-1]
+    assert f.read_text() == "mine\n"
+    assert output_folder(tmp_path / "a" / "b").is_dir()

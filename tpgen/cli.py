@@ -640,7 +640,10 @@ def _cmd_emit(args) -> int:
     from .report.summary import emit_json, emit_text
     from .target.boards import load_board
     from .target.firmware import check_timing
+    from .util import check_folder
     cfg = _config(args)
+    if args.output:                      # a file: refused before the work, as firmware -o
+        check_folder(args.output, key="-o")
     if args.target == "plant":
         out = Path(args.output) if args.output else Path("build") / f"{cfg.name}_plant"
         m = emit_plant(cfg, out, force=args.force).manifest
@@ -796,9 +799,12 @@ def _cmd_firmware(args) -> int:
     from .target.boards import load_board
     from .target.pil_loop import (default_build_dir, firmware_for, record_cost, target_cost,
                                   timed_cost)
+    from .util import check_folder
     board = load_board(args.board)
     m = _dsp_module(args.dir)
     d = str(m.dir)
+    if args.output:                      # a file: refused before the count, as emit -o
+        check_folder(args.output, key="-o")
     out = Path(args.output) if args.output else default_build_dir(m.dir, m.name, board)
     cost = timed_cost(d, board)          # the sample time fits the target: before the build
     img = firmware_for(d, out, hal=args.hal, board=board)

@@ -45,7 +45,7 @@ from .errors import OutputError
 __all__ = ["write_output", "atomic_write_bytes", "atomic_write_text", "publish_files",
            "recover_folder", "interrupted", "folder_lock", "flock_wait", "failpoint", "JOURNAL", "STAGED_SUFFIX",
            "private_folder", "remove_abandoned", "install_file", "read_limited", "file_kind",
-           "check_output"]
+           "check_output", "check_folder", "output_folder"]
 
 JOURNAL = ".tpgen-switch.json"      # the renames of a module switch in progress
 STAGED_SUFFIX = ".tpgen-tmp"        # staged files: .<name>.<token>.tpgen-tmp
@@ -101,6 +101,47 @@ def write_output(path: str | os.PathLike[str], data: bytes, *, key: str = "-o") 
             raise OutputError(key, f"{p} is a FIFO that no process reads (the write "
                               "would wait forever): start its reader first") from None
         raise OutputError(key, f"cannot write {p}: {exc.strerror or exc}") from None
+
+
+def check_folder(path: str | os.PathLike[str], *, key: str = "-o") -> None:
+    """Refuse an output folder (``emit -o``, ``firmware -o``, ``plot -o``) that is a
+    file, before the work: the one wording of that refusal. A path that does not exist
+    yet passes (it is created when written).
+
+    Raises
+    ------
+    OutputError
+        The path is empty or names an existing file: one line naming ``key``.
+    """
+    if str(path) == "":
+        raise OutputError(key, "the output folder's path is empty")
+    if os.path.lexists(path) and not os.path.isdir(path):
+        raise _not_a_folder(path, key)
+
+
+def _not_a_folder(path: str | os.PathLike[str], key: str) -> OutputError:
+    return OutputError(key, f"{os.fsdecode(path)} is a file, not a folder: name a folder "
+                       "(or remove the file)")
+
+
+def output_folder(path: str | os.PathLike[str], *, key: str = "-o") -> Path:
+    """``path`` as an existing folder, created with its parents (:func:`check_folder`
+    first).
+
+    Raises
+    ------
+    OutputError
+        A file, or the folder cannot be created: one line naming ``key``.
+    """
+    check_folder(path, key=key)
+    p = Path(path)
+    try:
+        p.mkdir(parents=True, exist_ok=True)
+    except FileExistsError:             # made a file since the check
+        raise _not_a_folder(path, key) from None
+    except OSError as exc:
+        raise OutputError(key, f"cannot create {p}: {exc.strerror or exc}") from None
+    return p
 
 
 def check_output(path: str | os.PathLike[str], *, key: str = "-o") -> os.stat_result | None:

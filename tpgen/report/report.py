@@ -34,7 +34,7 @@ from ..model.servo import STATE_NAMES, STATE_UNITS
 from ..pipeline import certify_servo, design_servo, quality_warnings
 from ..target.pil_loop import recorded_cost, source_sha256
 from ..tp.transform import nonzero_count
-from ..util import write_output
+from ..util import output_folder, write_output
 from ..verify.sil import SilResult, run_sil
 from .plots import SIL_DURATION, Plot, plot_all, require_matplotlib
 
@@ -67,16 +67,9 @@ def default_plot_dir(cfg: Config) -> Path:
 
 
 def _folder(path: Path, key: str) -> Path:
-    """``path`` as an existing folder (created with its parents), or OutputError."""
-    try:
-        path.mkdir(parents=True, exist_ok=True)
-    except FileExistsError:
-        raise OutputError(key, f"{path} is a file, not a folder") from None
-    except OSError as exc:
-        raise OutputError(key, f"cannot create {path}: {exc.strerror or exc}") from None
-    if not path.is_dir():
-        raise OutputError(key, f"{path} is a file, not a folder")
-    return path
+    """``path`` as an existing folder (created with its parents), or OutputError
+    (:func:`tpgen.util.output_folder`: emit's and firmware's wording)."""
+    return output_folder(path, key=key)
 
 
 def find_module(cfg: Config, path: str | os.PathLike[str] | None = None, *,

@@ -34,7 +34,7 @@ from ..errors import (ConfigError, FirmwareBuildError, FloatLinkedError, InputEr
 from ..codegen.manifest import Module, ModuleError
 from ..codegen.render import c_ulong, jinja_env
 from ..codegen.misra_record import markers
-from ..util import folder_lock, write_output
+from ..util import folder_lock, output_folder, write_output
 from .boards import DEFAULT_BOARD, Board, firmware_source_dir, load_board
 from .codec import PIL_MAX_PAYLOAD as _PIL_MAX_PAYLOAD
 
@@ -672,13 +672,7 @@ def _prepare_build_dir(build_dir: str | os.PathLike, spec: Module, src: Path,
     the firmware sources' path holds whitespace (make cannot take it)."""
     if str(build_dir) == "":
         raise OutputError(key, "the firmware build folder is empty")
-    bdir = Path(build_dir).resolve()
-    if bdir.exists() and not bdir.is_dir():
-        raise OutputError(key, f"{bdir} is a file, not a folder")
-    try:
-        bdir.mkdir(parents=True, exist_ok=True)
-    except OSError as exc:
-        raise OutputError(key, f"cannot create {bdir}: {exc.strerror or exc}") from None
+    bdir = output_folder(build_dir, key=key).resolve()   # emit -o's wording of a file
     for p in (bdir, spec.dir, src):
         if any(ch.isspace() for ch in str(p)):
             raise FirmwareBuildError(f"path with whitespace not supported by make: {p}")
