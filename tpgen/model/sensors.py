@@ -1,0 +1,292 @@
+"""Config stage: the ``[sensors]`` table — what the drive measures, and how coarsely.
+
+A servo drive measures θ with an incremental encoder and i with an ADC; ω is not
+measured but estimated by the TP observer (:mod:`tpgen.control.observer`). The table::
+
+    [sensors]
+    measured = ["theta", "current"]   # states measured (default); all three: full state
+    encoder_cpr = 2000                # encoder counts per motor revolution
+    gear_ratio = 1                    # motor revolutions per axis revolution
+    current_full_scale = 5.0          # ADC range ±full scale [A] (default: fixed point)
+    adc_bits = 12                     # 8 … 16
+    current_offset = 0.0              # [A]
+    current_gain_error = 0.0          # relative, |x| < 0.5
+    current_noise = 0.0               # σ [A]
+    delay = true                      # u computed at tick k is applied at tick k + 1
+    observer_poles = [-3000, -4000, -5000]   # or observer_decay_rate = 1000.0 (LMI)
+
+The measurement model: y = C x with C the rows of the identity of the measured states;
+the encoder quantises θ to q_θ = 2π/(cpr · gear) rad, the ADC quantises i to
+q_i = 2 · full scale / 2^bits A, after i_meas = (1 + gain error) i + offset + noise.
+Validation follows :mod:`tpgen.model.config`: every error is a :class:`ConfigError`
+naming ``sensors.<key>`` in one line, and an unknown key lists the known ones.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..errors import ConfigError
+from .servo import STATE_NAMES
+
+__all__ = ["SensorsConfig", "parse_sensors", "SENSOR_KEYS", "DEFAULT_MEASURED"]
+
+SECTION = "sensors"
+DEFAULT_MEASURED = ("theta", "current")
+SENSOR_KEYS = ("measured", "encoder_cpr", "gear_ratio", "current_full_scale", "adc_bits",
+               "current_offset", "current_gain_error", "current_noise", "delay",
+               "observer_poles", "observer_decay_rate")
+ADC_BITS = (8, 16)
+MAX_GAIN_ERROR = 0.5
+MAX_ENCODER_CPR = 1 << 24        # counts per revolution: a 24-bit encoder at most
+
+
+@dataclass(frozen=True)
+class SensorsConfig:
+    """The validated ``[sensors]`` table.
+
+    Attributes
+    ----------
+    measured : tuple of str
+        The measured states, in :data:`tpgen.model.servo.STATE_NAMES` order.
+    encoder_cpr : int
+        Encoder counts per motor revolution.
+    gear_ratio : float
+        Motor revolutions per axis revolution.
+    current_full_scale : float or None
+        The ADC's range ±full scale [A]; None: taken from the fixed-point current
+        range when the sensors are hooked up.
+    adc_bits : int
+    current_offset : float
+        [A]
+    current_gain_error : float
+        Relative gain error of the current sensor.
+    current_noise : float
+        σ of the current sensor's noise [A].
+    delay : bool
+        One computation delay: u computed at tick k is applied at tick k + 1.
+    observer_poles : tuple of complex or None
+        Continuous observer poles [1/s], one per state (pole-placement design).
+    observer_decay_rate : float or None
+        α [1/s] of the LMI observer design.
+    """
+
+    measured: tuple[str, ...] = DEFAULT_MEASURED
+    encoder_cpr: int = 2000
+    gear_ratio: float = 1.0
+    current_full_scale: float | None = None
+    adc_bits: int = 12
+    current_offset: float = 0.0
+    current_gain_error: float = 0.0
+    current_noise: float = 0.0
+    delay: bool = True
+    observer_poles: tuple[complex, ...] | None = None
+    observer_decay_rate: float | None = None
+
+    @property
+    def C(self) -> np.ndarray:
+        """The output matrix (p, 3): the identity's rows of the measured states."""
+        return np.eye(len(STATE_NAMES))[[STATE_NAMES.index(n) for n in self.measured]]
+
+    @property
+    def estimated(self) -> tuple[str, ...]:
+        """The states not measured (empty: full-state feedback, no observer)."""
+        return tuple(n for n in STATE_NAMES if n not in self.measured)
+
+    @property
+    def full_state(self) -> bool:
+        return not self.estimated
+
+    @property
+    def observer_method(self) -> str | None:
+        """"place", "lmi", or None (full state)."""
+        if self.observer_poles is not None:
+            return "place"
+        return "lmi" if self.observer_decay_rate is not None else None
+
+    @property
+    def theta_quantum(self) -> float:
+        """The encoder's quantum 2π/(cpr · gear) [rad] of the axis angle."""
+        return 2.0 * math.pi / (self.encoder_cpr * self.gear_ratio)
+
+    @property
+    def current_quantum(self) -> float | None:
+        """The ADC's quantum 2 · full scale / 2^bits [A]; None until the full scale is
+        known (``dataclasses.replace(s, current_full_scale=…)`` at hook-up)."""
+        if self.current_full_scale is None:
+            return None
+        return 2.0 * self.current_full_scale / 2 ** self.adc_bits
+
+
+def _name(key: str) -> str:
+    return f"{SECTION}.{key}"
+
+
+def _number(table: dict, key: str, *, positive=False, nonneg=False,
+            integer=False) -> float:
+    """A finite number (config.py's ``_number``: a bool is not a number)."""
+    value = table[key]
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        raise ConfigError(_name(key), f"must be a number, got {type(value).__name__}")
+    if integer and not isinstance(value, int):
+        raise ConfigError(_name(key), f"must be an integer, got {value!r}")
+    try:
+        finite = math.isfinite(value)
+    except OverflowError:                   # an integer beyond the float range
+        finite = False
+    if not finite:
+        raise ConfigError(_name(key), f"must be finite, got {value!r}")
+    if positive and not value > 0:
+        raise ConfigError(_name(key), f"must be > 0, got {value!r}")
+    if nonneg and value < 0:
+        raise ConfigError(_name(key), f"must be >= 0, got {value!r}")
+    return int(value) if integer else float(value)
+
+
+def _measured(table: dict) -> tuple[str, ...]:
+    value = table.get("measured", list(DEFAULT_MEASURED))
+    if not isinstance(value, list) or not value or not all(isinstance(v, str)
+                                                           for v in value):
+        raise ConfigError(_name("measured"), "must be a non-empty list of state names "
+                          f"({', '.join(STATE_NAMES)})")
+    for v in value:
+        if v not in STATE_NAMES:
+            raise ConfigError(_name("measured"), f"unknown state {v!r}; expected one of "
+                              f"{', '.join(STATE_NAMES)}")
+    if len(set(value)) != len(value):
+        raise ConfigError(_name("measured"), f"a state is listed twice: {value!r}")
+    if "theta" not in value:
+        raise ConfigError(_name("measured"), "theta must be measured: no other state "
+                          "observes it (the servo's dynamics do not depend on theta)")
+    return tuple(n for n in STATE_NAMES if n in value)
+
+
+def _observer_poles(value, n: int) -> tuple[complex, ...]:
+    """One continuous pole per state (a number or [re, im]), Re < 0, conjugate pairs."""
+    key = _name("observer_poles")
+    if not isinstance(value, list) or len(value) != n:
+        raise ConfigError(key, f"must be a list of {n} poles (one per state), numbers or "
+                          "[re, im] pairs")
+    poles = []
+    for j, p in enumerate(value):
+        parts = p if isinstance(p, list) and len(p) == 2 else [p, 0.0]
+        ok = all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in parts)
+        if not ok or not all(math.isfinite(v) for v in parts):
+            raise ConfigError(f"{key}[{j}]", f"must be a finite number or [re, im], got {p!r}")
+        s = complex(float(parts[0]), float(parts[1]))
+        if not s.real < 0:
+            raise ConfigError(f"{key}[{j}]", f"{p!r}: the real part must be < 0 (an "
+                              "observer pole at or right of the imaginary axis never "
+                              "converges)")
+        poles.append(s)
+    a = np.sort_complex(np.array(poles))
+    if not np.allclose(a, np.sort_complex(a.conj()), rtol=1e-12, atol=0.0):
+        raise ConfigError(key, "complex poles must come in conjugate pairs")
+    return tuple(poles)
+
+
+def _observer(table: dict, estimated: tuple[str, ...]) -> dict:
+    """observer_poles or observer_decay_rate: exactly one when a state is estimated."""
+    given = [k for k in ("observer_poles", "observer_decay_rate") if k in table]
+    if not estimated:
+        if given:
+            raise ConfigError(_name(given[0]), "every state is measured (full state): "
+                              "there is no observer to design")
+        return {}
+    if len(given) != 1:
+        why = "both are given" if given else "neither is given"
+        raise ConfigError(_name("observer_poles"), f"{', '.join(estimated)} is estimated: "
+                          f"give exactly one of {_name('observer_poles')} (pole "
+                          f"placement) or {_name('observer_decay_rate')} (LMI); {why}")
+    if given[0] == "observer_poles":
+        return {"observer_poles": _observer_poles(table["observer_poles"],
+                                                  len(STATE_NAMES))}
+    return {"observer_decay_rate": _number(table, "observer_decay_rate", positive=True)}
+
+
+def _current_sensor(table: dict) -> dict:
+    out = {}
+    if "current_full_scale" in table:
+        out["current_full_scale"] = _number(table, "current_full_scale", positive=True)
+    if "adc_bits" in table:
+        out["adc_bits"] = _number(table, "adc_bits", integer=True)
+        lo, hi = ADC_BITS
+        if not lo <= out["adc_bits"] <= hi:
+            raise ConfigError(_name("adc_bits"), f"{out['adc_bits']} outside [{lo}, {hi}]")
+    if "current_offset" in table:
+        out["current_offset"] = _number(table, "current_offset")
+        fs = out.get("current_full_scale")
+        if fs is not None and abs(out["current_offset"]) >= fs:
+            raise ConfigError(_name("current_offset"), f"|{out['current_offset']:g}| A "
+                              f"reaches the ADC's full scale {fs:g} A")
+    if "current_gain_error" in table:
+        out["current_gain_error"] = _number(table, "current_gain_error")
+        if not abs(out["current_gain_error"]) < MAX_GAIN_ERROR:
+            raise ConfigError(_name("current_gain_error"), f"must satisfy |x| < "
+                              f"{MAX_GAIN_ERROR:g}, got {out['current_gain_error']!r}")
+    if "current_noise" in table:
+        out["current_noise"] = _number(table, "current_noise", nonneg=True)
+    return out
+
+
+def _encoder(table: dict) -> dict:
+    out = {}
+    if "encoder_cpr" in table:
+        out["encoder_cpr"] = _number(table, "encoder_cpr", positive=True, integer=True)
+        if out["encoder_cpr"] > MAX_ENCODER_CPR:
+            raise ConfigError(_name("encoder_cpr"), f"{out['encoder_cpr']} above "
+                              f"{MAX_ENCODER_CPR} counts per revolution (24 bits)")
+    if "gear_ratio" in table:
+        out["gear_ratio"] = _number(table, "gear_ratio", positive=True)
+    return out
+
+
+def parse_sensors(table: dict | None) -> SensorsConfig:
+    """The validated ``[sensors]`` table.
+
+    Parameters
+    ----------
+    table : dict or None
+        The parsed TOML table. None (a config without ``[sensors]``): full state, every
+        state measured exactly, as every loop ran before sensors existed. An empty
+        table: the defaults, θ and i measured, which need an observer key.
+
+    Returns
+    -------
+    SensorsConfig
+
+    Raises
+    ------
+    ConfigError
+        Naming ``sensors.<key>``: an unknown key (the known ones listed), a wrong type,
+        a value out of range, an observer key missing, doubled or needless.
+
+    Examples
+    --------
+    >>> s = parse_sensors({"observer_poles": [-3000, -4000, -5000]})
+    >>> s.measured, s.estimated, s.C.tolist()
+    (('theta', 'current'), ('omega',), [[1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])
+    >>> round(s.theta_quantum, 9), s.observer_method
+    (0.003141593, 'place')
+    """
+    if table is None:
+        return SensorsConfig(measured=STATE_NAMES)
+    if not isinstance(table, dict):
+        raise ConfigError(SECTION, f"must be a table ([{SECTION}]), got "
+                          f"{type(table).__name__}")
+    for k in table:
+        if k not in SENSOR_KEYS:
+            raise ConfigError(_name(k), f"unknown key; expected one of "
+                              f"{', '.join(SENSOR_KEYS)}")
+    measured = _measured(table)
+    out = {"measured": measured, **_encoder(table), **_current_sensor(table)}
+    if "delay" in table:
+        if not isinstance(table["delay"], bool):
+            raise ConfigError(_name("delay"), f"must be true or false, got "
+                              f"{type(table['delay']).__name__}")
+        out["delay"] = table["delay"]
+    out.update(_observer(table, SensorsConfig(measured=measured).estimated))
+    return SensorsConfig(**out)
