@@ -136,3 +136,24 @@ def test_emit_and_firmware_refuse_a_file_for_a_folder_in_the_same_words(tmp_path
     assert str(e.value) == want[len("tpgen: error: "):-1]
     assert f.read_text() == "mine\n"
     assert output_folder(tmp_path / "a" / "b").is_dir()
+
+
+# -- flash with several modules: one line naming the problem ----------------------------------
+
+def test_flash_without_a_build_among_several_modules_says_so_in_one_line(
+        tmp_path, monkeypatch, capsys, dsp_dir):
+    import shutil
+    from tpgen.cli import main
+    monkeypatch.chdir(tmp_path)
+    for name in ("a", "b"):
+        shutil.copytree(dsp_dir, tmp_path / "build" / name)
+    assert main(["flash", "--dry-run"]) == 2
+    out, err = capsys.readouterr()
+    assert out == "" and err == (
+        "tpgen: error: BUILD: not given, and build/ holds 2 dsp modules (build/a, build/b), "
+        "so there is no default: name the build folder (`tpgen firmware` prints it)\n")
+    shutil.rmtree(tmp_path / "build")
+    assert main(["flash", "--dry-run"]) == 2
+    assert capsys.readouterr().err == (
+        "tpgen: error: BUILD: not given, and build/ holds no dsp module whose firmware to "
+        "flash: name the build folder (`tpgen firmware` prints it)\n")

@@ -684,12 +684,7 @@ def _default_module_dir(root: str = "build") -> str:
     """DIR when none is given: the only dsp module under ``root`` (a folder whose
     manifest.json says target dsp), else ``root/dc_servo`` if it exists, else an
     InputError listing the candidates."""
-    from .codegen.manifest import read_manifest
-    try:
-        subs = sorted(p for p in Path(root).iterdir() if p.is_dir())
-    except OSError:
-        subs = []
-    found = [str(p) for p in subs if (read_manifest(p) or {}).get("target") == "dsp"]
+    found = _dsp_modules(root)
     if len(found) == 1:
         return found[0]
     fallback = Path(root) / "dc_servo"
@@ -698,6 +693,16 @@ def _default_module_dir(root: str = "build") -> str:
     raise InputError("DIR", (f"{len(found)} dsp modules under {root}/ ({', '.join(found)}): "
                              "name one" if found else f"no dsp module under {root}/: emit "
                              "one with `tpgen emit --target dsp` or name its folder"))
+
+
+def _dsp_modules(root: str = "build") -> list[str]:
+    """The folders under ``root`` whose manifest.json says target dsp, sorted."""
+    from .codegen.manifest import read_manifest
+    try:
+        subs = sorted(p for p in Path(root).iterdir() if p.is_dir())
+    except OSError:
+        subs = []
+    return [str(p) for p in subs if (read_manifest(p) or {}).get("target") == "dsp"]
 
 
 def _cmd_sil(args) -> int:
@@ -823,10 +828,14 @@ def _cmd_flash(args) -> int:
     if build is None:                     # where `tpgen firmware [--board B]` builds
         board = load_board(args.board or DEFAULT_BOARD)
         try:
-            m = _dsp_module(None)
-        except InputError as exc:
-            raise InputError("BUILD", f"not given, and the default build folder has no "
-                             f"module to follow ({exc}): name the build folder") from None
+            d = _default_module_dir()
+        except InputError:                # one line of its own, not DIR's inside it
+            found = _dsp_modules()
+            raise InputError("BUILD", "not given, and " + (
+                f"build/ holds {len(found)} dsp modules ({', '.join(found)}), so there is "
+                "no default" if found else "build/ holds no dsp module whose firmware to "
+                "flash") + ": name the build folder (`tpgen firmware` prints it)") from None
+        m = _dsp_module(d)                # a bad module: its own one line
         build = default_build_dir(m.dir, m.name, board)
     r = flash(build, board=args.board, probe=args.probe, verify=args.verify,
               dry_run=args.dry_run)
