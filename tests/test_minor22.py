@@ -157,3 +157,36 @@ def test_flash_without_a_build_among_several_modules_says_so_in_one_line(
     assert capsys.readouterr().err == (
         "tpgen: error: BUILD: not given, and build/ holds no dsp module whose firmware to "
         "flash: name the build folder (`tpgen firmware` prints it)\n")
+
+
+# -- pil -o FILE: the run's record, as --json prints it ---------------------------------------
+
+class _FakePilRun(dict):
+    def to_json(self) -> str:
+        import json
+        return json.dumps(self, indent=2)
+
+    def format(self) -> str:
+        return "PIL fake: PASS"
+
+
+def test_pil_writes_its_record_to_o_and_refuses_a_folder_before_the_run(
+        tmp_path, monkeypatch, capsys, dsp_dir):
+    import json
+    import tpgen.target.pil_loop as pil_loop
+    from tpgen.cli import main
+    runs = []
+
+    def fake_run_pil(d, **kw):
+        runs.append(kw)
+        return _FakePilRun({"pass": True, "case": kw["case"], "steps": 10})
+    monkeypatch.setattr(pil_loop, "run_pil", fake_run_pil)
+    out = tmp_path / "pil.json"
+    assert main(["pil", str(dsp_dir), "-o", str(out)]) == 0
+    assert capsys.readouterr().out == "PIL fake: PASS\n"
+    assert json.loads(out.read_text()) == {"pass": True, "case": "nm-tp", "steps": 10}
+    assert main(["pil", str(dsp_dir), "--json", "--output", str(out)]) == 0
+    assert capsys.readouterr().out == out.read_text()          # the same JSON
+    assert main(["pil", str(dsp_dir), "-o", str(tmp_path)]) == 2   # a folder
+    assert capsys.readouterr().err == f"tpgen: error: -o: {tmp_path} is a folder, not a file\n"
+    assert len(runs) == 2                                      # refused before the run

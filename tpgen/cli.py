@@ -219,6 +219,8 @@ def _args_pil(p: argparse.ArgumentParser) -> None:
     _add_module_dir(p)
     _add_loop_run(p, 0.5, 2.0, "seconds to wait for each reply from the target")
     _add_board(p)
+    p.add_argument("-o", "--output", metavar="FILE", type=_path,
+                   help="write the run's record (the JSON that --json prints) to FILE")
     _add_json(p)
 
 
@@ -775,12 +777,17 @@ def _cmd_pil(args) -> int:
     from .model.config import check_run
     from .target.boards import load_board
     from .target.pil_loop import run_pil
+    from .util import check_output, write_output
+    if args.output:                        # a folder, a read-only file: before the run
+        check_output(args.output, key="-o")
     m = _dsp_module(args.dir)
     d = str(m.dir)
     check_run(args.duration, m.sample_time_s, "--duration")
     board = load_board(args.board)
     r = run_pil(d, case=args.case, duration=args.duration, timeout=args.timeout,
                 progress=None if args.json else _progress("pil"), board=board, retries=args.retries)
+    if args.output:                        # OutputError: one line naming -o
+        write_output(args.output, (r.to_json() + "\n").encode(), key="-o")
     print(r.to_json() if args.json else r.format())
     return 0 if r["pass"] else 1
 
