@@ -248,3 +248,17 @@ def test_observer_converges_on_the_tp_model_as_certified(servo, method):
         e = x - xh
         assert math.sqrt(e @ cert.P @ e) <= cert.rho ** (k + 1) * v0 * (1 + 1e-9) + 1e-12
     assert np.all(np.abs(x - xh) < 1e-6 * np.abs(e0))
+
+
+def test_placement_fixes_each_vertex_not_the_blend():
+    """The preset with slow placed poles: both vertices have exactly the poles, yet the
+    half-and-half blend of their error dynamics is unstable; the certificate claims
+    nothing."""
+    d = design_servo(_preset_refined())
+    Ts = 5e-5
+    g = O.observer_gains_place(d.model, C_DEFAULT, [-100.0, -200.0, -300.0], Ts)
+    assert np.abs(g.eigenvalues).max() == pytest.approx(math.exp(-100 * Ts), rel=1e-9)
+    E = O.error_matrices(g.Phi, g.L, C_DEFAULT)
+    assert np.abs(np.linalg.eigvals(0.5 * (E[0] + E[1]))).max() > 1.01
+    cert = O.certify_observer(d.model, C_DEFAULT, g.L, Ts)
+    assert cert.kind == "none" and cert.P is None and "nothing is claimed" in cert.claim

@@ -242,6 +242,8 @@ def observer_gains_place(model: TPModel, C: ArrayLike, poles: ArrayLike,
     -----
     On the dual, in the delta operator: place(Δ_rᵀ, Cᵀ, (z_j − 1)/T) = L_δᵀ, then
     L_r = T L_δ, so that Φ_r − L_r C = I + T(Δ_r − L_δ C) has the eigenvalues z_j.
+    The placement runs on the balanced, time-normalised pair (D⁻¹Δ_r D/τ, E⁻¹C D) of
+    the LMI design (D, E powers of two), whose gains are unscaled after.
     """
     Phi, Gamma = observer_vertices(model, Ts)
     k = Phi.shape[-1]
@@ -249,19 +251,20 @@ def observer_gains_place(model: TPModel, C: ArrayLike, poles: ArrayLike,
     s = np.asarray(poles, dtype=complex).ravel()
     if s.shape != (k,) or not np.all(np.isfinite(s)) or np.any(s.real >= 0):
         raise DesignError(KEY_POLES, f"needs {k} finite poles with Re < 0, got {s.tolist()}")
-    dp = _delta_poles(s, Ts)
-    L = np.empty((Phi.shape[0], k, C.shape[0]))
-    for r, F in enumerate(Phi):
+    S = _scale(Phi, C, Ts, state_scaling((Phi - np.eye(k)) / Ts)[0], 0.0)
+    dp = _delta_poles(s, Ts) / S.tau
+    Lt = np.empty((Phi.shape[0], k, C.shape[0]))
+    for r, Dr in enumerate(S.Dt):
         label = f"vertex {r + 1}"
         try:
-            L[r] = Ts * place((F - np.eye(k)).T / Ts, C.T, dp, label=label).T
+            Lt[r] = place(Dr.T, S.Ct.T, dp, label=label).T
         except DesignError as exc:
             if exc.key == label and "uncontrollable" in exc.message:
                 dual = exc.message.replace("controllable", "observable")
                 raise DesignError(KEY_MEASURED, f"{label} is not observable from the "
                                   f"measured states ({dual})") from None
             raise DesignError(KEY_POLES, f"{label}: {exc.message}") from None
-    return _gains(L, Phi, Gamma, C, Ts, "place", poles=s)
+    return _gains(S.gains(Lt), Phi, Gamma, C, Ts, "place", poles=s)
 
 
 def _rate_term(alpha: float, Ts: float) -> float:
