@@ -262,3 +262,22 @@ def test_placement_fixes_each_vertex_not_the_blend():
     assert np.abs(np.linalg.eigvals(0.5 * (E[0] + E[1]))).max() > 1.01
     cert = O.certify_observer(d.model, C_DEFAULT, g.L, Ts)
     assert cert.kind == "none" and cert.P is None and "nothing is claimed" in cert.claim
+
+
+def test_a_wrong_solver_answer_is_never_returned(monkeypatch):
+    """Fault injection: every solver answer has its gains W_r negated. The numpy check
+    refuses each one (so no design is returned), and the error says so."""
+    d = design_servo(load_config(ROOT / "examples" / "my_motor_tuned.toml"))
+    real = O.run_solver
+
+    def corrupted(cp, prob):
+        ok = real(cp, prob)
+        for v in prob.variables():
+            if v.value is not None and v.shape == (3, 2):
+                v.value = -v.value
+        return ok
+    monkeypatch.setattr(O, "run_solver", corrupted)
+    with pytest.raises(DesignError) as exc:
+        O.observer_gains_lmi(d.model, C_DEFAULT, 1000.0, 1e-4)
+    assert exc.value.key == "sensors.observer_decay_rate"
+    assert "passes verification" in exc.value.message

@@ -429,10 +429,11 @@ def observer_gains_lmi(model: TPModel, C: ArrayLike, decay_rate: float,
         best = _reachable(cp, Phi, C, Ts, float(decay_rate), d0)
         reach = ("no decay rate is reachable" if best is None else
                  f"the largest these conditions reach is {best:.4g} 1/s")
-        proof = ("the solver proves it infeasible" if verdict == "infeasible" else
-                 f"no solver answer passes verification: {out}")
-        raise DesignError(KEY_RATE, f"observer decay rate {decay_rate:g} 1/s is beyond "
-                          f"reach ({proof}); {reach}")
+        what = ("is beyond reach (the solver proves it infeasible)"
+                if verdict == "infeasible" else
+                f"has no solver answer that passes verification ({out})")
+        raise DesignError(KEY_RATE, f"observer decay rate {decay_rate:g} 1/s {what}; "
+                          f"{reach}")
     return _gains(out, Phi, Gamma, C, Ts, "lmi", decay_rate=float(decay_rate), P=P,
                   info={"conditions": "E_r' P E_r < exp(-2 alpha T) P for every vertex r, "
                         "common P"})
