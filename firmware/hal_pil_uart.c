@@ -20,9 +20,33 @@
  * corrupt or late): it is answered again from the reply cache and the
  * controller is not stepped twice.
  *
- * Error handling: a sync byte followed by a LEN no frame has is noise (the
- * hunt goes on from the next byte).  A frame with a bad CRC, an unexpected sequence number,
- * a wrong length, an unknown type or a STEP outside a session is not
+ * Receiving (receive_frame): a frame is found by searching for the next valid
+ * one.  A candidate starts at a sync byte; it is a frame only if its TYPE is
+ * one the host sends, its LEN is the length that TYPE has (STEP: 4*(NX+NR),
+ * HELLO and STOP: 0) and its CRC matches.  A candidate that fails is
+ * abandoned and the search starts again at the byte after its sync byte: the
+ * candidate is read with rx_peek() from the receive ring, which is the small
+ * buffer the search rescans, so no byte is consumed until a frame is valid.
+ * After a lost, duplicated or corrupted byte the target therefore never
+ * swallows the start of the next frame, nor of the host's retransmission.
+ *
+ * Why a byte-identical retransmission is enough (no preamble): a false
+ * candidate that overlaps the resend but starts before it cannot pass the
+ * header check with a byte of the resend in its header.  Starting 1 byte
+ * before, its TYPE is the resend's sync 0xA5 (no type); 2 bytes before, its
+ * LEN is the resend's TYPE (1, 2 or 3: no LEN, as LEN is 0 or a multiple of
+ * 4); 3 bytes before, its LEN is 0xA5 (neither).  So its header is made of
+ * damaged bytes only, and it fails its CRC once the resend's bytes complete
+ * it (no candidate is longer than a STEP, so it is complete before a resent
+ * STEP is); the search then reaches the resend's own sync byte.  Only a
+ * 16-bit CRC collision can let a damaged byte cost a second resend, and it
+ * does not repeat: the bytes before the next resend are other bytes.
+ *
+ * Error handling: a candidate whose TYPE and LEN are right but whose CRC is
+ * not is answered with ERR_CRC (echoing the SEQ received), so that the host
+ * resends without waiting for its timeout; one whose TYPE or LEN is wrong is
+ * not answered (ERR_TYPE and ERR_LEN are no longer sent).  A valid frame
+ * with an unexpected sequence number, or a STEP outside a session, is not
  * executed; the firmware answers with an error status (echoing the received
  * SEQ) and keeps waiting, still expecting the same sequence number, so a
  * host may retransmit.
@@ -41,6 +65,8 @@
 /* Words of a STEP payload: the state x, then the reference r. */
 #define PIL_STEP_WORDS ((uint32_t)CTRL_NX + (uint32_t)CTRL_NR)
 #define PIL_STEP_BYTES (4u * PIL_STEP_WORDS)
+/* What frame_len_of() says of a TYPE no frame has: no LEN byte equals it. */
+#define PIL_NOT_A_LEN 0x100u
 #if (4 * (CTRL_NX + CTRL_NR)) > PIL_MAX_PAYLOAD
 #error "pil_step_fits_frame: the state and reference words do not fit a frame"
 #endif
@@ -93,11 +119,10 @@ static uint8_t rx_peek(uint32_t k)
     return rx_buf[(rx_tail + k) & (RX_SIZE - 1u)];
 }
 
-static uint8_t rx_get(void)
+/* Consume the next n unread bytes (rx_peek() has waited for them). */
+static void rx_skip(uint32_t n)
 {
-    uint8_t b = rx_peek(0u);
-    rx_tail = rx_tail + 1u;
-    return b;
+    rx_tail = rx_tail + n;
 }
 
 /* ---- session state ------------------------------------------------------ */
@@ -255,67 +280,88 @@ void hal_init(void)
 
 hal_clock_t hal_clock_source(void) { return HAL_CLOCK_HOST; }
 
-/* One frame from the host, checked and answered (errors, replays, HELLO, BYE):
- * 1 and *ev set when the loop has something to do (a STEP to run, a session
- * that starts, the end of the run), else 0. */
-static uint32_t receive_frame(hal_event_t *ev)
+/* The LEN a frame of this TYPE has; PIL_NOT_A_LEN (no byte value) for a TYPE
+ * the host never sends. */
+static uint32_t frame_len_of(uint8_t type)
+{
+    uint32_t len = PIL_NOT_A_LEN;
+    if (type == PIL_T_STEP) {
+        len = PIL_STEP_BYTES;
+    } else if ((type == PIL_T_HELLO) || (type == PIL_T_STOP)) {
+        len = 0u;
+    } else {
+        /* no frame */
+    }
+    return len;
+}
+
+/* A valid frame (TYPE, LEN and CRC checked): run it or answer it.  1 and *ev
+ * set when the loop has something to do (a STEP to run, a session that
+ * starts, the end of the run), else 0. */
+static uint32_t execute_frame(uint8_t type, uint8_t seq, uint16_t crc,
+                              const uint8_t *payload, hal_event_t *ev)
 {
     uint32_t done = 0u;
-
-    while (rx_get() != PIL_SYNC_H2T) {
-        /* hunt for the sync byte */
+    if (type == PIL_T_STEP) {
+        if (accept_step(seq, crc, payload) != 0u) {
+            *ev = HAL_EV_SAMPLE;
+            done = 1u;
+        }
+    } else if (type == PIL_T_HELLO) {
+        send_hello(seq);
+        start_session();
+        *ev = HAL_EV_START;
+        done = 1u;
+    } else { /* PIL_T_STOP: frame_len_of() knows no other type */
+        send_bye(seq);
+        if (TPGEN_SEMIHOSTING != 0) {
+            *ev = HAL_EV_STOP;
+            done = 1u;
+        }
     }
-    if (rx_peek(2u) > PIL_STEP_BYTES) {
-        /* no frame is that long: the sync byte was noise (a corrupt or
-         * lost byte); hunt on from the byte after it, losing nothing */
-        static uint32_t frames_noise; /* sync bytes followed by an impossible LEN */
-        frames_noise++;
+    return done;
+}
+
+/* The next candidate frame from the host, at a sync byte: executed when valid
+ * (1 and *ev set as by execute_frame()), else abandoned with only its sync
+ * byte consumed, so that the search resumes at the byte after it (0). */
+static uint32_t receive_frame(hal_event_t *ev)
+{
+    static uint32_t frames_abandoned; /* candidates that were no frame */
+    uint32_t done = 0u;
+    uint32_t len;
+
+    while (rx_peek(0u) != PIL_SYNC_H2T) {
+        rx_skip(1u); /* hunt for the sync byte */
+    }
+    len = frame_len_of(rx_peek(1u));
+    if (len != (uint32_t)rx_peek(3u)) {
+        frames_abandoned++; /* no frame has this TYPE and LEN: not answered */
+        rx_skip(1u);
     } else {
         static uint8_t buf[PIL_MAX_PAYLOAD];
-        const uint8_t type = rx_get();
-        const uint8_t seq = rx_get();
-        const uint8_t len = rx_get();
         uint16_t crc = 0xFFFFu;
         uint16_t crc_rx;
         uint32_t i;
-        crc = pil_crc16_byte(crc, type);
-        crc = pil_crc16_byte(crc, seq);
-        crc = pil_crc16_byte(crc, len);
+        for (i = 1u; i < PIL_HEADER_BYTES; i++) {
+            crc = pil_crc16_byte(crc, rx_peek(i));
+        }
         for (i = 0u; i < len; i++) {
-            buf[i] = rx_get();
+            buf[i] = rx_peek(PIL_HEADER_BYTES + i);
             crc = pil_crc16_byte(crc, buf[i]);
         }
-        crc_rx = rx_get();
-        crc_rx = (uint16_t)(crc_rx | (uint16_t)((uint32_t)rx_get() << 8u));
-
+        crc_rx = rx_peek(PIL_HEADER_BYTES + len);
+        crc_rx = (uint16_t)(crc_rx |
+                            (uint16_t)((uint32_t)rx_peek(PIL_HEADER_BYTES + len + 1u) << 8u));
         if (crc_rx != crc) {
-            send_error(PIL_S_ERR_CRC, seq, crc_rx);
-        } else if (type == PIL_T_STEP) {
-            if (len != PIL_STEP_BYTES) {
-                send_error(PIL_S_ERR_LEN, seq, PIL_STEP_BYTES);
-            } else if (accept_step(seq, crc, buf) != 0u) {
-                *ev = HAL_EV_SAMPLE;
-                done = 1u;
-            } else {
-                /* refused or replayed: answered already */
-            }
-        } else if (type == PIL_T_HELLO) {
-            if (len != 0u) {
-                send_error(PIL_S_ERR_LEN, seq, 0u);
-            } else {
-                send_hello(seq);
-                start_session();
-                *ev = HAL_EV_START;
-                done = 1u;
-            }
-        } else if (type == PIL_T_STOP) {
-            send_bye(seq);
-            if (TPGEN_SEMIHOSTING != 0) {
-                *ev = HAL_EV_STOP;
-                done = 1u;
-            }
+            frames_abandoned++;
+            send_error(PIL_S_ERR_CRC, rx_peek(2u), crc_rx);
+            rx_skip(1u);
         } else {
-            send_error(PIL_S_ERR_TYPE, seq, type);
+            const uint8_t type = rx_peek(1u);
+            const uint8_t seq = rx_peek(2u);
+            rx_skip(PIL_HEADER_BYTES + len + PIL_CRC_BYTES);
+            done = execute_frame(type, seq, crc, buf, ev);
         }
     }
     return done;

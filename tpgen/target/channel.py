@@ -52,6 +52,9 @@ class LinkStats:
         Received bytes outside any valid frame (skipped while hunting the sync byte).
     duplicates : int
         Replies to resent frames that had already been answered (ignored).
+    stray_rejections : int
+        ERR_CRC replies naming no frame in flight (ignored): the target abandoned a
+        false frame in the bytes of a damaged one, or a frame whose SEQ was damaged.
     hello_requests : int
         HELLO requests sent until the target answered.
     steps : int
@@ -66,6 +69,7 @@ class LinkStats:
     faults: Counter = field(default_factory=Counter)
     noise_bytes: int = 0
     duplicates: int = 0
+    stray_rejections: int = 0
     hello_requests: int = 0
     steps: int = 0
     step_seconds: float = 0.0
@@ -96,6 +100,7 @@ class LinkStats:
         """JSON-friendly summary (no per-step arrays)."""
         return {"retries": self.retries, "faults": dict(self.faults),
                 "noise_bytes": self.noise_bytes, "duplicates": self.duplicates,
+                "stray_rejections": self.stray_rejections,
                 "hello_requests": self.hello_requests, "latency_s": self.latency(),
                 "target_cycles": self.cycle_stats()}
 

@@ -36,6 +36,8 @@ from ..errors import PilError
 __all__ = [
     "PIL_PROTO_VERSION",
     "MAX_REPLY_BYTES",
+    "HELLO_MIN_BYTES",
+    "REPLY_LENGTHS",
     "RX_RING_BYTES",
     "CLOCK_STATUS",
     "EXIT_MEANING",
@@ -106,6 +108,19 @@ RX_RING_BYTES = 256
 #: The longest reply once a session runs (an EXIT frame's 16 bytes): a sync byte
 #: followed by a longer LEN is noise.
 MAX_REPLY_BYTES = 16
+#: The shortest HELLO reply: the part every protocol version's HELLO has (version, NX,
+#: NR, flags, period); the rest is checked by :meth:`TargetInfo.from_payload`.
+HELLO_MIN_BYTES = PIL_HELLO_PERIOD + 4
+#: The LENs a reply of each STAT has (the HELLO: from :data:`HELLO_MIN_BYTES` up to the
+#: decoder's ``max_len``).  A sync byte followed by another STAT, or by a LEN its STAT
+#: does not have, starts no frame.
+REPLY_LENGTHS = {
+    PIL_S_OK: frozenset({PIL_OK_BYTES, PIL_OK_CYCLES_BYTES}),
+    PIL_S_BYE: frozenset({PIL_BYE_BYTES}),
+    PIL_S_EXIT: frozenset({16}),
+    **{err: frozenset({4}) for err in (PIL_S_ERR_CRC, PIL_S_ERR_SEQ, PIL_S_ERR_LEN,
+                                       PIL_S_ERR_TYPE, PIL_S_ERR_SESSION)},
+}
 
 # firmware exit codes (mirror of firmware/fw.h)
 FW_EXIT_OK = 0
@@ -577,8 +592,15 @@ class CorruptFrame(PilError):
 
 
 class FrameDecoder:
-    """The host's receive buffer: bytes in (:meth:`feed`), CRC-valid target frames out
-    (:meth:`next_frame`), hunting the sync byte past noise.
+    """The host's receive buffer: bytes in (:meth:`feed`), valid target frames out
+    (:meth:`next_frame`), found by searching for the next valid frame.
+
+    A candidate starts at a sync byte; it is a frame when its STAT is one the target
+    sends, its LEN one that STAT has (:data:`REPLY_LENGTHS`, at most ``max_len``) and
+    its CRC matches.  A candidate that fails is abandoned and the search resumes at
+    the byte after its sync byte, so the bytes it spanned are searched again: a reply
+    that lost or gained a byte never swallows the start of the reply after it
+    (``firmware/hal_pil_uart.c`` searches the host's frames the same way).
 
     Attributes
     ----------
@@ -621,24 +643,32 @@ class FrameDecoder:
         rx.clear()
         return have, need
 
+    def starts_frame(self, stat: int, ln: int) -> bool:
+        """Can a reply have status ``stat`` and LEN ``ln`` (the header check)?"""
+        if stat == PIL_S_HELLO:
+            return HELLO_MIN_BYTES <= ln <= self.max_len
+        return ln <= self.max_len and ln in REPLY_LENGTHS.get(stat, ())
+
     def next_frame(self) -> tuple[int, int, bytes] | None:
         """Take the first valid frame out of the buffer.
 
         Returns
         -------
         tuple or None
-            ``(status, seq, payload)``; None: no complete frame yet (noise before a
-            sync byte that may still begin one is dropped).
+            ``(status, seq, payload)``; None: no complete frame yet (bytes before a
+            sync byte that may still begin one are dropped).
 
         Raises
         ------
         CorruptFrame
-            A complete frame at the head has a bad CRC; it is dropped.
+            The candidate at the head is complete and its CRC is wrong: its sync byte
+            is dropped (with the bytes up to the next sync byte, which cannot start a
+            frame), and the search resumes after it.
         """
         rx = self.buffer
         n = len(rx)
-        if n >= 6 and rx[0] == PIL_SYNC_T2H:             # the usual case: one frame
-            total = 6 + rx[3]
+        if n >= 6 and rx[0] == PIL_SYNC_T2H and self.starts_frame(rx[1], rx[3]):
+            total = 6 + rx[3]                            # the usual case: one frame
             if n >= total and not self.corrupt_next:
                 crc = rx[total - 2] | (rx[total - 1] << 8)
                 if crc == crc16_ccitt_false(memoryview(rx)[1:total - 2]):
@@ -648,9 +678,10 @@ class FrameDecoder:
         return self._scan()
 
     def _scan(self) -> tuple[int, int, bytes] | None:
-        """:meth:`next_frame` past the usual case: every sync byte is a candidate; one
-        followed by a LEN no reply has is noise; the first that may still complete
-        is kept with what follows it."""
+        """:meth:`next_frame` past the usual case: every sync byte is a candidate, and
+        one whose header no reply has is passed over; the first valid frame is taken
+        (with what came before it), a complete damaged one at the head raises, and the
+        first that may still complete is kept with what follows it."""
         rx = self.buffer
         keep = None
         i = rx.find(PIL_SYNC_T2H)
@@ -658,29 +689,38 @@ class FrameDecoder:
             if len(rx) - i < PIL_HEADER_BYTES:
                 keep = i if keep is None else keep
                 break
-            ln = rx[i + 3]
-            total = PIL_HEADER_BYTES + ln + PIL_CRC_BYTES
-            if ln <= self.max_len:
+            if self.starts_frame(rx[i + 1], rx[i + 3]):
+                total = PIL_HEADER_BYTES + rx[i + 3] + PIL_CRC_BYTES
                 if len(rx) - i >= total:
-                    body = rx[i:i + total]
-                    if self.corrupt_next:            # fault injection (tests)
-                        self.corrupt_next = False
-                        body[PIL_HEADER_BYTES] ^= 0x01
-                    got = body[-2] | (body[-1] << 8)
-                    want = crc16_ccitt_false(memoryview(body)[1:-2])
+                    got, want = self._crc_of(rx[i:i + total])
                     if got == want:
                         self.noise_bytes += i
+                        body = rx[i:i + total]
                         del rx[:i + total]
                         return body[1], body[2], bytes(body[4:-2])
                     if keep is None:                 # a damaged frame at the head
-                        self.noise_bytes += i + total
-                        del rx[:i + total]
+                        self._drop(i + 1)
                         raise CorruptFrame(got, want)
                 elif keep is None:
                     keep = i
             i = rx.find(PIL_SYNC_T2H, i + 1)
-        cut = len(rx) if keep is None else keep
+        self._drop(len(rx) if keep is None else keep)
+        return None
+
+    def _crc_of(self, body: bytearray) -> tuple[int, int]:
+        """The CRC a complete candidate carries and the one computed over it (with the
+        fault of ``corrupt_next`` applied, once)."""
+        if self.corrupt_next:                        # fault injection (tests)
+            self.corrupt_next = False
+            body[PIL_HEADER_BYTES] ^= 0x01
+        return body[-2] | (body[-1] << 8), crc16_ccitt_false(memoryview(body)[1:-2])
+
+    def _drop(self, cut: int) -> None:
+        """Drop the first ``cut`` bytes, and those after them up to the next sync byte
+        (no frame starts there): noise."""
+        rx = self.buffer
+        nxt = rx.find(PIL_SYNC_T2H, cut) if cut else 0
+        cut = len(rx) if nxt < 0 else nxt
         if cut:
             self.noise_bytes += cut
             del rx[:cut]
-        return None

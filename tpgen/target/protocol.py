@@ -223,18 +223,24 @@ def stop_session(window: StepWindow, timeout: float) -> Bye:
 
 
 def _await_bye(window: StepWindow, seq: int, deadline: float) -> tuple[int, int, bytes]:
-    """The reply to STOP ``seq``, past stale duplicates of resent STEPs; CurableFault
-    for a lost or damaged STOP or BYE."""
+    """The reply to STOP ``seq``, past stale duplicates of resent STEPs and ERR_CRCs
+    naming another SEQ (a false frame's, or a damaged SEQ's: the STOP is then resent
+    after the timeout); CurableFault for a lost or damaged STOP or BYE."""
     channel = window.channel
     while True:
         kind, rseq, payload = channel.next_frame(deadline, "BYE")
         if kind == PIL_S_EXIT and len(payload) == 16:
             channel.fail(f"the firmware stopped: {describe_exit_frame(payload)}")
-        if kind == PIL_S_OK and rseq != seq and window.resent(rseq):
+        if (kind == PIL_S_OK or kind in CURABLE_REJECTIONS) and rseq != seq \
+                and window.resent(rseq):
             channel.stats.duplicates += 1            # a late reply to a resent STEP
             continue
-        if kind == PIL_S_ERR_CRC and rseq == seq:
-            raise CurableFault("rejected: CRC mismatch", describe_rejection(kind, rseq, payload))
+        if kind == PIL_S_ERR_CRC:
+            if rseq == seq:
+                raise CurableFault("rejected: CRC mismatch",
+                                   describe_rejection(kind, rseq, payload))
+            channel.stats.stray_rejections += 1      # no STOP of ours: see _other_reply
+            continue
         return kind, rseq, payload
 
 
@@ -258,7 +264,10 @@ class StepWindow:
     the target rejected as damaged (CRC) or out of sequence -- is cured by sending
     the frames in flight again with the same sequence numbers (go-back-N); ``retries
     + 1`` faults in a row, or a reply that cannot be right (another status, a rejected
-    length or type, no session, a stopped firmware), fail the channel.
+    length or type, no session, a stopped firmware), fail the channel.  An ERR_CRC
+    naming no frame in flight is ignored (``stats.stray_rejections``): the target sends
+    one for a false frame in the bytes of a damaged one, or for a frame whose SEQ byte
+    was damaged, and the frames in flight are still answered, or time out.
 
     Parameters
     ----------
@@ -281,6 +290,7 @@ class StepWindow:
         self.seq = 0
         self._sends = [0] * 256        # transmissions of each recent SEQ (duplicates)
         self._ok_len = PIL_OK_BYTES
+        self._flight: deque[_Pending] = deque()   # the frames in flight (transfer)
 
     def restart(self, cycle_counter: bool) -> None:
         """A new session: SEQ from 0, nothing sent; OK replies carry the cycles when
@@ -308,6 +318,7 @@ class StepWindow:
         ``u`` in order (``fault``: injected into the first frame's first transmission)."""
         out: list[int] = []
         pending: deque[_Pending] = deque()
+        self._flight = pending
         failures = 0
         stats = self.channel.stats
         clock = time.perf_counter
@@ -349,7 +360,13 @@ class StepWindow:
         return fault
 
     def _resend(self, pending: deque[_Pending]) -> None:
-        """Send every frame in flight again, in one burst (go-back-N)."""
+        """Send every frame in flight again, in one burst (go-back-N).
+
+        The same bytes again, without a preamble: both receivers search the bytes of a
+        frame they dropped again from the byte after its sync byte, and a false frame
+        that overlaps a resend cannot have a byte of the resend in its header, so one
+        damaged byte cannot make the resend fail the same way twice
+        (``firmware/README.md``, "Resynchronisation")."""
         burst = bytearray()
         for p in pending:
             self._sends[p.seq] += 1
@@ -390,6 +407,12 @@ class StepWindow:
         if (rseq != seq and self.resent(rseq)
                 and (kind == PIL_S_OK or kind in CURABLE_REJECTIONS)):
             channel.stats.duplicates += 1
+            return
+        if kind == PIL_S_ERR_CRC and all(p.seq != rseq for p in self._flight):
+            # no frame in flight has this SEQ: the target abandoned a false frame (a
+            # header in the bytes of a damaged frame) or a frame whose SEQ byte was
+            # damaged; the frames in flight are still answered, or time out
+            channel.stats.stray_rejections += 1
             return
         if kind in REJECTION_NAMES:
             msg = describe_rejection(kind, rseq, payload)
