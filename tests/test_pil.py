@@ -119,9 +119,10 @@ class FakeFirmware:
     """The firmware's side of the PIL link (protocol v3), in-process: a transport for
     PilProtocol.
 
-    It reads the host's bytes as ``hal_pil_uart.c`` does (hunts the sync byte, then
-    checks the CRC, the type, LEN and SEQ, and rejects a frame with the same status and
-    detail), answers HELLO with ``info`` (``announce`` overrides its fields;
+    It reads the host's bytes as ``hal_pil_uart.c`` did before its receiver searched
+    for the next valid frame (hunts the sync byte, then checks the CRC, the type, LEN
+    and SEQ, and rejects a frame with the same status and detail; ``ResyncFirmware`` in
+    ``tests/test_faults_link.py`` reads them as the firmware does now), answers HELLO with ``info`` (``announce`` overrides its fields;
     ``hello=False``: never answers) and starts a session, answers STEP with the
     bit-exact model's u (``PilmodRef``; a STEP repeating one of the last 16 executed
     SEQs with the same CRC is answered again from the reply cache, the model not
