@@ -190,3 +190,29 @@ def test_pil_writes_its_record_to_o_and_refuses_a_folder_before_the_run(
     assert main(["pil", str(dsp_dir), "-o", str(tmp_path)]) == 2   # a folder
     assert capsys.readouterr().err == f"tpgen: error: -o: {tmp_path} is a folder, not a file\n"
     assert len(runs) == 2                                      # refused before the run
+
+
+# -- the report: its wording, and the warnings emit printed -------------------------------------
+
+def test_the_report_says_what_an_lmi_design_requests():
+    from tpgen.model.config import override_control
+    from tpgen.pipeline import design_servo
+    from tpgen.report.report import _gains_and_poles
+    cfg = override_control(load_config("dc-servo"), method="lmi", decay_rate=2.5)
+    lmi = _gains_and_poles(design_servo(cfg))
+    assert lmi["method"] == "lmi" and "no poles requested" not in lmi["requested"]
+    assert lmi["requested"] == ("gains from LMIs with a common Lyapunov function, decay rate "
+                                "at least 2.5 1/s (no poles are placed)")
+    place = _gains_and_poles(design_servo(load_config("dc-servo")))
+    assert place["requested"] == "requested poles -1, -1750, -2500"
+    template = (ROOT / "templates" / "report.html.j2").read_text()
+    assert "requested poles {{" not in template          # the phrase is the context's own
+
+
+@pytest.mark.parametrize("seconds, text", [
+    (5.49e-3, "5.49 ms"), (250e-6, "250 µs"), (150e-6, "150 µs"), (1.5, "1.5 s"),
+    (999e-9, "999 ns"), (1e-3, "1 ms"), (12.0, "12 s")])
+def test_a_latency_is_printed_in_the_unit_of_its_magnitude(seconds, text):
+    from tpgen.report.report import _seconds
+    assert _seconds(seconds) == text
+

@@ -99,20 +99,31 @@ def test_du_bound_warning_on_a_real_module(tmp_path):
     assert r.returncode == 0 and "u_max" not in r.stderr
 
 
+def _theta_range_warnings(stderr: str) -> list[str]:
+    """The warnings of an undeclared [fixedpoint] theta (tpgen.codegen.fixedpoint
+    .range_warnings) among tpgen's stderr lines."""
+    head = "tpgen: warning: [fixedpoint] theta is not set: "
+    return [ln.removeprefix("tpgen: warning: ") for ln in stderr.splitlines()
+            if ln.startswith(head)]
+
+
 def test_tuned_motor_is_clean_and_sweeps_20_of_20(tmp_path):
     """examples/my_motor_tuned.toml (the README's advice applied to the 24 V motor:
-    refined grid, sign_gain 20, LMI design): no warning from design or emit, a certified
-    blend, and every run of `sil --sweep 20` converges."""
+    refined grid, sign_gain 20, LMI design): no quality warning from design or emit
+    (emit says where the undeclared theta range came from), a certified blend, and
+    every run of `sil --sweep 20` converges."""
     r = run_cli("design", MY_MOTOR_TUNED, "--json")
     assert r.returncode == 0 and r.stderr == "", r.stderr
     d = json.loads(r.stdout)
     assert d["warnings"] == []
     out = tmp_path / "mod"
     r = run_cli("emit", MY_MOTOR_TUNED, "--target", "dsp", "-o", out)
-    assert r.returncode == 0 and r.stderr == "", r.stderr
+    # no quality warning; only where the undeclared theta range came from (item 14)
+    (w,) = _theta_range_warnings(r.stderr)
+    assert r.returncode == 0 and r.stderr == f"tpgen: warning: {w}\n", r.stderr
     assert "stability: certified" in r.stdout
     m = json.loads((out / "manifest.json").read_text())
-    assert "warnings" not in m and m["plan"]["du_bound"] < 1e-6
+    assert m["warnings"] == [w] and m["plan"]["du_bound"] < 1e-6
     r = run_cli("sil", out, "--sweep", "20", "--json")
     assert r.returncode == 0, r.stderr
     s = json.loads(r.stdout)
@@ -194,10 +205,13 @@ def test_cli_refined_emit_and_sil_are_clean(tmp_path):
     out = tmp_path / "mod"
     r = run_cli("emit", cfg, "--target", "dsp", "-o", out)
     assert r.returncode == 0, r.stderr
-    # only the certificate's warning (no common Lyapunov function), no quality warning
-    assert [ln for ln in r.stderr.splitlines() if "not certified" not in ln] == []
+    # only the certificate's warning (no common Lyapunov function) and the undeclared
+    # theta range's (item 14), no quality warning
+    (w,) = _theta_range_warnings(r.stderr)
+    assert [ln for ln in r.stderr.splitlines() if "not certified" not in ln] == [
+        f"tpgen: warning: {w}"]
     m = json.loads((out / "manifest.json").read_text())
-    assert "warnings" not in m
+    assert m["warnings"] == [w]
     r = run_cli("sil", out, "--duration", "2")
     assert r.returncode == 0 and "PASS" in r.stdout, r.stdout + r.stderr
 

@@ -129,7 +129,9 @@ def test_lmi_example_emits_with_its_certificate_and_passes_sil(cli, tmp_path):
     r = cli("emit", ROOT / "examples" / "dc_servo_lmi.toml", "--target", "dsp", "-o", out,
             "--require-certificate")
     assert r.returncode == 0, r.stderr
-    assert "warning" not in r.stderr
+    # no warning but where the undeclared theta range came from (issue 22, item 14)
+    assert [ln for ln in r.stderr.splitlines() if "warning" in ln] == [
+        ln for ln in r.stderr.splitlines() if "[fixedpoint] theta is not set" in ln]
     m = json.loads((out / "manifest.json").read_text())
     assert m["certificate"]["verdict"] == "certified"
     assert m["certificate"]["decay_rate"] >= 0.4

@@ -193,6 +193,9 @@ def _args_sil(p: argparse.ArgumentParser) -> None:
                    help="pass limit for |theta_C - theta_float| (default 1e-3 |theta0|)")
     p.add_argument("--plant", default=None, choices=["auto", "compiled", "python"],
                    help="plant integrator (default: compiled C plant when the case allows)")
+    p.add_argument("--plant-sign", default=None, metavar="SIGN",
+                   help="the plant's friction sign: design | exact | a sign gain [s/rad] "
+                        "(default simulation.plant_sign, else the design's)")
     p.add_argument("--sweep", type=_count, default=None, metavar="N",
                    help="run N loops with friction ±30 %% and inertia ±20 %% variations")
     p.add_argument("--seed", type=_seed, default=0, help="seed of the sweep's variations")
@@ -634,8 +637,10 @@ def _cmd_identify(args) -> int:
 
 
 def _cmd_emit(args) -> int:
+    from .codegen.fixedpoint import range_warnings
     from .codegen.plant import emit_plant
     from .control.plantloop import UNSAFE_FLAG
+    from .model.config import plant_config
     from .pipeline import (certificate_record, certify_servo, design_servo, emit_servo,
                            plan_servo, plant_check, plant_gate, quality_warnings,
                            stability_gate)
@@ -648,7 +653,7 @@ def _cmd_emit(args) -> int:
         check_folder(args.output, key="-o")
     if args.target == "plant":
         out = Path(args.output) if args.output else Path("build") / f"{cfg.name}_plant"
-        m = emit_plant(cfg, out, force=args.force).manifest
+        m = emit_plant(plant_config(cfg), out, force=args.force).manifest   # plant_sign
         print(emit_json(m) if args.json else emit_text(m, out), end="")
         return 0
     default = cfg.name if args.target == "dsp" else f"{cfg.name}_{args.target}"
@@ -666,6 +671,8 @@ def _cmd_emit(args) -> int:
     check = plant_check(d, plan if args.target == "dsp" else None)
     warnings += plant_gate(d, check, unsafe=args.unsafe_unstable_plant)
     quality = quality_warnings(d, plan.du_bound)
+    if args.target == "dsp":                 # the host build's double input never saturates
+        quality += range_warnings(cfg, plan)
     plant = check.to_dict() | ({"override": UNSAFE_FLAG} if not check.stable else {})
     res = emit_servo(d, args.target, out, force=args.force,
                      certificate=certificate_record(cert, check, d, plan), plan=plan,
@@ -708,11 +715,13 @@ def _dsp_modules(root: str = "build") -> list[str]:
 
 
 def _cmd_sil(args) -> int:
-    from .model.config import check_run
+    from .model.config import check_run, plant_sign_value
     from .verify.sil import run_sil
     m = _dsp_module(args.dir)
     d = str(m.dir)
     steps = check_run(args.duration, m.sample_time_s, "--duration")
+    if args.plant_sign is not None:
+        args.plant_sign = plant_sign_value(args.plant_sign, "--plant-sign", text=True)
     if args.sweep and args.sweep * steps > MAX_SWEEP_STEPS:
         raise InputError("--sweep", f"{args.sweep} runs of {steps} samples are "
                          f"{args.sweep * steps} loop steps, more than a sweep may take "
@@ -734,7 +743,8 @@ def _cmd_sil(args) -> int:
     if args.plant == "compiled" and args.case == "lm-lf":
         raise InputError("--plant", "lm-lf runs the linear plant: use --plant python/auto")
     res = run_sil(d, case=args.case, duration=args.duration, theta_tol=args.theta_tol,
-                  plant=args.plant, progress=None if args.json else _progress("sil"))
+                  plant=args.plant, plant_sign=args.plant_sign,
+                  progress=None if args.json else _progress("sil"))
     print(res.to_json() if args.json else res.format())
     return 0 if res.passed else 1
 
@@ -744,7 +754,7 @@ def _sweep(args, d) -> int:
     bar = None if args.json else _progress("sweep")
     try:
         r = run_sweep(d, args.sweep, duration=args.duration, seed=args.seed, jobs=args.jobs,
-                      scheduler=args.scheduler, progress=bar)
+                      scheduler=args.scheduler, plant_sign=args.plant_sign, progress=bar)
     except KeyboardInterrupt as exc:      # Ctrl-C, SIGTERM, SIGHUP: the workers are stopped
         if bar is not None:
             sys.stderr.write("\n")

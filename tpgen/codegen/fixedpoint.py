@@ -62,7 +62,8 @@ from .bitexact import table_weights
 from .plan import (Bounds, FixedPointPlan, InputFormat, IntegralFormat, OutputFormat,
                    TableSide, WeightTable, canonical, round_up)
 
-__all__ = ["FixedPointPlan", "make_plan", "default_ranges", "integral_range", "prove",
+__all__ = ["FixedPointPlan", "make_plan", "default_ranges", "range_warnings",
+           "integral_range", "prove",
            "weight_errors", "INTEGRAL_NAME", "INTEGRAL_UNIT", "WEIGHT_FRAC",
            "INPUT_WORD_BITS", "LUT_MAX_BYTES", "WEIGHT_TOL", "MAX_WEIGHT_TOL"]
 
@@ -117,6 +118,35 @@ def default_ranges(cfg: Config, sims: Sequence[SimResult] | None = None) -> dict
         om = max(om, 2.0 * float(np.max(np.abs(s.x[:, 1]))))
         cu = max(cu, 2.0 * float(np.max(np.abs(s.x[:, 2]))))
     return {"theta": [-th, th], "omega": [-om, om], "current": [-1.25 * cu, 1.25 * cu]}
+
+
+def range_warnings(cfg: Config, plan: FixedPointPlan) -> list[str]:
+    """Warn that the θ range was derived, not declared (``tpgen emit``).
+
+    Without ``[fixedpoint] theta`` the plan takes ±2 × the largest |θ| of the simulated
+    cases (:func:`default_ranges`), which start at ``simulation.x0`` (−0.1 rad by
+    default, so ±0.2 rad, held by a word of ±0.25 rad): the travel of the simulated
+    cases, not of the axis. A position (or with integral action a position error)
+    beyond the word's range saturates the controller's input: it acts as if the axis
+    stood at the end of the range.
+
+    Returns
+    -------
+    list of str
+        One warning naming ``[fixedpoint] theta`` and where its range came from, or
+        none when the config declares it.
+    """
+    if "theta" in cfg.fixedpoint.ranges:
+        return []
+    th = plan.inputs[0]
+    cases = "nm-tp, nm-lf, lm-lf" + (", step and ramp" if plan.integral is not None else "")
+    x0 = ", ".join(f"{v:g}" for v in cfg.simulation.x0)
+    return [f"[fixedpoint] theta is not set: the controller reads theta within "
+            f"[{th.min:.4g}, {th.max:.4g}] rad, a range derived from the simulated cases "
+            f"({cases}, from simulation.x0 = [{x0}]): +-2 x their largest |theta| = "
+            f"+-{th.declared_max:.4g} rad; beyond it the input saturates and the "
+            f"controller acts as if the axis stood at the end of the range. Declare "
+            f"[fixedpoint] theta = [min, max] covering the travel of your axis"]
 
 
 def _q(v: float, f: int) -> int:

@@ -17,7 +17,8 @@ The file format::
                  sample_time, u_max
     [fixedpoint] theta, omega, current = [min, max]; rounding; overflow;
                  weight_tol                                            (optional)
-    [simulation] x0, duration, amplitude, offset, frequency              (optional)
+    [simulation] x0, duration, amplitude, offset, frequency, step, ramp,
+                 plant_sign = "design" | "exact" | <sign gain>             (optional)
 
 Limits before work: a config file is read only if it is a regular file of at most
 :data:`MAX_CONFIG_BYTES`; every number lies in the range of :data:`LIMITS` (wide enough
@@ -50,7 +51,8 @@ INTEGRAL_RANGE = "integral"   # fixedpoint.integral: the integrator's range [rad
 __all__ = ["Config", "TPConfig", "ControlConfig", "FixedPointConfig", "SimulationConfig",
            "PRESETS", "firmware_names", "load_config", "config_from_dict", "override_control", "C_KEYWORDS",
            "MotorConfig", "load_motor_config", "CONTROL_METHODS", "LIMITS",
-           "MAX_CONFIG_BYTES", "MAX_DURATION", "MAX_SAMPLES", "MAX_RK4_STEPS", "check_run"]
+           "MAX_CONFIG_BYTES", "MAX_DURATION", "MAX_SAMPLES", "MAX_RK4_STEPS", "check_run",
+           "PLANT_SIGNS", "plant_sign_value", "plant_config", "plant_friction_text"]
 
 C_KEYWORDS = frozenset("""auto break case char const continue default do double else enum
 extern float for goto if inline int long register restrict return short signed sizeof
@@ -196,6 +198,7 @@ class SimulationConfig:
     frequency: float = 0.5
     step: float = 0.1            # the step case's position step [rad]
     ramp: float = 0.1            # the ramp case's rate [rad/s]
+    plant_sign: str | float = "design"   # the verified plant's sign (plant_config)
 
 
 @dataclass(frozen=True)
@@ -384,6 +387,84 @@ def override_control(cfg: Config, *, method: str | None = None,
     return config_from_dict(raw)
 
 
+#: The named values of ``simulation.plant_sign`` (besides a sign gain k [s/rad]).
+PLANT_SIGNS = ("design", "exact")
+
+
+def plant_sign_value(value: object, key: str = "simulation.plant_sign", *,
+                     text: bool = False) -> str | float:
+    """A validated plant sign: ``"design"``, ``"exact"`` or a sign gain k [s/rad]
+    within ``LIMITS["friction.sign_gain"]``.
+
+    ``text``: ``value`` is a command-line word (``--plant-sign``), so a number may be
+    written as text.
+
+    Raises
+    ------
+    ConfigError
+        Naming ``key``: not one of the names nor a number in the range.
+    """
+    if text and isinstance(value, str) and value not in PLANT_SIGNS:
+        try:
+            value = float(value)
+        except ValueError:
+            pass
+    if isinstance(value, str) and value in PLANT_SIGNS:
+        return value
+    if isinstance(value, bool) or not isinstance(value, (int, float, str)):
+        raise ConfigError(key, f"must be \"design\", \"exact\" or a sign gain [s/rad], "
+                          f"got {_tname(value)}")
+    if isinstance(value, str):
+        raise ConfigError(key, f"unknown value {value!r}; expected \"design\", \"exact\" "
+                          "or a sign gain [s/rad]")
+    if not math.isfinite(value) or value <= 0:
+        raise ConfigError(key, f"a sign gain must be a finite number > 0, got {value!r}")
+    _within(key, float(value), "friction.sign_gain")
+    return float(value)
+
+
+def plant_config(cfg: Config, plant_sign: str | float | None = None) -> Config:
+    """The config of the plant a verification runs against: ``cfg`` with the sign of
+    its friction replaced as ``plant_sign`` (default ``simulation.plant_sign``) says.
+
+    ``"design"`` (the default) is the design's own sign (``friction.sign``,
+    ``friction.sign_gain``): ``cfg`` itself. ``"exact"`` is the discontinuous sign, a
+    number k the smooth sign tanh(k ω / 2) of that gain. The design (its TP model and
+    gains) never changes: only the plant that SIL, the sweeps and the simulated plant
+    of PIL/HIL integrate. The plant's config has no ``plant_sign`` of its own.
+
+    Raises
+    ------
+    ConfigError
+        A bad ``plant_sign`` (key ``simulation.plant_sign``).
+    """
+    sign = plant_sign_value(cfg.simulation.plant_sign if plant_sign is None else plant_sign)
+    friction = dict(cfg.raw["friction"])
+    if sign == "exact":
+        friction["sign"] = "exact"
+    elif sign != "design":
+        friction.update(sign="smooth", sign_gain=sign)
+    if friction == cfg.raw["friction"] and "plant_sign" not in cfg.raw["simulation"]:
+        return cfg                                  # the design's own plant
+    raw = copy.deepcopy(cfg.raw)
+    raw["simulation"].pop("plant_sign", None)
+    raw["friction"] = friction
+    return config_from_dict(raw)
+
+
+def plant_friction_text(design: Config, plant: Config) -> str:
+    """The plant's friction sign in words, beside the design's when they differ:
+    ``"the design's (smooth sign, sign_gain 20 s/rad)"``, ``"exact sign (the design
+    has smooth sign, sign_gain 20 s/rad)"``."""
+    def words(c: Config) -> str:
+        f = c.raw["friction"]
+        return ("exact sign" if f["sign"] == "exact" else
+                f"smooth sign, sign_gain {f['sign_gain']:g} s/rad")
+    if words(plant) == words(design):
+        return f"the design's ({words(design)})"
+    return f"{words(plant)} (the design has {words(design)})"
+
+
 def config_from_dict(data: dict) -> Config:
     """Validate a config dict (as parsed from TOML) and resolve it into a :class:`Config`."""
     if not isinstance(data, dict):
@@ -434,7 +515,8 @@ def config_from_dict(data: dict) -> Config:
     simulation = SimulationConfig(x0=tuple(sim["x0"]), duration=sim["duration"],
                                   amplitude=sim["amplitude"], offset=sim["offset"],
                                   frequency=sim["frequency"],
-                                  **{k: sim[k] for k in ("step", "ramp") if k in sim})
+                                  **{k: sim[k] for k in ("step", "ramp", "plant_sign")
+                                     if k in sim})
     return Config(name=raw["name"], servo=servo, tp=tp, control=control,
                   fixedpoint=fixed, simulation=simulation, raw=raw)
 
@@ -799,7 +881,7 @@ def _fixedpoint(t: dict, raw: dict) -> dict:
 
 def _simulation(t: dict) -> dict:
     _only(t, "simulation", ("x0", "duration", "amplitude", "offset", "frequency", "step",
-                            "ramp"))
+                            "ramp", "plant_sign"))
     d = SimulationConfig()
     out = {"x0": list(d.x0), "duration": d.duration, "amplitude": d.amplitude,
            "offset": d.offset, "frequency": d.frequency}
@@ -822,4 +904,6 @@ def _simulation(t: dict) -> dict:
         if k in t:
             out[k] = _number(t, "simulation", k)
             _within(f"simulation.{k}", out[k])
+    if "plant_sign" in t:                # only when set: other configs hash as before
+        out["plant_sign"] = plant_sign_value(t["plant_sign"], "simulation.plant_sign")
     return out

@@ -114,6 +114,18 @@ def _g(x: float, digits: int = 6) -> str:
     return f"{x:.{digits}g}"
 
 
+def _seconds(t: float, digits: int = 3) -> str:
+    """A time for people, in the unit its magnitude calls for: ns, µs, ms or s (a PIL
+    round trip of 5.49 ms, not "5.49e+03 µs")."""
+    t = float(t)
+    if not math.isfinite(t):
+        return f"{_g(t)} s"
+    for scale, unit in ((1.0, "s"), (1e-3, "ms"), (1e-6, "µs")):
+        if abs(t) >= scale:
+            return f"{_g(t / scale, digits)} {unit}"
+    return f"{_g(t / 1e-9, digits)} ns"
+
+
 def _exact(x: float) -> str:
     """A float exactly as ``tpgen design --json`` prints it (shortest round trip)."""
     return repr(float(x))
@@ -229,8 +241,9 @@ def _gains_and_poles(d: Designed) -> dict:
                      "sampled": ", ".join(_cplx(zz, 8) for zz in z),
                      "sampled_abs": _g(float(np.max(np.abs(z))), 8),
                      "sampled_s": ", ".join(_cplx(s) for s in s_eq)})
-    poles = ("LMI design: no poles requested" if c.method == "lmi" else
-             ", ".join(_cplx(p) for p in c.poles))
+    poles = (f"gains from LMIs with a common Lyapunov function, decay rate at least "
+             f"{_g(d.cfg.control.decay_rate)} 1/s (no poles are placed)" if c.method == "lmi"
+             else "requested poles " + ", ".join(_cplx(p) for p in c.poles))
     return {"states": states, "rows": rows, "method": c.method, "requested": poles,
             "sample_time": _g(Ts), "u_max": _g(c.u_max),
             "law": ("u = −(Σ_r w_r(ω) K_r) x, saturated to ±u_max"
@@ -332,8 +345,8 @@ def _runs(m: Module, kind: str) -> tuple[list[dict], str]:
             rows.append(("|θ − θ_ref| at the end", f"{_g(r['final_abs_error'], 3)} rad"))
         link = f"{r.get('retries', 0)} retries"
         if r.get("round_trip_median_s") is not None:
-            link += (f"; round trip median {_g(1e6 * r['round_trip_median_s'], 3)} µs, 99 % "
-                     f"{_g(1e6 * r['round_trip_p99_s'], 3)} µs")
+            link += (f"; round trip median {_seconds(r['round_trip_median_s'])}, 99 % "
+                     f"{_seconds(r['round_trip_p99_s'])}")
         rows.append(("link", link))
         cyc = r.get("target_cycles")
         rows.append(("step on the target", "no cycle counter" if not cyc else

@@ -45,7 +45,7 @@ from ..control.design import Designed, TPController, control_law_batch, linear_v
 from ..control.simulate import (REFERENCE_CASES, Reference, case_reference, plant_function,
                                 rk4, rk4_substeps)
 from ..errors import BuildError
-from ..model.config import Config
+from ..model.config import Config, plant_config
 from ..model.servo import SCHED
 from ..tp.transform import TPModel
 from ..cbuild import cache_dir
@@ -256,6 +256,10 @@ class ClosedLoop:
         The initial state.
     r_words : ndarray (steps,), int64
         r_k = sat32(⌊θ_ref(k Ts) · 2^f_θ + ½⌋), in θ's format.
+    plant_cfg : Config
+        The plant's config (:func:`tpgen.model.config.plant_config`): the design's
+        servo with the friction sign of ``simulation.plant_sign`` or ``--plant-sign``
+        (default: the design's own).
     """
 
     module: LoadedModule
@@ -265,6 +269,7 @@ class ClosedLoop:
     reference: Reference
     x0: tuple
     r_words: np.ndarray
+    plant_cfg: Config
 
     @property
     def plan(self) -> FixedPointPlan:
@@ -336,8 +341,8 @@ class ClosedLoop:
         compiler), ``"python"`` RK4 in Python (the same integrator and substeps),
         ``"auto"`` the compiled plant when it builds, else Python. The name is
         ``"compiled"`` or ``"python-rk4"``. ``lm-lf`` always runs the linear plant of
-        vertex 1 in Python."""
-        cfg = self.cfg
+        vertex 1 in Python; the nonlinear plant is :attr:`plant_cfg`'s servo."""
+        cfg = self.plant_cfg
         if plant in ("auto", "compiled") and self.case != "lm-lf":
             try:
                 return CompiledPlant.load(plant_module_dir(cfg)).stepper(), "compiled"
@@ -394,7 +399,8 @@ class ClosedLoop:
         verdict = judge_module_run(
             self.module.module, self.case, X[:n + 1], UW * fu, self.cfg.control.u_max,
             reference=R if self.tracking else None,
-            scale=self.scale if self.tracking else None, z=zv)
+            scale=self.scale if self.tracking else None, z=zv,
+            certified=self.plant_cfg is self.cfg)   # the certificate: the design's plant
         return LoopCheck(verdict=verdict, theta_ref=R, error=e, u_exact=u_exact,
                          u_float=u_float, u_mismatches=int(np.sum(du_exact != 0)),
                          z_mismatches=z_mism, max_du_exact_lsb=int(du_exact.max(initial=0)),
@@ -415,8 +421,8 @@ class ClosedLoop:
         return info
 
 
-def prepare_loop(module_dir: str | os.PathLike[str], case: str,
-                 duration: float) -> ClosedLoop:
+def prepare_loop(module_dir: str | os.PathLike[str], case: str, duration: float,
+                 plant_sign: str | float | None = None) -> ClosedLoop:
     """The closed loop of ``case`` around the emitted module in ``module_dir``.
 
     Parameters
@@ -428,6 +434,9 @@ def prepare_loop(module_dir: str | os.PathLike[str], case: str,
         One of :data:`LOOP_CASES`.
     duration : float
         Plant time [s]: round(duration / Ts) samples.
+    plant_sign : {"design", "exact"} or float, optional
+        The plant's friction sign (:func:`tpgen.model.config.plant_config`); default
+        the module's ``simulation.plant_sign`` (the design's sign unless set).
 
     Returns
     -------
@@ -451,7 +460,7 @@ def prepare_loop(module_dir: str | os.PathLike[str], case: str,
     theta = plan.inputs[plan.integral.error_of if plan.integral is not None else 0]
     RW = bitexact.to_words([ref(k * Ts) for k in range(steps)], theta.frac_bits)
     return ClosedLoop(module=module, design=d, case=case, steps=steps, reference=ref,
-                      x0=tuple(x0), r_words=RW)
+                      x0=tuple(x0), r_words=RW, plant_cfg=plant_config(d.cfg, plant_sign))
 
 
 def verdict_lines(r: dict) -> list[str]:

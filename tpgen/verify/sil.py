@@ -34,6 +34,7 @@ from ..codegen.manifest import Module
 from ..codegen.plant import plant_params
 from ..control.simulate import run_case
 from ..errors import InputError
+from ..model.config import Config, plant_config, plant_friction_text
 from ..cbuild import cache_dir
 from .build import cached_module
 from .compiled import CompiledLoop, plant_module_dir
@@ -66,12 +67,14 @@ class SilResult:
     max_du_v: float
     du_bound: float
     max_dtheta: float
-    theta_tol: float
+    theta_tol: float | None  # None: not judged (the plant's exact sign, see run_sil)
     wall_s: float
     plant: str
     module: str
     verdict: Verdict         # the C loop's own verdict (tpgen.verify.verdict.judge)
     info: dict = field(default_factory=dict)
+    plant_friction: str = "the design's"   # the plant's friction sign, in words
+    design_plant: bool = True    # the plant is the design's (its certificate applies)
 
     @property
     def converged(self) -> bool:
@@ -86,7 +89,7 @@ class SilResult:
     @property
     def passed(self) -> bool:
         return (self.converged and self.mismatches == 0 and self.max_du_v <= self.du_bound
-                and self.max_dtheta <= self.theta_tol)
+                and (self.theta_tol is None or self.max_dtheta <= self.theta_tol))
 
     def summary(self) -> dict:
         return {"case": self.case, "module": self.module, "steps": self.steps,
@@ -97,6 +100,7 @@ class SilResult:
                 "final_theta_c": float(self.x[-1, 0]),
                 "final_theta_float": float(self.x_float[-1, 0]),
                 "loop_wall_s": self.wall_s, "plant": self.plant,
+                "plant_friction": self.plant_friction, "design_plant": self.design_plant,
                 "converged": self.converged, "convergence": self.convergence,
                 "verdict": self.verdict.verdict, "loop": self.verdict.summary(),
                 "pass": self.passed, **self.info}
@@ -113,17 +117,22 @@ class SilResult:
         return "\n".join([
             f"SIL {s['case']} ({s['module']}): {s['steps']} steps, {s['t_end']:g} s plant "
             f"time, loop {s['loop_wall_s']:.3f} s wall",
+            f"  plant friction: {s['plant_friction']}" + (
+                "" if s["design_plant"] else "; certificate not checked (it is about "
+                "the design's plant)"),
             f"  C vs bit-exact model:  {s['mismatches']} mismatches",
             f"  max |du| C vs float:   {s['max_abs_du_lsb']:.3g} LSB = "
             f"{s['max_abs_du_v']:.3g} V (bound {s['du_bound']:.3g} V)",
-            f"  max |dtheta|:          {s['max_abs_dtheta']:.3g} rad (limit "
-            f"{s['theta_tol']:.3g})",
+            f"  max |dtheta|:          {s['max_abs_dtheta']:.3g} rad " + (
+                f"(limit {s['theta_tol']:.3g})" if s["theta_tol"] is not None else
+                "(not judged: with the exact sign the loop's path turns on single LSBs)"),
             f"  final theta: C {s['final_theta_c']:.6g}, float {s['final_theta_float']:.6g}",
             *verdict_lines(s)])
 
 
 def run_sil(module_dir: str | os.PathLike[str], *, case: str = "nm-tp",
             duration: float = 1.0, theta_tol: float | None = None, plant: str = "auto",
+            plant_sign: str | float | None = None,
             progress: Callable[[int, int], None] | None = None) -> SilResult:
     """Close the loop around an emitted dsp module.
 
@@ -138,18 +147,25 @@ def run_sil(module_dir: str | os.PathLike[str], *, case: str = "nm-tp",
         Plant time [s].
     theta_tol : float, optional
         Pass limit of max |θ_C − θ_float| [rad]; default 10⁻³ × max(|θ_ref(T)|,
-        |θ0|, 10⁻³) (10⁻⁴ rad for the preset). The other pass conditions: no mismatch
-        with the bit-exact model, |Δu| ≤ ``du_bound`` (both guaranteed properties of
-        a correct module), and the C loop's verdict passes
+        |θ0|, 10⁻³) (10⁻⁴ rad for the preset), and not judged on a plant with the
+        exact sign (the step of its friction at ω = 0 makes when the loop sticks and
+        breaks away turn on one LSB of the command, so the C and the float loop part;
+        |Δu| and the bit-exact words still judge the C). The other pass conditions:
+        no mismatch with the bit-exact model, |Δu| ≤ ``du_bound`` (both guaranteed
+        properties of a correct module), and the C loop's verdict passes
         (:func:`tpgen.verify.verdict.judge`: settled in its band over the tail window,
-        no limit cycle, and for a certified module V decaying at 0.9 × the certified
-        rate) — C agreeing with its float reference says nothing about a loop that
-        does not settle.
+        no limit cycle, and for a certified module on the design's own plant V
+        decaying at 0.9 × the certified rate) — C agreeing with its float reference
+        says nothing about a loop that does not settle.
     plant : {"auto", "compiled", "python"}
         The plant integrator: the compiled plant (:mod:`tpgen.verify.compiled`: a
         regulation run is the whole loop in C), or Python RK4 (same integrator, same
         results). ``auto``: compiled for the nonlinear cases, Python for the linear
         plant of lm-lf.
+    plant_sign : {"design", "exact"} or float, optional
+        The friction sign of the nonlinear plant (:func:`tpgen.model.config.plant_config`;
+        default the module's ``simulation.plant_sign``, the design's sign unless set).
+        The float reference loop runs on the same plant.
     progress : callable, optional
         ``progress(done, total)``.
 
@@ -166,7 +182,7 @@ def run_sil(module_dir: str | os.PathLike[str], *, case: str = "nm-tp",
     if plant == "compiled" and case == "lm-lf":
         raise ValueError("plant: the compiled plant is the nonlinear servo; lm-lf needs "
                          "the Python (linear) plant")
-    loop = prepare_loop(module_dir, case, duration)
+    loop = prepare_loop(module_dir, case, duration, plant_sign)
     if plant == "compiled" and not (loop.integral or loop.tracking):
         run, z, name = _compiled_c_loop(loop), None, "compiled"
     else:
@@ -177,7 +193,7 @@ def run_sil(module_dir: str | os.PathLike[str], *, case: str = "nm-tp",
 def _compiled_c_loop(loop: ClosedLoop) -> LoopRun:
     """A regulation run with the whole loop in C (the module and the compiled plant,
     ``templates/sil_loop.c.j2``), stopped at the first non-finite state."""
-    c_loop = CompiledLoop(loop.module.manifest_dir, plant_module_dir(loop.cfg))
+    c_loop = CompiledLoop(loop.module.manifest_dir, plant_module_dir(loop.plant_cfg))
     t0 = time.perf_counter()
     X, _, XW, UW, n = c_loop.run(loop.steps, loop.x0)
     wall = time.perf_counter() - t0
@@ -212,10 +228,11 @@ def _stepped_c_loop(loop: ClosedLoop, plant: str,
 def _sil_result(loop: ClosedLoop, run: LoopRun, check: LoopCheck, theta_tol: float | None,
                 plant: str) -> SilResult:
     """The SIL report of a judged C loop, beside the float sampled loop of the case
-    (:func:`tpgen.control.simulate.run_case`) from the same x0."""
+    (:func:`tpgen.control.simulate.run_case`) from the same x0, on the same plant."""
     d, plan = loop.design, loop.plan
     steps, n, Ts = loop.steps, run.samples, loop.sample_time
-    fl = run_case(d.cfg, d.model, d.ctrl, loop.case, duration=steps * Ts, sampled=True)
+    fl = run_case(loop.plant_cfg, d.model, d.ctrl, loop.case, duration=steps * Ts,
+                  sampled=True)
     n_ok = n + 1 if n == steps else n                    # finite states
     info = {"steps_run": n} if n < steps else {}        # stopped at a non-finite state
     info.update(check.info)
@@ -225,9 +242,21 @@ def _sil_result(loop: ClosedLoop, run: LoopRun, check: LoopCheck, theta_tol: flo
                      max_du_lsb=check.max_du_float_v / loop.u_scale,
                      max_du_v=check.max_du_float_v, du_bound=plan.du_bound,
                      max_dtheta=float(np.max(np.abs(run.x[:n_ok, 0] - fl.x[:n_ok, 0]))),
-                     theta_tol=THETA_TOL_REL * loop.scale if theta_tol is None else theta_tol,
+                     theta_tol=_theta_tol(loop, theta_tol),
                      wall_s=run.wall_s, plant=plant, module=plan.name,
-                     verdict=check.verdict, info=info)
+                     verdict=check.verdict, info=info,
+                     plant_friction=plant_friction_text(d.cfg, loop.plant_cfg),
+                     design_plant=loop.plant_cfg is d.cfg)
+
+
+def _theta_tol(loop: ClosedLoop, theta_tol: float | None) -> float | None:
+    """The pass limit of max |θ_C − θ_float|: ``theta_tol`` when given, else
+    THETA_TOL_REL × the run's scale, or None (not judged) on an exact-sign plant."""
+    if theta_tol is not None:
+        return theta_tol
+    if loop.plant_cfg.servo.friction.sign_gain is None:
+        return None
+    return THETA_TOL_REL * loop.scale
 
 
 @dataclass
@@ -276,6 +305,7 @@ class SweepResult:
     backend: str = "serial"
     workers: int = 1
     verdicts: dict = field(default_factory=dict)
+    plant_friction: str = "the design's"   # the plant's friction sign, in words
 
     def summary(self) -> dict:
         return {"runs": self.runs, "duration": self.duration, "seed": self.seed,
@@ -294,7 +324,7 @@ class SweepResult:
                     "reason": self.failures[0][1]},
                 "requested_runs": self.runs if self.requested is None else self.requested,
                 "interrupted": self.interrupted, "backend": self.backend,
-                "workers": self.workers}
+                "workers": self.workers, "plant_friction": self.plant_friction}
 
     @property
     def passed(self) -> bool:
@@ -314,6 +344,7 @@ class SweepResult:
                  "dask": f"Dask, {s['workers']} workers"}[s["backend"]]
         out = [f"sweep: {s['runs']} runs of {s['duration']:g} s (friction x[0.7, 1.3], "
                f"inertia x[0.8, 1.2], seed {s['seed']}), {s['wall_s']:.2f} s wall, {where}",
+               f"  plant friction: {s['plant_friction']}",
                f"  worst |dtheta| C vs host double: {s['worst_abs_dtheta']:.3g} rad",
                f"  worst |du|     C vs host double: {s['worst_abs_du_v']:.3g} V",
                f"  C vs bit-exact: {s['mismatches']} mismatches",
@@ -336,6 +367,7 @@ class SweepResult:
 
 def run_sweep(module_dir: str | os.PathLike[str], runs: int, *, duration: float = 1.0,
               seed: int = 0, jobs: int | None = None, scheduler: str | None = None,
+              plant_sign: str | float | None = None,
               progress: Callable[[int, int], None] | None = None) -> SweepResult:
     """N closed loops of the C controller on perturbed compiled plants.
 
@@ -363,6 +395,9 @@ def run_sweep(module_dir: str | os.PathLike[str], runs: int, *, duration: float 
         all runs in this process). 1 runs in this process.
     scheduler : str, optional
         A Dask scheduler's address: the runs go to its workers (``tpgen[dask]``).
+    plant_sign : {"design", "exact"} or float, optional
+        The friction sign of the plants (:func:`tpgen.model.config.plant_config`;
+        default the module's ``simulation.plant_sign``, the design's sign unless set).
     progress : callable, optional
         ``progress(runs done, runs)``.
 
@@ -385,12 +420,13 @@ def run_sweep(module_dir: str | os.PathLike[str], runs: int, *, duration: float 
     """
     if jobs is not None and jobs < 1:
         raise InputError("--jobs", f"must be an integer >= 1, got {jobs!r}")
-    spec, loops = _sweep_setup(module_dir, duration, seed)
+    spec, loops, friction = _sweep_setup(module_dir, duration, seed, plant_sign)
     t0 = time.perf_counter()
     ex = execute(spec, runs, jobs=jobs, scheduler=scheduler, loops=loops,
                  progress=progress)
     wall = time.perf_counter() - t0
     res = _sweep_result(ex, runs, duration, seed, wall)
+    res.plant_friction = friction
     if ex.interrupt is not None:
         ex.interrupt.sweep = res
         raise ex.interrupt
@@ -398,15 +434,18 @@ def run_sweep(module_dir: str | os.PathLike[str], runs: int, *, duration: float 
 
 
 def sweep_spec(module_dir: str | os.PathLike[str], *, duration: float = 1.0,
-               seed: int = 0) -> SweepSpec:
+               seed: int = 0, plant_sign: str | float | None = None) -> SweepSpec:
     """The :class:`~tpgen.verify.sweep.SweepSpec` of a sweep of an emitted dsp module:
     the module, its host (double) build and the plant (both emitted into the build
     cache when missing), with the extensions built."""
-    return _sweep_setup(module_dir, duration, seed)[0]
+    return _sweep_setup(module_dir, duration, seed, plant_sign)[0]
 
 
-def _sweep_setup(module_dir: str | os.PathLike[str], duration: float,
-                 seed: int) -> tuple[SweepSpec, tuple]:
+def _sweep_setup(module_dir: str | os.PathLike[str], duration: float, seed: int,
+                 plant_sign: str | float | None) -> tuple[SweepSpec, tuple, str]:
+    """The sweep's spec, its loops loaded here, and the plant's friction in words. The
+    plant is the design's servo with the friction sign of ``plant_sign``
+    (:func:`tpgen.model.config.plant_config`)."""
     m = Module.from_dir(module_dir, target="dsp")
     mdir = m.dir
     d = m.designed()
@@ -416,16 +455,18 @@ def _sweep_setup(module_dir: str | os.PathLike[str], duration: float,
     hdir = cached_module(hdir, "host",                # the same plan, in double precision
                          lambda out: emit_servo(d, "host", out, force=True, plan=m.plan),
                          accept=lambda h: h.model_sha256 == sha).dir
-    pdir = plant_module_dir(cfg)
+    pcfg: Config = plant_config(cfg, plant_sign)
+    pdir = plant_module_dir(pcfg)
     dirs = (str(mdir), str(hdir), str(pdir))
     steps = int(round(duration / cfg.control.sample_time))
     spec = SweepSpec(dirs=dirs, manifests=tuple(manifest_sha(p) for p in dirs),
                      seed=seed, steps=steps, x0=tuple(float(v) for v in cfg.simulation.x0),
                      u_max=float(cfg.control.u_max),
                      t_end=steps * cfg.control.sample_time,
-                     base=tuple((k, float(v)) for k, v in plant_params(cfg).items()))
+                     base=tuple((k, float(v)) for k, v in plant_params(pcfg).items()))
     # built (or verified) here, once, before any worker loads them from the cache
-    return spec, (CompiledLoop(mdir, pdir), CompiledLoop(hdir, pdir), m.plan)
+    return (spec, (CompiledLoop(mdir, pdir), CompiledLoop(hdir, pdir), m.plan),
+            plant_friction_text(cfg, pcfg))
 
 
 def _sweep_result(ex: Execution, runs: int, duration: float, seed: int,

@@ -549,10 +549,11 @@ def _overshoot(e: np.ndarray, band: float, scale: float) -> float:
 
 def judge_module_run(module: Module, case: str, x: ArrayLike, u: ArrayLike, u_max: float,
                      *, reference: ArrayLike | None = None, scale: float | None = None,
-                     z: ArrayLike | None = None) -> Verdict:
+                     z: ArrayLike | None = None, certified: bool = True) -> Verdict:
     """:func:`judge` for a run of an emitted module (SIL, PIL, HIL): the floors from
     its input and output words, its sample time, and its certificate for the cases
-    of :data:`CERTIFIED_CASES`.
+    of :data:`CERTIFIED_CASES` (``certified`` false: the run's plant is not the one
+    the certificate is about, a friction sign other than the design's).
 
     Parameters
     ----------
@@ -566,7 +567,7 @@ def judge_module_run(module: Module, case: str, x: ArrayLike, u: ArrayLike, u_ma
     """
     lsb = [2.0 ** -s.frac_bits for s in module.inputs]
     ts = module.sample_time_s
-    cert = module.certificate if case in CERTIFIED_CASES else None
+    cert = module.certificate if certified and case in CERTIFIED_CASES else None
     return judge(x, u, ts, u_max=u_max, lsb=lsb[:3] + lsb[-1:] if len(lsb) > 3 else lsb,
                  reference=reference, scale=scale, u_lsb=2.0 ** -module.output.frac_bits,
                  certificate=cert, z=z, max_duration=MAX_SAMPLES * ts)
