@@ -216,3 +216,19 @@ def test_a_latency_is_printed_in_the_unit_of_its_magnitude(seconds, text):
     from tpgen.report.report import _seconds
     assert _seconds(seconds) == text
 
+
+def test_the_report_counts_and_lists_the_warnings_emit_printed(tmp_path, monkeypatch, capsys):
+    from tpgen.cli import main
+    from tpgen.pipeline import certify_servo, design_servo
+    from tpgen.report.report import emit_warnings, find_module, report_context
+    monkeypatch.chdir(tmp_path)
+    src = ROOT / "examples" / "dc_servo_integral.toml"
+    assert main(["emit", str(src), "--target", "dsp", "-o", "mod"]) == 0
+    printed = [ln[len("tpgen: warning: "):] for ln in capsys.readouterr().err.splitlines()]
+    assert any("not certified" in w for w in printed)    # the stability gate's warning
+    cfg = load_config(src)
+    d = design_servo(cfg)
+    module = find_module(cfg, "mod")
+    assert emit_warnings(d, certify_servo(d), module) == printed
+    ctx = report_context(d, module=module)   # was quality_warnings only: "0 warnings"
+    assert ctx["warnings"] == printed and ctx["n_warnings"] == str(len(printed))

@@ -86,8 +86,10 @@ def test_the_report_content(report, module_dir):
     assert "not certified</span> — no common quadratic Lyapunov function exists" in html
     assert "the mismatched continuous loop of vertex 1 with the gain of vertex 2 is " \
         "unstable" in html
-    # TP error against the RMS norm of S(p) over the grid: the preset's only warning
-    (w,) = ctx["warnings"]
+    # the warnings emit prints (issue 22, item 15): not certified, the plant gate's
+    # finding, and the TP error against the RMS norm of S(p) over the grid
+    cert_w, plant_w, w = ctx["warnings"]
+    assert "not certified" in cert_w and plant_w.endswith("[tp.grid]")
     assert "58.6 %" in html and "TP model is poor" in w
     # the module: Q formats (README: θ, ω Q3.28, i Q5.26, u Q15.16), table, bound
     m = ctx["module"]
@@ -221,9 +223,10 @@ def test_cli_report_without_a_module(tmp_path, monkeypatch, capsys):
     out, err = capsys.readouterr()
     path = tmp_path / "build" / "dc_servo_report.html"
     html = path.read_text(encoding="utf-8")
-    # at 2 s NM-TP has not yet overtaken NM-LF (Fig. 8): the quality check says so
+    # at 2 s NM-TP has not yet overtaken NM-LF (Fig. 8): the quality check says so,
+    # beside the certificate's, the plant gate's and the TP error's warnings
     assert out == (f"wrote build/dc_servo_report.html ({path.stat().st_size} B): 6 figures, "
-                   "stability not certified, 2 warnings, no module\n")
+                   "stability not certified, 4 warnings, no module\n")
     assert err == ""
     assert '<div class="warn">the TP controller does worse than the linear one' in html
     assert "no module: emit one with `tpgen emit --target dsp`" in html

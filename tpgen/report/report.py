@@ -28,10 +28,11 @@ from ..codegen.manifest import Module
 from ..control.certify import Certificate, zoh
 from ..control.design import Designed
 from ..control.quality import DU_RATIO, TP_ERROR_RATIO, tp_error_ratio
-from ..errors import InputError, OutputError
+from ..errors import DesignError, InputError, OutputError
 from ..model.config import Config
 from ..model.servo import STATE_NAMES, STATE_UNITS
-from ..pipeline import certify_servo, design_servo, quality_warnings
+from ..pipeline import (certify_servo, design_servo, plant_check, plant_warnings,
+                        quality_warnings, stability_gate, stability_warnings)
 from ..target.pil_loop import recorded_cost, source_sha256
 from ..tp.transform import nonzero_count
 from ..util import output_folder, write_output
@@ -39,6 +40,7 @@ from ..verify.sil import SilResult, run_sil
 from .plots import SIL_DURATION, Plot, plot_all, require_matplotlib
 
 __all__ = ["TEMPLATE", "UNITS", "find_module", "report_context", "module_context",
+           "emit_warnings",
            "render_report",
            "write_report", "write_plots", "default_report_path", "default_plot_dir"]
 
@@ -440,6 +442,26 @@ def module_context(m: Module, cfg: Config, sil: SilResult | None = None,
     }
 
 
+def emit_warnings(d: Designed, cert: Certificate, module: Module | None = None) -> list[str]:
+    """The warnings ``tpgen emit`` prints for this design, which the report counts and
+    lists: the stability gate's (stable but not certified), the plant gate's (the
+    frozen plant loop with the blended gains, the polytope inclusion) and the quality
+    warnings; with a module, the plant loop with its plan's weight table and the
+    quality warnings with its ``du_bound``, as emit checked them, then any other
+    warning its manifest records. A finding that makes emit refuse (an unstable loop)
+    is listed as ``tpgen design`` words it, with its key in brackets."""
+    plan = None if module is None else module.plan
+    try:
+        out = stability_gate(d, cert)
+    except DesignError:
+        out = stability_warnings(d, cert)
+    out = out + plant_warnings(d, plant_check(d, plan))
+    out += quality_warnings(d, None if plan is None else float(plan.du_bound))
+    if module is not None:
+        out += [w for w in module.warnings if w not in out]
+    return out
+
+
 def report_context(d: Designed, *, module: Module | None = None,
                    source: str | None = None) -> dict:
     """Compute everything the report shows: certificate, warnings, figures and, with a
@@ -454,8 +476,7 @@ def report_context(d: Designed, *, module: Module | None = None,
     require_matplotlib("report")
     cfg = d.cfg
     cert = certify_servo(d)
-    du_bound = None if module is None else float(module.plan.du_bound)
-    warnings = quality_warnings(d, du_bound)
+    warnings = emit_warnings(d, cert, module)
     sil, sil_error = None, None
     integral = module is not None and module.integral
     if module is not None:
