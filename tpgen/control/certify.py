@@ -89,6 +89,7 @@ from __future__ import annotations
 import itertools
 import math
 from dataclasses import dataclass
+from types import ModuleType
 
 import numpy as np
 from numpy.typing import ArrayLike
@@ -100,8 +101,8 @@ from ..errors import DesignError
 from ..tp.transform import TPModel
 
 __all__ = ["Certificate", "LyapunovPart", "FrozenView", "certify", "frozen_view",
-           "zoh", "cqlf_obstruction", "plant_lattice", "sampled_loops", "ultimate_bound",
-           "unsaturated_level", "KIND"]
+           "zoh", "cqlf_obstruction", "sampled_lyapunov", "plant_lattice", "sampled_loops",
+           "ultimate_bound", "unsaturated_level", "KIND"]
 
 KIND = ("common quadratic Lyapunov function V = x'Px of every vertex pair "
         "A_r - B_r K_s (r, s over all vertices; sampled: the ZOH plant at a lattice of "
@@ -415,8 +416,10 @@ def _continuous(cp, H: np.ndarray) -> LyapunovPart:
                         margin=float(_allowance(Pt, 1.0) * s))
 
 
-def _sampled(cp, G: np.ndarray, T: float) -> LyapunovPart:
-    """Best verified contraction for the sampled loops G (n, k, k): every one."""
+def sampled_lyapunov(cp: ModuleType, G: np.ndarray, T: float) -> LyapunovPart:
+    """Best verified contraction for the sampled loops G (n, k, k): a common P with
+    GᵀPG ≤ ρ²P for every one (``cp`` the cvxpy module); the certificate's search, used by
+    the observer's too (:func:`tpgen.control.observer.certify_observer`)."""
     k = G.shape[-1]
     Dt, d, s = _scaled((G - np.eye(k)) / T)
     Tn = T * s
@@ -563,7 +566,7 @@ def certify(model: TPModel, gains: np.ndarray, sample_time: float, *,
     if cont is None:
         cont = _continuous(cp, H)
     if samp is None:
-        samp = _sampled(cp, G, sample_time)
+        samp = sampled_lyapunov(cp, G, sample_time)
     ok = cont.certified and samp.certified
     decay = min(cont.decay_rate, samp.decay_rate) if ok else None
     return Certificate(verdict="certified" if ok else "not certified", kind=KIND,

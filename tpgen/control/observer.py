@@ -85,7 +85,7 @@ from numpy.typing import ArrayLike
 
 from ..errors import DesignError
 from ..tp.transform import TPModel
-from .certify import _sampled as sampled_lyapunov   # the sampled certificate's search
+from .certify import sampled_lyapunov
 from .certify import zoh
 from .design import place
 from .lmi import (DESIGN_MARGIN, REL_MARGIN, flat_vertices, gen_max_eig, require_solver,
