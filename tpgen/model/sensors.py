@@ -28,11 +28,13 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
+from numpy.typing import ArrayLike
 
 from ..errors import ConfigError
 from .servo import STATE_NAMES
 
-__all__ = ["SensorsConfig", "parse_sensors", "SENSOR_KEYS", "DEFAULT_MEASURED"]
+__all__ = ["SensorsConfig", "parse_sensors", "SENSOR_KEYS", "DEFAULT_MEASURED",
+           "encoder_count", "encoder_angle", "adc_code", "adc_current", "measure"]
 
 SECTION = "sensors"
 DEFAULT_MEASURED = ("theta", "current")
@@ -290,3 +292,88 @@ def parse_sensors(table: dict | None) -> SensorsConfig:
         out["delay"] = table["delay"]
     out.update(_observer(table, SensorsConfig(measured=measured).estimated))
     return SensorsConfig(**out)
+
+
+# -- the measurement model: what the drive reads ------------------------------------------
+
+def encoder_count(s: SensorsConfig, theta: ArrayLike) -> np.ndarray:
+    """The count of the incremental encoder (homed at θ = 0) at the axis angle θ [rad]:
+    :math:`n = \\lfloor \\theta / q_\\theta \\rfloor` (int64), its edges at the
+    multiples of the quantum :attr:`SensorsConfig.theta_quantum`.
+
+    Examples
+    --------
+    >>> s = SensorsConfig(encoder_cpr=1000)
+    >>> encoder_count(s, [0.0, 0.0062, 0.0063, -0.0001]).tolist()
+    [0, 0, 1, -1]
+    """
+    return np.floor(np.asarray(theta, dtype=float) / s.theta_quantum).astype(np.int64)
+
+
+def encoder_angle(s: SensorsConfig, count: ArrayLike) -> np.ndarray:
+    """The angle the drive reads from a count: :math:`n q_\\theta` [rad], so the error
+    θ − θ_read lies in :math:`[0, q_\\theta)`."""
+    return np.asarray(count, dtype=float) * s.theta_quantum
+
+
+def _full_scale(s: SensorsConfig) -> float:
+    if s.current_full_scale is None:
+        raise ValueError("current_full_scale is not set: fill it (from the fixed-point "
+                         "current range) before measuring")
+    return s.current_full_scale
+
+
+def adc_code(s: SensorsConfig, current: ArrayLike,
+             rng: np.random.Generator | None = None) -> np.ndarray:
+    """The ADC's code (int64, 0 … 2^bits − 1, zero current at mid-scale 2^(bits−1)) of
+    the winding current i [A]:
+
+    .. math::
+
+        i_m = (1 + g)\\, i + i_{off} + \\sigma \\nu,\\qquad
+        c = \\operatorname{clamp}(\\operatorname{round}(i_m / q_i) + 2^{b-1},
+        0, 2^b - 1)
+
+    with g :attr:`~SensorsConfig.current_gain_error`, i_off
+    :attr:`~SensorsConfig.current_offset`, σ :attr:`~SensorsConfig.current_noise`,
+    ν standard normal drawn from ``rng`` (none: noise-free even when σ > 0) and q_i
+    :attr:`~SensorsConfig.current_quantum`. ``round`` is half to even (numpy's).
+
+    Examples
+    --------
+    >>> s = SensorsConfig(current_full_scale=8.0, adc_bits=4)     # q_i = 1 A
+    >>> adc_code(s, [0.0, 2.4, -9.0, 100.0]).tolist()
+    [8, 10, 0, 15]
+    """
+    fs = _full_scale(s)
+    i = np.asarray(current, dtype=float)
+    im = (1.0 + s.current_gain_error) * i + s.current_offset
+    if rng is not None and s.current_noise > 0:
+        im = im + s.current_noise * rng.standard_normal(i.shape)
+    q = 2.0 * fs / 2 ** s.adc_bits
+    mid = 2 ** (s.adc_bits - 1)
+    return np.clip(np.round(im / q) + mid, 0, 2 ** s.adc_bits - 1).astype(np.int64)
+
+
+def adc_current(s: SensorsConfig, code: ArrayLike) -> np.ndarray:
+    """The current the drive reads from a code: :math:`(c - 2^{b-1}) q_i` [A]."""
+    q = 2.0 * _full_scale(s) / 2 ** s.adc_bits
+    return (np.asarray(code, dtype=float) - 2 ** (s.adc_bits - 1)) * q
+
+
+def measure(s: SensorsConfig, x: ArrayLike,
+            rng: np.random.Generator | None = None) -> np.ndarray:
+    """y: the measured states of x = (θ, ω, i) as the drive reads them, in the order of
+    :attr:`SensorsConfig.C`'s rows (θ through the encoder, i through the ADC, ω exactly
+    when it is measured). ``x`` may be (3,) or (n, 3)."""
+    x = np.asarray(x, dtype=float)
+    cols = []
+    for name in s.measured:
+        j = STATE_NAMES.index(name)
+        if name == "theta":
+            cols.append(encoder_angle(s, encoder_count(s, x[..., j])))
+        elif name == "current":
+            cols.append(adc_current(s, adc_code(s, x[..., j], rng)))
+        else:
+            cols.append(x[..., j])
+    return np.stack(cols, axis=-1)
