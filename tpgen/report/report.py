@@ -410,8 +410,9 @@ def module_context(m: Module, cfg: Config, sil: SilResult | None = None,
             ("C vs bit-exact model", f"{s['mismatches']} mismatches"),
             ("max |Δu| C vs float", f"{_g(s['max_abs_du_lsb'], 3)} LSB = "
                                     f"{_g(s['max_abs_du_v'], 3)} V (bound {_g(s['du_bound'], 3)} V)"),
-            ("max |Δθ| C loop vs float loop", f"{_g(s['max_abs_dtheta'], 3)} rad (limit "
-                                              f"{_g(s['theta_tol'], 3)} rad)"),
+            ("max |Δθ| C loop vs float loop", f"{_g(s['max_abs_dtheta'], 3)} rad " + (
+                "(not judged: exact sign)" if s["theta_tol"] is None else
+                f"(limit {_g(s['theta_tol'], 3)} rad)")),
             ("final θ", f"C {_g(s['final_theta_c'])} rad, float {_g(s['final_theta_float'])} rad"),
             ("loop", "converged" if s["converged"] else s.get("verdict") and s["convergence"]
              or f"DIVERGED ({s['convergence']})"),
