@@ -232,3 +232,37 @@ def test_the_report_counts_and_lists_the_warnings_emit_printed(tmp_path, monkeyp
     assert emit_warnings(d, certify_servo(d), module) == printed
     ctx = report_context(d, module=module)   # was quality_warnings only: "0 warnings"
     assert ctx["warnings"] == printed and ctx["n_warnings"] == str(len(printed))
+
+
+# -- plot / report on a module emitted with --method / --decay-rate -------------------------
+
+def test_plot_names_the_control_options_a_module_was_emitted_with(tmp_path, capsys):
+    from tpgen.cli import main
+    from tpgen.errors import InputError
+    from tpgen.model.config import override_control
+    from tpgen.pipeline import design_servo, emit_servo, plan_servo
+    from tpgen.report.report import find_module
+    base = load_config("dc-servo")
+    lmi = override_control(base, method="lmi", decay_rate=2.5)
+    d = design_servo(lmi)
+    out = tmp_path / "dc_servo"
+    emit_servo(d, "dsp", out, plan=plan_servo(d))
+    with pytest.raises(InputError) as e:
+        find_module(base, out)
+    assert str(e.value) == (f"--module: {out} was emitted from this config with --method lmi "
+                            "--decay-rate 2.5: run this command with that too, or emit the "
+                            "module again with this command's options")
+    with pytest.raises(InputError, match="with --decay-rate 2.5: run this command"):
+        find_module(override_control(base, method="lmi"), out)
+    assert find_module(lmi, out).dir == out.resolve()
+    # a config that differs in more than those options is another config, as before
+    other = copy.deepcopy(base.raw)
+    other["motor"]["J"] *= 2
+    with pytest.raises(InputError, match="was emitted from another config than dc_servo's"):
+        find_module(config_from_dict(other), out)
+    # the CLI: one line, before any figure is drawn
+    assert main(["plot", "--module", str(out), "-o", str(tmp_path / "plots")]) == 2
+    assert capsys.readouterr().err == f"tpgen: error: {e.value}\n"
+    assert main(["plot", "--method", "lmi", "--decay-rate", "2.5", "--module", str(out),
+                 "-o", str(tmp_path / "plots")]) == 0
+    assert "fixed_point_error.png" in capsys.readouterr().out

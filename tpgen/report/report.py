@@ -15,6 +15,7 @@ escaping). The figures are embedded as base64 PNG data URIs: the page loads noth
 from __future__ import annotations
 
 import base64
+import json
 import math
 import os
 from pathlib import Path
@@ -29,7 +30,7 @@ from ..control.certify import Certificate, zoh
 from ..control.design import Designed
 from ..control.quality import DU_RATIO, TP_ERROR_RATIO, tp_error_ratio
 from ..errors import DesignError, InputError, OutputError
-from ..model.config import Config
+from ..model.config import CONTROL_METHODS, Config, override_control
 from ..model.servo import STATE_NAMES, STATE_UNITS
 from ..pipeline import (certify_servo, design_servo, plant_check, plant_warnings,
                         quality_warnings, stability_gate, stability_warnings)
@@ -98,12 +99,42 @@ def find_module(cfg: Config, path: str | os.PathLike[str] | None = None, *,
         where = str(path)
     m = Module.from_dir(where, target="dsp")
     sha = m.model_sha256
+    if sha != cfg.sha256() and _overrides(m, cfg):
+        raise InputError("--module", f"{where} was emitted from this config with "
+                         f"{_overrides(m, cfg)}: run this command with that too, or emit "
+                         "the module again with this command's options")
     if sha != cfg.sha256():
         raise InputError("--module", f"{where} was emitted from another config than "
                          f"{cfg.name}'s (model SHA-256 {str(sha)[:12]}…, the config's "
                          f"{cfg.sha256()[:12]}…): emit it again with this config or name "
                          "the right module")
     return m
+
+
+def _overrides(m: Module, cfg: Config) -> str:
+    """The ``--method`` / ``--decay-rate`` options that turn ``cfg`` into the config
+    module ``m`` was emitted from ("--method lmi --decay-rate 5"), or "" when the two
+    differ in more than what those options set."""
+    model = m.raw.get("model")
+    if not isinstance(model, dict) or not isinstance(model.get("control"), dict):
+        return ""
+    mine = json.loads(json.dumps(cfg.raw))              # as the manifest holds it
+    if {k: v for k, v in model.items() if k != "control"} != \
+            {k: v for k, v in mine.items() if k != "control"}:
+        return ""
+    method, rate = model["control"].get("method"), model["control"].get("decay_rate")
+    if method not in CONTROL_METHODS:
+        return ""
+    opts = [] if method == cfg.control.method else [f"--method {method}"]
+    try:
+        again = override_control(cfg, method=method)
+        if again.sha256() != m.model_sha256 and method == "lmi" and \
+                isinstance(rate, (int, float)):
+            again = override_control(cfg, method=method, decay_rate=rate)
+            opts.append(f"--decay-rate {rate:g}")
+    except InputError:                                  # place without poles
+        return ""
+    return " ".join(opts) if again.sha256() == m.model_sha256 else ""
 
 
 # -- formatting -------------------------------------------------------------------------
