@@ -266,3 +266,30 @@ def test_plot_names_the_control_options_a_module_was_emitted_with(tmp_path, caps
     assert main(["plot", "--method", "lmi", "--decay-rate", "2.5", "--module", str(out),
                  "-o", str(tmp_path / "plots")]) == 0
     assert "fixed_point_error.png" in capsys.readouterr().out
+
+
+# -- packaging: no "Package would be ignored" -------------------------------------------------
+
+def test_the_wheel_builds_without_setuptools_warnings_and_holds_every_board(tmp_path):
+    import shutil
+    import subprocess
+    import sys
+    import zipfile
+    src = tmp_path / "src"
+    src.mkdir()
+    for name in ("pyproject.toml", "README.md"):
+        shutil.copy(ROOT / name, src / name)
+    ignore = shutil.ignore_patterns("__pycache__", "*.pyc", "*.egg-info")
+    for name in ("tpgen", "templates", "firmware"):
+        shutil.copytree(ROOT / name, src / name, ignore=ignore)
+    r = subprocess.run([sys.executable, "-m", "pip", "wheel", "--no-deps", "--no-build-isolation",
+                        "--no-cache-dir", "-v", "-w", str(tmp_path / "dist"), str(src)],
+                       capture_output=True, text=True, cwd=tmp_path)
+    assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-2000:]
+    assert "would be ignored" not in r.stdout + r.stderr
+    (wheel,) = (tmp_path / "dist").glob("tpgen-*.whl")
+    names = set(zipfile.ZipFile(wheel).namelist())
+    for board in FIRMWARE.glob("boards/*/board.toml"):
+        for f in board.parent.iterdir():
+            assert f"tpgen/firmware_src/boards/{board.parent.name}/{f.name}" in names
+    assert "tpgen/firmware_src/main.c" in names and "tpgen/templates/report.html.j2" in names
