@@ -13,15 +13,20 @@ Every output goes through this module:
 * :func:`publish_files` — several files of one folder that must change together (an
   emitted module): under an exclusive lock on the folder, every file is staged under a
   unique name and fsynced and the old files kept under a second name, then a journal
-  naming the renames is written atomically, the renames are done and the journal
-  removed. A run killed before the journal leaves the old files (its staged files are
-  removed by the next run); a run killed after it is rolled forward by the next writer
-  or reader (:func:`recover_folder`); a rename that fails puts the old files back.
+  naming them with their SHA-256 is written atomically, the renames are done, the new
+  set checked and the journal removed. A run killed before the journal leaves the old
+  files (its staged files are removed by the next run); a run killed after it is
+  rolled forward by the next writer or reader (:func:`recover_folder`). A step that
+  fails rolls the switch back: the journal is marked ``back`` first, so a rollback
+  that is itself killed or fails is finished backwards by the next run, never
+  forwards; the backups go only once the folder holds exactly one complete set.
 * :func:`folder_lock` — the lock (``flock`` on the folder itself: no lock file is left).
 
 Fault injection for the tests: ``TPGEN_FAILPOINTS="emit.rename#2=kill,write#1=enospc"``
 makes the n-th passage through a named point (:func:`failpoint`) kill the process
-(SIGKILL, as ``kill -9``) or raise the OSError of that name (enospc, erofs, eio).
+(``kill``: SIGKILL, as ``kill -9``), send it SIGTERM or SIGINT (``term``, ``int``:
+Python's handler runs at once, as if the signal came there), or raise the OSError of
+that name (enospc, erofs, eio, eacces).
 Unset, a failpoint costs one dictionary lookup.
 """
 
@@ -30,6 +35,7 @@ from __future__ import annotations
 import contextlib
 import errno
 import fcntl
+import hashlib
 import json
 import os
 import shutil
@@ -49,10 +55,12 @@ __all__ = ["write_output", "atomic_write_bytes", "atomic_write_text", "publish_f
 
 JOURNAL = ".tpgen-switch.json"      # the renames of a module switch in progress
 STAGED_SUFFIX = ".tpgen-tmp"        # staged files: .<name>.<token>.tpgen-tmp
+_BACK = b"back\n"                   # appended to a journal: the switch is rolled back
 LOCK_TIMEOUT_S = 120.0
 
 _ERRNO = {"enospc": errno.ENOSPC, "erofs": errno.EROFS, "eio": errno.EIO,
           "eacces": errno.EACCES}
+_SIGNALS = {"kill": signal.SIGKILL, "term": signal.SIGTERM, "int": signal.SIGINT}
 _counts: dict[str, object] = {}
 
 
@@ -71,8 +79,9 @@ def failpoint(name: str) -> None:
         point, _, nth = where.partition("#")
         if point != name or (nth and int(nth) != n):
             continue
-        if action == "kill":
-            os.kill(os.getpid(), signal.SIGKILL)
+        if action in _SIGNALS:               # raise_signal runs a Python handler at once
+            signal.raise_signal(_SIGNALS[action])
+            return                           # ignored (a second signal in the CLI)
         code = _ERRNO.get(action, errno.EIO)
         raise OSError(code, f"{os.strerror(code)} (injected at {name}#{n})")
 
@@ -319,8 +328,25 @@ def publish_files(out: str | os.PathLike[str], blobs: Mapping[str, bytes], *,
     Raises
     ------
     OutputError
-        The folder cannot be created, locked or written, or a rename fails: the old
-        files are as they were and nothing of the new set is left.
+        The folder cannot be created, locked or written, or a step of the switch fails.
+        The message says what the folder holds: "the module is as it was" only when the
+        rollback is done and every old file is checked back (SHA-256); else the folder
+        is between the old and the new module, its journal and backups are kept, and
+        the message says what the next tpgen run on it does (restore the old module,
+        or complete the switch).
+
+    Notes
+    -----
+    The journal (:data:`JOURNAL`) is one JSON line naming, with their SHA-256, the
+    staged new files, the backups of the old ones (second hard links) and the files to
+    delete. A rollback appends the line ``back`` (fsynced) *before* its first restoring
+    step: a journal with it is rolled back by every later run, one without it rolled
+    forward. The append needs no rename, no new name and no new block, so a rename or
+    space failure does not stop it; if it is torn, no restoring step has run yet, and
+    either direction then ends with a complete module. Every step in either direction
+    is idempotent (see :func:`_roll_forward`, :func:`_restore`), and nothing the
+    journal names is deleted before the folder is checked to hold exactly the old or
+    exactly the new set and the journal is gone.
     """
     d = Path(out)
     try:
@@ -331,36 +357,46 @@ def publish_files(out: str | os.PathLike[str], blobs: Mapping[str, bytes], *,
         recover_folder(d, key=key)
         if check is not None:
             check(d)
-        token = os.urandom(6).hex()
-        plan: dict[str, list] = {"renames": [], "backups": [], "removes": []}
+        plan: dict = {"format": 2, "renames": [], "backups": [], "removes": []}
         try:
-            for name, data in blobs.items():
-                if (d / name).is_dir():
-                    raise OutputError(key, f"{d / name} is a folder, not a file")
-                tmp = f".{name}.{token}{STAGED_SUFFIX}"
-                plan["renames"].append([tmp, name])
-                with open(d / tmp, "xb") as fh:
-                    failpoint("emit.write")
-                    fh.write(data)
-                    fh.flush()
-                    os.fsync(fh.fileno())
-            gone = [n for n in (remove(d) if remove else ()) if n not in blobs]
-            for name in list(blobs) + gone:
-                if (d / name).is_file():         # the old file, to roll back to
-                    bak = f".{name}.{token}.old{STAGED_SUFFIX}"
-                    _keep_copy(d / name, d / bak)
-                    plan["backups"].append([bak, name])
-                    if name in gone:
-                        plan["removes"].append(name)
-            _replace_atomically(d / JOURNAL, json.dumps(plan).encode())
+            _stage(d, blobs, remove, plan, key)
+            _replace_atomically(d / JOURNAL, json.dumps(plan).encode() + b"\n")
         except BaseException as exc:
-            for tmp, _ in plan["renames"] + plan["backups"]:
-                with contextlib.suppress(OSError):
-                    (d / tmp).unlink()
+            if not (d / JOURNAL).exists():     # not committed: drop what was staged
+                for tmp in _journal_files(plan):
+                    with contextlib.suppress(OSError):
+                        (d / tmp).unlink()
             if isinstance(exc, OSError):
                 raise OutputError(key, f"cannot write {d}: {exc.strerror or exc}") from None
             raise
-        _switch(d, key)
+        _switch(d, plan, key)
+
+
+def _stage(d: Path, blobs: Mapping[str, bytes], remove: Callable | None, plan: dict,
+           key: str) -> None:
+    """Write every new file under a staged name (fsynced), and keep every old file it
+    replaces or that ``remove`` names under a backup name; record both, with their
+    SHA-256, in ``plan`` (before each file is made, so a failure removes it)."""
+    token = os.urandom(6).hex()
+    for name, data in blobs.items():
+        if (d / name).is_dir():
+            raise OutputError(key, f"{d / name} is a folder, not a file")
+        tmp = f".{name}.{token}{STAGED_SUFFIX}"
+        plan["renames"].append([tmp, name, hashlib.sha256(data).hexdigest()])
+        with open(d / tmp, "xb") as fh:
+            failpoint("emit.write")
+            fh.write(data)
+            fh.flush()
+            os.fsync(fh.fileno())
+    gone = [n for n in (remove(d) if remove else ()) if n not in blobs]
+    for name in list(blobs) + gone:
+        if (d / name).is_file():             # the old file, to roll back to
+            entry = [f".{name}.{token}.old{STAGED_SUFFIX}", name, None]
+            plan["backups"].append(entry)
+            _keep_copy(d / name, d / entry[0])
+            entry[2] = _sha(d / entry[0])
+            if name in gone:
+                plan["removes"].append(name)
 
 
 def _keep_copy(src: Path, dst: Path) -> None:
@@ -370,75 +406,273 @@ def _keep_copy(src: Path, dst: Path) -> None:
         shutil.copy2(src, dst)                 # no hard links here (or an immutable file)
 
 
-def _switch(d: Path, key: str) -> None:
-    """Do the renames the journal names; if one fails, put the old files back. Then
-    drop the journal and the leftovers."""
-    plan = json.loads((d / JOURNAL).read_text())
+def _sha(p: Path) -> str | None:
+    """The SHA-256 of file ``p`` (None: it cannot be read, or is not there)."""
     try:
-        for tmp, name in plan["renames"]:
-            failpoint("emit.rename")
-            if (d / tmp).exists():
-                os.replace(d / tmp, d / name)
-        for name in plan["removes"]:
-            (d / name).unlink(missing_ok=True)
-        _fsync_dir(d)
-    except OSError as exc:
-        _roll_back(d, plan)
-        raise OutputError(key, f"cannot write {d / name}: {exc.strerror or exc}; the "
-                          "module is as it was") from None
+        return hashlib.sha256(p.read_bytes()).hexdigest()
+    except OSError:
+        return None
+
+
+class _StepFailed(Exception):
+    """A step of a module switch failed; ``what`` says which and why, in one line."""
+
+    def __init__(self, action: str, exc: OSError | str) -> None:
+        reason = exc if isinstance(exc, str) else (exc.strerror or str(exc))
+        self.what = f"{action}: {reason}"
+        super().__init__(self.what)
+
+
+def _switch(d: Path, plan: dict, key: str) -> None:
+    """Do the renames of the journal just written, check the new set, drop the
+    journal; if a step fails, roll back (:func:`_roll_back`)."""
     try:
-        failpoint("emit.journal")
+        _roll_forward(d, plan)
+        if not _holds(d, plan, new=True):
+            raise _StepFailed(f"cannot switch {d}", "a new file is not in place")
+    except _StepFailed as exc:
+        _roll_back(d, plan, key, exc.what)
+        raise OutputError(key, f"{exc.what}; the module is as it was") from None
+    try:
+        _drop_journal(d, plan)
     except OSError as exc:                   # the switch is done; only its journal is left
         raise OutputError(key, f"cannot remove the journal {d / JOURNAL}: "
                           f"{exc.strerror or exc}; the new files are in place, and the "
                           "next tpgen run on the folder finishes the switch") from None
-    _finish(d, plan)
 
 
-def _roll_back(d: Path, plan: dict) -> None:
-    olds = {name for _, name in plan["backups"]}
-    for bak, name in plan["backups"]:
-        with contextlib.suppress(OSError):
-            os.replace(d / bak, d / name)
-    for tmp, name in plan["renames"]:
-        with contextlib.suppress(OSError):
+def _roll_forward(d: Path, plan: dict) -> None:
+    """Do the journal's renames (a staged file that is gone was renamed already) and
+    deletions, then fsync the folder: rerun after a kill, it continues where it was.
+    Raises :class:`_StepFailed`."""
+    for tmp, name, _ in plan["renames"]:
+        try:
+            failpoint("emit.rename")
             if (d / tmp).exists():
-                (d / tmp).unlink()
-            elif name not in olds:             # created by this switch: remove it
+                os.replace(d / tmp, d / name)
+        except OSError as exc:
+            raise _StepFailed(f"cannot write {d / name}", exc) from None
+    for name in plan["removes"]:
+        try:
+            failpoint("emit.remove")
+            (d / name).unlink(missing_ok=True)
+        except OSError as exc:
+            raise _StepFailed(f"cannot remove {d / name}", exc) from None
+    _fsync_dir(d)
+
+
+def _roll_back(d: Path, plan: dict, key: str, cause: str, *,
+               recorded: bool = False) -> None:
+    """Put the old module back after ``cause`` (a failed step, one line), checked.
+
+    First the journal is marked ``back`` (unless ``recorded``), then every old file is
+    restored (:func:`_restore`), the folder checked to hold exactly the old set, and
+    the journal, the staged files and the backups removed, in that order.
+
+    Raises
+    ------
+    OutputError
+        A step fails: the journal and the backups are kept, and the message says that
+        the folder is between the old and the new module and what the next tpgen run
+        on it does; or only the journal cannot be removed (the old module is back).
+    """
+    if not recorded:
+        try:
+            _record_back(d)
+        except OSError as exc:
+            raise OutputError(key, f"{cause}; the rollback cannot be recorded "
+                              f"({exc.strerror or exc}): {_between(d)}") from None
+    try:
+        _restore(d, plan)
+        if not _holds(d, plan, new=False):
+            raise _StepFailed(f"cannot roll back {d}", "an old file is not back")
+    except _StepFailed as exc:
+        raise OutputError(key, f"{cause}; putting the old module back failed "
+                          f"({exc.what}): {_between(d)}") from None
+    try:
+        _drop_journal(d, plan)
+    except OSError as exc:
+        raise OutputError(key, f"{cause}; the module is as it was, but its journal "
+                          f"{d / JOURNAL} cannot be removed ({exc.strerror or exc}): the "
+                          "next tpgen run on the folder removes it") from None
+
+
+def _record_back(d: Path) -> None:
+    """Append the line ``back`` to the journal and fsync it: from now on every run
+    rolls this switch back (see :func:`publish_files`, Notes)."""
+    failpoint("emit.back")
+    fd = os.open(d / JOURNAL, os.O_WRONLY | os.O_APPEND)
+    try:
+        os.write(fd, _BACK)
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+def _restore(d: Path, plan: dict) -> None:
+    """Put every old file back and remove the files the switch created.
+
+    An old file comes back as a new link of its backup renamed over the name, so the
+    backup itself stays until the folder is checked; a file that holds its old bytes
+    already is left alone, and a created file that is gone is done: rerun after a kill
+    at any step, it continues where it was. Raises :class:`_StepFailed`.
+    """
+    olds = {name for _, name, _ in plan["backups"]}
+    for bak, name, sha in plan["backups"]:
+        if sha is not None and _sha(d / name) == sha:
+            continue
+        again = d / _restore_name(bak)
+        try:
+            if os.path.lexists(again):       # left by a run killed here
+                again.unlink()
+            _keep_copy(d / bak, again)
+            failpoint("emit.restore")
+            os.replace(again, d / name)
+        except OSError as exc:
+            raise _StepFailed(f"cannot put back {d / name}", exc) from None
+    for _, name, _ in plan["renames"]:
+        if name not in olds and os.path.lexists(d / name):
+            try:
+                failpoint("emit.restore")
                 (d / name).unlink()
+            except OSError as exc:
+                raise _StepFailed(f"cannot remove {d / name}", exc) from None
     _fsync_dir(d)
-    _finish(d, plan)
 
 
-def _finish(d: Path, plan: dict) -> None:
-    with contextlib.suppress(OSError):
-        (d / JOURNAL).unlink()
+def _holds(d: Path, plan: dict, *, new: bool) -> bool:
+    """Whether folder ``d`` holds exactly the new set (every switched file with its new
+    SHA-256, every deleted one gone) or, ``new`` false, exactly the old set (every
+    backed-up file with its old SHA-256, every created one gone)."""
+    if new:
+        have = [(name, sha) for _, name, sha in plan["renames"]]
+        absent = list(plan["removes"])
+    else:
+        have = [(name, sha) for _, name, sha in plan["backups"]]
+        olds = {name for name, _ in have}
+        absent = [name for _, name, _ in plan["renames"] if name not in olds]
+    return (all(_sha(d / n) == sha if sha else (d / n).is_file() for n, sha in have)
+            and not any(os.path.lexists(d / n) for n in absent))
+
+
+def _drop_journal(d: Path, plan: dict) -> None:
+    """Remove the journal of a folder checked complete, then what it names (staged
+    files, backups, restore links). Raises OSError if the journal stays: then all stay."""
+    failpoint("emit.journal")
+    (d / JOURNAL).unlink(missing_ok=True)
     _fsync_dir(d)
-    for tmp, _ in plan["renames"] + plan["backups"]:
+    for name in _journal_files(plan):
         with contextlib.suppress(OSError):
-            (d / tmp).unlink()
+            (d / name).unlink(missing_ok=True)
+
+
+def _journal_files(plan: dict) -> list[str]:
+    """The staged files, backups and restore links of a switch."""
+    baks = [bak for bak, _, _ in plan["backups"]]
+    return [tmp for tmp, _, _ in plan["renames"]] + baks + [_restore_name(b) for b in baks]
+
+
+def _restore_name(bak: str) -> str:
+    """The name under which backup ``bak`` is linked again to be renamed back."""
+    return bak.removesuffix(".old" + STAGED_SUFFIX) + ".back" + STAGED_SUFFIX
+
+
+def _between(d: Path) -> str:
+    """The state of a switch that cannot go on now, and what the next run does (read
+    from the journal on disk, so that it is what the next run will do)."""
+    try:
+        back = _read_journal(d)[1]
+        then = ("restores the old module" if back else
+                "completes the switch to the new module")
+    except (OSError, ValueError):
+        then = "puts one complete module back"
+    return (f"the folder is between the old and the new module (its journal and "
+            f"backups are kept), and the next tpgen run on it {then}")
+
+
+def _read_journal(d: Path) -> tuple[dict, bool]:
+    """The plan in the journal of folder ``d``, and whether it is rolled back (the
+    ``back`` line). A journal of an older tpgen (no SHA-256) reads with ``None`` for
+    them. Raises OSError, or ValueError for what is not a journal tpgen wrote."""
+    head, _, tail = (d / JOURNAL).read_bytes().partition(b"\n")
+    try:
+        raw = json.loads(head)
+        plan = {part: [_journal_entry(e) for e in raw[part]]
+                for part in ("renames", "backups")}
+        plan["removes"] = [_plain_name(n) for n in raw["removes"]]
+    except (KeyError, TypeError) as exc:
+        raise ValueError(f"not a switch journal: {exc}") from None
+    return plan, bool(tail)
+
+
+def _journal_entry(e: list) -> list:
+    tmp, name, *sha = e
+    if len(sha) > 1 or not all(s is None or isinstance(s, str) for s in sha):
+        raise ValueError(f"not a switch journal entry: {e!r}")
+    return [_plain_name(tmp), _plain_name(name), sha[0] if sha else None]
+
+
+def _plain_name(n: object) -> str:
+    if not isinstance(n, str) or n in ("", ".", "..") or "/" in n or "\0" in n:
+        raise ValueError(f"not a file name of the folder: {n!r}")
+    return n
 
 
 def recover_folder(d: str | os.PathLike[str], *, key: str = "-o") -> bool:
-    """Finish (roll forward) a switch a killed run left, and remove staged leftovers.
-    Call under the folder's exclusive lock. Returns whether anything was done."""
+    """Finish a switch a killed or failed run left, in its journal's direction, and
+    remove staged leftovers that no process holds. Call under the folder's exclusive
+    lock. Returns whether anything was done.
+
+    Forward, a rename that fails leaves the journal for the next run (the new files
+    are all staged); a forward switch that cannot end complete (a staged file is gone)
+    is rolled back. Back, the old module is restored (:func:`_roll_back`).
+
+    Raises
+    ------
+    OutputError
+        The switch cannot be finished now: the message says what the next run does.
+    """
     d = Path(d)
     done = False
     if (d / JOURNAL).exists():
         try:
-            plan = json.loads((d / JOURNAL).read_text())
-            plan["renames"], plan["backups"], plan["removes"]
-        except (OSError, ValueError, KeyError, TypeError):
-            # cannot be: the journal is renamed into place complete; drop it
+            plan, back = _read_journal(d)
+        except OSError as exc:               # kept, and what it names: it may be read later
+            raise OutputError(key, f"cannot read the journal {d / JOURNAL}: "
+                              f"{exc.strerror or exc}; {_between(d)}") from None
+        except ValueError:
+            # not a journal tpgen wrote (it is renamed into place complete): drop it
             (d / JOURNAL).unlink(missing_ok=True)
         else:
-            _switch(d, key)
+            _resume(d, plan, back, key)
         done = True
     for p in d.glob(f".*{STAGED_SUFFIX}"):
         with contextlib.suppress(OSError):
             p.unlink()
             done = True
     return done
+
+
+def _resume(d: Path, plan: dict, back: bool, key: str) -> None:
+    """Finish the switch of the journal ``plan`` in its direction (see
+    :func:`recover_folder`)."""
+    cause = f"cannot finish the interrupted switch of {d}"
+    if not back:
+        try:
+            _roll_forward(d, plan)
+        except _StepFailed as exc:
+            raise OutputError(key, f"{cause}: {exc.what}; {_between(d)}") from None
+        if _holds(d, plan, new=True):
+            try:
+                _drop_journal(d, plan)
+            except OSError as exc:
+                raise OutputError(key, f"cannot remove the journal {d / JOURNAL}: "
+                                  f"{exc.strerror or exc}; the new files are in place, "
+                                  "and the next tpgen run on the folder removes "
+                                  "it") from None
+            return
+        cause += " (a staged file is gone)"
+    _roll_back(d, plan, key, cause, recorded=back)
 
 
 def interrupted(d: str | os.PathLike[str]) -> bool:
