@@ -93,7 +93,7 @@ def test_the_option_changes_the_plant_not_the_design():
                                                                                   abs=1e-4)
     for d, t in zip(dw, tau):
         assert d == pytest.approx(-t * Ts / J, rel=0.1)
-    assert dw[1] < 1.2 * dw[0]                       # -0.029 against -0.022 rad/s
+    assert dw[1] < 1.2 * dw[0]                       # -0.029 against -0.021 rad/s
 
 
 @pytest.mark.parametrize("value, why", [
