@@ -15,11 +15,20 @@ from tests.conftest import ROOT, qemu_pids, run_cli
 from tests.test_hil import qemu_on_a_pty
 
 
-def walkthrough_commands() -> list[list[str]]:
+def _walkthrough_lines() -> list[list[str]]:
     text = (ROOT / "README.md").read_text()
     sec = text[text.index("## Walk-through: from your own motor to firmware"):]
     block = re.search(r"```sh\n(.*?)```", sec, re.S)[1]
-    return [shlex.split(ln)[1:] for ln in block.splitlines() if ln.startswith("tpgen ")]
+    return [shlex.split(ln) for ln in block.splitlines() if ln and not ln.startswith("#")]
+
+
+def walkthrough_commands() -> list[list[str]]:
+    return [ln[1:] for ln in _walkthrough_lines() if ln[0] == "tpgen"]
+
+
+def walkthrough_folders() -> list[str]:
+    """The folders the block makes (``mkdir -p build``) before its commands."""
+    return [a for ln in _walkthrough_lines() if ln[:2] == ["mkdir", "-p"] for a in ln[2:]]
 
 
 def test_the_walkthrough_names_every_step():
@@ -32,7 +41,7 @@ def test_the_walkthrough_names_every_step():
 def _check(i: int, args: list[str], r, work) -> None:
     out, cmd = r.stdout, args[0]
     if i == 0:                                                  # identify friction
-        friction = (work / "friction.toml").read_text()
+        friction = (work / args[args.index("-o") + 1]).read_text()
         assert friction.startswith("[friction]") or "\n[friction]" in friction
     elif cmd == "identify":
         assert "J" in out
@@ -80,6 +89,8 @@ class Walk:
 def walk(tmp_path_factory):
     d = tmp_path_factory.mktemp("walk")
     shutil.copytree(ROOT / "examples", d / "examples")
+    for folder in walkthrough_folders():
+        (d / folder).mkdir(parents=True, exist_ok=True)
     before = qemu_pids()
     yield Walk(d)
     assert qemu_pids() <= before                    # hil left no qemu behind
