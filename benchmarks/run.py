@@ -389,6 +389,71 @@ def case_commands():
     return out
 
 
+def _measurement_csv(path: Path, kind: str) -> int:
+    """A measurement file 100 bytes under MAX_DATA_BYTES (64 MiB), written 100 000 rows
+    at a time: a 4 kHz open-loop run (transient) or constant-velocity rows (steady).
+    Returns its rows."""
+    import numpy as np
+    from tpgen.model.identify import MAX_DATA_BYTES
+    rng = np.random.default_rng(0)
+    size, rows, k = 0, 0, 0
+    with open(path, "wb") as fh:
+        head = ("time,voltage,velocity,current\n" if kind == "transient"
+                else "velocity,torque\n").encode()
+        fh.write(head)
+        size = len(head)
+        while True:
+            if kind == "transient":
+                t = (k + np.arange(100_000)) / 4000.0
+                u = 0.4 + 4 * np.sin(2 * np.pi * t)
+                cols = (t, u, 0.3 * np.sin(2 * np.pi * t - 0.5), u * 0.1)
+            else:
+                w = rng.uniform(0.5, 200, 100_000) * rng.choice([-1, 1], 100_000)
+                cols = (w, np.sign(w) * 0.05 + 1e-4 * w + rng.normal(0, 1e-3, w.size))
+            k += 100_000
+            for line in zip(*cols):
+                b = (",".join(f"{v:.6f}" for v in line) + "\n").encode()
+                if size + len(b) > MAX_DATA_BYTES - 100:
+                    return rows
+                fh.write(b)
+                size += len(b)
+                rows += 1
+
+
+def case_identify_read():
+    """Reading a 64 MiB transient CSV (1.66 M samples) with read_transient: the
+    vectorised parse, then the same file with a comment line after the header (the
+    exact csv reader, row by row); and the refusal of a 64 MiB steady-state file
+    (3.2 M rows, over MAX_RUNS). Peak memory is of this case's process."""
+    from tpgen.model.identify import DataError, read_steady_state, read_transient
+    with tempfile.TemporaryDirectory() as tmp:
+        p = Path(tmp) / "run.csv"
+        rows = _measurement_csv(p, "transient")
+        base = _rss_mb()
+        t, _ = _best(lambda: read_transient(p), repeat=3)
+        fast_peak = _rss_mb()
+        text = p.read_bytes()
+        cut = text.index(b"\n") + 1
+        p.write_bytes(text[:cut] + b"# a comment between the rows\n" + text[cut:])
+        del text
+        t_exact, _ = _best(lambda: read_transient(p), repeat=1)
+        exact_peak = _rss_mb()
+        s = Path(tmp) / "runs.csv"
+        runs = _measurement_csv(s, "steady")
+        t0 = time.perf_counter()
+        try:
+            read_steady_state(s)
+            refused = "not refused"
+        except DataError as exc:
+            refused = exc.message[:60]
+        t_refuse = time.perf_counter() - t0
+    return {"what": "identify: reading a 64 MiB measurement file", "rows": rows,
+            "seconds_vectorised": t, "peak_mb_vectorised": fast_peak, "baseline_mb": base,
+            "seconds_exact_reader": t_exact, "peak_mb_exact_reader": exact_peak,
+            "steady_rows": runs, "steady_refusal": refused,
+            "seconds_steady_refusal": t_refuse}
+
+
 CASES = {n[5:]: f for n, f in dict(globals()).items() if n.startswith("case_")}
 
 

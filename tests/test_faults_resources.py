@@ -11,10 +11,17 @@ The kill scenarios run tpgen in a subprocess and watch only the processes that
 subprocess started (other runs on this machine may compile or run qemu meanwhile).
 """
 
+import csv
+import math
+from pathlib import Path
+
+import numpy as np
 import pytest
 
 from tpgen import cli as tpgen_cli
 from tpgen.errors import InputError
+from tpgen.model import identify
+from tpgen.model.identify import MAX_RUNS, DataError, read_steady_state, read_transient
 from tpgen.verify import sweep
 
 
@@ -61,3 +68,138 @@ def test_the_bound_follows_cores_and_memory(machine):
     assert sweep.max_jobs() == 2 * sweep.WORKERS_PER_CORE
     machine(64, 2)
     assert sweep.max_jobs() == (2 << 30) // sweep.WORKER_BYTES == 20
+
+
+# -- reading a measurement file ---------------------------------------------------------
+
+def _reference(path):
+    """The reader before issue 22 item 8 (csv over every line, float over every value),
+    for a ``velocity,torque[,...]`` file: (velocity, torque, lines) or the message."""
+    text = Path(path).read_bytes().decode("utf-8-sig")
+    rows, lineno = [], 0
+    try:
+        for lineno, f in enumerate(csv.reader(text.splitlines()), 1):
+            if f and not all(not x.strip() for x in f) and not f[0].lstrip().startswith("#"):
+                rows.append((lineno, f))
+    except csv.Error as exc:
+        return f"line {lineno + 1}: not a CSV row ({exc})"
+    (hline, head), rows = rows[0], rows[1:]
+    for ln, f in rows:
+        if len(f) != len(head):
+            return f"line {ln}: {len(f)} values, the header (line {hline}) has {len(head)} columns"
+    out = []
+    for j, name in enumerate(("velocity", "torque")):
+        col = []
+        for ln, f in rows:
+            s = f[j].strip()
+            try:
+                v = float(s)
+            except ValueError:
+                return (f"line {ln}, column {name}: "
+                        + (f"{s[:40]!r} is not a number" if s else "empty value"))
+            if not math.isfinite(v):
+                return f"line {ln}, column {name}: {s!r} is not a finite number"
+            if abs(v) > 1e6:
+                return f"line {ln}, column {name}: {s[:40]} is larger in magnitude"
+            col.append(v)
+        out.append(np.array(col))
+    return out[0], out[1], np.array([ln for ln, _ in rows])
+
+
+def _values(rng, n):
+    """n nonzero values in the spellings a logger may write."""
+    fmt = ["{!r}", "{:.17g}", "{:e}", "{:+.3f}", "{:.6E}", " {:g}\t", "{:.0f}.", "0{:.4f}"]
+    fixed = np.isin(np.arange(n) % len(fmt), [3, 6, 7])  # few decimals: |v| >= 1
+    v = (rng.choice([-1.0, 1.0], n) * rng.uniform(1.0, 300.0, n)
+         * 10.0 ** np.where(fixed, rng.integers(0, 3, n), rng.integers(-6, 3, n)))
+    return [fmt[k % len(fmt)].format(abs(x) if fmt[k % len(fmt)] == "0{:.4f}" else x)
+            for k, x in enumerate(v.tolist())]
+
+
+def _variants():
+    rng = np.random.default_rng(22)
+    w, tau = _values(rng, 400), _values(rng, 400)
+    rows = [f"{a},{b},run{k}" for k, (a, b) in enumerate(zip(w, tau))]
+    plain = "# runs\n\nvelocity [rad/s],torque,note\n" + "\n".join(rows) + "\n"
+    mid = "\n".join(rows[:200] + ["# a comment between the rows", "  ", ",,"] + rows[200:])
+    out = {
+        "plain": plain,
+        "CRLF": plain.replace("\n", "\r\n"),
+        "blank tail": plain + "\n \n\t\n",
+        "no final newline": plain.rstrip("\n"),
+        "comment, blank and empty rows between": "velocity,torque,note\n" + mid + "\n",
+        "a quoted field": plain.replace(",run7\n", ',"run, 7"\n'),
+        "BOM, N·m header": "\ufeffvelocity,torque [N·m],note\n" + "\n".join(rows) + "\n",
+        "underscore digits": plain.replace(f"\n{w[5]},", "\n1_0.5,"),
+        "lone CR lines": plain.replace("\n", "\r"),
+        "form feed splits a line": plain.replace(",run3\n", ",run3\x0c"),
+        "NEL in a note": plain.replace(",run4\n", ",r\x85un4\n"),
+        "huge unused field": plain.replace(",run9\n", "," + "x" * 140_000 + "\n"),
+        "huge used field": plain.replace(f"\n{w[11]},", "\n" + "1" * 140_000 + ","),
+        "nan": plain.replace(f",{tau[30]},", ",nan,"),
+        "1e308": plain.replace(f"\n{w[40]},", "\n1e308,"),
+        "empty value": plain.replace(f",{tau[50]},", ", ,"),
+        "ragged row": plain.replace(",run60\n", ",run60,x\n"),
+        "a quote in a number": plain.replace(f"\n{w[70]},", f'\n"{w[70]}",'),
+        "a line break in quotes": plain.replace(",run80\n", ',"run\n80"\n'),
+        "a hash in a number": plain.replace(f",{tau[90]},", ",#3,"),
+        "non-ASCII digits": plain.replace(f"\n{w[95]},", "\n١٢,"),
+    }
+    return out
+
+
+VARIANTS = _variants()
+
+
+@pytest.mark.parametrize("name", list(VARIANTS))
+def test_reading_gives_the_numbers_and_messages_of_the_csv_reader(tmp_path, name):
+    p = tmp_path / "runs.csv"
+    p.write_bytes(VARIANTS[name].encode("utf-8"))
+    want = _reference(p)
+    try:
+        d = read_steady_state(p)
+    except DataError as exc:
+        assert isinstance(want, str), (name, exc.message)
+        assert exc.message.startswith(want), (name, exc.message, want)
+        return
+    assert not isinstance(want, str), (name, want)
+    w, tau, lines = want
+    assert d.velocity.tobytes() == w.tobytes() and d.torque.tobytes() == tau.tobytes(), name
+    assert d.lines.tolist() == lines.tolist(), name
+
+
+def test_a_plain_file_is_parsed_without_a_python_loop_over_its_rows(tmp_path, monkeypatch):
+    """The exact reader yields only the header of a plain file: its rows go to
+    numpy.loadtxt, so a 64 MiB file takes about 1 s (benchmarks/run.py identify_read)."""
+    seen = []
+    real = identify._records
+
+    def counted(*args, **kw):
+        for rec in real(*args, **kw):
+            seen.append(rec[0])
+            yield rec
+    monkeypatch.setattr(identify, "_records", counted)
+    p = tmp_path / "run.csv"
+    t = np.arange(20_000) / 4000.0
+    p.write_text("# a run\ntime,voltage,velocity,current\n" + "".join(
+        f"{a!r},{math.sin(a)!r},{math.cos(a)!r},0.1\n" for a in t.tolist()))
+    d = read_transient(p)
+    assert seen == [2] and d.time.tobytes() == t.tobytes()
+    p.write_text(p.read_text().replace("\n0.5,", "\n# a note\n0.5,"))
+    seen.clear()
+    d = read_transient(p)                      # the comment: the exact reader, row by row
+    assert len(seen) == 1 + 20_000 + 20_000 and d.time.tobytes() == t.tobytes()
+
+
+def test_more_steady_state_rows_than_runs_is_one_line(tmp_path):
+    p = tmp_path / "samples.csv"
+    k = np.arange(1, MAX_RUNS + 2)
+    w = np.where(k % 2 == 0, 1.0, -1.0) * (1.0 + k % 100)
+    p.write_text("velocity,torque\n" + "".join(f"{a:g},{0.01 * a:g}\n" for a in w))
+    with pytest.raises(DataError) as e:
+        read_steady_state(p)
+    assert e.value.message == (f"{MAX_RUNS + 1} rows: more constant-velocity runs than a "
+                               f"fit takes ({MAX_RUNS}); give one row per run (its mean "
+                               "velocity and torque), not every sample")
+    p.write_text("velocity,torque\n" + "".join(f"{a:g},{0.01 * a:g}\n" for a in w[:-1]))
+    assert read_steady_state(p).velocity.size == MAX_RUNS

@@ -22,12 +22,15 @@ and where it helps the line and column.
 
 from __future__ import annotations
 
+import codecs
 import csv
+import io
 import math
 import os
 import re
+from array import array
 from dataclasses import dataclass, field, replace
-from typing import Callable
+from typing import Callable, Iterator
 
 import numpy as np
 from numpy.typing import ArrayLike
@@ -39,8 +42,8 @@ from .config import LIMITS
 from .friction import FRICTION_MODELS, Friction, folded_law, friction_torque, magnitude_function
 
 __all__ = ["IDENTIFY_MODELS", "MIN_EXTRA_POINTS", "MIN_PER_DIRECTION", "MAX_DATA_BYTES",
-           "RUNS_Z_LIMIT", "RESIDUAL_LIMIT", "fit_refusal", "refusal_message", "best_model",
-           "TRANSIENT_WINDOW", "DataError", "SteadyStateData", "TransientData", "FitResult",
+           "MAX_RUNS", "RUNS_Z_LIMIT", "RESIDUAL_LIMIT", "fit_refusal", "refusal_message",
+           "best_model", "TRANSIENT_WINDOW", "DataError", "SteadyStateData", "TransientData", "FitResult",
            "read_steady_state", "read_transient", "min_points", "fit_friction",
            "fit_transient", "friction_toml", "motor_toml"]
 
@@ -52,6 +55,17 @@ MIN_EXTRA_POINTS = 6
 #: Runs needed in each direction of motion.
 MIN_PER_DIRECTION = 2
 MAX_DATA_BYTES = 64 << 20          # a measurement file is at most 64 MiB
+#: A steady-state file has one row per constant-velocity run: more rows than this are
+#: samples, not runs (the fit takes about 1 s per 100 000 rows).
+MAX_RUNS = 100_000
+_LINES_CHUNK = 1 << 20             # characters the exact reader splits into lines at once
+_CHECK_CHUNK = 1 << 23             # bytes the vectorised reader checks at once
+# bytes that send a data row to the exact reader: control characters (but tab, CR, LF),
+# a quote, '#' (a comment or not a number), DEL and every non-ASCII byte
+_SLOW_BYTES = np.ones(256, dtype=bool)
+_SLOW_BYTES[[9, 10, 13]] = False
+_SLOW_BYTES[32:127] = False
+_SLOW_BYTES[[34, 35]] = True
 TRANSIENT_WINDOW = 0.02            # s: the integration window of the transient fit
 _MAX_NFEV = 2000                   # function evaluations per least_squares start
 #: A fit is refused (:func:`fit_refusal`) when its residual RMS exceeds this share of
@@ -127,15 +141,15 @@ class TransientData:
     path: str
 
 
-def _read_text(path: str) -> str:
-    """The file's text: a regular file of at most MAX_DATA_BYTES
+def _read_text(path: str) -> tuple[bytes, str]:
+    """The file's bytes and text: a regular file of at most MAX_DATA_BYTES
     (:func:`tpgen.util.read_limited`), UTF-8 without NUL bytes."""
     raw = read_limited(path, MAX_DATA_BYTES, lambda m: DataError(path, m),
                        noun="a measurement file", expected="the measurements must be a CSV file")
     if b"\0" in raw:
         raise DataError(path, "not a CSV file (binary data)")
     try:
-        return raw.decode("utf-8-sig")
+        return raw, raw.decode("utf-8-sig")
     except UnicodeDecodeError as exc:
         raise DataError(path, f"not a CSV file (not UTF-8 text: byte {exc.start})") from None
 
@@ -151,26 +165,73 @@ def _header_name(path: str, text: str, lineno: int) -> str:
     return name
 
 
-def _read_table(path: str, expected: str) -> tuple[list[str], list[tuple[int, list[str]]]]:
-    """Header names and the data rows (line number, fields) of a CSV file. Blank lines
-    and lines starting with ``#`` are skipped. ``expected`` describes the columns (for
-    the messages)."""
-    text = _read_text(path)
-    rows: list[tuple[int, list[str]]] = []
-    lines = text.splitlines()
-    lineno = 0
+@dataclass(frozen=True)
+class _Table:
+    """A measurement file's header and where its data rows are.
+
+    ``start`` is the physical line (0-based) after the header, ``body`` the bytes of the
+    data rows when the vectorised reader may parse them (:func:`_fast_body`), else None
+    and ``text`` the file's text (for the exact reader; decoded again from ``raw`` if a
+    value sends the vectorised reader's rows there).
+    """
+
+    path: str
+    names: list[str]
+    hline: int
+    rows: int
+    start: int
+    raw: bytes = field(repr=False)
+    text: str | None = field(repr=False)
+    body: memoryview | None = field(repr=False)
+
+
+def _physical_lines(text: str, start: int = 0) -> Iterator[str]:
+    """``text.splitlines()[start:]``, produced 1 MiB at a time (each piece ends at a
+    ``\\n``, which ends a line for splitlines too, so the lines are the same)."""
+    pos, n = 0, len(text)
+    while pos < n:
+        end = text.find("\n", min(pos + _LINES_CHUNK, n - 1))
+        end = n if end < 0 else end + 1
+        lines = text[pos:end].splitlines()
+        if start >= len(lines):
+            start -= len(lines)
+        else:
+            yield from lines[start:]
+            start = 0
+        pos = end
+
+
+def _skipped(fields: list[str]) -> bool:
+    """A blank record, or a comment (its first field starts with ``#``)."""
+    if not fields:
+        return True
+    first = fields[0].lstrip()
+    return first.startswith("#") if first else not "".join(fields).strip()
+
+
+def _records(path: str, rd, first: int = 1) -> Iterator[tuple[int, list[str]]]:
+    """The records (line number, fields) of the :func:`csv.reader` ``rd``, numbered
+    from ``first``, blank lines and comments left out; a row :mod:`csv` refuses (a
+    field over ``csv.field_size_limit()``) is a DataError."""
+    lineno = first - 1
     try:
-        for lineno, fields in enumerate(csv.reader(lines), 1):
-            if not fields or all(not f.strip() for f in fields):
-                continue
-            if fields[0].lstrip().startswith("#"):
-                continue
-            rows.append((lineno, fields))
-    except csv.Error as exc:               # a field over csv.field_size_limit(), a NUL
+        for lineno, fields in enumerate(rd, first):
+            if not _skipped(fields):
+                yield lineno, fields
+    except csv.Error as exc:
         raise DataError(path, f"line {lineno + 1}: not a CSV row ({exc})") from None
-    if not rows:
+
+
+def _read_table(path: str, expected: str) -> _Table:
+    """The header (names) of a CSV file and the count of its data rows, every row
+    checked for its number of fields. Blank lines and lines starting with ``#`` are
+    skipped. ``expected`` describes the columns (for the messages)."""
+    raw, text = _read_text(path)
+    rd = csv.reader(_physical_lines(text))
+    header = next(_records(path, rd), None)
+    if header is None:
         raise DataError(path, f"empty: no header line (expected the columns {expected})")
-    hline, hfields = rows[0]
+    hline, hfields = header
     if len(hfields) < 2:
         shown = hfields[0].strip()[:40] if hfields else ""
         raise DataError(path, f"not a CSV table: line {hline} ({shown!r}) is no "
@@ -181,35 +242,153 @@ def _read_table(path: str, expected: str) -> tuple[list[str], list[tuple[int, li
         if n and n in seen:
             raise DataError(path, f"line {hline}: column {n!r} appears twice in the header")
         seen.add(n)
-    for lineno, fields in rows[1:]:
-        if len(fields) != len(names):
-            raise DataError(path, f"line {lineno}: {len(fields)} values, the header (line "
-                            f"{hline}) has {len(names)} columns")
-    return names, rows[1:]
+    start = rd.line_num                         # physical lines up to the header's end
+    body, rows = _fast_body(raw, text, start, hline, len(names))
+    if body is None:                            # the exact reader counts and checks
+        rows = 0
+        for lineno, fields in _records(path, rd, hline + 1):
+            if len(fields) != len(names):
+                raise DataError(path, f"line {lineno}: {len(fields)} values, the header "
+                                f"(line {hline}) has {len(names)} columns")
+            rows += 1
+    return _Table(path=path, names=names, hline=hline, rows=rows, start=start, raw=raw,
+                  text=None if body is not None else text, body=body)
 
 
-def _column(path: str, names: list[str], rows, name: str) -> np.ndarray:
-    """Column ``name`` as finite floats; DataError naming the line and column of a value
-    that is not a finite number, or larger in magnitude than ``_MAX_ABS`` allows."""
-    j = names.index(name)
-    out = np.empty(len(rows))
-    for k, (lineno, fields) in enumerate(rows):
-        s = fields[j].strip()
-        if not s:
-            raise DataError(path, f"line {lineno}, column {name}: empty value")
-        try:
-            v = float(s)
-        except ValueError:
-            raise DataError(path, f"line {lineno}, column {name}: {s[:40]!r} is not a "
-                            "number") from None
-        if not math.isfinite(v):
-            raise DataError(path, f"line {lineno}, column {name}: {s!r} is not a finite "
-                            "number")
-        if abs(v) > _MAX_ABS.get(name, 1e10):
-            raise DataError(path, f"line {lineno}, column {name}: {s[:40]} is larger in "
-                            f"magnitude than a measurement may be ({_MAX_ABS.get(name, 1e10):g}"
-                            f"{' ' + _UNIT_TEXT[name] if name in _UNIT_TEXT else ''})")
-        out[k] = v
+def _fast_body(raw: bytes, text: str, start: int, hline: int,
+               ncols: int) -> tuple[memoryview | None, int]:
+    """The data rows' bytes and their count when each row is one line of ``ncols``
+    comma-separated fields, none quoted, blank, a comment or over the csv field limit,
+    in printable ASCII (and tabs, ``\\r\\n``); else ``(None, 0)``: the exact reader.
+
+    Under these conditions :mod:`csv` would split each line at its commas, so the
+    fields, the rows and their line numbers (``hline + 1`` on) are the same.
+    """
+    pos = 0
+    for _ in range(start):                      # the header's end in the text
+        pos = text.find("\n", pos) + 1
+        if pos == 0:                            # the header is the last line
+            return None, 0
+    prefix = text[:pos]
+    if hline != start or len(prefix.splitlines()) != start:   # a quoted line break, ...
+        return None, 0
+    bom = len(codecs.BOM_UTF8) if raw.startswith(codecs.BOM_UTF8) else 0
+    body = memoryview(raw)[bom + len(prefix.encode("utf-8")):]
+    tail = bytes(body[-4096:])                  # trailing blank lines and spaces
+    blank = len(tail) - len(tail.rstrip(b" \t\r\n"))
+    if blank == len(tail) and len(body) > len(tail):
+        return None, 0                          # a long blank tail: the exact reader
+    body = body[:len(body) - blank]
+    if not body:
+        return body, 0
+    lines = _line_check(np.frombuffer(body, np.uint8), ncols)
+    return (body, lines) if lines else (None, 0)
+
+
+def _line_check(arr: np.ndarray, ncols: int) -> int:
+    """The number of lines of ``arr`` (bytes, no final newline) when every line has
+    ``ncols - 1`` commas, is at most ``csv.field_size_limit()`` bytes long, has no byte
+    of :data:`_SLOW_BYTES` and a ``\\r`` only before its ``\\n``; else 0. Works through
+    the bytes 8 MiB at a time."""
+    limit = csv.field_size_limit()
+    lines, commas, last_nl, at_nl = 0, 0, -1, 0
+    for a in range(0, arr.size, _CHECK_CHUNK):
+        seg = arr[a:a + _CHECK_CHUNK]
+        if _SLOW_BYTES[seg].any():
+            return 0
+        cr = np.flatnonzero(seg == 13) + a
+        if cr.size and (cr[-1] + 1 >= arr.size or (arr[cr + 1] != 10).any()):
+            return 0
+        nl = np.flatnonzero(seg == 10) + a
+        cm = np.flatnonzero(seg == 44)
+        cum = commas + np.searchsorted(cm + a, nl)  # commas before each newline
+        per = np.diff(cum, prepend=at_nl)
+        ends = np.diff(nl, prepend=last_nl)
+        if (per != ncols - 1).any() or (ends.size and ends.max() - 1 > limit):
+            return 0
+        if nl.size:
+            last_nl, at_nl = int(nl[-1]), int(cum[-1])
+        commas += cm.size
+        lines += nl.size
+    if commas - at_nl != ncols - 1 or arr.size - last_nl - 1 > limit:   # the last line
+        return 0
+    return lines + 1
+
+
+def _value(name: str, s: str) -> tuple[float, str | None]:
+    """The field ``s`` of column ``name`` as a measured value, and None; or 0 and why it
+    is not one (empty, not a number, not finite, larger than ``_MAX_ABS`` allows)."""
+    s = s.strip()
+    if not s:
+        return 0.0, "empty value"
+    try:
+        v = float(s)
+    except ValueError:
+        return 0.0, f"{s[:40]!r} is not a number"
+    if not math.isfinite(v):
+        return 0.0, f"{s!r} is not a finite number"
+    if abs(v) > _MAX_ABS.get(name, 1e10):
+        return 0.0, (f"{s[:40]} is larger in magnitude than a measurement may be "
+                     f"({_MAX_ABS.get(name, 1e10):g}"
+                     f"{' ' + _UNIT_TEXT[name] if name in _UNIT_TEXT else ''})")
+    return v, None
+
+
+def _columns(table: _Table, wanted: list[str]) -> tuple[dict, np.ndarray, dict]:
+    """The columns ``wanted`` as float arrays, each row's line number, and for a column
+    with a value that is not a finite number within ``_MAX_ABS``, the message of its
+    first such value (``line L, column C: ...``): the caller raises them in its order.
+
+    The vectorised parse (:func:`numpy.loadtxt` over the bytes :func:`_fast_body`
+    found regular) is used when it finds every value good; otherwise the exact
+    reader, row by row, gives the values and the messages.
+    """
+    if table.body is not None:
+        found = _loadtxt(table, wanted)
+        if found is not None:
+            lines = np.arange(table.hline + 1, table.hline + 1 + table.rows)
+            return found, lines, {}
+    spec = [(c, table.names.index(c), _MAX_ABS.get(c, 1e10), array("d")) for c in wanted]
+    lines, errors = array("q"), {}
+    text = table.raw.decode("utf-8-sig") if table.text is None else table.text
+    rd = csv.reader(_physical_lines(text, table.start))
+    for lineno, fields in _records(table.path, rd, table.hline + 1):
+        lines.append(lineno)
+        for c, j, limit, out in spec:
+            try:
+                v = float(fields[j])
+            except ValueError:
+                v = math.nan
+            if not abs(v) <= limit:             # not a number, not finite, too large
+                v, why = _value(c, fields[j])
+                if why is not None and c not in errors:
+                    errors[c] = f"line {lineno}, column {c}: {why}"
+            out.append(v)
+        if wanted[0] in errors:                 # the first column's error comes first
+            break
+    vals = {c: out for c, _, _, out in spec}
+    return ({c: np.frombuffer(v, dtype=float) for c, v in vals.items()},
+            np.frombuffer(lines, dtype=np.int64), errors)
+
+
+def _loadtxt(table: _Table, wanted: list[str]) -> dict | None:
+    """The columns ``wanted`` of the regular data rows, or None when a value is not a
+    finite number within ``_MAX_ABS`` (or not a number :func:`numpy.loadtxt` reads,
+    which :func:`float` may still take: ``1_0``)."""
+    idx = [table.names.index(c) for c in wanted]
+    try:
+        a = np.loadtxt(io.BytesIO(table.body), delimiter=",", usecols=idx, comments=None,
+                       quotechar=None, ndmin=2, encoding="ascii", dtype=float)
+    except ValueError:
+        return None
+    if a.shape != (table.rows, len(wanted)):
+        return None
+    out = {}
+    for k, c in enumerate(wanted):
+        v = np.ascontiguousarray(a[:, k])
+        if not (np.isfinite(v).all() and np.abs(v).max() <= _MAX_ABS.get(c, 1e10)):
+            return None
+        out[c] = v
     return out
 
 
@@ -244,10 +423,18 @@ def read_steady_state(path: str | os.PathLike[str], Kt: float | None = None, *,
         The file does not exist or is no CSV table; it has a ``time`` column (an
         open-loop run: :func:`read_transient`); a column is missing (or both
         ``torque`` and ``current`` are given); a value is not a finite number (the line
-        and column are named); a velocity is 0; current without Kt.
+        and column are named); a velocity is 0; current without Kt; more than
+        :data:`MAX_RUNS` rows.
+
+    Notes
+    -----
+    Plain rows of numbers are parsed by :func:`numpy.loadtxt` (about 1 s for 64 MiB),
+    others (quotes, comments between the rows, a bad value) by :mod:`csv` row by row
+    (:func:`_columns`); both give the same numbers.
     """
     p = str(path)
-    names, rows = _read_table(p, _STEADY_COLUMNS)
+    table = _read_table(p, _STEADY_COLUMNS)
+    names = table.names
     if "time" in names:
         raise DataError(p, "a 'time' column: this looks like an open-loop run (one row per "
                         "sample, a transient), not constant-velocity runs; fit it with "
@@ -267,11 +454,18 @@ def read_steady_state(path: str | os.PathLike[str], Kt: float | None = None, *,
         raise DataError(p, "the column 'current' [A] needs the torque constant: give a "
                         "CONFIG (its motor.Kt converts current to torque, torque = Kt "
                         "current), or measure torque")
-    if not rows:
+    if not table.rows:
         raise DataError(p, "no data rows (only the header)")
-    w = _column(p, names, rows, "velocity")
-    y = _column(p, names, rows, "torque" if has_t else "current")
-    lines = np.array([ln for ln, _ in rows])
+    if table.rows > MAX_RUNS:
+        raise DataError(p, f"{table.rows} rows: more constant-velocity runs than a fit "
+                        f"takes ({MAX_RUNS}); give one row per run (its mean velocity and "
+                        "torque), not every sample")
+    wanted = ["velocity", "torque" if has_t else "current"]
+    cols, lines, errors = _columns(table, wanted)
+    for c in wanted:
+        if c in errors:
+            raise DataError(p, errors[c])
+    w, y = cols[wanted[0]], cols[wanted[1]]
     zero = np.flatnonzero(w == 0.0)
     if zero.size:
         raise DataError(p, f"line {lines[zero[0]]}, column velocity: 0 rad/s is no "
@@ -293,23 +487,28 @@ def read_transient(path: str | os.PathLike[str]) -> TransientData:
         As :func:`read_steady_state`; also time not increasing (naming the line).
     """
     p = str(path)
-    names, rows = _read_table(p, _TRANSIENT_COLUMNS)
-    for c in ("time", "voltage", "velocity", "current"):
-        if c not in names:
-            raise DataError(p, f"no column {c!r} (the header has: {', '.join(names)}); "
+    table = _read_table(p, _TRANSIENT_COLUMNS)
+    wanted = ["time", "voltage", "velocity", "current"]
+    for c in wanted:
+        if c not in table.names:
+            raise DataError(p, f"no column {c!r} (the header has: {', '.join(table.names)}); "
                             f"expected {_TRANSIENT_COLUMNS}")
-    if not rows:
+    if not table.rows:
         raise DataError(p, "no data rows (only the header)")
-    t = _column(p, names, rows, "time")
-    steps = np.diff(t)
-    bad = np.flatnonzero(steps <= 0)
+    cols, lines, errors = _columns(table, wanted)
+    if "time" in errors:
+        raise DataError(p, errors["time"])
+    t = cols["time"]
+    bad = np.flatnonzero(np.diff(t) <= 0)
     if bad.size:
         k = bad[0] + 1
-        raise DataError(p, f"line {rows[k][0]}, column time: {t[k]:.9g} s is not after "
+        raise DataError(p, f"line {lines[k]}, column time: {t[k]:.9g} s is not after "
                         f"the previous sample ({t[k - 1]:.9g} s): time must increase")
-    return TransientData(time=t, voltage=_column(p, names, rows, "voltage"),
-                         velocity=_column(p, names, rows, "velocity"),
-                         current=_column(p, names, rows, "current"), path=p)
+    for c in wanted[1:]:
+        if c in errors:
+            raise DataError(p, errors[c])
+    return TransientData(time=t, voltage=cols["voltage"], velocity=cols["velocity"],
+                         current=cols["current"], path=p)
 
 
 # -- the result ------------------------------------------------------------------------
