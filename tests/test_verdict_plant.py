@@ -8,6 +8,7 @@ omega(T) small, u(T) off the limit) passed the preset's 30 s cycle and the loop 
 cannot move."""
 
 import copy
+import dataclasses
 import math
 import tomllib
 from pathlib import Path
@@ -17,6 +18,7 @@ import pytest
 from scipy.linalg import solve_continuous_lyapunov
 
 from tpgen.codegen.manifest import Module
+from tpgen.errors import DesignError
 from tpgen.control.simulate import blended_gains
 from tpgen.model.servo import servo_matrices
 from tpgen.model.config import PRESETS, config_from_dict
@@ -278,7 +280,16 @@ def test_small_servo_on_the_refined_grid_limit_cycles(tmp_path):
 def test_a_loop_that_cannot_move_fails(tmp_path):
     raw = copy.deepcopy(PRESETS["dc-servo"])
     raw["control"]["u_max"] = 0.05
-    r = run_sil(_emit(raw, tmp_path / "weak"), duration=5.0)
+    weak = config_from_dict(raw)
+    # tpgen refuses to design it (Kt u_max / Ra = 0.094 N m < Fs = 3.75 N m, issue 22);
+    # the verdict must still say so of such a loop (a sweep's heavier friction): the
+    # same gains (they do not depend on u_max), emitted with the weak supply
+    with pytest.raises(DesignError, match="cannot break away"):
+        design_servo(weak)
+    d = design_servo(config_from_dict(PRESETS["dc-servo"]))
+    d = dataclasses.replace(d, cfg=weak, ctrl=dataclasses.replace(d.ctrl, u_max=0.05))
+    emit_servo(d, "dsp", tmp_path / "weak", force=True)
+    r = run_sil(tmp_path / "weak", duration=5.0)
     # the old verdict: |theta(T)| = 0.0995 < 0.1 and u(T) one LSB under the limit: PASS
     assert r.verdict.verdict == "stuck" and not r.passed
     assert r.convergence.startswith("STUCK (u held at the limit (+-0.05 V) over the tail")

@@ -1,0 +1,142 @@
+"""Simulate stage: the output-feedback loop — the nonlinear plant read through the
+sensors, the TP observer, and the TP controller on the estimate (issue 23).
+
+The float reference of the loop the firmware will run with ``[sensors]``: the plant is
+the nonlinear servo (:func:`tpgen.control.simulate.plant_function`, RK4 substeps with u
+held over each sample, as every sampled loop of tpgen), the drive reads it through the
+measurement model (:func:`tpgen.model.sensors.measure`: encoder count, ADC code), and
+the observer (:func:`tpgen.control.observer.observer_step`, the premise its own ω̂)
+and the controller (:func:`tpgen.control.simulate.tp_controller`) see nothing else.
+
+Per sample k, with y_k the measurement of the plant's true x_k:
+
+``delay = true`` (one computation delay; the observer's predictor form)
+    u_k was computed at tick k − 1 and is applied now; then
+    x̂_{k+1} = Σ_r w_r(ω̂_k)(Φ_r x̂_k + Γ_r u_k + L_r(y_k − C x̂_k)) and
+    u_{k+1} = sat(−K(ω̂_{k+1}) x̂_{k+1}), applied at tick k + 1.
+``delay = false`` (the command of tick k applied at tick k)
+    x̃_k is x̂_k with its measured entries replaced by y_k (the freshest readings used
+    as they are, ω̂ from the prediction); u_k = sat(−K(ω̃_k) x̃_k), then x̂_{k+1} as
+    above.
+
+The start: x̂_0 holds y_0 in the measured entries and 0 in the estimated ones; with
+the delay, u_0 = sat(−K(ω̂_0) x̂_0) is computed before the first tick.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .design import Designed
+from .observer import ObserverGains, flat_weights
+from .simulate import plant_function, rk4, rk4_substeps, tp_controller
+from ..model.sensors import SensorsConfig, measure
+from ..model.servo import STATE_NAMES
+
+__all__ = ["OutputFeedbackRun", "run_output_feedback"]
+
+
+@dataclass
+class OutputFeedbackRun:
+    """A run of the output-feedback loop, every sample recorded.
+
+    Attributes
+    ----------
+    t : ndarray (n + 1,)
+    x : ndarray (n + 1, 3)
+        The plant's true state.
+    xhat : ndarray (n + 1, 3)
+        The observer's estimate x̂_k (the prediction of x_k from y up to k − 1).
+    y : ndarray (n + 1, p)
+        What the drive read, in the order of ``C``'s rows.
+    u : ndarray (n + 1,)
+        The command applied over [kT, (k + 1)T) (the last: what would be applied next).
+    """
+
+    t: np.ndarray
+    x: np.ndarray
+    xhat: np.ndarray
+    y: np.ndarray
+    u: np.ndarray
+    info: dict = field(default_factory=dict)
+
+    def estimation_error(self, since: float = 0.0) -> dict[str, dict[str, float]]:
+        """Max and RMS of |x − x̂| per state over the samples at t ≥ ``since``."""
+        e = np.abs(self.x - self.xhat)[self.t >= since]
+        return {n: {"max": float(e[:, j].max()), "rms": float(np.sqrt(np.mean(e[:, j] ** 2)))}
+                for j, n in enumerate(STATE_NAMES)}
+
+
+def run_output_feedback(d: Designed, obs: ObserverGains, sensors: SensorsConfig, *,
+                        duration: float | None = None, x0: tuple | None = None,
+                        seed: int | None = None) -> OutputFeedbackRun:
+    """The nonlinear plant under the TP controller on the TP observer's estimate.
+
+    Parameters
+    ----------
+    d : Designed
+        The servo's design (no integral action: the observer does not estimate z).
+    obs : ObserverGains
+        The observer (:func:`tpgen.control.observer.observer_gains_place` or
+        ``observer_gains_lmi``) at the design's sample time.
+    sensors : SensorsConfig
+        With ``current_full_scale`` set when the current is measured.
+    duration : float, optional
+        [s]; default the config's ``simulation.duration``.
+    x0 : tuple, optional
+        The plant's initial state; default the config's ``simulation.x0``.
+    seed : int, optional
+        Seed of the current sensor's noise (None: no noise).
+
+    Returns
+    -------
+    OutputFeedbackRun
+    """
+    cfg = d.cfg
+    if d.ctrl.integral:
+        raise ValueError("the output-feedback loop takes no integral action yet")
+    Ts = cfg.control.sample_time
+    if not np.isclose(obs.sample_time, Ts, rtol=1e-12, atol=0.0):
+        raise ValueError(f"the observer is sampled at {obs.sample_time:g} s, the design "
+                         f"at {Ts:g} s")
+    steps = int(round((cfg.simulation.duration if duration is None else duration) / Ts))
+    n_sub = rk4_substeps(Ts)
+    f, law = plant_function(cfg.servo), tp_controller(d.model, d.ctrl)
+    rng = None if seed is None else np.random.default_rng(seed)
+    rows = [STATE_NAMES.index(n) for n in sensors.measured]
+    X = np.empty((steps + 1, 3))
+    Xh = np.empty((steps + 1, 3))
+    Y = np.empty((steps + 1, len(rows)))
+    U = np.empty(steps + 1)
+    X[0] = cfg.simulation.x0 if x0 is None else x0
+    Y[0] = measure(sensors, X[0], rng)
+    Xh[0] = 0.0
+    Xh[0, rows] = Y[0]
+    u_next = law(*Xh[0])
+    for k in range(steps + 1):
+        if k:
+            X[k] = rk4(f, *X[k - 1], U[k - 1], Ts / n_sub, n_sub)
+            Y[k] = measure(sensors, X[k], rng)
+        if sensors.delay:
+            U[k] = u_next
+        else:
+            fresh = Xh[k].copy()
+            fresh[rows] = Y[k]
+            U[k] = law(*fresh)
+        if k < steps:
+            Xh[k + 1] = _observe(d, obs, Xh[k], U[k], Y[k])
+            if sensors.delay:
+                u_next = law(*Xh[k + 1])
+    return OutputFeedbackRun(t=np.arange(steps + 1) * Ts, x=X, xhat=Xh, y=Y, u=U,
+                             info={"delay": sensors.delay, "seed": seed,
+                                   "measured": list(sensors.measured)})
+
+
+def _observe(d: Designed, obs: ObserverGains, xhat: np.ndarray, u: float,
+             y: np.ndarray) -> np.ndarray:
+    """x̂_{k+1} with the premise ω̂_k (the estimate's own velocity)."""
+    w = flat_weights(d.model, [xhat[1]])
+    innov = y - obs.C @ xhat
+    return w @ (obs.Phi @ xhat + obs.Gamma[:, :, 0] * u + obs.L @ innov)
