@@ -1,4 +1,5 @@
-"""Fault injection: the journal of a module switch (issue 22, finding 1).
+"""Fault injection: the journal of a module switch (issue 22, finding 1) and the
+temporaries a killed write leaves (finding 8).
 
 A switch (:func:`tpgen.util.publish_files`) is killed (SIGKILL) or interrupted
 (SIGTERM, SIGINT, as the CLI turns them into exceptions) at every step, forwards and
@@ -11,6 +12,7 @@ it fast; a few end-to-end ``tpgen emit`` runs under ``strace -e inject`` replay 
 issue's reproducers.
 """
 
+import fcntl
 import json
 import os
 import shutil
@@ -23,7 +25,7 @@ import pytest
 from tpgen.codegen.manifest import Module
 from tpgen.errors import OutputError
 from tpgen.util import (JOURNAL, STAGED_SUFFIX, folder_lock, publish_files,
-                        recover_folder)
+                        recover_folder, write_output)
 from tests.conftest import ROOT
 
 OLD = {"a.c": b"/* old a.c */\n", "a.h": b"/* old a.h */\n",
@@ -334,3 +336,50 @@ def test_tpgen_emit_under_strace_leaves_the_old_module(modules, tmp_path, monkey
     monkeypatch.delenv("TPGEN_FAILPOINTS", raising=False)
     assert Module.from_dir(m).dir == m           # the next reader: a complete module
     assert _files(m) == _files(modules / "old")
+
+
+# -- finding 8: the temporaries of a killed write_output -----------------------------------
+
+WRITE = r"""
+import sys
+from tpgen.util import write_output
+write_output(sys.argv[1], b"new contents\n")
+"""
+
+
+@pytest.mark.parametrize("point", ["write#1", "write.rename#1"])
+def test_the_temporary_of_a_killed_write_is_removed_by_the_next_write(tmp_path, point):
+    (tmp_path / "run.csv").write_bytes(b"old\n")
+    r = subprocess.run([sys.executable, "-c", WRITE, str(tmp_path / "run.csv")],
+                       env=dict(os.environ, PYTHONPATH=str(ROOT),
+                                TPGEN_FAILPOINTS=f"{point}=kill"), timeout=60)
+    assert r.returncode == -9
+    left = [p.name for p in tmp_path.iterdir() if p.name.endswith(STAGED_SUFFIX)]
+    assert len(left) == 1 and left[0].startswith(".run.csv.")
+    write_output(tmp_path / "other.csv", b"x\n")     # another file of the same folder
+    assert _files(tmp_path) == {"other.csv": b"x\n", "run.csv": b"old\n"}
+
+
+def test_the_temporary_of_a_running_write_is_left_alone(tmp_path):
+    busy = tmp_path / ".run.csv.k3y_9abc.tpgen-tmp"
+    busy.write_bytes(b"half")
+    with open(busy, "rb") as fh:
+        fcntl.flock(fh, fcntl.LOCK_EX)               # as the writer holds it
+        write_output(tmp_path / "other.csv", b"x\n")
+        assert busy.exists()
+    write_output(tmp_path / "other.csv", b"y\n")     # its writer is gone
+    assert _files(tmp_path) == {"other.csv": b"y\n"}
+
+
+def test_a_write_leaves_an_interrupted_switch_to_its_recovery(folder, monkeypatch):
+    assert _run(folder, "publish", "emit.rename#2=kill").returncode == -9
+    staged = sorted(p.name for p in folder.iterdir() if p.name.startswith("."))
+    write_output(folder / "notes.txt", b"n\n")       # e.g. simulate --csv into it
+    assert sorted(p.name for p in folder.iterdir() if p.name.startswith(".")) == staged
+    with folder_lock(folder):                        # a switch in progress: none removed
+        killed = folder / ".x.y.tpgen-tmp"
+        killed.write_bytes(b"")
+        write_output(folder / "notes.txt", b"n2\n")
+        assert killed.exists()
+    _recover(folder, monkeypatch)
+    assert _files(folder) == {**NEW, "notes.txt": b"n2\n"}

@@ -3,13 +3,15 @@
 Every output goes through this module:
 
 * :func:`write_output` — one file (a CSV, a manifest annotation, a cache record): a
-  unique temporary name in the same folder, fsync, an atomic rename, fsync of the
-  folder. An existing symlink is written *through* (its target is replaced, the link
-  kept); a pipe with a reader and a character device (``/dev/stdout``, ``/dev/null``,
-  ``/dev/full``) are written through, never replaced; a folder, a FIFO that no process
-  reads (it would block forever), a block device, a socket and a read-only file (as
-  shell redirection refuses it) are refused. :func:`check_output` makes the checks
-  that can be made before the work.
+  unique temporary name in the same folder (``.NAME.<token>.tpgen-tmp``, ``flock``-ed
+  by the writer until it is renamed), fsync, an atomic rename, fsync of the folder.
+  Temporaries that a killed writer left (no process holds their lock) are removed by
+  the next write into that folder. An existing symlink is written *through* (its
+  target is replaced, the link kept); a pipe with a reader and a character device
+  (``/dev/stdout``, ``/dev/null``, ``/dev/full``) are written through, never replaced;
+  a folder, a FIFO that no process reads (it would block forever), a block device, a
+  socket and a read-only file (as shell redirection refuses it) are refused.
+  :func:`check_output` makes the checks that can be made before the work.
 * :func:`publish_files` — several files of one folder that must change together (an
   emitted module): under an exclusive lock on the folder, every file is staged under a
   unique name and fsynced and the old files kept under a second name, then a journal
@@ -91,6 +93,10 @@ def failpoint(name: str) -> None:
 def write_output(path: str | os.PathLike[str], data: bytes, *, key: str = "-o") -> None:
     """Write ``data`` to ``path`` so that it is either the old or the new content.
 
+    A regular file is replaced by a rename (:func:`_replace_atomically`); the
+    temporaries that killed writes left in its folder are removed first
+    (:func:`_remove_abandoned_temporaries`).
+
     Raises
     ------
     OutputError
@@ -104,7 +110,9 @@ def write_output(path: str | os.PathLike[str], data: bytes, *, key: str = "-o") 
         if st is not None and not stat.S_ISREG(st.st_mode):
             _write_through(p, data)        # a pipe, a terminal, /dev/null, /dev/full
         else:
-            _replace_atomically(p.resolve() if p.is_symlink() else p, data)
+            target = p.resolve() if p.is_symlink() else p
+            _remove_abandoned_temporaries(target.parent)
+            _replace_atomically(target, data)
     except OSError as exc:
         if exc.errno == errno.ENXIO and st is not None and stat.S_ISFIFO(st.st_mode):
             raise OutputError(key, f"{p} is a FIFO that no process reads (the write "
@@ -235,21 +243,81 @@ def _new_file_mode(p: Path) -> int:
 
 
 def _replace_atomically(p: Path, data: bytes) -> None:
-    fd, tmp = tempfile.mkstemp(dir=p.parent, prefix=f".{p.name}.", suffix=STAGED_SUFFIX)
+    """Write ``data`` to a temporary beside ``p`` that this process holds ``flock``-ed
+    until it is renamed to ``p`` (so a later run knows an abandoned one: it can lock
+    it), fsync, rename, fsync of the folder."""
+    fd, tmp = _locked_temporary(p)
     try:
-        os.fchmod(fd, _new_file_mode(p))
-        with os.fdopen(fd, "wb") as fh:
+        try:
+            os.fchmod(fd, _new_file_mode(p))
             failpoint("write")
-            fh.write(data)
-            fh.flush()
-            os.fsync(fh.fileno())
-        failpoint("write.rename")
-        os.replace(tmp, p)
-    except BaseException:
-        with contextlib.suppress(OSError):
-            os.unlink(tmp)
-        raise
+            view = memoryview(data)
+            while view:
+                view = view[os.write(fd, view):]
+            os.fsync(fd)
+            failpoint("write.rename")
+            os.replace(tmp, p)
+        except BaseException:
+            with contextlib.suppress(OSError):
+                os.unlink(tmp)
+            raise
+    finally:
+        with contextlib.suppress(OSError):   # the data are fsynced: nothing is lost
+            os.close(fd)                     # the lock goes after the rename, not before
     _fsync_dir(p.parent)
+
+
+def _locked_temporary(p: Path) -> tuple[int, str]:
+    """A new temporary ``.NAME.<token>.tpgen-tmp`` beside ``p``, open and ``flock``-ed."""
+    while True:
+        fd, tmp = tempfile.mkstemp(dir=p.parent, prefix=f".{p.name}.", suffix=STAGED_SUFFIX)
+        fcntl.flock(fd, fcntl.LOCK_EX)       # a cleaner that locked it first removes it
+        if os.fstat(fd).st_nlink > 0:
+            return fd, tmp
+        os.close(fd)                         # removed meanwhile: take another
+
+
+def _remove_abandoned_temporaries(d: Path) -> None:
+    """Remove the temporaries ``.NAME.<token>.tpgen-tmp`` in folder ``d`` that no
+    process holds (left by a killed write). Not while a module switch holds the
+    folder's lock, nor when a switch's journal is there (its staged files and backups
+    are :func:`recover_folder`'s); never waits."""
+    try:
+        fd = os.open(d, os.O_RDONLY | os.O_DIRECTORY)
+    except OSError:
+        return
+    try:
+        fcntl.flock(fd, fcntl.LOCK_SH | fcntl.LOCK_NB)
+        if not (d / JOURNAL).exists():
+            for p in d.glob(f".*{STAGED_SUFFIX}"):
+                _remove_if_unlocked(p)
+    except OSError:
+        pass                                 # locked by a switch, or cannot be listed
+    finally:
+        os.close(fd)
+
+
+def _remove_if_unlocked(p: Path) -> bool:
+    """Remove the regular file ``p`` if its ``flock`` can be taken (no writer holds
+    it) and the name is still that file; returns whether it was removed."""
+    try:
+        fd = os.open(p, os.O_RDONLY | os.O_NOFOLLOW | os.O_NONBLOCK | os.O_NOCTTY)
+    except OSError:
+        return False
+    try:
+        st = os.fstat(fd)
+        if not stat.S_ISREG(st.st_mode):
+            return False
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        now = os.lstat(p)
+        if (now.st_dev, now.st_ino) != (st.st_dev, st.st_ino):
+            return False
+        os.unlink(p)
+        return True
+    except OSError:
+        return False                         # held by a writer, or gone meanwhile
+    finally:
+        os.close(fd)
 
 
 def atomic_write_bytes(path: str | os.PathLike[str], data: bytes, *, key: str = "-o") -> None:
@@ -647,9 +715,7 @@ def recover_folder(d: str | os.PathLike[str], *, key: str = "-o") -> bool:
             _resume(d, plan, back, key)
         done = True
     for p in d.glob(f".*{STAGED_SUFFIX}"):
-        with contextlib.suppress(OSError):
-            p.unlink()
-            done = True
+        done = _remove_if_unlocked(p) or done
     return done
 
 
