@@ -7,6 +7,7 @@ import re
 
 import pytest
 
+from tpgen.model.sensors import SENSOR_KEYS
 from tpgen.model.config import LIMITS, SimulationConfig, config_from_dict, load_config
 from tpgen.model.friction import FRICTION_MODELS
 from tpgen.codegen.plant import emit_plant
@@ -54,6 +55,7 @@ ACCEPTED = ({"name", "motor.J", "motor.Kt", "motor.Ke", "motor.Ra", "motor.La",
              "fixedpoint.overflow", "fixedpoint.weight_tol"}
             | {f"friction.{p}" for m in FRICTION_MODELS.values() for p in m.params}
             | {f"simulation.{f}" for f in SimulationConfig.__dataclass_fields__}
+            | {f"sensors.{k}" for k in SENSOR_KEYS}
             | {k for k in LIMITS if k != "fixedpoint.range"})
 
 

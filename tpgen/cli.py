@@ -637,6 +637,7 @@ def _cmd_identify(args) -> int:
 
 
 def _cmd_emit(args) -> int:
+    from .codegen.emit import check_emittable
     from .codegen.fixedpoint import range_warnings
     from .codegen.plant import emit_plant
     from .control.plantloop import UNSAFE_FLAG
@@ -658,6 +659,7 @@ def _cmd_emit(args) -> int:
         return 0
     default = cfg.name if args.target == "dsp" else f"{cfg.name}_{args.target}"
     out = Path(args.output) if args.output else Path("build") / default
+    check_emittable(cfg)                     # before the design: nothing to emit yet
     if args.board is not None and args.target != "dsp":
         raise InputError("--board", f"checks a fixed-point controller's timing: use it "
                          f"with --target dsp, not {args.target}")

@@ -16,6 +16,7 @@ from .codegen.emit import emit_servo
 from .errors import ConfigError, DesignError, TransformError, UncontrollableError
 from .codegen.fixedpoint import plan_servo
 from .control.lmi import max_decay_rate
+from .control.observer import design_observer
 from .control.plantloop import UNSAFE_FLAG, PlantCheck, plant_loop_check
 from .codegen.bitexact import quantised_gains
 from .codegen.plan import FixedPointPlan
@@ -38,6 +39,9 @@ def design_servo(cfg: Config) -> Designed:
     with ``tp.hull = "auto"`` on each hull of :data:`AUTO_HULLS`, keeping the one whose
     LMI conditions reach the largest decay rate (the requested one or more).
 
+    With ``[sensors]`` estimating a state, the TP observer is designed on the same
+    model (:func:`tpgen.control.observer.design_observer`).
+
     A servo whose friction at rest the motor cannot overcome is refused first
     (:func:`tpgen.model.servo.check_breakaway`); a vertex found uncontrollable is
     reported with the friction keys that make it so stiff
@@ -46,7 +50,7 @@ def design_servo(cfg: Config) -> Designed:
     """
     check_breakaway(cfg.servo, cfg.control.u_max)
     try:
-        return _design(cfg)
+        d = _design(cfg)
     except UncontrollableError as exc:
         p, w, keys = friction_stiffness(cfg.servo, cfg.tp.domain)
         a22 = exc.A[1, 1] if exc.A is not None else p
@@ -55,6 +59,10 @@ def design_servo(cfg: Config) -> Designed:
                           f"{w:.4g} rad/s) against the motor's Kt/J = "
                           f"{cfg.servo.motor.Kt / cfg.servo.motor.J:.4g} 1/s; check "
                           f"{', '.join(keys)}") from None
+    if cfg.sensors.full_state:
+        return d
+    return dataclasses.replace(d, observer=design_observer(d.model, cfg.sensors,
+                                                           cfg.control.sample_time))
 
 
 def _design(cfg: Config) -> Designed:

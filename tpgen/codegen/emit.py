@@ -17,7 +17,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from .. import __version__
-from ..errors import EmitError, OutputError
+from ..errors import ConfigError, EmitError, OutputError
 from ..util import publish_files
 from .manifest import read_manifest, seal, seal_ok
 from .misra_record import markers, misra_record
@@ -27,7 +27,18 @@ from ..control.design import Designed
 from ..model.config import Config
 
 __all__ = ["EmitResult", "render", "emit_files", "emit_servo", "manifest_for",
-           "manifest_for_plan"]
+           "manifest_for_plan", "check_emittable"]
+
+
+def check_emittable(cfg: Config) -> None:
+    """Refuse a config whose module tpgen cannot emit yet: one that estimates a state
+    (``[sensors]`` with an observer; the observer is designed, not yet emitted). A
+    full-state module would read words the drive does not have."""
+    if not cfg.sensors.full_state:
+        raise ConfigError("sensors", f"{', '.join(cfg.sensors.estimated)} is estimated by "
+                          "the TP observer, which `tpgen design` designs and certifies "
+                          "but tpgen does not emit yet: remove [sensors] (or measure "
+                          "every state) to emit the full-state controller")
 
 
 @dataclass
@@ -58,6 +69,7 @@ def emit_servo(d: Designed, target: str, out_dir: str | os.PathLike[str], *,
     frozen plant loop ``plant_check`` (:meth:`tpgen.control.plantloop.PlantCheck.to_dict`,
     with ``override`` when it was emitted unstable) when given.
     """
+    check_emittable(d.cfg)
     plan = plan_servo(d) if plan is None else plan
     files = render(d.cfg, plan, target)
     manifest = manifest_for(d.cfg, plan, target, files)

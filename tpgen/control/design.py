@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 import numpy as np
 from numpy.typing import ArrayLike
@@ -20,6 +21,9 @@ from ..errors import DesignError, UncontrollableError
 from .lmi import LMIDesign, LMISpec, flat_vertices, lmi_design, state_scaling
 from ..model.config import Config, ControlConfig
 from ..tp.transform import TPModel
+
+if TYPE_CHECKING:                          # observer.py imports this module
+    from .observer import ObserverGains
 
 __all__ = ["TPController", "Designed", "integral_model", "linear_variant", "place", "design", "design_lmi", "lmi_spec", "blend_gain", "control_law",
            "control_law_batch"]
@@ -84,12 +88,15 @@ class Designed:
 
     ``hulls`` (``tp.hull = "auto"``): per hull tried, ``{"hull", "feasible",
     "max_decay_rate", "capped"}``; the model is the one on the chosen hull.
+    ``observer``: the TP observer's gains when ``[sensors]`` estimates a state
+    (:func:`tpgen.control.observer.design_observer`), else None.
     """
 
     cfg: Config
     model: TPModel
     ctrl: TPController
     hulls: list = field(default_factory=list)
+    observer: "ObserverGains | None" = None   # [sensors]: the TP observer's gains
 
     @property
     def design_model(self) -> TPModel:

@@ -84,6 +84,7 @@ import numpy as np
 from numpy.typing import ArrayLike
 
 from ..errors import DesignError
+from ..model.sensors import SensorsConfig
 from ..tp.transform import TPModel
 from .certify import sampled_lyapunov
 from .certify import zoh
@@ -93,7 +94,8 @@ from .lmi import (DESIGN_MARGIN, REL_MARGIN, flat_vertices, gen_max_eig, require
 
 __all__ = ["ObserverGains", "ObserverCertificate", "observer_vertices",
            "observer_gains_place", "observer_gains_lmi", "error_matrices",
-           "certify_observer", "check_certificate", "flat_weights", "observer_step"]
+           "certify_observer", "check_certificate", "flat_weights", "observer_step",
+           "design_observer"]
 
 KEY_POLES = "sensors.observer_poles"
 KEY_RATE = "sensors.observer_decay_rate"
@@ -561,3 +563,16 @@ def observer_step(model: TPModel, obs: ObserverGains, p: ArrayLike, xhat: ArrayL
     innov = np.asarray(y, dtype=float) - obs.C @ xhat
     per = obs.Phi @ xhat + obs.Gamma @ np.atleast_1d(u) + obs.L @ innov
     return w @ per
+
+
+def design_observer(model: TPModel, sensors: SensorsConfig,
+                    Ts: float) -> ObserverGains | None:
+    """The observer the ``[sensors]`` table asks for: :func:`observer_gains_place` for
+    ``observer_poles``, :func:`observer_gains_lmi` for ``observer_decay_rate``; None
+    for full state (no state estimated)."""
+    method = sensors.observer_method
+    if method is None:
+        return None
+    if method == "place":
+        return observer_gains_place(model, sensors.C, sensors.observer_poles, Ts)
+    return observer_gains_lmi(model, sensors.C, sensors.observer_decay_rate, Ts)

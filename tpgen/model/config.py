@@ -19,6 +19,9 @@ The file format::
                  weight_tol                                            (optional)
     [simulation] x0, duration, amplitude, offset, frequency, step, ramp,
                  plant_sign = "design" | "exact" | <sign gain>             (optional)
+    [sensors]    measured, encoder_cpr, gear_ratio, current_full_scale, adc_bits,
+                 current_offset, current_gain_error, current_noise, delay,
+                 observer_poles | observer_decay_rate   (optional: tpgen.model.sensors)
 
 Limits before work: a config file is read only if it is a regular file of at most
 :data:`MAX_CONFIG_BYTES`; every number lies in the range of :data:`LIMITS` (wide enough
@@ -44,6 +47,7 @@ from ..util import read_limited
 from .friction import FRICTION_MODELS, Friction
 from ..tp.hull import HULL_KINDS
 from ..tp.transform import GRID_KINDS
+from .sensors import FULL_STATE, SensorsConfig, parse_sensors, sensors_raw
 from .servo import STATE_NAMES, Motor, Servo
 
 INTEGRAL_RANGE = "integral"   # fixedpoint.integral: the integrator's range [rad s]
@@ -146,7 +150,8 @@ PRESETS: dict[str, dict] = {
     }
 }
 
-_SECTIONS = ("name", "motor", "friction", "tp", "control", "fixedpoint", "simulation")
+_SECTIONS = ("name", "motor", "friction", "tp", "control", "fixedpoint", "simulation",
+             "sensors")
 _REQUIRED = ("name", "motor", "friction", "tp", "control")
 
 
@@ -212,6 +217,7 @@ class Config:
     fixedpoint: FixedPointConfig
     simulation: SimulationConfig
     raw: dict  # the resolved dict: same keys and units as the TOML
+    sensors: SensorsConfig = FULL_STATE   # [sensors]; none: full state, exact
 
     def to_dict(self) -> dict:
         """The resolved config, JSON-serialisable, with the TOML's keys and units."""
@@ -489,6 +495,9 @@ def config_from_dict(data: dict) -> Config:
     raw["fixedpoint"] = fp
     sim = _simulation(_table(data, "simulation", optional=True))
     raw["simulation"] = sim
+    sensors = parse_sensors(data["sensors"]) if "sensors" in data else FULL_STATE
+    if "sensors" in data:                     # the hash of a config without it is kept
+        raw["sensors"] = sensors_raw(sensors)
     _check_own_run(sim["duration"], raw["control"]["sample_time"],
                    "duration" in (data.get("simulation") or {}))
 
@@ -518,7 +527,7 @@ def config_from_dict(data: dict) -> Config:
                                   **{k: sim[k] for k in ("step", "ramp", "plant_sign")
                                      if k in sim})
     return Config(name=raw["name"], servo=servo, tp=tp, control=control,
-                  fixedpoint=fixed, simulation=simulation, raw=raw)
+                  fixedpoint=fixed, simulation=simulation, raw=raw, sensors=sensors)
 
 
 # -- validation helpers --------------------------------------------------------------

@@ -33,7 +33,8 @@ from numpy.typing import ArrayLike
 from ..errors import ConfigError
 from .servo import STATE_NAMES
 
-__all__ = ["SensorsConfig", "parse_sensors", "SENSOR_KEYS", "DEFAULT_MEASURED",
+__all__ = ["SensorsConfig", "parse_sensors", "sensors_raw", "FULL_STATE", "SENSOR_KEYS",
+           "DEFAULT_MEASURED",
            "encoder_count", "encoder_angle", "adc_code", "adc_current", "measure"]
 
 SECTION = "sensors"
@@ -292,6 +293,34 @@ def parse_sensors(table: dict | None) -> SensorsConfig:
         out["delay"] = table["delay"]
     out.update(_observer(table, SensorsConfig(measured=measured).estimated))
     return SensorsConfig(**out)
+
+
+#: A config without ``[sensors]``: every state measured exactly, no observer.
+FULL_STATE = SensorsConfig(measured=STATE_NAMES)
+
+
+def sensors_raw(s: SensorsConfig) -> dict:
+    """The resolved ``[sensors]`` table of ``s`` (the config's ``raw``, the model hash's
+    input): every key with its value or default, complex poles as ``[re, im]``, the keys
+    of values not set (the full scale, the observer key not used) left out.
+
+    Examples
+    --------
+    >>> sensors_raw(parse_sensors({"observer_decay_rate": 100.0}))["measured"]
+    ['theta', 'current']
+    """
+    out = {"measured": list(s.measured), "encoder_cpr": s.encoder_cpr,
+           "gear_ratio": s.gear_ratio, "adc_bits": s.adc_bits,
+           "current_offset": s.current_offset, "current_gain_error": s.current_gain_error,
+           "current_noise": s.current_noise, "delay": s.delay}
+    if s.current_full_scale is not None:
+        out["current_full_scale"] = s.current_full_scale
+    if s.observer_poles is not None:
+        out["observer_poles"] = [[p.real, p.imag] if p.imag else p.real
+                                 for p in s.observer_poles]
+    if s.observer_decay_rate is not None:
+        out["observer_decay_rate"] = s.observer_decay_rate
+    return out
 
 
 # -- the measurement model: what the drive reads ------------------------------------------

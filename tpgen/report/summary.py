@@ -20,6 +20,8 @@ import numpy as np
 
 from ..control.certify import Certificate
 from ..control.design import Designed
+from ..control.lmi import SolverMissing
+from ..control.observer import ObserverCertificate, certify_observer
 from ..control.plantloop import PlantCheck
 from ..pipeline import (certificate_record, certify_servo, plant_check, plant_warnings,
                         quality_warnings, stability_warnings)
@@ -32,7 +34,7 @@ if TYPE_CHECKING:            # for the hints only: a command imports only what i
     from ..target.flash import FlashResult
     from .plots import Plot
 
-__all__ = ["DesignReport", "certificate_text", "stability_line", "simulate_text",
+__all__ = ["DesignReport", "certificate_text", "observer_text", "observer_warnings", "stability_line", "simulate_text",
            "emit_json", "emit_text", "identify_json", "identify_text", "firmware_json",
            "firmware_text", "flash_text", "plots_text", "report_text"]
 
@@ -57,15 +59,18 @@ class DesignReport:
     plant: PlantCheck | None = None
     inclusion: dict | None = None
     warnings: tuple[str, ...] = ()
+    observer: ObserverCertificate | None = None
 
     @classmethod
     def of(cls, d: Designed) -> DesignReport:
-        """Certify ``d``, check it on the plant and collect the design warnings."""
+        """Certify ``d`` (and its observer), check it on the plant and collect the
+        design warnings."""
         cert = certify_servo(d)
         check = plant_check(d)
+        obs = None if d.observer is None else _observer_certificate(d)
         return cls(d, cert, check, certificate_record(cert, check)["inclusion"],
                    tuple(stability_warnings(d, cert) + plant_warnings(d, check)
-                         + quality_warnings(d)))
+                         + quality_warnings(d) + observer_warnings(d, obs)), obs)
 
     def to_dict(self) -> dict:
         """The JSON object of ``tpgen design --json``."""
@@ -98,6 +103,10 @@ class DesignReport:
             out["plant"] = self.plant.to_dict()
             out["certificate"]["inclusion"] = self.inclusion
             out["warnings"] = list(self.warnings)
+        if d.observer is not None:
+            out["observer"] = _observer_json(d)
+            out["certificate"]["observer"] = (None if self.observer is None
+                                              else self.observer.to_dict())
         return out
 
     def format(self) -> str:
@@ -130,7 +139,74 @@ class DesignReport:
                      + (" (search cap)" if h["capped"] else ""))
             lines.append(f"hull {h['hull']:<5} {reach}"
                          + ("  <- chosen" if h["hull"] == m.hull else ""))
-        return "\n".join(lines) + "\n" + certificate_text(self.certificate)
+        return ("\n".join(lines) + "\n" + certificate_text(self.certificate)
+                + observer_text(d, self.observer))
+
+
+def _pole_text(p: complex) -> str:
+    return f"{p.real:g}" if not p.imag else f"{p.real:g}{p.imag:+g}j"
+
+
+def _observer_certificate(d: Designed) -> ObserverCertificate:
+    o = d.observer
+    try:
+        return certify_observer(d.model, o.C, o.L, o.sample_time)
+    except SolverMissing as exc:
+        return ObserverCertificate(kind="none", rho=None, decay_rate=None, P=None,
+                                   claim=f"not searched: {exc.message}",
+                                   sample_time=o.sample_time, vertices=len(o.L))
+
+
+def _observer_json(d: Designed) -> dict:
+    o, s = d.observer, d.cfg.sensors
+    return {"measured": list(s.measured), "estimated": list(s.estimated),
+            "method": o.method, "sample_time": o.sample_time,
+            "poles": None if o.poles is None else _poles_json(o.poles),
+            "decay_rate": o.decay_rate, "C": o.C.tolist(),
+            "gains": [L.tolist() for L in o.L],
+            "eigenvalues": [_poles_json(e) for e in o.eigenvalues]}
+
+
+def observer_warnings(d: Designed, cert: ObserverCertificate | None) -> list[str]:
+    """A warning when the observer's blend is not certified (placed gains whose
+    vertices share no Lyapunov function: each frozen vertex converges, the blend may
+    not)."""
+    if d.observer is None or (cert is not None and cert.certified):
+        return []
+    fix = ("design it by LMIs instead (sensors.observer_decay_rate), or place faster "
+           "poles (sensors.observer_poles)" if d.observer.method == "place" else
+           "lower sensors.observer_decay_rate")
+    why = (cert.claim if cert is not None and cert.claim.startswith("not searched") else
+           "no common quadratic Lyapunov function of the vertices' error dynamics "
+           "Phi_r - L_r C was found")
+    return [f"the observer is not certified ({why}): its blend of the vertices may "
+            f"diverge where each vertex converges; {fix}"]
+
+
+def observer_text(d: Designed, cert: ObserverCertificate | None) -> str:
+    """The observer's lines of ``tpgen design`` (empty for full state): what it
+    measures, each vertex's error eigenvalues |z|, and what its certificate proves."""
+    o = d.observer
+    if o is None:
+        return ""
+    s = d.cfg.sensors
+    how = (f"poles {', '.join(_pole_text(p) for p in o.poles)} 1/s" if o.method == "place"
+           else f"LMI, decay rate {o.decay_rate:g} 1/s")
+    lines = [f"observer: {', '.join(s.measured)} measured, {', '.join(s.estimated)} "
+             f"estimated; {how}"]
+    for r, e in enumerate(o.eigenvalues, 1):
+        lines.append(f"{r:>6} |z| of Phi - L C: " + ", ".join(f"{abs(z):.6g}" for z in e))
+    if cert is not None and cert.certified:
+        lines.append(f"observer certificate: common quadratic Lyapunov function, rho "
+                     f"{cert.rho:.6g} per sample, decay rate {cert.decay_rate:.6g} 1/s "
+                     f"(the TP model's error with the premise known; not the estimated "
+                     f"premise, the plant's TP error or the sensors' quantisation)")
+    else:
+        why = (cert.claim if cert is not None and cert.claim.startswith("not searched")
+               else "no common quadratic Lyapunov function of the vertices' error "
+                    "dynamics found: only each frozen vertex converges")
+        lines.append(f"observer certificate: none ({why})")
+    return "\n".join(lines) + "\n"
 
 
 def stability_line(cert: Certificate) -> str:
