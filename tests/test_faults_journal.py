@@ -15,6 +15,7 @@ issue's reproducers.
 import fcntl
 import json
 import os
+import re
 import shutil
 import subprocess
 import sys
@@ -22,7 +23,7 @@ from pathlib import Path
 
 import pytest
 
-from tpgen.codegen.manifest import Module
+from tpgen.codegen.manifest import Module, ModuleError
 from tpgen.errors import OutputError
 from tpgen.util import (JOURNAL, STAGED_SUFFIX, folder_lock, publish_files,
                         recover_folder, write_output)
@@ -287,20 +288,26 @@ def test_a_journal_of_an_older_tpgen_is_still_rolled_forward(folder, monkeypatch
 # -- end to end: tpgen emit under strace -e inject (the issue's reproducers) ---------------
 
 @pytest.fixture(scope="module")
-def modules(tmp_path_factory, preset, plan):
-    """An old module (the LMI design) and the new one `tpgen emit` writes over it."""
-    from tpgen.pipeline import emit_servo
+def modules(tmp_path_factory):
+    """An old module (the LMI design) and the new one `tpgen emit` writes over it; the
+    emit's renames are checked to be the four that E2E counts."""
     base = tmp_path_factory.mktemp("e2e")
-    r = _cli_emit(base / "old", "--method", "lmi")
+    for out, args in (("old", ["--method", "lmi"]), ("warm", [])):  # warm: the cache built
+        r = _cli_emit(base / out, *args)
+        assert r.returncode == 0, r.stderr
+    shutil.copytree(base / "old", base / "new")
+    log = base / "strace.txt"
+    r = _cli_emit(base / "new", strace=["-e", "trace=rename"], log=log)
     assert r.returncode == 0, r.stderr
-    emit_servo(preset, "dsp", base / "new", plan=plan)
+    renamed = re.findall(r'rename\("[^"]*", "[^"]*/([^"/]+)"\) = 0', log.read_text())
+    assert renamed == [JOURNAL, "dc_servo.c", "dc_servo.h", "manifest.json"], renamed
     return base
 
 
-def _cli_emit(out, *args, strace=(), failpoints=""):
+def _cli_emit(out, *args, strace=(), failpoints="", log=os.devnull):
     env = dict(os.environ, PYTHONPATH=str(ROOT), TPGEN_FAILPOINTS=failpoints,
                PYTHONDONTWRITEBYTECODE="1")      # no .pyc rename counts with the emit's
-    trace = ["/usr/bin/strace", "-f", "-o", os.devnull, *strace] if strace else []
+    trace = ["/usr/bin/strace", "-f", "-o", str(log), *strace] if strace else []
     return subprocess.run([*trace, sys.executable, "-m", "tpgen.cli", "emit",
                            "--unsafe-unstable-plant", "--target", "dsp", "-o", str(out),
                            "--force", *args], capture_output=True, text=True, env=env,
@@ -335,6 +342,26 @@ def test_tpgen_emit_under_strace_leaves_the_old_module(modules, tmp_path, monkey
         assert says in errors[0], errors[0]
     monkeypatch.delenv("TPGEN_FAILPOINTS", raising=False)
     assert Module.from_dir(m).dir == m           # the next reader: a complete module
+    assert _files(m) == _files(modules / "old")
+
+
+def test_a_reader_that_cannot_finish_a_rollback_says_what_the_folder_holds(
+        modules, tmp_path, monkeypatch):
+    m = tmp_path / "dc_servo"
+    shutil.copytree(modules / "old", m)
+    r = _cli_emit(m, strace=["-e", "inject=rename:error=EIO:when=3+"])
+    assert r.returncode == 2, r.stderr
+    monkeypatch.setenv("TPGEN_FAILPOINTS", "emit.restore=eio")   # the disk still fails
+    with pytest.raises(ModuleError) as err:
+        Module.from_dir(m)
+    assert err.value.message == (
+        f"an emit into this folder was interrupted: cannot finish the interrupted switch "
+        f"of {m}; putting the old module back failed (cannot put back {m}/dc_servo.c: "
+        "Input/output error (injected at emit.restore#1)): the folder is between the old "
+        "and the new module (its journal and backups are kept), and the next tpgen run on "
+        "it restores the old module")
+    monkeypatch.delenv("TPGEN_FAILPOINTS")
+    Module.from_dir(m)
     assert _files(m) == _files(modules / "old")
 
 

@@ -552,7 +552,6 @@ def _recover(d: Path, path: str | os.PathLike[str]) -> None:
     try:
         with folder_lock(d, key=str(path), timeout=10.0):
             recover_folder(d, key=str(path))
-    except InputError:
-        raise ModuleError(str(path), "an emit into this folder was interrupted and "
-                          "cannot be completed here (read-only?); emit the module "
-                          "again") from None
+    except InputError as exc:             # its message says what the folder holds
+        raise ModuleError(str(path), "an emit into this folder was interrupted: "
+                          f"{exc.message}") from None
