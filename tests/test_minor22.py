@@ -293,3 +293,14 @@ def test_the_wheel_builds_without_setuptools_warnings_and_holds_every_board(tmp_
         for f in board.parent.iterdir():
             assert f"tpgen/firmware_src/boards/{board.parent.name}/{f.name}" in names
     assert "tpgen/firmware_src/main.c" in names and "tpgen/templates/report.html.j2" in names
+
+
+# -- the walk-through writes under build/, never into the repository's root ---------------------
+
+def test_every_file_the_walkthrough_writes_is_under_build():
+    from tests.test_walkthrough import walkthrough_commands, walkthrough_folders
+    outputs = [args[args.index(opt) + 1] for args in walkthrough_commands()
+               for opt in ("-o", "--output", "--csv") if opt in args]
+    assert len(outputs) == 3                      # identify, plot, report
+    assert all(Path(o).parts[0] == "build" and len(Path(o).parts) > 1 for o in outputs)
+    assert "build" in walkthrough_folders()       # made before identify writes into it

@@ -101,3 +101,10 @@ def test_the_walkthrough_step_runs(walk, i):
     args, r = walk.upto(i)
     assert r.returncode == 0, f"tpgen {' '.join(args)}:\n{r.stdout}\n{r.stderr}"
     _check(i, args, r, walk.work)
+
+
+def test_the_walkthrough_leaves_the_folder_it_runs_in_clean(walk):
+    """Issue 22, item 15: run from the repository's root, the block writes only under
+    build/ (the identify snippet included), so the root stays as it was."""
+    walk.upto(len(walk.cmds) - 1)
+    assert sorted(p.name for p in walk.work.iterdir()) == ["build", "examples"]
