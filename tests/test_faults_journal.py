@@ -275,7 +275,7 @@ def test_a_journal_naming_files_outside_the_folder_is_not_followed(folder, monke
 
 
 def test_a_journal_of_an_older_tpgen_is_still_rolled_forward(folder, monkeypatch):
-    """Format 1: [staged, name] pairs, no SHA-256, no direction."""
+    """Format 1: [staged, name] pairs, no SHA-256, no direction, no final newline."""
     (folder / ".a.c.t.tpgen-tmp").write_bytes(NEW["a.c"])
     os.link(folder / "a.c", folder / ".a.c.t.old.tpgen-tmp")
     (folder / JOURNAL).write_text(json.dumps(

@@ -57,7 +57,8 @@ __all__ = ["write_output", "atomic_write_bytes", "atomic_write_text", "publish_f
 
 JOURNAL = ".tpgen-switch.json"      # the renames of a module switch in progress
 STAGED_SUFFIX = ".tpgen-tmp"        # staged files: .<name>.<token>.tpgen-tmp
-_BACK = b"back\n"                   # appended to a journal: the switch is rolled back
+_BACK = b"\nback\n"                 # appended to a journal: the switch is rolled back
+                                    # (its own line also after a journal without "\n")
 LOCK_TIMEOUT_S = 120.0
 
 _ERRNO = {"enospc": errno.ENOSPC, "erofs": errno.EROFS, "eio": errno.EIO,
