@@ -410,9 +410,9 @@ def publish_files(out: str | os.PathLike[str], blobs: Mapping[str, bytes], *,
     staged new files, the backups of the old ones (second hard links) and the files to
     delete. A rollback appends the line ``back`` (fsynced) *before* its first restoring
     step: a journal with it is rolled back by every later run, one without it rolled
-    forward. The append needs no rename, no new name and no new block, so a rename or
-    space failure does not stop it; if it is torn, no restoring step has run yet, and
-    either direction then ends with a complete module. Every step in either direction
+    forward. The append needs no rename and no new name (and, in a journal's last
+    block, no new space), so a failing rename does not stop it; if it is torn, no
+    restoring step has run yet, and either direction then ends with a complete module. Every step in either direction
     is idempotent (see :func:`_roll_forward`, :func:`_restore`), and nothing the
     journal names is deleted before the folder is checked to hold exactly the old or
     exactly the new set and the journal is gone.
