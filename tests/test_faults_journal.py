@@ -328,7 +328,9 @@ E2E = [
 ]
 
 
-@pytest.mark.parametrize("failpoints,strace,status,says", E2E)
+@pytest.mark.parametrize("failpoints,strace,status,says", E2E,
+                         ids=["issue-reproducer", "kill-in-rollback", "rename-eio-for-good",
+                              "rename-eio-then-unlink-eio"])
 def test_tpgen_emit_under_strace_leaves_the_old_module(modules, tmp_path, monkeypatch,
                                                        failpoints, strace, status, says):
     m = tmp_path / "dc_servo"
