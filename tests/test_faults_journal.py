@@ -315,7 +315,9 @@ def _cli_emit(out, *args, strace=(), failpoints="", log=os.devnull):
 
 
 # renames of this emit: 1 the journal, 2 dc_servo.c, 3 dc_servo.h, 4 manifest.json; a
-# rollback after the 2nd: 3 putting dc_servo.c back
+# rollback after the 2nd: 3 putting dc_servo.c back. (Before issue 22 the rollback renamed
+# each backup back, so the issue's when=4 killed it halfway, and the next reader rolled
+# the new dc_servo.h and manifest over the old dc_servo.c.)
 E2E = [
     ("emit.rename#2=enospc", ["-e", "inject=rename:error=EIO:signal=SIGKILL:when=4"],
      2, "(injected at emit.rename#2); the module is as it was"),
