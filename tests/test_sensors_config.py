@@ -94,3 +94,37 @@ def test_bad_sensors_are_one_line_naming_the_key(tmp_path, capsys, table, key):
     assert cli.main(["design", str(cfg)]) == 2
     err = capsys.readouterr().err
     assert err.startswith(f"tpgen: error: {key}: ") and err.count("\n") == 1
+
+
+def test_simulate_runs_nm_tp_through_the_sensors(tmp_path, capsys):
+    cfg = tmp_path / "s.toml"
+    cfg.write_text(MOTOR.read_text() + "\n[sensors]\nencoder_cpr = 500\n"
+                   "observer_poles = [-3000, -4000, -5000]\n")
+    csv = tmp_path / "run.csv"
+    assert cli.main(["simulate", str(cfg), "--case", "nm-tp", "--duration", "0.3",
+                     "--csv", str(csv), "--json"]) == 0
+    s = json.loads(capsys.readouterr().out)
+    q = 2 * np.pi / 500
+    # held in the encoder's first cell, where the full-state loop reaches 0
+    assert 0.5 * q < s["final_state"]["theta"] < q
+    assert s["sensors"]["measured"] == ["theta", "current"]
+    assert s["sensors"]["estimation_error"]["theta"]["max"] >= 0.9 * q
+    head, first = csv.read_text().splitlines()[:2]
+    assert head == ("t,theta,omega,current,u,theta_hat,omega_hat,current_hat,"
+                    "theta_read,current_read")
+    row = [float(v) for v in first.split(",")]
+    assert row[8] == -8 * q and row[5] == row[8]    # floor(-0.1 / q) = -8; x̂0 = the reading
+    full = tmp_path / "full.toml"
+    full.write_text(MOTOR.read_text())
+    assert cli.main(["simulate", str(full), "--case", "nm-tp", "--duration", "0.3",
+                     "--sampled", "--json"]) == 0
+    assert abs(json.loads(capsys.readouterr().out)["final_state"]["theta"]) < 0.05 * q
+
+
+def test_the_sensor_loop_refuses_integral_action_in_one_line(tmp_path, capsys):
+    cfg = tmp_path / "s.toml"
+    text = MOTOR.read_text().replace("[control]\n", "[control]\nintegral = true\n", 1)
+    cfg.write_text(text + "\n[sensors]\nobserver_decay_rate = 500.0\n")
+    assert cli.main(["simulate", str(cfg), "--case", "nm-tp", "--duration", "0.1"]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("tpgen: error: sensors: the sensor loop does not take integral")

@@ -561,6 +561,7 @@ def _cmd_design(args) -> int:
 
 
 def _cmd_simulate(args) -> int:
+    from .control.output_feedback import SENSOR_CASE, sensor_case
     from .control.simulate import run_case
     from .model.config import check_run
     from .model.servo import STATE_NAMES
@@ -573,12 +574,15 @@ def _cmd_simulate(args) -> int:
     if args.csv:                        # a folder, a read-only file: before the work
         check_output(args.csv, key="--csv")
     d = design_servo(cfg)
-    res = run_case(d.cfg, d.model, d.ctrl, args.case, duration=args.duration,
-                   sampled=args.sampled)
+    if not cfg.sensors.full_state and args.case == SENSOR_CASE:   # through [sensors]
+        res = sensor_case(d, duration=args.duration)
+        names, rows = res.table()
+    else:
+        res = run_case(d.cfg, d.model, d.ctrl, args.case, duration=args.duration,
+                       sampled=args.sampled)
+        names, rows = ["t", *STATE_NAMES, "u"], np.column_stack([res.t, res.x, res.u])
     if args.csv:
-        lines = ["t," + ",".join(STATE_NAMES) + ",u"]
-        lines += [",".join(repr(float(v)) for v in (t, *x, u))
-                  for t, x, u in zip(res.t, res.x, res.u)]
+        lines = [",".join(names)] + [",".join(repr(float(v)) for v in r) for r in rows]
         # OutputError (one line naming --csv) when it cannot be written
         atomic_write_text(args.csv, "\n".join(lines) + "\n", key="--csv")
     s = res.summary()

@@ -25,6 +25,7 @@ the delay, u_0 = sat(−K(ω̂_0) x̂_0) is computed before the first tick.
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -32,10 +33,16 @@ import numpy as np
 from .design import Designed
 from .observer import ObserverGains, flat_weights
 from .simulate import plant_function, rk4, rk4_substeps, tp_controller
+from ..errors import ConfigError
+from ..model.config import Config
 from ..model.sensors import SensorsConfig, measure
 from ..model.servo import STATE_NAMES
 
-__all__ = ["OutputFeedbackRun", "run_output_feedback"]
+__all__ = ["OutputFeedbackRun", "run_output_feedback", "resolved_sensors", "sensor_case",
+           "SENSOR_CASE"]
+
+#: The simulate case that runs through ``[sensors]`` (the others stay full state).
+SENSOR_CASE = "nm-tp"
 
 
 @dataclass
@@ -67,6 +74,26 @@ class OutputFeedbackRun:
         e = np.abs(self.x - self.xhat)[self.t >= since]
         return {n: {"max": float(e[:, j].max()), "rms": float(np.sqrt(np.mean(e[:, j] ** 2)))}
                 for j, n in enumerate(STATE_NAMES)}
+
+    def table(self) -> tuple[list[str], np.ndarray]:
+        """The run as CSV columns: t, the true state, u, the estimate (``*_hat``) and
+        the readings (``*_read``)."""
+        names = (["t", *STATE_NAMES, "u"] + [f"{n}_hat" for n in STATE_NAMES]
+                 + [f"{n}_read" for n in self.info["measured"]])
+        return names, np.column_stack([self.t, self.x, self.u, self.xhat, self.y])
+
+    def summary(self, case: str = SENSOR_CASE) -> dict:
+        """The fields of :meth:`tpgen.control.simulate.SimResult.summary` (the true
+        state), and ``sensors``: what was measured and the estimation error (max and
+        RMS of |x − x̂| per state over the whole run)."""
+        xf = self.x[-1]
+        Ts = float(self.t[1] - self.t[0]) if len(self.t) > 1 else None
+        return {"case": case, "t_end": float(self.t[-1]),
+                "final_state": {n: float(v) for n, v in zip(STATE_NAMES, xf)},
+                "abs_theta_error": float(abs(xf[0])),
+                "max_abs_u": float(np.max(np.abs(self.u))), "sampled": True,
+                "sample_time": Ts, "samples": int(len(self.t)),
+                "sensors": {**self.info, "estimation_error": self.estimation_error()}}
 
 
 def run_output_feedback(d: Designed, obs: ObserverGains, sensors: SensorsConfig, *,
@@ -140,3 +167,35 @@ def _observe(d: Designed, obs: ObserverGains, xhat: np.ndarray, u: float,
     w = flat_weights(d.model, [xhat[1]])
     innov = y - obs.C @ xhat
     return w @ (obs.Phi @ xhat + obs.Gamma[:, :, 0] * u + obs.L @ innov)
+
+
+def resolved_sensors(cfg: Config) -> SensorsConfig:
+    """``cfg.sensors`` with the ADC's full scale filled when the config leaves it out:
+    the declared ``[fixedpoint] current`` range's larger bound, else the fixed-point
+    plan's model-only default, 1.25 × the stall current u_max/R_a."""
+    s = cfg.sensors
+    if s.current_full_scale is not None or "current" not in s.measured:
+        return s
+    rng = cfg.fixedpoint.ranges.get("current")
+    fs = (max(abs(rng[0]), abs(rng[1])) if rng is not None else
+          1.25 * cfg.control.u_max / cfg.servo.motor.Ra)
+    return dataclasses.replace(s, current_full_scale=float(fs))
+
+
+def sensor_case(d: Designed, *, duration: float | None = None,
+                seed: int | None = None) -> OutputFeedbackRun:
+    """The case :data:`SENSOR_CASE` run through the config's ``[sensors]``: the
+    design's observer (:attr:`tpgen.control.design.Designed.observer`), the sensors of
+    :func:`resolved_sensors`, noise seeded by ``seed`` (None: 0 when the config has
+    noise). ConfigError naming ``sensors`` for a design the loop cannot run yet (no
+    observer, or integral action)."""
+    if d.observer is None:
+        raise ConfigError("sensors", "every state is measured: there is no observer, "
+                          "and the full-state loop is the plain nm-tp case")
+    if d.ctrl.integral:
+        raise ConfigError("sensors", "the sensor loop does not take integral action yet "
+                          "(control.integral): the observer does not estimate z")
+    s = resolved_sensors(d.cfg)
+    if seed is None and s.current_noise > 0:
+        seed = 0
+    return run_output_feedback(d, d.observer, s, duration=duration, seed=seed)

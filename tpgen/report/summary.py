@@ -231,9 +231,16 @@ def simulate_text(s: dict) -> str:
     """The text of ``tpgen simulate`` from a run's summary
     (:meth:`tpgen.control.simulate.SimResult.summary`)."""
     how = f"sampled at {s['sample_time']:g} s" if s["sampled"] else "continuous"
-    lines = [f"case {s['case']}: {how} control, t_end {s['t_end']:g} s"]
+    sen = s.get("sensors")
+    via = (f", output feedback: {', '.join(sen['measured'])} measured through [sensors]"
+           if sen else "")
+    lines = [f"case {s['case']}: {how} control{via}, t_end {s['t_end']:g} s"]
     lines += [f"  {n:<8} {v: .6e}" for n, v in s["final_state"].items()]
     lines.append(f"  max |u|  {s['max_abs_u']:.4f} V")
+    if sen:
+        lines.append("  estimation error |x - x_hat|: " + "; ".join(
+            f"{n} max {e['max']:.3g}, rms {e['rms']:.3g}"
+            for n, e in sen["estimation_error"].items()))
     return "\n".join(lines) + "\n"
 
 
