@@ -11,8 +11,14 @@ The kill scenarios run tpgen in a subprocess and watch only the processes that
 subprocess started (other runs on this machine may compile or run qemu meanwhile).
 """
 
+import contextlib
 import csv
 import math
+import os
+import signal
+import subprocess
+import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -23,6 +29,8 @@ from tpgen.errors import InputError
 from tpgen.model import identify
 from tpgen.model.identify import MAX_RUNS, DataError, read_steady_state, read_transient
 from tpgen.verify import sweep
+
+from .conftest import ROOT
 
 
 # -- --jobs -------------------------------------------------------------------------------
@@ -203,3 +211,142 @@ def test_more_steady_state_rows_than_runs_is_one_line(tmp_path):
                                "velocity and torque), not every sample")
     p.write_text("velocity,torque\n" + "".join(f"{a:g},{0.01 * a:g}\n" for a in w[:-1]))
     assert read_steady_state(p).velocity.size == MAX_RUNS
+
+
+# -- kill -9: no folder, compiler, make or qemu left --------------------------------------
+
+def _env(**extra):
+    e = dict(os.environ)
+    e["PYTHONPATH"] = str(ROOT) + os.pathsep + e.get("PYTHONPATH", "")
+    e.update({k: str(v) for k, v in extra.items()})
+    return e
+
+
+def _children() -> dict[int, list[int]]:
+    """The machine's processes by parent pid (from /proc)."""
+    out: dict[int, list[int]] = {}
+    for d in Path("/proc").iterdir():
+        if d.name.isdigit():
+            with contextlib.suppress(OSError, IndexError, ValueError):
+                ppid = int((d / "stat").read_text().rsplit(")", 1)[1].split()[1])
+                out.setdefault(ppid, []).append(int(d.name))
+    return out
+
+
+def _descendants(pid: int) -> set[int]:
+    tree, todo, seen = _children(), [pid], set()
+    while todo:
+        for c in tree.get(todo.pop(), []):
+            if c not in seen:
+                seen.add(c)
+                todo.append(c)
+    return seen
+
+
+def _alive(pids, wait=5.0) -> set[int]:
+    """Those of ``pids`` still running (not gone, not a zombie) after up to ``wait`` s."""
+    def running(p):
+        try:
+            return Path(f"/proc/{p}/stat").read_text().rsplit(")", 1)[1].split()[0] != "Z"
+        except OSError:
+            return False
+    end = time.monotonic() + wait
+    while True:
+        left = {p for p in pids if running(p)}
+        if not left or time.monotonic() > end:
+            return left
+        time.sleep(0.05)
+
+
+def _kill_9_when(argv, ready, env, timeout=60.0) -> set[int]:
+    """Start ``argv``; once ``ready(descendants)`` holds, SIGKILL it. Returns the
+    processes it had started that are still running 5 s later (and kills them)."""
+    proc = subprocess.Popen(argv, env=env, stdout=subprocess.DEVNULL,
+                            stderr=subprocess.PIPE, text=True)
+    kids: set[int] = set()
+    try:
+        end = time.monotonic() + timeout
+        while not ready(kids):
+            assert proc.poll() is None, f"ended before the kill: {proc.stderr.read()[-2000:]}"
+            assert time.monotonic() < end, "never ready"
+            time.sleep(0.05)
+            kids |= _descendants(proc.pid)
+        kids |= _descendants(proc.pid)
+        os.kill(proc.pid, signal.SIGKILL)
+        proc.wait(10)
+        return _alive(kids)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+        for p in _alive(kids, wait=0):
+            with contextlib.suppress(OSError):
+                os.kill(p, signal.SIGKILL)
+
+
+FAKE_TOOL = """#!/bin/sh
+if [ "$1" = "--version" ]; then echo "fake 1.0"; exit 0; fi
+sleep 300 &
+echo $$ $! > "$TOOL_PIDS"
+wait
+"""
+
+
+def _fake_tool(path: Path) -> Path:
+    path.write_text(FAKE_TOOL)
+    path.chmod(0o755)
+    return path
+
+
+def _ready_when_written(pids: Path):
+    return lambda kids: pids.exists() and len(pids.read_text().split()) == 2
+
+
+def test_kill_9_of_a_build_leaves_no_compiler(tmp_path):
+    """load_extension's compiler and what it started (gcc's cc1; here a sleep) die with
+    the build (they ran on for 300 s)."""
+    cc, pids = _fake_tool(tmp_path / "cc"), tmp_path / "pids"
+    code = ("from tpgen.cbuild import load_extension; load_extension('kill9', "
+            "[('k.c', b'int k(void) { return 1; }')], [], 'int k(void);', "
+            f"'int k(void);', cc={str(cc)!r})")
+    left = _kill_9_when([sys.executable, "-c", code], _ready_when_written(pids),
+                        _env(TOOL_PIDS=pids, TPGEN_CACHE_DIR=tmp_path / "cache"))
+    assert left == set() and _alive(_tool_pids(pids), wait=0) == set()
+
+
+def _tool_pids(pids: Path) -> set[int]:
+    """The fake tool's pid and its sleep's, as it wrote them."""
+    return {int(p) for p in pids.read_text().split()}
+
+
+def test_kill_9_of_a_firmware_build_leaves_no_make(tmp_path, dsp_dir):
+    """tpgen firmware's make and its children die with tpgen."""
+    bin_, pids = tmp_path / "bin", tmp_path / "pids"
+    bin_.mkdir()
+    _fake_tool(bin_ / "make")
+    env = _env(TOOL_PIDS=pids, PATH=f"{bin_}{os.pathsep}{os.environ['PATH']}")
+    left = _kill_9_when([sys.executable, "-m", "tpgen.cli", "firmware", dsp_dir, "-o",
+                         tmp_path / "fw"], _ready_when_written(pids), env)
+    assert left == set() and _alive(_tool_pids(pids), wait=0) == set()
+
+
+def test_kill_9_of_pil_leaves_no_qemu_and_the_next_run_removes_its_folder(tmp_path, dsp_dir):
+    tmp = tmp_path / "tmp"
+    tmp.mkdir()
+    env = _env(TMPDIR=tmp)
+
+    def qemu_up(kids):
+        names = set()
+        for p in kids:
+            with contextlib.suppress(OSError):
+                names.add(Path(f"/proc/{p}/comm").read_text().strip())
+        return any(n.startswith("qemu") for n in names) and any(tmp.glob("tpgen-pil-*"))
+    pil = [sys.executable, "-m", "tpgen.cli", "pil", dsp_dir]
+    left = _kill_9_when([*pil, "--duration", "20"], qemu_up, env)
+    assert left == set()
+    killed = sorted(tmp.glob("tpgen-pil-*"))
+    assert len(killed) == 1 and (killed[0] / "dc_servo_fw.elf").exists()
+    r = subprocess.run([*pil, "--duration", "0.02"], env=env, capture_output=True,
+                       text=True, timeout=120)
+    assert r.returncode in (0, 1), r.stderr[-2000:]
+    assert sorted(tmp.glob("tpgen-pil-*")) == []          # the killed run's, and its own

@@ -14,7 +14,11 @@ Python, cffi), beside a record of its size and SHA-256 (``<name>.json``):
   and then its record are renamed into place; the folders of killed builds are
   removed by the next build (:func:`tpgen.util.remove_abandoned`);
 * a cache that cannot be used (not a folder, read-only, full) is one
-  :class:`~tpgen.errors.OutputError` naming it and ``TPGEN_CACHE_DIR``.
+  :class:`~tpgen.errors.OutputError` naming it and ``TPGEN_CACHE_DIR``;
+* the compiler runs through :func:`run_tool` (so do make and the simulators of the
+  target stage): neither it nor what it starts outlives this process, even one killed
+  by SIGKILL. The cffi wrapper is compiled and linked the same way, with Python's own
+  compiler and flags (``sysconfig``), not through setuptools.
 
 The verify stage builds the generated modules with it (:mod:`tpgen.verify.build`), the
 simulate stage its compiled sampled loop (:mod:`tpgen.control.sampled`).
@@ -23,11 +27,15 @@ simulate stage its compiled sampled loop (:mod:`tpgen.control.sampled`).
 from __future__ import annotations
 
 import contextlib
+import ctypes
 import errno
 import hashlib
 import importlib.util
 import json
 import os
+import shlex
+import shutil
+import signal
 import stat
 import subprocess
 import sys
@@ -37,13 +45,14 @@ from types import ModuleType
 from typing import Iterator, Sequence, Union
 
 import cffi
+from cffi.recompiler import make_c_source
 
 from .errors import BuildError, OutputError
 from .util import (LOCK_TIMEOUT_S, failpoint, flock_wait, install_file, private_folder,
                    remove_abandoned)
 
 __all__ = ["CFLAGS", "CACHE_KEY", "BUILD_PREFIX", "Source", "cache_dir", "cache_errors",
-           "compile_c", "load_extension"]
+           "compile_c", "load_extension", "run_tool"]
 
 CACHE_KEY = "TPGEN_CACHE_DIR"       # what a cache error names
 BUILD_PREFIX = ".build-"            # private build folders in the cache
@@ -89,20 +98,103 @@ def cache_errors() -> Iterator[Path]:
         raise _unusable(cdir, f"{where}{exc.strerror or exc}") from None
 
 
+# -- running a tool that must not outlive this process -----------------------------------
+
+if sys.platform.startswith("linux"):
+    try:
+        _PRCTL = ctypes.CDLL(None, use_errno=True).prctl
+    except (OSError, AttributeError):  # pragma: no cover
+        _PRCTL = None
+else:  # pragma: no cover
+    _PRCTL = None
+_PR_SET_PDEATHSIG = 1
+# the guard: a shell that starts the tool in the background and, on SIGTERM (sent by the
+# kernel when this process dies), kills its whole process group, the tool's children too
+_GUARD = 'trap "kill -s KILL 0" TERM; "$@" & wait $!'
+
+
+def _executable(name: str, cwd: str | os.PathLike[str] | None) -> str:
+    """The tool's path as :class:`subprocess.Popen` would find it (OSError if none)."""
+    if os.sep in name:
+        path = os.path.join(os.fspath(cwd or "."), name)
+        if not os.path.isfile(path):
+            raise FileNotFoundError(errno.ENOENT, "No such file or directory", name)
+        if not os.access(path, os.X_OK):
+            raise PermissionError(errno.EACCES, "Permission denied", name)
+        return os.path.abspath(path)
+    found = shutil.which(name)
+    if found is None:
+        raise FileNotFoundError(errno.ENOENT, "No such file or directory", name)
+    return found
+
+
+def _guard_preexec(parent: int):
+    def preexec() -> None:                      # in the child, before the exec of sh
+        _PRCTL(_PR_SET_PDEATHSIG, int(signal.SIGTERM))
+        if os.getppid() != parent:              # the parent died before the prctl
+            os._exit(1)
+    return preexec
+
+
+def run_tool(cmd: Sequence[str], *, cwd: str | os.PathLike[str] | None = None,
+             timeout: float | None = None,
+             errors: str | None = None) -> subprocess.CompletedProcess:
+    """Run a tool (a compiler, make, a simulator) with its output captured as text, so
+    that neither it nor any process it starts outlives this process.
+
+    The tool runs in a session (process group) of its own, without stdin. When this
+    call ends by an exception (Ctrl-C, the CLI's SIGTERM, ``timeout``) the group is
+    killed (SIGKILL) and reaped. On Linux the tool is started by a shell guard
+    (:data:`_GUARD`) that gets SIGTERM when this thread's process dies, even by SIGKILL
+    (``PR_SET_PDEATHSIG``), and then kills the group: ``kill -9`` of tpgen leaves no
+    gcc, cc1, make or simavr behind.
+
+    Returns
+    -------
+    subprocess.CompletedProcess
+        As :func:`subprocess.run` (a tool killed by signal N: status 128 + N).
+
+    Raises
+    ------
+    OSError
+        The tool is not found or cannot run.
+    subprocess.TimeoutExpired
+        After ``timeout`` s (the group is killed first).
+    """
+    argv = [_executable(os.fspath(cmd[0]), cwd), *map(os.fspath, cmd[1:])]
+    preexec = None
+    if _PRCTL is not None:
+        argv = ["/bin/sh", "-c", _GUARD, "tpgen-guard", *argv]
+        preexec = _guard_preexec(os.getpid())
+    proc = subprocess.Popen(argv, cwd=cwd, stdin=subprocess.DEVNULL, stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True, errors=errors,
+                            start_new_session=True, preexec_fn=preexec)
+    try:
+        out, err = proc.communicate(timeout=timeout)
+    except BaseException:
+        with contextlib.suppress(ProcessLookupError, PermissionError):
+            os.killpg(proc.pid, signal.SIGKILL)
+        proc.communicate()
+        raise
+    return subprocess.CompletedProcess(argv, proc.returncode, out, err)
+
+
 def _cc_version(cc: str) -> str:
     try:
-        return subprocess.run([cc, "--version"], capture_output=True, text=True,
-                              check=True).stdout.splitlines()[0]
-    except (OSError, subprocess.CalledProcessError, IndexError):
+        r = run_tool([cc, "--version"])
+        if r.returncode != 0:
+            raise OSError(r.returncode, "failed")
+        return r.stdout.splitlines()[0]
+    except (OSError, IndexError):
         raise BuildError(f"C compiler {cc!r} not found") from None
 
 
 def compile_c(cc: str, args: Sequence[str],
               cwd: str | os.PathLike[str] | None = None) -> subprocess.CompletedProcess:
-    """Run the C compiler ``cc`` with ``args``; a compiler that is missing or fails is
-    a BuildError with its first error line."""
+    """Run the C compiler ``cc`` with ``args`` (:func:`run_tool`); a compiler that is
+    missing or fails is a BuildError with its first error line."""
     try:
-        r = subprocess.run([cc, *args], capture_output=True, text=True, cwd=cwd)
+        r = run_tool([cc, *args], cwd=cwd)
     except OSError as exc:
         raise BuildError(f"C compiler {cc!r} cannot run: {exc.strerror or exc}") from None
     if r.returncode != 0:
@@ -224,20 +316,38 @@ def _build_extension(modname: str, so: Path, record: Path, srcs: list[tuple[str,
             obj = tmp / (Path(name).stem + ".o")
             compile_c(cc, [*flags, "-c", name, "-o", obj.name], cwd=tmp)
             objs.append(str(obj))
-        ffi = cffi.FFI()
-        ffi.cdef(cdef)
-        ffi.set_source(modname, glue, include_dirs=[str(tmp)], extra_objects=objs,
-                       libraries=list(libraries))
-        try:
-            out = Path(ffi.compile(tmpdir=str(tmp), verbose=False))
-        except Exception as exc:                # cffi.VerificationError, distutils errors
-            if isinstance(exc, OSError):
-                raise
-            msg = " ".join(str(exc).split())[:300]
-            raise BuildError(f"the cffi wrapper of {modname} does not build: {msg}") from None
+        out = _build_wrapper(modname, so.name, tmp, glue, cdef, objs, libraries)
         data = out.read_bytes()
         (tmp / "record.json").write_text(json.dumps(
             {"file": so.name, "size": len(data), "sha256": hashlib.sha256(data).hexdigest()}))
         install_file(out, so)
         failpoint("build.record")
         install_file(tmp / "record.json", record)
+
+
+def _build_wrapper(modname: str, so_name: str, tmp: Path, glue: str, cdef: str,
+                   objs: list[str], libraries: Sequence[str]) -> Path:
+    """The cffi wrapper ``tmp/so_name``: its C source (cffi's ``make_c_source``, as
+    :meth:`cffi.FFI.emit_c_code` writes it, without printing) compiled and linked with
+    ``objs`` by Python's own compiler, flags and linker (``sysconfig``: CC, CFLAGS,
+    CCSHARED, LDSHARED), through :func:`run_tool`."""
+    ffi = cffi.FFI()
+    ffi.cdef(cdef)
+    make_c_source(ffi, modname, glue, str(tmp / f"{modname}.c"), verbose=False)
+    var = sysconfig.get_config_var
+    paths = sysconfig.get_paths()
+    includes = sorted({paths["include"], paths["platinclude"]})
+    compile_ = [*shlex.split(var("CC") or "cc"), *shlex.split(var("CFLAGS") or ""),
+                *shlex.split(var("CCSHARED") or ""), *(f"-I{d}" for d in includes),
+                f"-I{tmp}", "-c", f"{modname}.c", "-o", f"{modname}.o"]
+    link = [*shlex.split(var("LDSHARED") or "cc -shared"), f"{modname}.o", *objs,
+            "-o", so_name, *(f"-l{lib}" for lib in libraries)]
+    for cmd in (compile_, link):
+        try:
+            r = run_tool(cmd, cwd=tmp)
+        except OSError as exc:
+            r = subprocess.CompletedProcess(cmd, 127, "", f"{cmd[0]}: {exc.strerror or exc}")
+        if r.returncode != 0:
+            msg = " ".join((r.stderr or r.stdout).split())[:300] or f"status {r.returncode}"
+            raise BuildError(f"the cffi wrapper of {modname} does not build: {msg}")
+    return tmp / so_name

@@ -34,6 +34,7 @@ from ..errors import (ConfigError, FirmwareBuildError, FloatLinkedError, InputEr
 from ..codegen.manifest import Module, ModuleError
 from ..codegen.render import c_ulong, jinja_env
 from ..codegen.misra_record import markers
+from ..cbuild import run_tool
 from ..util import folder_lock, output_folder, write_output
 from .boards import DEFAULT_BOARD, Board, firmware_source_dir, load_board
 from .codec import PIL_MAX_PAYLOAD as _PIL_MAX_PAYLOAD
@@ -719,7 +720,7 @@ def _run_make(cmd: list[str], stem: Path) -> dict[str, Path]:
     Raises FirmwareBuildError (the compiler's first error, the log and the command)
     when make fails or an output is missing.
     """
-    proc = subprocess.run(cmd, capture_output=True, text=True)
+    proc = run_tool(cmd)                  # make and its compilers die with this process
     log = proc.stdout + proc.stderr
     if proc.returncode != 0:
         raise FirmwareBuildError(f"firmware build failed: {first_error_line(proc.stderr or log)}",

@@ -43,7 +43,7 @@ from ..codegen import bitexact
 from ..codegen.manifest import Module, ModuleError
 from ..control.simulate import REFERENCE_CASES, run_case
 from ..errors import OutputError
-from ..util import failpoint
+from ..util import failpoint, private_folder, remove_abandoned
 from ..cbuild import CACHE_KEY, cache_errors
 from ..verify.loop import ClosedLoop, LoopRun, prepare_loop, verdict_lines
 from .firmware import (MODEL_HASH_BYTES, FirmwareImage, build_firmware,
@@ -61,6 +61,9 @@ __all__ = ["PIL_CASES", "representative_inputs", "target_cost", "recorded_cost",
            "HilReport"]
 
 PIL_CASES = ("nm-tp", "nm-lf") + REFERENCE_CASES
+#: A PIL run's private folder in the temporary folder (``flock``-ed while it runs: the
+#: folder of a run killed by SIGKILL is removed by the next run).
+PIL_PREFIX = "tpgen-pil-"
 #: The cases whose sampled trajectories feed the cost count of a module with integral
 #: action (a regulation module's: nm-tp and nm-lf, as before).
 _INTEGRAL_COST_CASES = ("step", "ramp", "nm-tp")
@@ -501,7 +504,8 @@ def run_pil(module_dir: str | os.PathLike, *, case: str = "nm-tp", duration: flo
     loop = prepare_loop(module_dir, case, duration)
     m = loop.module.module
     nr = len(m.references)          # the module's: the HELLO must agree
-    with tempfile.TemporaryDirectory(prefix="tpgen-pil-") as tmp:
+    remove_abandoned(tempfile.gettempdir(), PIL_PREFIX)   # the folders of killed runs
+    with private_folder(tempfile.gettempdir(), PIL_PREFIX) as tmp:
         # the session runs a private copy: a concurrent build into the build folder
         # cannot change the image under qemu
         private = Path(tmp) / f"{m.name}_fw.elf"

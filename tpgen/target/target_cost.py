@@ -29,7 +29,6 @@ from __future__ import annotations
 
 import os
 import re
-import subprocess
 import tempfile
 from dataclasses import dataclass
 from pathlib import Path
@@ -45,10 +44,14 @@ from .firmware import (
     require_tools,
 )
 from .cycles import StepCycles, TraceInsn, step_cycles
+from ..cbuild import run_tool
 from ..codegen.manifest import Module
+from ..util import private_folder, remove_abandoned
 
 __all__ = ["CostImage", "build_cost_image", "step_footprint", "count_step_instructions",
            "stack_usage", "StackUsage", "disassembly", "CODE_BASE", "RAM_BASE", "RETURN_STUB"]
+
+COST_PREFIX = "tpgen-cost-"          # the private folders of cost images
 
 #: Load address of the cost image (inside the MPS2 ZBT SSRAM1 window).
 CODE_BASE = 0x00001000
@@ -132,8 +135,15 @@ class CostImage:
         return self.symbols[name][0] & ~1
 
 
+def _cost_folder():
+    """A private folder ``tpgen-cost-*`` in the temporary folder for a cost image
+    (:func:`tpgen.util.private_folder`), after removing those of killed runs."""
+    remove_abandoned(tempfile.gettempdir(), COST_PREFIX)
+    return private_folder(tempfile.gettempdir(), COST_PREFIX)
+
+
 def _run(cmd: Sequence[str], what: str) -> str:
-    proc = subprocess.run(list(cmd), capture_output=True, text=True)
+    proc = run_tool(list(cmd))            # the compiler dies with this process
     if proc.returncode != 0:
         log = proc.stdout + proc.stderr
         raise FirmwareBuildError(f"{what} failed: {first_error_line(log)}", log=log,
@@ -273,7 +283,7 @@ def step_footprint(module_dir: str | os.PathLike) -> dict[str, Any]:
         ``library_symbols`` (run-time helpers the module pulls in, e.g.
         ``__aeabi_ldivmod``), ``cflags``.
     """
-    with tempfile.TemporaryDirectory(prefix="tpgen-cost-") as tmp:
+    with _cost_folder() as tmp:
         return _footprint(build_cost_image(module_dir, tmp))
 
 
@@ -556,7 +566,7 @@ def count_step_instructions(
     rows = [list(r) for r in inputs]
     if not rows:
         raise ValueError("inputs is empty")
-    with tempfile.TemporaryDirectory(prefix="tpgen-cost-") as tmp:
+    with _cost_folder() as tmp:
         img = build_cost_image(module_dir, work_dir if work_dir is not None else tmp)
         _check_inputs(rows, img.spec.nx)
         refs = _checked_references(references, len(rows), img.nr)

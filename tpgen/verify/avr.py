@@ -42,6 +42,7 @@ import numpy as np
 from numpy.typing import ArrayLike
 
 from .. import __version__
+from ..cbuild import run_tool
 from ..codegen.render import jinja_env
 from ..codegen.manifest import Module
 from ..errors import BuildError, InputError
@@ -126,7 +127,7 @@ def _avr_gcc(args: Sequence[str], what: str) -> None:
     BuildError with its first lines."""
     cc, _ = avr_tools()
     try:
-        r = subprocess.run([cc, *args], capture_output=True, text=True, timeout=300)
+        r = run_tool([cc, *args], timeout=300)   # dies with this process
     except (OSError, subprocess.TimeoutExpired) as exc:
         raise BuildError(f"avr-gcc cannot build {what}: {exc}") from None
     diag = (r.stderr or "").strip()
@@ -219,9 +220,8 @@ def run_simavr(elf: str | os.PathLike[str], *, name: str, n: int, integral: bool
     _, sim = avr_tools()
     cmd = [sim, "-m", mcu, "-f", str(freq_hz), str(elf)]
     try:
-        r = subprocess.run(cmd, capture_output=True, text=True, errors="replace",
-                           timeout=timeout)
-    except subprocess.TimeoutExpired:       # subprocess.run has killed simavr
+        r = run_tool(cmd, timeout=timeout, errors="replace")
+    except subprocess.TimeoutExpired:       # run_tool has killed simavr
         raise BuildError(f"simavr: {Path(elf).name} did not finish within {timeout:g} s "
                          "(killed)") from None
     except OSError as exc:
