@@ -116,6 +116,7 @@ def context_for(plan: FixedPointPlan, target: str, model_sha256: str) -> dict:
     ctx["unused_inputs"] = _unused_inputs(p, ctx["blend_terms"])
     ctx["uses"] = _primitives_used(p, ctx["blend_terms"], plan.integral is not None)
     ctx["integral"] = p.get("integral")
+    ctx["observer"] = None      # the fixed-point observer (tpgen.codegen.observer_render)
     ctx["misra"] = markers()
     # the header's API macros the .c reads itself; the others are for the integrator
     # (deviation D1, rule 2.5)
