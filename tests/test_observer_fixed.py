@@ -406,7 +406,8 @@ def test_no_floating_point_and_every_symbol_prefixed(files, tmp_path):
 
 
 @pytest.mark.parametrize("cc,extra", [("gcc", ()), ("clang", ()),
-                                      ("arm-none-eabi-gcc", ("-mcpu=cortex-m4", "-mthumb"))])
+                                      ("arm-none-eabi-gcc", ("-mcpu=cortex-m4", "-mthumb")),
+                                      ("avr-gcc", ("-mmcu=atmega2560", "-O2"))])
 def test_strict_warnings(files, tmp_path, cc, extra):
     for n, b in files.items():
         (tmp_path / n).write_bytes(b)
@@ -430,3 +431,43 @@ def test_misra_findings_are_the_record(files, tmp_path):
     assert compare_record([f for f in found if f.rule], record["deviations"]) == []
     other = [str(f) for f in found if f.rule is None and "unusedFunction" not in str(f)]
     assert other == []
+
+
+SAN_MAIN = """#include <stdint.h>
+#include <stdio.h>
+#include "my_motor.h"
+int main(void)
+{
+    int32_t w[6];
+    while (fread(w, sizeof w[0], 6, stdin) == 6) {
+        int32_t x[3];
+        const int32_t y[2] = { w[4], w[5] };
+        x[0] = w[0]; x[1] = w[1]; x[2] = w[2];
+        my_motor_observe(x, w[3], y);
+        if (fwrite(x, sizeof x[0], 3, stdout) != 3) return 1;
+    }
+    return 0;
+}
+"""
+
+
+def test_sanitizers_report_nothing(motor, files, tmp_path):
+    """-fsanitize=undefined,address over random and extreme int32 words: no report,
+    and the words are the model's (no undefined behaviour for any input)."""
+    d, plan, cert, s, op = motor
+    for n, b in files.items():
+        (tmp_path / n).write_bytes(b)
+    (tmp_path / "main.c").write_text(SAN_MAIN)
+    exe = tmp_path / "san"
+    compile_c("gcc", [*STRICT, "-fsanitize=undefined,address", "-fno-sanitize-recover=all",
+                      "-g", "-I", str(tmp_path), str(tmp_path / f"{NAME}.c"),
+                      str(tmp_path / "main.c"), "-o", str(exe)])
+    X, U, Y = _random_words(op, 20_000, 7, wide=True)
+    ext = np.array([-2 ** 31, -2 ** 30 - 1, -1, 0, 2 ** 30, 2 ** 31 - 1])
+    E = np.array(np.meshgrid(*[ext] * 6)).reshape(6, -1).T
+    W = np.vstack([np.column_stack([X, U, Y]), E]).astype("<i4")
+    r = subprocess.run([str(exe)], input=W.tobytes(), capture_output=True, check=False)
+    assert r.returncode == 0 and r.stderr == b"", r.stderr[:2000]
+    out = np.frombuffer(r.stdout, dtype="<i4").reshape(-1, 3)
+    W = W.astype(np.int64)
+    assert np.array_equal(out, OB.observe(op, plan, W[:, :3], W[:, 3], W[:, 4:]))
