@@ -94,9 +94,14 @@ def files(motor):
 
 @pytest.fixture(scope="module")
 def cobs(files):
+    return c_observer(files, NAME)
+
+
+def c_observer(files, name):
     """The C observer through cffi: (batch(xhat, u, y), run(x0, U, Y))."""
-    mod = load_extension("obsfx", [(f"{NAME}.c", files[f"{NAME}.c"])],
-                         [(f"{NAME}.h", files[f"{NAME}.h"])], CDEF, GLUE)
+    mod = load_extension("obsfx", [(f"{name}.c", files[f"{name}.c"])],
+                         [(f"{name}.h", files[f"{name}.h"])], CDEF,
+                         GLUE.replace("my_motor", name))
     ffi, lib = mod.ffi, mod.lib
 
     def ptr(a):
@@ -471,3 +476,34 @@ def test_sanitizers_report_nothing(motor, files, tmp_path):
     out = np.frombuffer(r.stdout, dtype="<i4").reshape(-1, 3)
     W = W.astype(np.int64)
     assert np.array_equal(out, OB.observe(op, plan, W[:, :3], W[:, 3], W[:, 4:]))
+
+
+@pytest.mark.parametrize("example,extra", [
+    ("dc_servo_integral.toml", {}),
+    ("my_motor_tuned.toml", {"fixedpoint": {"rounding": "floor"}}),
+], ids=["integral", "floor"])
+def test_other_modules_match_the_model(example, extra):
+    """The integral-action preset (its u word, its x[] of the measured states, z kept
+    by the controller) and floor rounding (rnd 0, SMMLA): a 500-count encoder and a
+    10-bit ADC of ±10 A; random words, any int32 words and a sequence, word for word."""
+    raw = tomllib.loads((ROOT / "examples" / example).read_text())
+    raw["sensors"] = {"observer_decay_rate": 300.0, "encoder_cpr": 500, "adc_bits": 10,
+                      "current_full_scale": 10.0}
+    for k, v in extra.items():
+        raw.setdefault(k, {}).update(v)
+    d = design_servo(config_from_dict(raw))
+    plan = plan_servo(d)
+    op = plan_observer(plan, d.observer, resolved_sensors(d.cfg), None)
+    assert op.rounding == plan.rounding and op.nx == plan.n_measured == 3
+    assert (op.rnd == (0, 0, 0)) == (plan.rounding == "floor")
+    batch, run = c_observer(render_with_observer(plan, op, SHA), plan.name)
+    for seed, wide in ((4, False), (5, True)):
+        X, U, Y = _random_words(op, 20_000, seed, wide)
+        assert np.array_equal(batch(X, U, Y), OB.observe(op, plan, X, U, Y))
+    rng = np.random.default_rng(6)
+    U = rng.integers(-plan.output.sat_q, plan.output.sat_q + 1, 400)
+    Y = np.column_stack([np.cumsum(rng.integers(-1, 2, 400)),
+                         rng.integers(0, 1 << op.adc_bits, 400)])
+    x0 = np.zeros(3, dtype=np.int64)
+    ref = OB.run(op, plan, x0, U, Y)
+    assert np.array_equal(run(x0, U, Y), ref) and len(np.unique(ref[:, 1])) > 100
