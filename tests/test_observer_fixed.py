@@ -83,7 +83,7 @@ def motor():
     T = d.cfg.control.sample_time
     cert = certify_observer(d.model, d.observer.C, d.observer.L, T)
     s = resolved_sensors(d.cfg)
-    return d, plan, cert, s, plan_observer(plan, d.observer, s, cert)
+    return d, plan, cert, s, plan_observer(plan, d.model, d.observer, s, cert)
 
 
 @pytest.fixture(scope="module")
@@ -188,7 +188,7 @@ def test_a_state_that_no_format_holds_is_refused(motor):
     fine = dataclasses.replace(om, frac_bits=om.frac_bits + 40)
     bad = dataclasses.replace(plan, inputs=(plan.inputs[0], fine, plan.inputs[2]))
     with pytest.raises(FixedPointError) as e:
-        plan_observer(bad, d.observer, s, cert)
+        plan_observer(bad, d.model, d.observer, s, cert)
     assert e.value.key == "fixedpoint.omega"
 
 
@@ -196,7 +196,7 @@ def test_a_measured_velocity_has_no_sensor_word(motor):
     d, plan, cert, s, op = motor
     s2 = dataclasses.replace(s, measured=("theta", "omega"))
     with pytest.raises(FixedPointError) as e:
-        plan_observer(plan, d.observer, s2, cert)
+        plan_observer(plan, d.model, d.observer, s2, cert)
     assert e.value.key == "sensors.measured"
 
 
@@ -213,9 +213,9 @@ def test_the_plan_round_trips_through_json(motor):
 def test_no_certificate_no_bound(motor):
     d, plan, cert, s, op = motor
     none = dataclasses.replace(cert, kind="none", rho=None, P=None)
-    assert dx_bound(op, plan, d.observer, none) is None
-    assert dx_bound(op, plan, d.observer, None) is None
-    assert plan_observer(plan, d.observer, s, None).dx_bound is None
+    assert dx_bound(op, plan, d.model, d.observer, none) is None
+    assert dx_bound(op, plan, d.model, d.observer, None) is None
+    assert plan_observer(plan, d.model, d.observer, s, None).dx_bound is None
     assert op.dx_bound is not None and all(v > 0 for v in op.dx_bound)
 
 
@@ -348,7 +348,7 @@ def test_the_model_is_within_dx_bound_of_the_float_observer(motor, loop):
     assert np.all(err <= np.array(op.dx_bound)), (err, op.dx_bound)
     assert np.all(err > 0)
     # one step from the same estimate stays within the per-step bound ε
-    eps = step_error(op, plan, d.observer)
+    eps = step_error(op, plan, d.model, d.observer)
     lsb = np.array([2.0 ** -i.frac_bits for i in plan.inputs])
     for k in range(0, len(U), 25):
         xf1 = _one_step(d, plan, op, Xh[k], U[k], Y[k])
@@ -493,7 +493,7 @@ def test_other_modules_match_the_model(example, extra):
         raw.setdefault(k, {}).update(v)
     d = design_servo(config_from_dict(raw))
     plan = plan_servo(d)
-    op = plan_observer(plan, d.observer, resolved_sensors(d.cfg), None)
+    op = plan_observer(plan, d.model, d.observer, resolved_sensors(d.cfg), None)
     assert op.rounding == plan.rounding and op.nx == plan.n_measured == 3
     assert (op.rnd == (0, 0, 0)) == (plan.rounding == "floor")
     batch, run = c_observer(render_with_observer(plan, op, SHA), plan.name)

@@ -54,6 +54,8 @@ import numpy as np
 from ..control.observer import ObserverCertificate, ObserverGains
 from ..errors import FixedPointError, FormatVersionError
 from ..model.sensors import SensorsConfig
+from ..tp.transform import TPModel
+from .fixedpoint import weight_errors
 from .plan import FixedPointPlan, PlanFormatError, round_up
 
 __all__ = ["ObserverInput", "ObserverBounds", "ObserverPlan", "OBSERVER_PLAN_FORMAT",
@@ -347,7 +349,8 @@ def _choose_shift(c: np.ndarray, V: list[int], wb: int, rounding: str,
                           "for this state's word (widen the state's range)")
 
 
-def plan_observer(plan: FixedPointPlan, obs: ObserverGains, sensors: SensorsConfig,
+def plan_observer(plan: FixedPointPlan, model: TPModel, obs: ObserverGains,
+                  sensors: SensorsConfig,
                   cert: ObserverCertificate | None = None) -> ObserverPlan:
     """The fixed-point plan of the TP observer beside the controller's plan.
 
@@ -355,6 +358,8 @@ def plan_observer(plan: FixedPointPlan, obs: ObserverGains, sensors: SensorsConf
     ----------
     plan : FixedPointPlan
         The controller's plan: x̂'s formats (``plan.inputs``), u's, the weight table.
+    model : TPModel
+        The TP model of the design (its weights: the bound's table error).
     obs : ObserverGains
         The observer (Φ_r, Γ_r, L_r, C in flat vertex order, at the controller's T).
     sensors : SensorsConfig
@@ -406,44 +411,70 @@ def plan_observer(plan: FixedPointPlan, obs: ObserverGains, sensors: SensorsConf
     op = dataclasses.replace(op, bounds=prove_observer(op, plan))
     if cert is None or not cert.certified:
         return op
-    return dataclasses.replace(op, dx_bound=dx_bound(op, plan, obs, cert),
+    return dataclasses.replace(op, dx_bound=dx_bound(op, plan, model, obs, cert),
                                rho=float(cert.rho))
 
 
-def step_error(op: ObserverPlan, plan: FixedPointPlan, obs: ObserverGains) -> np.ndarray:
+def _weight_error_profile(plan: FixedPointPlan, model: TPModel) -> tuple[np.ndarray, np.ndarray]:
+    """Between every two neighbouring premise values of a fine grid (which holds every
+    knot of the table and the TP weights, ±1 LSB): the larger weight error of the two
+    ends plus ``rounding_slack`` (R − 1 columns) and the larger |ω̂| plus one LSB, as
+    the controller's ``du_bound`` bounds them for one parameter."""
+    lut, j = plan.luts[0], plan.sched[0]
+    inp = plan.inputs[j]
+    lsb = 2.0 ** -inp.frac_bits
+    a = np.concatenate([lut.row_start, np.asarray(lut.row_end) + 1]) * lsb
+    ends = (np.concatenate([lut.center + a, lut.center - a]) if lut.folded else
+            np.concatenate([lut.center + a, lut.center - a - lsb]))
+    knots = np.concatenate([model.grid[0], ends, [lut.center]])
+    knots = (np.round(knots / lsb)[:, None] + np.arange(-1, 2)[None, :]).ravel() * lsb
+    X = max(-inp.min, inp.max)
+    pts = np.union1d(np.linspace(-X, X, 200_001), knots)
+    pts = pts[(pts >= inp.min) & (pts <= inp.max)]
+    err = weight_errors(plan, model, pts)[:, :plan.n_vertices - 1]
+    e2 = np.maximum(err[:-1], err[1:]) + lut.rounding_slack
+    om = (np.maximum(np.abs(pts[:-1]), np.abs(pts[1:])) + lsb) / lsb
+    return e2, om
+
+
+def step_error(op: ObserverPlan, plan: FixedPointPlan, model: TPModel,
+               obs: ObserverGains) -> np.ndarray:
     """ε (nx,): the bound of one step's |x̂_C⁺ − x̂_float⁺| from the same x̂, u, y and
     premise word [state units].
 
     Per state i the sum, over the input words' ranges V_k, of: the coefficients'
     quantisation |G_ik 2^−s_i − c_R,ik| V_k + w_max |E_r,ik 2^−(s_i+2) − (c_r − c_R)_ik| V_k;
     the blend's roundings (one per hi(w_r E_r,ik): ½, with floor 1, LSB of K_ik, times
-    V_k); the weight table's error (``max_weight_error + rounding_slack`` per weight
-    w_r, r < R) times |Σ_k (c_r − c_R)_ik v_k|; and the output's rounding (½ LSB, with
-    floor 1), all times the state's LSB.
+    V_k); the weight table's error times |Σ_k (c_r − c_R)_ik v_k|, bounded between
+    neighbouring premise values by the larger table error of the two ends plus
+    ``rounding_slack`` times (|c_r − c_R|_i,ω |ω̂| + the other inputs' V_k), as
+    ``du_bound`` does; and the output's rounding (½ LSB, with floor 1), all times the
+    state's LSB.
     """
     c = word_ratios(obs, plan, op.inputs)
     V = np.array([i.bound for i in op.inputs], dtype=float)
     R = c.shape[0]
     step = 0.5 if op.rounding == "nearest" else 1.0
-    lut = plan.luts[0]
-    ew = lut.max_weight_error + lut.rounding_slack if R > 1 else 0.0
     wtop = op.bounds.weight / 2.0 ** 30 if op.bounds is not None else 1.0
+    j = plan.sched[0]
+    e2, om = _weight_error_profile(plan, model) if R > 1 else (None, None)
     eps = []
     for i in range(op.nx):
         s = op.shift[i]
         G = np.array(op.G[i], dtype=float) * 2.0 ** -s
         t = float(np.abs(G - c[-1, i]) @ V)
         for r in range(R - 1):
-            D = c[r, i] - c[-1, i]
+            D = np.abs(c[r, i] - c[-1, i])
             E = np.array(op.E[r][i], dtype=float) * 2.0 ** -(s + 2)
-            t += wtop * float(np.abs(E - D) @ V) + ew * float(np.abs(D) @ V)
+            t += wtop * float(np.abs(E - c[r, i] + c[-1, i]) @ V)
+            t += float(np.max(e2[:, r] * (D[j] * om + float(D @ V) - D[j] * V[j])))
         t += step * 2.0 ** -s * float(sum(len(op.blend[i][k]) * V[k] for k in range(len(V))))
         t += step
         eps.append(t * 2.0 ** -plan.inputs[i].frac_bits)
     return np.array(eps)
 
 
-def dx_bound(op: ObserverPlan, plan: FixedPointPlan, obs: ObserverGains,
+def dx_bound(op: ObserverPlan, plan: FixedPointPlan, model: TPModel, obs: ObserverGains,
              cert: ObserverCertificate | None) -> tuple[float, ...] | None:
     """Guaranteed |x̂_C − x̂_float| per state [state units], or None without a common P.
 
@@ -469,7 +500,7 @@ def dx_bound(op: ObserverPlan, plan: FixedPointPlan, obs: ObserverGains,
     if cert is None or not cert.certified or op.bounds is None:
         return None
     P = np.asarray(cert.P, dtype=float)
-    eps = step_error(op, plan, obs)
+    eps = step_error(op, plan, model, obs)
     corners = np.array(np.meshgrid(*[[-1.0, 1.0]] * op.nx)).reshape(op.nx, -1).T * eps
     e_p = float(np.sqrt(np.max(np.einsum("ki,ij,kj->k", corners, P, corners))))
     d_p = e_p / (1.0 - float(cert.rho))
