@@ -200,6 +200,14 @@ def test_a_measured_velocity_has_no_sensor_word(motor):
     assert e.value.key == "sensors.measured"
 
 
+def test_an_observer_of_another_sample_time_is_refused(motor):
+    d, plan, cert, s, op = motor
+    other = dataclasses.replace(d.observer, sample_time=2 * d.observer.sample_time)
+    with pytest.raises(FixedPointError, match="sampled at") as e:
+        plan_observer(plan, d.model, other, s, cert)
+    assert e.value.key == "sensors"
+
+
 def test_the_plan_round_trips_through_json(motor):
     d, plan, cert, s, op = motor
     back = ObserverPlan.from_dict(json.loads(json.dumps(op.to_dict())))

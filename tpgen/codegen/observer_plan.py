@@ -203,8 +203,9 @@ def _plain(v):
 
 def _sensor_word(name: str, unit: str, kind: str, lsb: float, lo: int, hi: int,
                  offset: int) -> ObserverInput:
-    """A sensor word clamped to [lo, hi], minus ``offset``, times the largest 2^a that
-    keeps it inside ±2^30."""
+    """A sensor word clamped to [lo, hi] (inside int32), minus ``offset``, times the
+    largest 2^a that keeps it inside ±2^30 (a = 0 for a wider range)."""
+    lo, hi = max(lo, -(1 << 31)), min(hi, I32_MAX)
     span = max(offset - lo, hi - offset, 1)
     a = max(0, 30 - span.bit_length())
     while span << (a + 1) <= WORD_MAX:
@@ -383,6 +384,9 @@ def plan_observer(plan: FixedPointPlan, model: TPModel, obs: ObserverGains,
     if obs.L.shape[0] != R or obs.Phi.shape[1] != n:
         raise FixedPointError("sensors", "the observer and the controller's plan are of "
                               "different models")
+    if not math.isclose(obs.sample_time, plan.sample_time, rel_tol=1e-12):
+        raise FixedPointError("sensors", f"the observer is sampled at {obs.sample_time:g} "
+                              f"s, the controller at {plan.sample_time:g} s")
     inputs = observer_inputs(plan, sensors)
     c = word_ratios(obs, plan, inputs)
     V = [i.bound for i in inputs]

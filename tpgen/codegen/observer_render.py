@@ -87,7 +87,8 @@ def _uses(ctx: dict, obs: dict) -> dict:
     """The controller's primitives plus the observer's (the multiplies; with a blend
     the table lookup's)."""
     u = dict(ctx["uses"])
-    u["mull"] = u["mlal"] = True
+    u["mull"] = u["mull"] or any(r["terms"] for r in obs["rows"])
+    u["mlal"] = u["mlal"] or any(len(r["terms"]) > 1 for r in obs["rows"])
     if obs["weighted"]:
         lut = ctx["lut"]
         u["mmlar"] = True
