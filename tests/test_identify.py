@@ -340,7 +340,8 @@ def _bad_cases(tmp_path):
     t = np.arange(200) * 1e-3
     tr = "time,voltage,velocity,current\n" + "".join(f"{float(a)!r},1.0,0.0,0.1\n" for a in t)
     cases.append(("transient: no motion", [csv("still.csv", tr), cfg, "--transient"],
-                  "still.csv: only 0 windows of 21 samples in motion"))
+                  "still.csv: only 0 windows of 21 samples (0.02 s at the median step "
+                  "0.001 s) in motion"))
     tl = tr.splitlines()
     tl[50] = "0.02,1.0,0.0,0.1"
     cases.append(("transient: time not increasing", [csv("back.csv", "\n".join(tl) + "\n"),
