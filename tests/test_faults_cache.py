@@ -119,8 +119,16 @@ def _break_and_reseal(module, *, plan: bool = True):
 
 @pytest.fixture
 def module(dsp_dir, tmp_path):
+    """A copy of the session's module as emit wrote it: without the records (the
+    cost, PIL and HIL results) other tests' runs left in the shared one, so that
+    a run here records them (and a failure to record is seen), in any test order."""
     d = tmp_path / "dc_servo"
     shutil.copytree(dsp_dir, d)
+    data = json.loads((d / "manifest.json").read_text())
+    for key in ("cortex_m4", "pil", "hil"):
+        data.pop(key, None)
+    (d / "manifest.json").write_text(json.dumps(seal(data), indent=2, sort_keys=True)
+                                     + "\n")
     return d
 
 
