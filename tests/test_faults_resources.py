@@ -350,3 +350,27 @@ def test_kill_9_of_pil_leaves_no_qemu_and_the_next_run_removes_its_folder(tmp_pa
                        text=True, timeout=120)
     assert r.returncode in (0, 1), r.stderr[-2000:]
     assert sorted(tmp.glob("tpgen-pil-*")) == []          # the killed run's, and its own
+
+
+# -- every scratch folder of tpgen is cleaned after a kill -9 --------------------------------
+
+def test_a_scratch_folder_left_by_a_killed_run_is_removed_by_the_next(tmp_path, monkeypatch):
+    import tempfile
+    from tpgen.util import private_folder, scratch_folder
+    monkeypatch.setattr(tempfile, "tempdir", str(tmp_path))
+    left = tmp_path / "tpgen-avr-killed"        # a killed run's: nobody holds its lock
+    left.mkdir()
+    (left / "m.o").write_bytes(b"x")
+    with private_folder(tmp_path, "tpgen-avr-") as live:     # a live run's: kept
+        with scratch_folder("tpgen-avr-") as mine:
+            assert not left.exists() and live.is_dir() and mine.is_dir()
+        assert not mine.exists()
+    assert sorted(p.name for p in tmp_path.iterdir()) == []
+
+
+def test_no_stage_makes_a_temporary_folder_a_kill_would_leave():
+    # every work folder goes through util.scratch_folder (or private_folder): a
+    # tempfile.TemporaryDirectory is removed only when the process ends normally
+    users = [p.relative_to(ROOT) for p in (ROOT / "tpgen").rglob("*.py")
+             if "TemporaryDirectory(" in p.read_text() or "mkdtemp(" in p.read_text()]
+    assert users == [Path("tpgen/util.py")]     # private_folder's own mkdtemp

@@ -52,7 +52,7 @@ from .errors import OutputError
 
 __all__ = ["write_output", "atomic_write_bytes", "atomic_write_text", "publish_files",
            "recover_folder", "interrupted", "folder_lock", "flock_wait", "failpoint", "JOURNAL", "STAGED_SUFFIX",
-           "private_folder", "remove_abandoned", "install_file", "read_limited", "file_kind",
+           "private_folder", "remove_abandoned", "scratch_folder", "install_file", "read_limited", "file_kind",
            "check_output", "check_folder", "output_folder"]
 
 JOURNAL = ".tpgen-switch.json"      # the renames of a module switch in progress
@@ -769,6 +769,14 @@ def private_folder(parent: str | os.PathLike[str], prefix: str) -> Iterator[Path
     finally:
         shutil.rmtree(p, ignore_errors=True)
         os.close(fd)
+
+
+def scratch_folder(prefix: str) -> contextlib.AbstractContextManager[Path]:
+    """A private work folder ``<tmp>/<prefix><random>`` in the system's temporary folder
+    (:func:`private_folder`), after removing the ones killed runs left
+    (:func:`remove_abandoned`): a ``kill -9`` leaves one folder until the next run."""
+    remove_abandoned(tempfile.gettempdir(), prefix)
+    return private_folder(tempfile.gettempdir(), prefix)
 
 
 def remove_abandoned(parent: str | os.PathLike[str], prefix: str) -> list[Path]:

@@ -33,7 +33,6 @@ import hashlib
 import json
 import os
 import sys
-import tempfile
 from typing import Callable
 from pathlib import Path
 
@@ -43,7 +42,7 @@ from ..codegen import bitexact
 from ..codegen.manifest import Module, ModuleError
 from ..control.simulate import REFERENCE_CASES, run_case
 from ..errors import OutputError
-from ..util import failpoint, private_folder, remove_abandoned
+from ..util import failpoint, scratch_folder
 from ..cbuild import CACHE_KEY, cache_errors
 from ..verify.loop import ClosedLoop, LoopRun, prepare_loop, verdict_lines
 from .firmware import (MODEL_HASH_BYTES, FirmwareImage, build_firmware,
@@ -504,8 +503,7 @@ def run_pil(module_dir: str | os.PathLike, *, case: str = "nm-tp", duration: flo
     loop = prepare_loop(module_dir, case, duration)
     m = loop.module.module
     nr = len(m.references)          # the module's: the HELLO must agree
-    remove_abandoned(tempfile.gettempdir(), PIL_PREFIX)   # the folders of killed runs
-    with private_folder(tempfile.gettempdir(), PIL_PREFIX) as tmp:
+    with scratch_folder(PIL_PREFIX) as tmp:          # (and the folders of killed runs)
         # the session runs a private copy: a concurrent build into the build folder
         # cannot change the image under qemu
         private = Path(tmp) / f"{m.name}_fw.elf"

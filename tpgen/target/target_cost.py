@@ -29,7 +29,6 @@ from __future__ import annotations
 
 import os
 import re
-import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Sequence
@@ -46,7 +45,7 @@ from .firmware import (
 from .cycles import StepCycles, TraceInsn, step_cycles
 from ..cbuild import run_tool
 from ..codegen.manifest import Module
-from ..util import private_folder, remove_abandoned
+from ..util import scratch_folder
 
 __all__ = ["CostImage", "build_cost_image", "step_footprint", "count_step_instructions",
            "stack_usage", "StackUsage", "disassembly", "CODE_BASE", "RAM_BASE", "RETURN_STUB"]
@@ -138,8 +137,7 @@ class CostImage:
 def _cost_folder():
     """A private folder ``tpgen-cost-*`` in the temporary folder for a cost image
     (:func:`tpgen.util.private_folder`), after removing those of killed runs."""
-    remove_abandoned(tempfile.gettempdir(), COST_PREFIX)
-    return private_folder(tempfile.gettempdir(), COST_PREFIX)
+    return scratch_folder(COST_PREFIX)
 
 
 def _run(cmd: Sequence[str], what: str) -> str:

@@ -33,7 +33,6 @@ import os
 import re
 import shutil
 import subprocess
-import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Sequence
@@ -46,6 +45,7 @@ from ..cbuild import run_tool
 from ..codegen.render import jinja_env
 from ..codegen.manifest import Module
 from ..errors import BuildError, InputError
+from ..util import scratch_folder
 
 __all__ = ["AVR_CFLAGS", "DEFAULT_MCU", "DEFAULT_FREQ_HZ", "MAX_TABLE_BYTES", "AvrRun",
            "avr_tools", "compile_check_avr", "render_avr_harness", "build_avr_image",
@@ -148,7 +148,7 @@ def compile_check_avr(module_dir: str | os.PathLike[str], *, mcu: str = DEFAULT_
     """
     _check_opt(opt)
     m = Module.from_dir(module_dir, target="dsp")
-    with tempfile.TemporaryDirectory(prefix="tpgen-avr-") as tmp:
+    with scratch_folder("tpgen-avr-") as tmp:
         _avr_gcc([f"-mmcu={mcu}", opt, *AVR_CFLAGS, "-c", str(m.c_file),
                   "-o", str(Path(tmp) / "m.o")], f"{m.c_file.name} (-mmcu={mcu} {opt})")
 
@@ -313,7 +313,7 @@ def run_avr(module_dir: str | os.PathLike[str], X: ArrayLike, R: ArrayLike | Non
     if len(rows) == 0:
         raise InputError("X", "no input vectors")
     starts = range(0, len(rows), size)
-    with tempfile.TemporaryDirectory(prefix="tpgen-avr-") as tmp:
+    with scratch_folder("tpgen-avr-") as tmp:
         root = Path(build_dir) if build_dir is not None else Path(tmp)
         parts: list[_Batch] = []
         z = int(z0)

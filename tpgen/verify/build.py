@@ -34,7 +34,6 @@ from __future__ import annotations
 import hashlib
 import os
 import subprocess
-import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable, Sequence
@@ -48,6 +47,7 @@ from ..cbuild import compile_c as _compile
 from ..errors import BuildError
 from ..codegen.manifest import Module, ModuleError
 from ..codegen.emit import render_harness
+from ..util import scratch_folder
 
 __all__ = ["LoadedModule", "load_module", "compile_check", "module_files", "cached_module",
            "build_harness", "run_harness"]
@@ -173,7 +173,7 @@ def compile_check(module_dir: str | os.PathLike[str], cc: str = "gcc",
                   extra: Sequence[str] = ("-Wsign-conversion",)) -> None:
     """Compile the module's source with ``CFLAGS`` (+ ``extra``); raise BuildError."""
     m = Module.from_dir(module_dir, target=("dsp", "host"))
-    with tempfile.TemporaryDirectory() as tmp:
+    with scratch_folder("tpgen-cc-") as tmp:
         _compile(cc, [*CFLAGS, *extra, "-c", str(m.c_file), "-o", str(Path(tmp) / "m.o")])
 
 

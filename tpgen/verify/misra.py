@@ -21,7 +21,6 @@ import os
 import re
 import shutil
 import subprocess
-import tempfile
 import xml.etree.ElementTree as ET
 from collections import Counter
 from dataclasses import dataclass
@@ -29,6 +28,7 @@ from pathlib import Path
 from typing import Iterable, Mapping, Sequence
 
 from ..errors import BuildError
+from ..util import scratch_folder
 
 __all__ = ["Finding", "misra_rules_by_file", "compare_record_by_file", "cppcheck_version", "checker_name", "run_cppcheck",
            "run_configurations", "misra_rules",
@@ -95,7 +95,7 @@ def run_cppcheck(sources: Sequence[str | os.PathLike], *,
     that one configuration only. The file names in the findings are as given.
     """
     exe = _tool("cppcheck", "cppcheck")
-    with tempfile.TemporaryDirectory(prefix="tpgen-cppcheck-") as tmp:
+    with scratch_folder("tpgen-cppcheck-") as tmp:
         cmd = [exe, "--enable=all", f"--std={std}", "--xml", "--quiet",
                f"--cppcheck-build-dir={tmp}", "--inline-suppr", "--error-exitcode=0"]
         if misra:
@@ -216,7 +216,7 @@ def scan_build(sources: Sequence[str | os.PathLike], *,
     clang = _tool("clang", "clang")
     flags = list(cflags) + [f"-I{d}" for d in include_dirs] + [f"-D{d}" for d in defines]
     bugs: list[str] = []
-    with tempfile.TemporaryDirectory(prefix="tpgen-scan-") as tmp:
+    with scratch_folder("tpgen-scan-") as tmp:
         for i, src in enumerate(sources):
             cmd = [exe, "-o", str(Path(tmp) / "report"), "--status-bugs",
                    "-enable-checker", "security", "-enable-checker", "nullability",
