@@ -225,7 +225,8 @@ def test_hil_nm_tp_over_a_pty(images, dsp_dir, board, capsys):
         assert lines[2] == "  mismatches vs bit-exact model: 0 (max |du| 0 LSB)"
         assert lines[3].startswith("  link: 0 retries; round trip median ")
         assert "the controller runs at 20 kHz: not real time" in lines[4]
-        assert lines[5] == f"  final theta {sil_final(dsp_dir, 0.05):.6g} rad"
+        assert lines[5] == "  plant friction: the design's (smooth sign, sign_gain 500 s/rad)"
+        assert lines[6] == f"  final theta {sil_final(dsp_dir, 0.05):.6g} rad"
         assert lines[-3].startswith("  loop: INCONCLUSIVE (needs about ")
         assert lines[-1] == "  FAIL"
         # the latest run of the case is in the manifest, for the report

@@ -130,3 +130,19 @@ def test_pil_detects_faults_and_cleans_up(module_copy, fault):
 def test_pil_missing_module_is_bad_input(cli, tmp_path):
     r = cli("pil", tmp_path / "nothing")
     assert r.returncode == 2 and r.stdout == "" and len(r.stderr.strip().splitlines()) == 1
+
+
+def test_pil_runs_the_plant_friction_the_config_names(tmp_path):
+    """[simulation] plant_sign reaches the PIL loop's simulated plant, and the report
+    says which friction it had (issue 22, item 14)."""
+    from tpgen.model.config import config_from_dict
+    from tpgen.pipeline import design_servo, emit_servo
+    from tpgen.target.pil_loop import run_pil
+    raw = tomllib.loads((Path(__file__).parent.parent / "examples" /
+                         "my_motor_tuned.toml").read_text())
+    raw["simulation"] = {"plant_sign": "exact"}
+    emit_servo(design_servo(config_from_dict(raw)), "dsp", tmp_path / "m")
+    r = run_pil(tmp_path / "m", duration=0.05, build_dir=tmp_path / "fw", record=False)
+    assert r["plant_friction"] == "exact sign (the design has smooth sign, sign_gain 20 s/rad)"
+    assert "  plant friction: exact sign (the design has" in r.format()
+    assert r["mismatches"] == 0 and r["stray_rejections"] == 0

@@ -42,6 +42,7 @@ from ..codegen import bitexact
 from ..codegen.manifest import Module, ModuleError
 from ..control.simulate import REFERENCE_CASES, run_case
 from ..errors import OutputError
+from ..model.config import plant_friction_text
 from ..util import failpoint, scratch_folder
 from ..cbuild import CACHE_KEY, cache_errors
 from ..verify.loop import ClosedLoop, LoopRun, prepare_loop, verdict_lines
@@ -387,6 +388,7 @@ def _link_report(session, sample_time_s: float) -> dict:
     info = session.info
     out = {"retries": st.retries, "faults": dict(st.faults), "latency_s": st.latency(),
            "noise_bytes": st.noise_bytes, "duplicate_replies": st.duplicates,
+           "stray_rejections": st.stray_rejections,
            "target_cycles": st.cycle_stats(),
            "cycle_counter": bool(info.cycle_counter) if info else False,
            "target": None if info is None else {
@@ -425,7 +427,8 @@ def _loop_report(loop: ClosedLoop, run: LoopRun) -> dict:
                                    map(float, run.x[run.samples]))),
            "converged": v.passed, "convergence": None if v.passed else v.detail,
            "verdict": v.verdict, "loop": v.summary(),
-           "pass": check.mismatches == 0 and v.passed}
+           "pass": check.mismatches == 0 and v.passed,
+           "plant_friction": plant_friction_text(loop.cfg, loop.plant_cfg)}
     out.update(check.info)                          # beside the final state, as sil
     return out
 
@@ -619,12 +622,17 @@ def _link_line(r: dict) -> str:
     lat = r["latency_s"]
     trip = (f"; round trip median {_us(lat['median'])}, 99 % {_us(lat['p99'])}, max "
             f"{_us(lat['max'])}" if lat else "")
-    return f"  link: {r['retries']} retries" + (f" ({faults})" if faults else "") + trip
+    stray = (f"; {r['stray_rejections']} stray CRC rejections ignored"
+             if r.get("stray_rejections") else "")
+    return (f"  link: {r['retries']} retries" + (f" ({faults})" if faults else "") + trip
+            + stray)
 
 
 def _loop_end_lines(r: dict) -> list[str]:
-    """The final state, the reference and the verdict of a PIL or HIL report."""
-    return [f"  final theta {r['final_state']['theta']:.6g} rad", *verdict_lines(r)]
+    """The plant's friction, the final state, the reference and the verdict of a PIL or
+    HIL report."""
+    return [f"  plant friction: {r['plant_friction']}",
+            f"  final theta {r['final_state']['theta']:.6g} rad", *verdict_lines(r)]
 
 
 class PilReport(dict):
