@@ -73,12 +73,12 @@ def test_an_uncertified_placed_observer_warns_with_the_key(tmp_path, capsys):
     assert js["observer"]["estimated"] == ["omega"]
 
 
-def test_emit_refuses_an_observer_it_cannot_emit_yet(tmp_path, capsys):
+def test_emit_refuses_an_observer_for_the_host_target(tmp_path, capsys):
     cfg = tmp_path / "s.toml"
     cfg.write_text(MOTOR.read_text() + "\n[sensors]\nobserver_decay_rate = 500.0\n")
-    rc = cli.main(["emit", str(cfg), "--target", "dsp", "-o", str(tmp_path / "out")])
+    rc = cli.main(["emit", str(cfg), "--target", "host", "-o", str(tmp_path / "out")])
     err = capsys.readouterr().err
-    assert rc == 2 and err.startswith("tpgen: error: sensors: omega is estimated")
+    assert rc == 2 and err.startswith("tpgen: error: --target: omega is estimated")
     assert err.count("\n") == 1 and not (tmp_path / "out").exists()
 
 

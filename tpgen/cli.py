@@ -647,9 +647,9 @@ def _cmd_emit(args) -> int:
     from .control.plantloop import UNSAFE_FLAG
     from .model.config import plant_config
     from .pipeline import (certificate_record, certify_servo, design_servo, emit_servo,
-                           plan_servo, plant_check, plant_gate, quality_warnings,
-                           stability_gate)
-    from .report.summary import emit_json, emit_text
+                           observer_for, plan_servo, plant_check, plant_gate,
+                           quality_warnings, stability_gate)
+    from .report.summary import emit_json, emit_text, observer_warnings
     from .target.boards import load_board
     from .target.firmware import check_timing
     from .util import check_folder
@@ -663,7 +663,7 @@ def _cmd_emit(args) -> int:
         return 0
     default = cfg.name if args.target == "dsp" else f"{cfg.name}_{args.target}"
     out = Path(args.output) if args.output else Path("build") / default
-    check_emittable(cfg)                     # before the design: nothing to emit yet
+    check_emittable(cfg, args.target)        # before the design: the host has no observer
     if args.board is not None and args.target != "dsp":
         raise InputError("--board", f"checks a fixed-point controller's timing: use it "
                          f"with --target dsp, not {args.target}")
@@ -674,15 +674,16 @@ def _cmd_emit(args) -> int:
     cert = certify_servo(d)
     warnings = stability_gate(d, cert, require_certificate=args.require_certificate)
     plan = plan_servo(d)
+    obs, ocert = observer_for(d, plan) if d.observer is not None else (None, None)
     check = plant_check(d, plan if args.target == "dsp" else None)
     warnings += plant_gate(d, check, unsafe=args.unsafe_unstable_plant)
     quality = quality_warnings(d, plan.du_bound)
     if args.target == "dsp":                 # the host build's double input never saturates
-        quality += range_warnings(cfg, plan)
+        quality += range_warnings(cfg, plan) + observer_warnings(d, ocert)
     plant = check.to_dict() | ({"override": UNSAFE_FLAG} if not check.stable else {})
-    res = emit_servo(d, args.target, out, force=args.force,
-                     certificate=certificate_record(cert, check, d, plan), plan=plan,
-                     warnings=quality, plant_check=plant)
+    record = certificate_record(cert, check, d, plan, ocert)
+    res = emit_servo(d, args.target, out, force=args.force, certificate=record, plan=plan,
+                     warnings=quality, plant_check=plant, observer=obs)
     _warn(warnings + quality)                # only for a module that was written
     print(emit_json(res.manifest) if args.json else emit_text(res.manifest, out, cert),
           end="")

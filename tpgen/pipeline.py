@@ -12,11 +12,11 @@ from .control.certify import Certificate, certify, ultimate_bound, unsaturated_l
 from .model.config import Config
 from .control.design import (Designed, design, design_lmi, integral_model, linear_variant,
                              lmi_spec)
-from .codegen.emit import emit_servo
+from .codegen.emit import emit_servo, observer_for
 from .errors import ConfigError, DesignError, TransformError, UncontrollableError
 from .codegen.fixedpoint import plan_servo
 from .control.lmi import max_decay_rate
-from .control.observer import design_observer
+from .control.observer import ObserverCertificate, design_observer
 from .control.plantloop import UNSAFE_FLAG, PlantCheck, plant_loop_check
 from .codegen.bitexact import quantised_gains
 from .codegen.plan import FixedPointPlan
@@ -27,7 +27,7 @@ from .tp.transform import TPModel, refined_grid, transform
 __all__ = ["Designed", "AUTO_HULLS", "design_servo", "certify_servo", "stability_gate",
            "stability_warnings", "plant_check", "plant_gate", "plant_warnings",
            "certificate_record", "linear_variant", "plan_servo", "emit_servo",
-           "quality_warnings"]
+           "observer_for", "quality_warnings"]
 
 AUTO_HULLS = ("snnn", "cno", "ino", "rno")     # the convex hulls ``hull = "auto"`` tries
 
@@ -172,14 +172,17 @@ def _frozen_finding(d: Designed, cert: Certificate) -> tuple[str, str] | None:
 
 
 def certificate_record(cert: Certificate, check: PlantCheck, d: Designed | None = None,
-                       plan: FixedPointPlan | None = None) -> dict:
+                       plan: FixedPointPlan | None = None,
+                       observer: ObserverCertificate | None = None) -> dict:
     """The manifest's ``certificate``: the certificate's summary with the polytope's
     ``inclusion`` of the plant, the ``region`` where no gain saturates
     (:func:`tpgen.control.certify.unsaturated_level`, the V level inside which the decay
     is claimed) and, given
     the design and its plan, the ``floor``
     (:func:`tpgen.control.certify.ultimate_bound` at the plan's ``du_bound``: the level
-    of V = xᵀPx the loop is proved to enter and stay in, and the per-state ``ball``).
+    of V = xᵀPx the loop is proved to enter and stay in, and the per-state ``ball``);
+    given the TP observer's certificate, its record as ``observer``
+    (:meth:`tpgen.control.observer.ObserverCertificate.to_dict`).
 
     A certificate proves decay for the plant only where the plant lies in the polytope:
     when it does not, the verdict is "not certified" and the reason says where the plant
@@ -200,6 +203,8 @@ def certificate_record(cert: Certificate, check: PlantCheck, d: Designed | None 
                          f"at omega = {_at(inc.worst_point)} rad/s by {inc.worst_excess:.4g}")
         out["model_decay_rate"] = out.pop("decay_rate")
         out["decay_rate"] = None
+    if observer is not None:
+        out["observer"] = observer.to_dict()
     return out
 
 

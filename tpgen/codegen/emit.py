@@ -17,28 +17,50 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from .. import __version__
-from ..errors import ConfigError, EmitError, OutputError
+from ..errors import EmitError, InputError, OutputError
 from ..util import publish_files
 from .manifest import read_manifest, seal, seal_ok
 from .misra_record import markers, misra_record
 from .fixedpoint import FixedPointPlan, plan_servo
+from .observer_plan import ObserverPlan, plan_observer
+from .observer_render import render_with_observer
 from .render import jinja_env, render_plan
 from ..control.design import Designed
+from ..control.lmi import SolverMissing
+from ..control.observer import ObserverCertificate, certify_observer
+from ..control.output_feedback import resolved_sensors
 from ..model.config import Config
+from ..model.sensors import sensors_raw
 
 __all__ = ["EmitResult", "render", "emit_files", "emit_servo", "manifest_for",
-           "manifest_for_plan", "check_emittable"]
+           "manifest_for_plan", "check_emittable", "observer_for"]
 
 
-def check_emittable(cfg: Config) -> None:
-    """Refuse a config whose module tpgen cannot emit yet: one that estimates a state
-    (``[sensors]`` with an observer; the observer is designed, not yet emitted). A
-    full-state module would read words the drive does not have."""
-    if not cfg.sensors.full_state:
-        raise ConfigError("sensors", f"{', '.join(cfg.sensors.estimated)} is estimated by "
-                          "the TP observer, which `tpgen design` designs and certifies "
-                          "but tpgen does not emit yet: remove [sensors] (or measure "
-                          "every state) to emit the full-state controller")
+def check_emittable(cfg: Config, target: str = "dsp") -> None:
+    """Refuse a config whose module tpgen cannot emit for ``target``: one that
+    estimates a state (``[sensors]`` with an observer) for the host (double) target,
+    which has no ``<name>_observe`` (InputError naming ``--target``)."""
+    if not cfg.sensors.full_state and target == "host":
+        raise InputError("--target", f"{', '.join(cfg.sensors.estimated)} is estimated by "
+                         "the TP observer, which only the dsp target emits "
+                         "(<name>_observe in fixed point): use --target dsp")
+
+
+def observer_for(d: Designed, plan: FixedPointPlan
+                 ) -> tuple[ObserverPlan, ObserverCertificate]:
+    """The fixed-point plan of the design's TP observer
+    (:func:`tpgen.codegen.observer_plan.plan_observer` with the sensors of
+    :func:`tpgen.control.output_feedback.resolved_sensors`) and its certificate
+    (:func:`tpgen.control.observer.certify_observer`; of kind "none", "not searched",
+    without the LMI extra). Without a common P the plan has no ``dx_bound``."""
+    o = d.observer
+    try:
+        cert = certify_observer(d.model, o.C, o.L, o.sample_time)
+    except SolverMissing as exc:
+        cert = ObserverCertificate(kind="none", rho=None, decay_rate=None, P=None,
+                                   claim=f"not searched: {exc.message}",
+                                   sample_time=o.sample_time, vertices=len(o.L))
+    return plan_observer(plan, d.model, o, resolved_sensors(d.cfg), cert), cert
 
 
 @dataclass
@@ -57,7 +79,8 @@ def emit_servo(d: Designed, target: str, out_dir: str | os.PathLike[str], *,
                force: bool = False, plan: FixedPointPlan | None = None,
                certificate: dict | None = None,
                warnings: list[str] | None = None,
-               plant_check: dict | None = None) -> EmitResult:
+               plant_check: dict | None = None,
+               observer: ObserverPlan | None = None) -> EmitResult:
     """Plan (unless ``plan`` is given), render and write the controller module of a
     designed servo (:class:`tpgen.control.design.Designed`) for ``target``.
 
@@ -68,11 +91,25 @@ def emit_servo(d: Designed, target: str, out_dir: str | os.PathLike[str], *,
     quality ``warnings`` (:mod:`tpgen.control.quality`) when there are any, and the
     frozen plant loop ``plant_check`` (:meth:`tpgen.control.plantloop.PlantCheck.to_dict`,
     with ``override`` when it was emitted unstable) when given.
+
+    A design with a TP observer (``d.observer``; the dsp target only) is rendered with
+    ``<name>_observe`` (:func:`tpgen.codegen.observer_render.render_with_observer`) from
+    ``observer`` (planned here by :func:`observer_for` unless given), and the manifest
+    records its plan (``observer``), ``dx_bound`` and the resolved ``sensors``.
     """
-    check_emittable(d.cfg)
+    check_emittable(d.cfg, target)
     plan = plan_servo(d) if plan is None else plan
-    files = render(d.cfg, plan, target)
+    if d.observer is not None and observer is None:
+        observer = observer_for(d, plan)[0]
+    if observer is None:
+        files = render(d.cfg, plan, target)
+    else:
+        files = render_with_observer(plan, observer, d.cfg.sha256())
     manifest = manifest_for(d.cfg, plan, target, files)
+    if observer is not None:
+        manifest["observer"] = observer.to_dict()
+        manifest["dx_bound"] = None if observer.dx_bound is None else list(observer.dx_bound)
+        manifest["sensors"] = sensors_raw(resolved_sensors(d.cfg))
     manifest["tp_model"] = d.model.to_dict()
     manifest["controller"] = d.ctrl.to_dict()
     if certificate is not None:

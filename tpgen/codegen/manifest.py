@@ -47,6 +47,8 @@ from ..model.config import config_from_dict
 from ..control.design import Designed, TPController
 from ..errors import FormatVersionError, InputError
 from ..tp.transform import TPModel
+from .observer_plan import ObserverPlan
+from .observer_render import render_with_observer
 from .plan import FixedPointPlan, Format, PlanFormatError
 from .render import render_plan
 from ..util import folder_lock, interrupted, recover_folder, write_output
@@ -217,6 +219,8 @@ class Module:
                     raise ModuleError(str(mpath), f"'plan' is for {plan.name!r} with "
                                       f"{plan.n_measured} inputs, the manifest for "
                                       f"{mod.name!r} with {mod.nx}")
+            if "observer" in data:
+                _check_observer(mod)
             _check_rendered(mod)
         return mod
 
@@ -269,6 +273,52 @@ class Module:
             raise ModuleError(str(self.dir / "manifest.json"),
                               f"'plan' is malformed ({exc}): emitted by another version "
                               f"of tpgen? emit it again") from None
+
+    @cached_property
+    def observer(self) -> ObserverPlan | None:
+        """The fixed-point plan of the module's TP observer ``<name>_observe`` (None:
+        a full-state module, which reads every state)."""
+        if "observer" not in self.raw:
+            return None
+        where = str(self.dir / "manifest.json")
+        try:
+            return ObserverPlan.from_dict(self.raw["observer"], where=where)
+        except FormatVersionError as exc:
+            raise ModuleFormatError(where, "observer plan", exc.found, exc.expected,
+                                    "emit the module again") from None
+        except PlanFormatError as exc:
+            raise ModuleError(where, f"'observer' is malformed ({exc}): emitted by "
+                              "another version of tpgen? emit it again") from None
+
+    @property
+    def has_observer(self) -> bool:
+        """Whether the module estimates a state (``<name>_observe``)."""
+        return "observer" in self.raw
+
+    @property
+    def dx_bound(self) -> tuple[float, ...] | None:
+        """The proved bound on |x̂_C − x̂_float| per state (None: none recorded)."""
+        v = self.raw.get("dx_bound")
+        return None if v is None else tuple(float(x) for x in v)
+
+    @property
+    def sensors(self) -> dict | None:
+        """The resolved ``[sensors]`` table of an observer module (None: none)."""
+        return self.raw.get("sensors")
+
+    def refuse_observer(self, what: str) -> None:
+        """ModuleError naming the module when it has an observer, which ``what`` (PIL,
+        HIL, the firmware, ...) does not run yet: it would feed the controller the
+        plant's exact state, not the sensor words through ``<name>_observe``."""
+        if self.has_observer:
+            raise ModuleError(str(self.dir), f"{self.name} estimates "
+                              f"{', '.join(self.observer.states[j] for j in self._estimated())}"
+                              f" with its TP observer ({self.name}_observe), which {what} "
+                              "does not run yet: verify it with `tpgen sil`")
+
+    def _estimated(self) -> list[int]:
+        measured = set(self.observer.measured)
+        return [j for j, n in enumerate(self.observer.states) if n not in measured]
 
     @property
     def model(self) -> dict:
@@ -512,7 +562,9 @@ def _check_rendered(m: Module) -> None:
     if m.target == "plant" or not m.has_plan:
         return
     try:
-        rendered = render_plan(m.plan, m.target or "dsp", m.model_sha256)
+        rendered = (render_plan(m.plan, m.target or "dsp", m.model_sha256)
+                    if m.observer is None else
+                    render_with_observer(m.plan, m.observer, m.model_sha256))
     except (ArithmeticError, LookupError, TypeError, ValueError,
             jinja2.TemplateError) as exc:
         raise ModuleError(str(m.dir / "manifest.json"), f"its 'plan' cannot be rendered "
@@ -526,6 +578,19 @@ def _check_rendered(m: Module) -> None:
             why = ("" if version in (None, __version__) else
                    f" (written by tpgen {version}, rendered by tpgen {__version__})")
             raise ModuleError(str(p), f"does not match its plan{why}: emit it again")
+
+
+def _check_observer(m: Module) -> None:
+    """An observer module's observer plan is of its controller: the same name and
+    states, on the dsp target (the only one that emits ``<name>_observe``)."""
+    mpath = m.dir / "manifest.json"
+    op = m.observer
+    if m.target not in (None, "dsp"):
+        raise ModuleError(str(mpath), f"'observer' in a {m.target} module: only the dsp "
+                          "target emits the observer")
+    if not m.has_plan or op.name != m.name or op.nx != m.nx:
+        raise ModuleError(str(mpath), f"'observer' is for {op.name!r} with {op.nx} states, "
+                          f"the manifest for {m.name!r} with {m.nx} inputs")
 
 
 def _signal(s, mpath) -> Signal:

@@ -34,7 +34,7 @@ if TYPE_CHECKING:            # for the hints only: a command imports only what i
     from ..target.flash import FlashResult
     from .plots import Plot
 
-__all__ = ["DesignReport", "certificate_text", "observer_text", "observer_warnings", "stability_line", "simulate_text",
+__all__ = ["DesignReport", "certificate_text", "observer_text", "observer_warnings", "observer_emit_lines", "stability_line", "simulate_text",
            "emit_json", "emit_text", "identify_json", "identify_text", "firmware_json",
            "firmware_text", "flash_text", "plots_text", "report_text"]
 
@@ -252,7 +252,8 @@ def emit_json(manifest: dict) -> str:
 
 def emit_text(manifest: dict, out: str | Path, cert: Certificate | None = None) -> str:
     """The text of ``tpgen emit``: the files written and, for a controller, its signals'
-    Q formats and ranges, the weight table, ``du_bound`` and the stability verdict."""
+    Q formats and ranges, the weight table, ``du_bound``, the observer
+    (:func:`observer_emit_lines`) and the stability verdict."""
     m = manifest
     files = ", ".join(sorted(m["files"])) + ", manifest.json"
     if m["target"] == "plant":
@@ -269,9 +270,32 @@ def emit_text(manifest: dict, out: str | Path, cert: Certificate | None = None) 
     lines.append(f"weight table: {lut['points']} points, {lut['bytes']} bytes, max weight "
                  f"error {lut['max_weight_error']:.3g}; |u_C - u_float| <= "
                  f"{m['du_bound']:.3g} V")
+    lines += observer_emit_lines(m)
     if cert is not None:
         lines.append(stability_line(cert))
     return "\n".join(lines) + "\n"
+
+
+def observer_emit_lines(manifest: dict) -> list[str]:
+    """emit's lines of the fixed-point observer ``<name>_observe`` (none without one):
+    its sensor words, per state the rounding shift, the accumulator's Q format and
+    ``dx_bound`` (the proved |x̂_C − x̂_float|)."""
+    op = manifest.get("observer")
+    if op is None:
+        return []
+    units = {i["name"]: i["unit"] for i in manifest["inputs"]}
+    what = {"encoder": ("encoder count", "rad/count"), "adc": ("ADC code", "A/code")}
+    out = [f"observer: {manifest['name']}_observe(xhat, u, y), y = "
+           + ", ".join(f"{what[i['kind']][0]} {i['raw_min']}..{i['raw_max']} "
+                       f"({i['lsb']:.4g} {what[i['kind']][1]})"
+                       for i in op["inputs"] if i["kind"] in what),
+           f"{'estimate':<10} {'shift':>5} {'accumulator':>11}  |xhat_C - xhat_float| <="]
+    dx = manifest.get("dx_bound")
+    for j, name in enumerate(op["states"]):
+        bound = "- (no observer certificate)" if dx is None else f"{dx[j]:.3g} {units[name]}"
+        out.append(f"{name:<10} {op['shift'][j]:>5} {'Q' + str(op['acc_frac'][j]):>11}  "
+                   f"{bound}")
+    return out
 
 
 def identify_json(res: FitResult, data: SteadyStateData | TransientData, *,

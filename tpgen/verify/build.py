@@ -65,6 +65,7 @@ class LoadedModule:
     manifest_dir: Path | None = None
     module: Module | None = None
     integral: bool = False          # step(st, x, r) with an integrator in the state
+    ny: int = 0                     # the observer's sensor words (0: no <name>_observe)
 
     def new_state(self) -> cffi.FFI.CData:
         st = self.ffi.new(f"{self.name}_state_t *")
@@ -85,6 +86,24 @@ class LoadedModule:
                 buf[j] = x[j]
             return fn(st, buf)
         return step
+
+    def observer(self) -> Callable[[Sequence[int], int, Sequence[int]], tuple[int, ...]]:
+        """``observe(xhat_words, u_word, y_words) -> xhat⁺ words``: one call of the
+        module's ``<name>_observe`` (dsp; ``ny`` sensor words: encoder count, ADC
+        code) on a copy of x̂."""
+        xh = self.ffi.new("int32_t[]", self.nx)
+        y = self.ffi.new("int32_t[]", max(self.ny, 1))
+        fn = getattr(self.lib, f"{self.name}_observe")
+        nx, ny = self.nx, self.ny
+
+        def observe(xhat, u, words):
+            for j in range(nx):
+                xh[j] = xhat[j]
+            for j in range(ny):
+                y[j] = words[j]
+            fn(xh, u, y)
+            return tuple(xh[j] for j in range(nx))
+        return observe
 
     def tracker(self) -> Tracker:
         """A controller with integral action over one state: ``step(x, r) -> u``, the
@@ -177,14 +196,16 @@ def compile_check(module_dir: str | os.PathLike[str], cc: str = "gcc",
         _compile(cc, [*CFLAGS, *extra, "-c", str(m.c_file), "-o", str(Path(tmp) / "m.o")])
 
 
-def _decls(name: str, target: str, nx: int, integral: bool = False) -> str:
+def _decls(name: str, target: str, nx: int, integral: bool = False, ny: int = 0) -> str:
     w = "int32_t" if target == "dsp" else "double"
+    obs = (f"void {name}_observe(int32_t xhat[{nx}], int32_t u, const int32_t y[{ny}]);\n"
+           if ny else "")
     if not integral:
-        return (f"typedef struct {{ ...; }} {name}_state_t;\n"
+        return obs + (f"typedef struct {{ ...; }} {name}_state_t;\n"
                 f"void {name}_init({name}_state_t *st);\n"
                 f"{w} {name}_step({name}_state_t *st, const {w} x[{nx}]);\n"
                 f"void {name}_step_batch(const {w} *x, {w} *u, size_t n);\n")
-    return (f"typedef struct {{ {w} z; ...; }} {name}_state_t;\n"
+    return obs + (f"typedef struct {{ {w} z; ...; }} {name}_state_t;\n"
             f"void {name}_init({name}_state_t *st);\n"
             f"{w} {name}_step({name}_state_t *st, const {w} x[{nx}], const {w} r[1]);\n"
             f"void {name}_bumpless({name}_state_t *st, const {w} x[{nx}], const {w} r[1], "
@@ -248,13 +269,14 @@ def load_module(module_dir: str | os.PathLike[str] | Module, *,
     target = m.target or "dsp"
     files = module_files(m)
     integral = m.integral
+    ny = 0 if m.observer is None else m.observer.ny
     mod = load_extension(f"{m.name}_{target}", [(m.c_file.name, files[m.c_file.name])],
                          [(m.h_file.name, files[m.h_file.name])],
-                         _decls(m.name, target, m.nx, integral),
+                         _decls(m.name, target, m.nx, integral, ny),
                          _batch_source(m.name, target, integral), cc=cc)
     return LoadedModule(name=m.name, target=target, ffi=mod.ffi, lib=mod.lib,
                         nx=m.nx, manifest_dir=m.dir, module=m,
-                        integral=integral)
+                        integral=integral, ny=ny)
 
 
 # -- stand-alone harness (compiler and sanitizer checks) --------------------------------

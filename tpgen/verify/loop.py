@@ -217,6 +217,9 @@ class LoopCheck:
         A tracking case or a module with integral action: ``reference`` (the case),
         ``final_theta_ref``, ``final_abs_error`` and, with integral action,
         ``final_integrator`` [rad s]; else empty.
+    xhat_mismatches : int
+        A module with an observer (:mod:`tpgen.verify.observer_loop`): the x̂ words
+        of ``<name>_observe`` that differ from its bit-exact model; else 0.
     """
 
     verdict: Verdict
@@ -229,11 +232,12 @@ class LoopCheck:
     max_du_exact_lsb: int
     max_du_float_v: float
     info: dict
+    xhat_mismatches: int = 0
 
     @property
     def mismatches(self) -> int:
-        """Output and integrator words that differ from the bit-exact model."""
-        return self.u_mismatches + self.z_mismatches
+        """Output, integrator and estimate words that differ from the bit-exact model."""
+        return self.u_mismatches + self.z_mismatches + self.xhat_mismatches
 
 
 @dataclass(frozen=True)

@@ -41,6 +41,7 @@ from .compiled import CompiledLoop, plant_module_dir
 from .loop import (LOOP_CASES, ClosedLoop, LoopCheck, LoopRun, float_control_batch,
                    prepare_loop, verdict_lines)
 from .loop import case_module as sil_module
+from .observer_loop import judge_observer_run, run_observer_loop
 from .sweep import FRICTION_RANGE, INERTIA_RANGE, Execution, SweepSpec, execute, manifest_sha
 from .verdict import Verdict
 
@@ -91,14 +92,23 @@ class SilResult:
         return (self.converged and self.mismatches == 0 and self.max_du_v <= self.du_bound
                 and (self.theta_tol is None or self.max_dtheta <= self.theta_tol))
 
+    @property
+    def observer(self) -> bool:
+        """The module estimates a state: the loop ran through the sensors and
+        ``<name>_observe`` (:mod:`tpgen.verify.observer_loop`), with no float loop
+        beside it."""
+        return "sensors" in self.info
+
     def summary(self) -> dict:
+        fl = None if self.observer else float(self.x_float[-1, 0])
         return {"case": self.case, "module": self.module, "steps": self.steps,
                 "t_end": float(self.t[-1]), "mismatches": self.mismatches,
                 "max_abs_du_lsb": self.max_du_lsb, "max_abs_du_v": self.max_du_v,
-                "du_bound": self.du_bound, "max_abs_dtheta": self.max_dtheta,
+                "du_bound": self.du_bound,
+                "max_abs_dtheta": None if self.observer else self.max_dtheta,
                 "theta_tol": self.theta_tol,
                 "final_theta_c": float(self.x[-1, 0]),
-                "final_theta_float": float(self.x_float[-1, 0]),
+                "final_theta_float": fl,
                 "loop_wall_s": self.wall_s, "plant": self.plant,
                 "plant_friction": self.plant_friction, "design_plant": self.design_plant,
                 "converged": self.converged, "convergence": self.convergence,
@@ -114,12 +124,14 @@ class SilResult:
         model and the float controller, the final θ and the verdict
         (:func:`tpgen.verify.loop.verdict_lines`)."""
         s = self.summary()
-        return "\n".join([
-            f"SIL {s['case']} ({s['module']}): {s['steps']} steps, {s['t_end']:g} s plant "
-            f"time, loop {s['loop_wall_s']:.3f} s wall",
-            f"  plant friction: {s['plant_friction']}" + (
-                "" if s["design_plant"] else "; certificate not checked (it is about "
-                "the design's plant)"),
+        head = [f"SIL {s['case']} ({s['module']}): {s['steps']} steps, {s['t_end']:g} s "
+                f"plant time, loop {s['loop_wall_s']:.3f} s wall",
+                f"  plant friction: {s['plant_friction']}" + (
+                    "" if s["design_plant"] else "; certificate not checked (it is about "
+                    "the design's plant)")]
+        if self.observer:
+            return "\n".join(head + observer_lines(s) + verdict_lines(s))
+        return "\n".join(head + [
             f"  C vs bit-exact model:  {s['mismatches']} mismatches",
             f"  max |du| C vs float:   {s['max_abs_du_lsb']:.3g} LSB = "
             f"{s['max_abs_du_v']:.3g} V (bound {s['du_bound']:.3g} V)",
@@ -128,6 +140,32 @@ class SilResult:
                 "(not judged: with the exact sign the loop's path turns on single LSBs)"),
             f"  final theta: C {s['final_theta_c']:.6g}, float {s['final_theta_float']:.6g}",
             *verdict_lines(s)])
+
+
+_UNITS = {"theta": "rad", "omega": "rad/s", "current": "A"}
+
+
+def observer_lines(s: dict) -> list[str]:
+    """The lines of an output-feedback SIL report (:meth:`SilResult.format`): the
+    sensors, the mismatches of u and of the x̂ words, |du| at the estimate, the final
+    true θ and the estimation error per state."""
+    sn = s["sensors"]
+    noise = (f", current noise {sn['current_noise']:g} A (seed {sn['seed']})"
+             if sn["current_noise"] else "")
+    err = sn["estimation_error"]
+    dx = s.get("dx_bound")
+    return [f"  sensors: {', '.join(sn['measured'])} measured, "
+            f"{'one computation delay' if sn['delay'] else 'no delay'}{noise}",
+            f"  C vs bit-exact model:  {s['u_mismatches']} mismatches in u, "
+            f"{s['xhat_mismatches']} in the estimate words",
+            f"  max |du| C vs float:   {s['max_abs_du_lsb']:.3g} LSB = "
+            f"{s['max_abs_du_v']:.3g} V at the estimate (bound {s['du_bound']:.3g} V)",
+            f"  final theta: {s['final_theta_c']:.6g} rad (the plant's)",
+            "  estimation error |x - xhat|, max / RMS: " + ", ".join(
+                f"{n} {e['max']:.3g} / {e['rms']:.3g} {_UNITS[n]}" for n, e in err.items()),
+            "  dx_bound |xhat_C - xhat_float|: " + ("none (no observer certificate)"
+                                                   if dx is None else ", ".join(
+                f"{n} {v:.3g} {_UNITS[n]}" for n, v in zip(err, dx)))]
 
 
 def run_sil(module_dir: str | os.PathLike[str], *, case: str = "nm-tp",
@@ -182,12 +220,54 @@ def run_sil(module_dir: str | os.PathLike[str], *, case: str = "nm-tp",
     if plant == "compiled" and case == "lm-lf":
         raise ValueError("plant: the compiled plant is the nonlinear servo; lm-lf needs "
                          "the Python (linear) plant")
+    _check_observer_case(module_dir, case)
     loop = prepare_loop(module_dir, case, duration, plant_sign)
+    if loop.module.module.has_observer:
+        return _observer_sil(loop, plant, progress)
     if plant == "compiled" and not (loop.integral or loop.tracking):
         run, z, name = _compiled_c_loop(loop), None, "compiled"
     else:
         run, z, name = _stepped_c_loop(loop, plant, progress)
     return _sil_result(loop, run, loop.judge(run, z), theta_tol, name)
+
+
+def _check_observer_case(module_dir: str | os.PathLike[str], case: str) -> None:
+    """Refuse what the output-feedback SIL does not run for a module with an observer:
+    another case than nm-tp (InputError naming ``--case``), integral action (naming
+    ``sensors``)."""
+    m = Module.from_dir(module_dir, target=("dsp", "host"))
+    if not m.has_observer:
+        return
+    if case != "nm-tp":
+        raise InputError("--case", f"{m.name} estimates a state with its observer: SIL "
+                         f"runs it through the sensors in the nm-tp case only, not {case}")
+    if m.integral:
+        raise InputError("sensors", f"{m.name}: the sensor loop does not take integral "
+                         "action yet (control.integral)")
+
+
+def _observer_sil(loop: ClosedLoop, plant: str,
+                  progress: Callable[[int, int], None] | None) -> SilResult:
+    """SIL of a module with a TP observer: the output-feedback loop
+    (:func:`tpgen.verify.observer_loop.run_observer_loop`) with the module's
+    ``<name>_step`` and ``<name>_observe``, judged on the plant's true state."""
+    advance, name = loop.plant_stepper(plant)
+    orun = run_observer_loop(loop, loop.module.stepper(), loop.module.observer(), advance,
+                             progress=progress)
+    check, info = judge_observer_run(loop, orun)
+    run, d, Ts = orun.run, loop.design, loop.sample_time
+    n = run.samples
+    info = ({"steps_run": n} if n < loop.steps else {}) | info | {
+        "u_mismatches": check.u_mismatches, "xhat_mismatches": check.xhat_mismatches}
+    return SilResult(case=loop.case, steps=loop.steps, t=np.arange(loop.steps + 1) * Ts,
+                     x=run.x, u_words=run.u_words, x_words=run.x_words,
+                     x_float=np.full_like(run.x, np.nan), mismatches=check.mismatches,
+                     max_du_lsb=check.max_du_float_v / loop.u_scale,
+                     max_du_v=check.max_du_float_v, du_bound=loop.plan.du_bound,
+                     max_dtheta=float("nan"), theta_tol=None, wall_s=run.wall_s,
+                     plant=name, module=loop.plan.name, verdict=check.verdict, info=info,
+                     plant_friction=plant_friction_text(d.cfg, loop.plant_cfg),
+                     design_plant=loop.plant_cfg is d.cfg)
 
 
 def _compiled_c_loop(loop: ClosedLoop) -> LoopRun:

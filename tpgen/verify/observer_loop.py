@@ -1,0 +1,207 @@
+"""Verify stage: the output-feedback loop of SIL around a module with a TP observer.
+
+A module emitted from a config whose ``[sensors]`` estimates a state reads no state:
+each sample the drive reads the plant through its sensors (the raw encoder count and
+ADC code, :func:`tpgen.model.sensors.measure` then
+:func:`tpgen.codegen.observer_bitexact.sensor_words`; the current's noise seeded), the
+module's ``<name>_observe`` updates the estimate x̂ (the controller's own x[] words) and
+``<name>_step`` runs on x̂. The order is :mod:`tpgen.control.output_feedback`'s, the
+float reference of this loop. Per sample k, with y_k the words of the reading of the
+plant's true x_k:
+
+``delay = true`` (one computation delay)
+    u_k = step(x̂_k) was computed at tick k − 1 and is applied now; then
+    x̂_{k+1} = observe(x̂_k, u_k, y_k) and u_{k+1} = step(x̂_{k+1}).
+``delay = false``
+    u_k = step(x̃_k), x̃_k being x̂_k with its measured words replaced by the
+    controller's words of the readings y_k; then x̂_{k+1} = observe(x̂_k, u_k, y_k).
+
+The start: x̂_0 holds the controller's words of the readings y_0 in the measured
+entries and 0 in the estimated ones.
+
+:func:`judge_observer_run` checks the run: every output word u_k against
+:func:`tpgen.codegen.bitexact.step` on the controller's input words, every x̂ word
+against :func:`tpgen.codegen.observer_bitexact.observe` on the C's own x̂_k, u_k and
+y_k, u against the float law at the controller's inputs, and the loop on the plant's
+*true* state (:func:`tpgen.verify.verdict.judge`, its floors the sensors' resolution
+for the measured states: the loop cannot hold θ finer than one encoder count). It
+reports the estimation error x − x̂ (max and RMS per state).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass
+from typing import Callable, Sequence
+
+import numpy as np
+
+from ..codegen import bitexact
+from ..codegen import observer_bitexact as OB
+from ..codegen.observer_plan import ObserverPlan
+from ..errors import InputError
+from ..model.sensors import SensorsConfig, measure, parse_sensors
+from ..model.servo import STATE_NAMES
+from .loop import ClosedLoop, LoopCheck, LoopRun, float_control_batch
+from .verdict import CERTIFIED_CASES, MAX_SAMPLES, judge
+
+__all__ = ["ObserverRun", "loop_sensors", "run_observer_loop", "judge_observer_run",
+           "estimation_error"]
+
+
+@dataclass
+class ObserverRun:
+    """A driven output-feedback loop.
+
+    Attributes
+    ----------
+    run : LoopRun
+        ``x`` the plant's true state, ``x_words`` the controller's input words (x̂_k,
+        or x̃_k without the delay), ``u_words`` its output words.
+    xhat_words : ndarray (samples + 1, nx), int64
+        The C observer's x̂_k, x̂_0 first.
+    y_words : ndarray (samples, ny), int64
+        The sensor words the observer read (encoder count, ADC code).
+    seed : int
+        The seed of the current sensor's noise.
+    """
+
+    run: LoopRun
+    xhat_words: np.ndarray
+    y_words: np.ndarray
+    seed: int
+
+
+def loop_sensors(loop: ClosedLoop) -> SensorsConfig:
+    """The resolved sensors the module was emitted with (its manifest's ``sensors``,
+    the ADC's full scale filled), InputError naming ``sensors`` when they are missing."""
+    raw = loop.module.module.sensors
+    if raw is None:
+        raise InputError("sensors", f"{loop.module.name} has an observer but its manifest "
+                         "records no sensors: emit it again")
+    return parse_sensors(raw)
+
+
+def _reader(loop: ClosedLoop, op: ObserverPlan, s: SensorsConfig, seed: int):
+    """``read(x) -> (y words, controller words of the readings)``: one reading of the
+    true state x through the sensors (the noise drawn from one generator per run)."""
+    rng = np.random.default_rng(seed)
+    rows = [STATE_NAMES.index(n) for n in s.measured]
+    frac = [loop.plan.inputs[j].frac_bits for j in rows]
+
+    def read(x):
+        y = measure(s, np.asarray(x, dtype=float), rng)
+        return ([int(v) for v in OB.sensor_words(op, y)],
+                [int(v) for v in bitexact.to_words(y, frac)])
+    return read, rows
+
+
+def run_observer_loop(loop: ClosedLoop, step: Callable[[Sequence[int]], int],
+                      observe: Callable[[Sequence[int], int, Sequence[int]], tuple],
+                      advance: Callable[[tuple, float], tuple], *, seed: int = 0,
+                      progress: Callable[[int, int], None] | None = None) -> ObserverRun:
+    """Drive ``loop.steps`` samples of the output-feedback loop (module docstring):
+    ``step(words) -> u_word`` the controller, ``observe(xhat, u, y) -> xhat⁺`` the
+    observer, ``advance(x, u) -> x`` the plant; the run stops at the first non-finite
+    state."""
+    op = loop.module.module.observer
+    s = loop_sensors(loop)
+    read, rows = _reader(loop, op, s, seed)
+    n, nx = loop.steps, op.nx
+    X = np.full((n + 1, nx), np.nan)
+    XW = np.empty((n, nx), dtype=np.int64)
+    UW = np.empty(n, dtype=np.int64)
+    XH = np.empty((n + 1, nx), dtype=np.int64)
+    YW = np.empty((n, len(rows)), dtype=np.int64)
+    x = tuple(float(v) for v in loop.x0)
+    yw, yq = read(x)
+    xh = [0] * nx
+    for j, r in enumerate(rows):
+        xh[r] = yq[j]
+    XH[0] = xh
+    u_next = step(xh) if s.delay else None
+    t0 = time.perf_counter()
+    k = 0
+    for k in range(n):
+        X[k] = x
+        if not all(math.isfinite(v) for v in x):
+            break
+        if k:
+            yw, yq = read(x)
+        law_in = list(xh)
+        if not s.delay:
+            for j, r in enumerate(rows):
+                law_in[r] = yq[j]
+        u = u_next if s.delay else step(law_in)
+        XW[k], UW[k], YW[k] = law_in, u, yw
+        xh = observe(xh, u, yw)
+        XH[k + 1] = xh
+        if s.delay and k + 1 < n:
+            u_next = step(xh)
+        x = advance(x, u * loop.u_scale)
+        if progress is not None and k % 2000 == 0:
+            progress(k, n)
+    else:
+        X[n] = x
+        k = n
+    if progress is not None:
+        progress(n, n)
+    run = LoopRun(x=X, x_words=XW[:k], u_words=UW[:k], samples=k,
+                  wall_s=time.perf_counter() - t0)
+    return ObserverRun(run=run, xhat_words=XH[:k + 1], y_words=YW[:k], seed=seed)
+
+
+def estimation_error(x: np.ndarray, xhat: np.ndarray) -> dict[str, dict[str, float]]:
+    """Max and RMS of |x − x̂| per state over the rows (the true state and the
+    estimate's values)."""
+    e = np.abs(np.asarray(x, dtype=float) - np.asarray(xhat, dtype=float))
+    return {n: {"max": float(e[:, j].max(initial=0.0)),
+                "rms": float(np.sqrt(np.mean(e[:, j] ** 2))) if len(e) else 0.0}
+            for j, n in enumerate(STATE_NAMES[:e.shape[1]])}
+
+
+def _floors(loop: ClosedLoop, s: SensorsConfig) -> list[float]:
+    """The verdict's floors: per state its input word's LSB, for a measured state at
+    least the sensor's quantum (θ: one count; i: one ADC code)."""
+    lsb = [2.0 ** -i.frac_bits for i in loop.module.module.inputs]
+    q = {"theta": s.theta_quantum, "current": s.current_quantum}
+    for name in s.measured:
+        j = STATE_NAMES.index(name)
+        if q.get(name) is not None:
+            lsb[j] = max(lsb[j], float(q[name]))
+    return lsb
+
+
+def judge_observer_run(loop: ClosedLoop, orun: ObserverRun) -> tuple[LoopCheck, dict]:
+    """Check an output-feedback run (module docstring): the :class:`LoopCheck` (its
+    ``xhat_mismatches`` the x̂ words that differ from the bit-exact model) and the
+    observer's figures, ``sensors``: the seed, what was measured, the delay and the
+    ``estimation_error`` (:func:`estimation_error` over samples 0 … n)."""
+    run, plan, op, fu = orun.run, loop.plan, loop.module.module.observer, loop.u_scale
+    n, X, XW, UW = run.samples, run.x, run.x_words, run.u_words
+    XH, s = orun.xhat_words, loop_sensors(loop)
+    u_exact = bitexact.step(plan, XW)
+    du = np.abs(u_exact - UW)
+    xh_exact = OB.observe(op, plan, XH[:n], UW, orun.y_words) if n else XH[1:]
+    xh_mism = int(np.sum(xh_exact != XH[1:n + 1]))
+    lsb = np.array([2.0 ** -i.frac_bits for i in plan.inputs[:op.nx]])
+    u_float = float_control_batch(loop.design.model, loop.design.ctrl, XW * lsb)
+    m = loop.module.module
+    certified = loop.plant_cfg is loop.cfg and loop.case in CERTIFIED_CASES
+    verdict = judge(X[:n + 1], UW * fu, m.sample_time_s, u_max=loop.cfg.control.u_max,
+                    lsb=_floors(loop, s), u_lsb=fu,
+                    certificate=m.certificate if certified else None,
+                    max_duration=MAX_SAMPLES * m.sample_time_s)
+    check = LoopCheck(verdict=verdict, theta_ref=np.zeros(n + 1), error=X[:n + 1, 0],
+                      u_exact=u_exact, u_float=u_float, u_mismatches=int(np.sum(du != 0)),
+                      z_mismatches=0, max_du_exact_lsb=int(du.max(initial=0)),
+                      max_du_float_v=float(np.max(np.abs(UW * fu - u_float), initial=0.0)),
+                      info={}, xhat_mismatches=xh_mism)
+    ok = n + 1 if np.all(np.isfinite(X[:n + 1])) else n
+    info = {"sensors": {"measured": list(s.measured), "delay": s.delay, "seed": orun.seed,
+                        "current_noise": s.current_noise,
+                        "estimation_error": estimation_error(X[:ok], XH[:ok] * lsb)},
+            "dx_bound": None if m.dx_bound is None else list(m.dx_bound)}
+    return check, info
+
