@@ -152,7 +152,8 @@ def _report(**kw):
          "latency_s": {"median": 4e-4, "p99": 2.5e-3, "max": 0.012},
          "final_state": {"theta": 0.0999}, "final_theta_ref": 0.1, "final_abs_error": 1e-4,
          "loop": {"verdict": "tracked", "text": "TRACKED", "settling_time_s": 0.05,
-                  "band_rad": 0.001, "overshoot": 0.02, "decay": None}, "pass": True}
+                  "band_rad": 0.001, "overshoot": 0.02, "decay": None}, "pass": True,
+         "plant_friction": "the design's (smooth sign, sign_gain 500 s/rad)"}
     r.update(kw)
     return r
 
@@ -169,7 +170,10 @@ def test_the_reports_print_the_run():
         "  step: 49/55.0/68 instructions; flash 9000 B, RAM 3000 B",
         "  link: 2 retries (corrupt reply 1, timeout 1); round trip median 400 us, 99 % "
         "2.5 ms, max 12 ms"]
-    assert pil[4:] == ["  final theta 0.0999 rad"] + lines
+    assert pil[4:] == ["  plant friction: the design's (smooth sign, sign_gain 500 s/rad)",
+                       "  final theta 0.0999 rad"] + lines
+    stray = PilReport(_report(stray_rejections=2)).format().splitlines()[3]
+    assert stray.endswith("max 12 ms; 2 stray CRC rejections ignored")
     assert list(json.loads(PilReport(_report()).to_json()))[:3] == ["steps", "mismatches",
                                                                      "max_abs_du_lsb"]
     hil = dict(_report(), port="/dev/ttyACM0", baud=921600, cycle_counter=False,
