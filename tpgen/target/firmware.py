@@ -657,7 +657,9 @@ def check_firmware_module(m: Module, *, cost: bool = True, board: Board | None =
     a PIL frame holds, or a sample time the SysTick reload cannot hold or the tick
     cannot fit even without the step (:func:`check_timing` without a count;
     ``cost=False``: the reload only, for a caller that counts the step and checks
-    again with it)."""
+    again with it), or a module with a TP observer (its firmware does not call
+    ``<name>_observe`` yet)."""
+    m.refuse_observer("the firmware")
     words = m.nx + len(m.references)
     if 4 * words > _PIL_MAX_PAYLOAD:
         raise ModuleError(str(m.dir), f"{m.nx} state and {words - m.nx} reference words "

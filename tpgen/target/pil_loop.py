@@ -452,6 +452,14 @@ def _pil_firmware(loop: ClosedLoop, module_dir: str | os.PathLike,
     return cost, image
 
 
+def _full_state(module_dir: str | os.PathLike, what: str) -> Module:
+    """The dsp module, refused (ModuleError naming it) when it has a TP observer, which
+    ``what``'s loop does not run yet (it would send the plant's exact state)."""
+    m = Module.from_dir(module_dir, target="dsp")
+    m.refuse_observer(what)
+    return m
+
+
 def run_pil(module_dir: str | os.PathLike, *, case: str = "nm-tp", duration: float = 0.5,
             build_dir: str | os.PathLike | None = None, timeout: float = 2.0,
             plant: str = "auto", fault_at: dict | None = None,
@@ -500,7 +508,7 @@ def run_pil(module_dir: str | os.PathLike, *, case: str = "nm-tp", duration: flo
     r_k = sat32(⌊θ_ref(k Ts) · 2^f_θ + ½⌋) (θ's format); a regulation module tracks by
     x_0 = θ − θ_ref(k Ts) instead.
     """
-    measured = source_sha256(Module.from_dir(module_dir, target="dsp"))
+    measured = source_sha256(_full_state(module_dir, "PIL"))
     if case not in PIL_CASES:
         raise ValueError(f"case: unknown PIL case {case!r}")
     loop = prepare_loop(module_dir, case, duration)
@@ -579,7 +587,7 @@ def run_hil(module_dir: str | os.PathLike, *, port: str, baud: int = DEFAULT_BAU
         The port cannot be opened, no answer to HELLO, another module, model or plan
         on the board, or more faults in a row than ``retries`` (one line).
     """
-    measured = source_sha256(Module.from_dir(module_dir, target="dsp"))
+    measured = source_sha256(_full_state(module_dir, "HIL"))
     if case not in PIL_CASES:
         raise ValueError(f"case: unknown PIL case {case!r}")
     loop = prepare_loop(module_dir, case, duration)

@@ -527,6 +527,10 @@ def _sweep_setup(module_dir: str | os.PathLike[str], duration: float, seed: int,
     plant is the design's servo with the friction sign of ``plant_sign``
     (:func:`tpgen.model.config.plant_config`)."""
     m = Module.from_dir(module_dir, target="dsp")
+    if m.has_observer:
+        raise InputError("--sweep", f"{m.name} estimates a state with its observer: the "
+                         "sweep does not run the sensor loop yet (run `tpgen sil` without "
+                         "--sweep)")
     mdir = m.dir
     d = m.designed()
     cfg = d.cfg
