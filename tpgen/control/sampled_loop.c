@@ -14,6 +14,7 @@
  * tpsim_loop_t and tpsim_run, sampled_friction.h defines tpsim_tau, the friction torque
  * of every law of the registry (tpgen.model.friction.FRICTION_MODELS), and
  * sampled_rk4.h the RK4 substeps (the emitted plant's text, tpgen.control.sampled.rk4_c).
+ * tpsim_f and tpsim_gains are shared with the output-feedback loop (sensor_loop.c).
  */
 #include <math.h>
 #include <stddef.h>
@@ -21,7 +22,7 @@
 #include "sampled_friction.h"
 
 /* x' = f(x, u): the linear plant A x + B u, or the servo (plant.c.j2's order). */
-static void tpsim_f(const tpsim_loop_t *c, const double x[3], double u, double dx[3])
+void tpsim_f(const tpsim_loop_t *c, const double x[3], double u, double dx[3])
 {
     if (c->linear != 0) {
         int j;
@@ -49,7 +50,7 @@ static void tpsim_f(const tpsim_loop_t *c, const double x[3], double u, double d
 
 /* K(w) (blended_gains): inside the grid the cell's p + t d, outside the end rows (a
  * NaN w gives the first row); constant gains are the first row. */
-static void tpsim_gains(const tpsim_loop_t *c, double w, double g[4])
+void tpsim_gains(const tpsim_loop_t *c, double w, double g[4])
 {
     const double *src = c->first;
     int j;
