@@ -42,7 +42,7 @@ import sys
 import sysconfig
 from pathlib import Path
 from types import ModuleType
-from typing import Iterator, Sequence, Union
+from typing import Callable, Iterator, Sequence, Union
 
 import cffi
 from cffi.recompiler import make_c_source
@@ -52,7 +52,7 @@ from .util import (LOCK_TIMEOUT_S, failpoint, flock_wait, install_file, private_
                    remove_abandoned)
 
 __all__ = ["CFLAGS", "CACHE_KEY", "BUILD_PREFIX", "Source", "cache_dir", "cache_errors",
-           "compile_c", "load_extension", "run_tool"]
+           "compile_c", "load_extension", "run_tool", "die_with_parent"]
 
 CACHE_KEY = "TPGEN_CACHE_DIR"       # what a cache error names
 BUILD_PREFIX = ".build-"            # private build folders in the cache
@@ -128,9 +128,16 @@ def _executable(name: str, cwd: str | os.PathLike[str] | None) -> str:
     return found
 
 
-def _guard_preexec(parent: int):
-    def preexec() -> None:                      # in the child, before the exec of sh
-        _PRCTL(_PR_SET_PDEATHSIG, int(signal.SIGTERM))
+def die_with_parent(parent: int, sig: int) -> Callable[[], None] | None:
+    """A ``preexec_fn`` that makes the child get ``sig`` when process ``parent`` (this
+    one, ``os.getpid()`` before the fork) dies, even by SIGKILL
+    (``prctl(PR_SET_PDEATHSIG)``), and exits at once if it is already gone; None where
+    the call does not exist (not Linux)."""
+    if _PRCTL is None:
+        return None
+
+    def preexec() -> None:                      # in the child, before its exec
+        _PRCTL(_PR_SET_PDEATHSIG, int(sig))
         if os.getppid() != parent:              # the parent died before the prctl
             os._exit(1)
     return preexec
@@ -165,7 +172,7 @@ def run_tool(cmd: Sequence[str], *, cwd: str | os.PathLike[str] | None = None,
     preexec = None
     if _PRCTL is not None:
         argv = ["/bin/sh", "-c", _GUARD, "tpgen-guard", *argv]
-        preexec = _guard_preexec(os.getpid())
+        preexec = die_with_parent(os.getpid(), signal.SIGTERM)
     proc = subprocess.Popen(argv, cwd=cwd, stdin=subprocess.DEVNULL, stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, text=True, errors=errors,
                             start_new_session=True, preexec_fn=preexec)

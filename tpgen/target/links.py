@@ -21,21 +21,20 @@ from __future__ import annotations
 
 import atexit
 import contextlib
-import ctypes
 import os
 import select
 import signal
 import socket
 import subprocess
-import sys
 import tempfile
 import threading
 import time
 import weakref
 from pathlib import Path
 from types import FrameType
-from typing import IO, Callable, Protocol, Sequence
+from typing import IO, Protocol, Sequence
 
+from ..cbuild import die_with_parent
 from ..errors import PilError, TargetToolError
 from .codec import EXIT_MEANING
 
@@ -158,23 +157,6 @@ def _install_signal_handlers() -> None:
             signal.signal(sig, _on_signal)
 
 
-if sys.platform.startswith("linux"):
-    try:
-        _prctl = ctypes.CDLL(None, use_errno=True).prctl
-    except (OSError, AttributeError):  # pragma: no cover
-        _prctl = None
-else:  # pragma: no cover
-    _prctl = None
-
-
-def _make_preexec(parent_pid: int) -> Callable[[], None]:
-    def _preexec() -> None:
-        if _prctl is not None:
-            _prctl(1, int(signal.SIGKILL))  # PR_SET_PDEATHSIG: die with the parent
-            if os.getppid() != parent_pid:
-                os._exit(1)
-
-    return _preexec
 
 
 def _terminate_group(proc: subprocess.Popen) -> None:
@@ -426,7 +408,7 @@ class QemuTransport:
         self._proc = subprocess.Popen(
             self.command(port), stdin=subprocess.DEVNULL, stdout=self._log,
             stderr=subprocess.STDOUT, start_new_session=True,
-            preexec_fn=_make_preexec(os.getpid()), close_fds=True)
+            preexec_fn=die_with_parent(os.getpid(), signal.SIGKILL), close_fds=True)
         _LIVE.add(self)
         _install_signal_handlers()
 
