@@ -63,9 +63,9 @@ from .plan import (Bounds, FixedPointPlan, InputFormat, IntegralFormat, OutputFo
                    TableSide, WeightTable, canonical, round_up)
 
 __all__ = ["FixedPointPlan", "make_plan", "default_ranges", "range_warnings",
-           "integral_range", "prove",
-           "weight_errors", "INTEGRAL_NAME", "INTEGRAL_UNIT", "WEIGHT_FRAC",
-           "INPUT_WORD_BITS", "LUT_MAX_BYTES", "WEIGHT_TOL", "MAX_WEIGHT_TOL"]
+           "integral_range", "prove", "weight_errors", "weight_error_profile",
+           "INTEGRAL_NAME", "INTEGRAL_UNIT", "WEIGHT_FRAC", "INPUT_WORD_BITS",
+           "LUT_MAX_BYTES", "WEIGHT_TOL", "MAX_WEIGHT_TOL"]
 
 WEIGHT_FRAC = 30             # weights in Q30, ONE = 2^30
 INPUT_WORD_BITS = 31         # inputs saturate to ±2^30 LSB: one guard bit
@@ -994,22 +994,10 @@ def _du_bound(plan: FixedPointPlan, K: np.ndarray, model: TPModel) -> float:
     t_w = 0.0
     n_dims = len(plan.sched)
     if R > 1 and n_dims == 1:
-        lut, j = plan.luts[0], plan.sched[0]
-        inp = law_in[j]
-        lsb = 2.0 ** -inp.frac_bits
-        a = np.concatenate([lut.row_start, np.asarray(lut.row_end) + 1]) * lsb
-        cell_ends = (np.concatenate([lut.center + a, lut.center - a]) if lut.folded else
-                     np.concatenate([lut.center + a, lut.center - a - lsb]))
-        knots = np.concatenate([model.grid[0], cell_ends, [lut.center]])
-        knots = (np.round(knots / lsb)[:, None] + np.arange(-1, 2)[None, :]).ravel() * lsb
-        w_pts = np.union1d(np.linspace(-X[j], X[j], 200_001), knots)
-        w_pts = w_pts[(w_pts >= inp.min) & (w_pts <= inp.max)]
-        err = weight_errors(plan, model, w_pts)[:, :R - 1]       # (M, R − 1)
+        j = plan.sched[0]
+        e2, om = weight_error_profile(plan, model, law_in[j], X[j])
         others = [sum(abs(Dr[r, i]) * X[i] for i in range(plan.nx) if i != j)
                   for r in range(R - 1)]
-        # the implicit w_R = 1 − Σ w_r carries no separate error (D-form)
-        e2 = np.maximum(err[:-1], err[1:]) + lut.rounding_slack
-        om = np.maximum(np.abs(w_pts[:-1]), np.abs(w_pts[1:])) + lsb
         for r in range(R - 1):
             t_w += float(np.max(e2[:, r] * (abs(Dr[r, j]) * om + others[r])))
     elif R > 1:
@@ -1020,6 +1008,37 @@ def _du_bound(plan: FixedPointPlan, K: np.ndarray, model: TPModel) -> float:
         for r in range(R - 1):
             t_w += ew * sum(abs(Dr[r, i]) * X[i] for i in range(plan.nx))
     return float(t_in + t_g + t_e + t_k + t_u + t_w)
+
+
+def weight_error_profile(plan: FixedPointPlan, model: TPModel, inp: InputFormat,
+                         bound: float) -> tuple[np.ndarray, np.ndarray]:
+    """The weight table's error between neighbouring premise values, for the bounds
+    of a one-parameter plan (``du_bound``, the observer's ``dx_bound``).
+
+    On a fine grid of the premise p over [−bound, bound] ∩ the word's range, holding
+    every knot of the TP weights and every cell end of the table ±1 LSB of ``inp``
+    (between two such points both the table and the TP weights are linear up to
+    ``rounding_slack``):
+
+    Returns
+    -------
+    (e2, p) : ndarray (M − 1, R − 1), ndarray (M − 1,)
+        Per interval, the larger weight error of its two ends plus ``rounding_slack``
+        (the implicit w_R = 1 − Σ w_r carries no error of its own: D-form), and the
+        larger |p| of its ends plus one LSB [the premise's unit].
+    """
+    lut = plan.luts[0]
+    lsb = 2.0 ** -inp.frac_bits
+    a = np.concatenate([lut.row_start, np.asarray(lut.row_end) + 1]) * lsb
+    cell_ends = (np.concatenate([lut.center + a, lut.center - a]) if lut.folded else
+                 np.concatenate([lut.center + a, lut.center - a - lsb]))
+    knots = np.concatenate([model.grid[0], cell_ends, [lut.center]])
+    knots = (np.round(knots / lsb)[:, None] + np.arange(-1, 2)[None, :]).ravel() * lsb
+    pts = np.union1d(np.linspace(-bound, bound, 200_001), knots)
+    pts = pts[(pts >= inp.min) & (pts <= inp.max)]
+    err = weight_errors(plan, model, pts)[:, :plan.n_vertices - 1]       # (M, R − 1)
+    e2 = np.maximum(err[:-1], err[1:]) + lut.rounding_slack
+    return e2, np.maximum(np.abs(pts[:-1]), np.abs(pts[1:])) + lsb
 
 
 def weight_errors(plan: FixedPointPlan, model: TPModel, w_pts: ArrayLike,

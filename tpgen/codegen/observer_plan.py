@@ -55,7 +55,7 @@ from ..control.observer import ObserverCertificate, ObserverGains
 from ..errors import FixedPointError, FormatVersionError
 from ..model.sensors import SensorsConfig
 from ..tp.transform import TPModel
-from .fixedpoint import weight_errors
+from .fixedpoint import weight_error_profile
 from .plan import FixedPointPlan, PlanFormatError, round_up
 
 __all__ = ["ObserverInput", "ObserverBounds", "ObserverPlan", "OBSERVER_PLAN_FORMAT",
@@ -420,25 +420,11 @@ def plan_observer(plan: FixedPointPlan, model: TPModel, obs: ObserverGains,
 
 
 def _weight_error_profile(plan: FixedPointPlan, model: TPModel) -> tuple[np.ndarray, np.ndarray]:
-    """Between every two neighbouring premise values of a fine grid (which holds every
-    knot of the table and the TP weights, ±1 LSB): the larger weight error of the two
-    ends plus ``rounding_slack`` (R − 1 columns) and the larger |ω̂| plus one LSB, as
-    the controller's ``du_bound`` bounds them for one parameter."""
-    lut, j = plan.luts[0], plan.sched[0]
-    inp = plan.inputs[j]
-    lsb = 2.0 ** -inp.frac_bits
-    a = np.concatenate([lut.row_start, np.asarray(lut.row_end) + 1]) * lsb
-    ends = (np.concatenate([lut.center + a, lut.center - a]) if lut.folded else
-            np.concatenate([lut.center + a, lut.center - a - lsb]))
-    knots = np.concatenate([model.grid[0], ends, [lut.center]])
-    knots = (np.round(knots / lsb)[:, None] + np.arange(-1, 2)[None, :]).ravel() * lsb
-    X = max(-inp.min, inp.max)
-    pts = np.union1d(np.linspace(-X, X, 200_001), knots)
-    pts = pts[(pts >= inp.min) & (pts <= inp.max)]
-    err = weight_errors(plan, model, pts)[:, :plan.n_vertices - 1]
-    e2 = np.maximum(err[:-1], err[1:]) + lut.rounding_slack
-    om = (np.maximum(np.abs(pts[:-1]), np.abs(pts[1:])) + lsb) / lsb
-    return e2, om
+    """:func:`tpgen.codegen.fixedpoint.weight_error_profile` on ω̂'s word, the larger
+    |ω̂| of each interval in LSB of that word."""
+    inp = plan.inputs[plan.sched[0]]
+    e2, om = weight_error_profile(plan, model, inp, max(-inp.min, inp.max))
+    return e2, om / 2.0 ** -inp.frac_bits
 
 
 def step_error(op: ObserverPlan, plan: FixedPointPlan, model: TPModel,
