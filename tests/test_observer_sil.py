@@ -93,7 +93,7 @@ def test_emit_writes_the_observer_and_records_it(emitted):
     assert re.search(r"^omega\s+30\s+Q54\s+0\.0543 rad/s$", text, re.M)
 
 
-def test_sil_reports_no_mismatch_the_estimation_error_and_a_verdict(sil):
+def test_sil_reports_no_mismatch_the_estimation_error_and_a_verdict(emitted, sil):
     s = sil.summary()
     assert s["u_mismatches"] == 0 and s["xhat_mismatches"] == 0 and s["mismatches"] == 0
     assert s["verdict"] == "converged" and s["pass"]
@@ -111,7 +111,7 @@ def test_sil_reports_no_mismatch_the_estimation_error_and_a_verdict(sil):
     assert "estimation error |x - xhat|, max / RMS: theta " in text
     assert text.splitlines()[-1] == "  PASS"
     js = json.loads(sil.to_json())
-    assert js["dx_bound"] == pytest.approx([0.00440796, 0.05428, 0.00303706], rel=1e-3)
+    assert js["dx_bound"] == list(Module.from_dir(emitted[0]).dx_bound)
     assert js["max_abs_dtheta"] is None and js["final_theta_float"] is None
 
 

@@ -14,7 +14,10 @@ with a manifest of four keys: ``name``, ``sample_time_s``, ``inputs`` and ``outp
 (signals with ``name``, ``frac_bits``, ``min``, ``max``; optional ``unit``,
 ``word_bits``). Generated modules also carry ``format``, ``target``, ``files`` (name →
 SHA-256), ``plan``, ``model`` (the resolved config), ``tp_model`` and ``controller``
-(the design: :meth:`Module.designed`) and the rest of what emit wrote.
+(the design: :meth:`Module.designed`) and the rest of what emit wrote; a module with a
+TP observer also ``observer`` (its :class:`~tpgen.codegen.observer_plan.ObserverPlan`,
+with its own format number: :attr:`Module.observer`), ``dx_bound`` and ``sensors``. A
+manifest without ``observer`` is a full-state module, read as before.
 
 Format versions
 ---------------
@@ -54,7 +57,7 @@ from .render import render_plan
 from ..util import folder_lock, interrupted, recover_folder, write_output
 
 __all__ = ["Signal", "Module", "ModuleError", "ModuleFormatError", "TARGETS", "seal",
-           "seal_ok", "SEAL_KEY", "MANIFEST_FORMAT", "read_manifest"]
+           "seal_ok", "SEAL_KEY", "MANIFEST_FORMAT", "read_manifest", "refuse_observer"]
 
 TARGETS = ("dsp", "host", "plant")
 _C_IDENT = re.compile(r"^[A-Za-z_][A-Za-z0-9_]*$")
@@ -276,19 +279,8 @@ class Module:
 
     @cached_property
     def observer(self) -> ObserverPlan | None:
-        """The fixed-point plan of the module's TP observer ``<name>_observe`` (None:
-        a full-state module, which reads every state)."""
-        if "observer" not in self.raw:
-            return None
-        where = str(self.dir / "manifest.json")
-        try:
-            return ObserverPlan.from_dict(self.raw["observer"], where=where)
-        except FormatVersionError as exc:
-            raise ModuleFormatError(where, "observer plan", exc.found, exc.expected,
-                                    "emit the module again") from None
-        except PlanFormatError as exc:
-            raise ModuleError(where, f"'observer' is malformed ({exc}): emitted by "
-                              "another version of tpgen? emit it again") from None
+        """The plan of the module's TP observer ``<name>_observe`` (None: full state)."""
+        return _observer_plan(self) if self.has_observer else None
 
     @property
     def has_observer(self) -> bool:
@@ -297,28 +289,8 @@ class Module:
 
     @property
     def dx_bound(self) -> tuple[float, ...] | None:
-        """The proved bound on |x̂_C − x̂_float| per state (None: none recorded)."""
-        v = self.raw.get("dx_bound")
-        return None if v is None else tuple(float(x) for x in v)
-
-    @property
-    def sensors(self) -> dict | None:
-        """The resolved ``[sensors]`` table of an observer module (None: none)."""
-        return self.raw.get("sensors")
-
-    def refuse_observer(self, what: str) -> None:
-        """ModuleError naming the module when it has an observer, which ``what`` (PIL,
-        HIL, the firmware, ...) does not run yet: it would feed the controller the
-        plant's exact state, not the sensor words through ``<name>_observe``."""
-        if self.has_observer:
-            raise ModuleError(str(self.dir), f"{self.name} estimates "
-                              f"{', '.join(self.observer.states[j] for j in self._estimated())}"
-                              f" with its TP observer ({self.name}_observe), which {what} "
-                              "does not run yet: verify it with `tpgen sil`")
-
-    def _estimated(self) -> list[int]:
-        measured = set(self.observer.measured)
-        return [j for j, n in enumerate(self.observer.states) if n not in measured]
+        """The proved |x̂_C − x̂_float| per state (None: none recorded)."""
+        return None if self.raw.get("dx_bound") is None else tuple(self.raw["dx_bound"])
 
     @property
     def model(self) -> dict:
@@ -546,8 +518,9 @@ def _check_rendered(m: Module) -> None:
 
     Emission is deterministic (:func:`tpgen.codegen.render.render_plan`), so the files
     of a dsp or host module that tpgen wrote are exactly the rendering of the manifest's
-    ``plan`` for its ``target`` and ``model_sha256``. The file hashes and the seal are
-    unkeyed SHA-256s that anyone can recompute after an edit; the rendering is not: a
+    ``plan`` for its ``target`` and ``model_sha256`` (with its ``observer`` plan when it
+    has one: :func:`tpgen.codegen.observer_render.render_with_observer`). The file
+    hashes and the seal are unkeyed SHA-256s that anyone can recompute after an edit; the rendering is not: a
     table word changed in the ``.c`` and resealed by hand is refused here. Every module
     that records a ``plan`` is checked, whoever its ``generator``; one without a plan
     (a hand-written controller, or a plant module: its own renderer) is not, and
@@ -578,6 +551,32 @@ def _check_rendered(m: Module) -> None:
             why = ("" if version in (None, __version__) else
                    f" (written by tpgen {version}, rendered by tpgen {__version__})")
             raise ModuleError(str(p), f"does not match its plan{why}: emit it again")
+
+
+def refuse_observer(m: Module, what: str) -> None:
+    """ModuleError naming the module when it has an observer, which ``what`` (PIL, HIL,
+    the firmware) does not run yet: it would feed the controller the plant's exact
+    state, not the sensor words through ``<name>_observe``."""
+    if m.has_observer:
+        op = m.observer
+        est = ", ".join(n for n in op.states if n not in op.measured)
+        raise ModuleError(str(m.dir), f"{m.name} estimates {est} with its TP observer "
+                          f"({m.name}_observe), which {what} does not run yet: verify it "
+                          "with `tpgen sil`")
+
+
+def _observer_plan(m: Module) -> ObserverPlan:
+    """The manifest's ``observer``, parsed (ModuleFormatError for another format,
+    ModuleError when malformed)."""
+    where = str(m.dir / "manifest.json")
+    try:
+        return ObserverPlan.from_dict(m.raw["observer"], where=where)
+    except FormatVersionError as exc:
+        raise ModuleFormatError(where, "observer plan", exc.found, exc.expected,
+                                "emit the module again") from None
+    except PlanFormatError as exc:
+        raise ModuleError(where, f"'observer' is malformed ({exc}): emitted by another "
+                          "version of tpgen? emit it again") from None
 
 
 def _check_observer(m: Module) -> None:

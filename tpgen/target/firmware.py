@@ -31,7 +31,7 @@ from typing import Any, Iterable, Mapping
 
 from ..errors import (ConfigError, FirmwareBuildError, FloatLinkedError, InputError,
                       OutputError, TargetToolError)
-from ..codegen.manifest import Module, ModuleError
+from ..codegen.manifest import Module, ModuleError, refuse_observer
 from ..codegen.render import c_ulong, jinja_env
 from ..codegen.misra_record import markers
 from ..cbuild import run_tool
@@ -659,7 +659,7 @@ def check_firmware_module(m: Module, *, cost: bool = True, board: Board | None =
     ``cost=False``: the reload only, for a caller that counts the step and checks
     again with it), or a module with a TP observer (its firmware does not call
     ``<name>_observe`` yet)."""
-    m.refuse_observer("the firmware")
+    refuse_observer(m, "the firmware")
     words = m.nx + len(m.references)
     if 4 * words > _PIL_MAX_PAYLOAD:
         raise ModuleError(str(m.dir), f"{m.nx} state and {words - m.nx} reference words "

@@ -39,7 +39,7 @@ from pathlib import Path
 import numpy as np
 
 from ..codegen import bitexact
-from ..codegen.manifest import Module, ModuleError
+from ..codegen.manifest import Module, ModuleError, refuse_observer
 from ..control.simulate import REFERENCE_CASES, run_case
 from ..errors import OutputError
 from ..model.config import plant_friction_text
@@ -456,7 +456,7 @@ def _full_state(module_dir: str | os.PathLike, what: str) -> Module:
     """The dsp module, refused (ModuleError naming it) when it has a TP observer, which
     ``what``'s loop does not run yet (it would send the plant's exact state)."""
     m = Module.from_dir(module_dir, target="dsp")
-    m.refuse_observer(what)
+    refuse_observer(m, what)
     return m
 
 

@@ -40,8 +40,8 @@ import numpy as np
 from ..codegen import bitexact
 from ..codegen import observer_bitexact as OB
 from ..codegen.observer_plan import ObserverPlan
-from ..errors import InputError
-from ..model.sensors import SensorsConfig, measure, parse_sensors
+from ..control.output_feedback import resolved_sensors
+from ..model.sensors import SensorsConfig, measure
 from ..model.servo import STATE_NAMES
 from .loop import ClosedLoop, LoopCheck, LoopRun, float_control_batch
 from .verdict import CERTIFIED_CASES, MAX_SAMPLES, judge
@@ -74,13 +74,10 @@ class ObserverRun:
 
 
 def loop_sensors(loop: ClosedLoop) -> SensorsConfig:
-    """The resolved sensors the module was emitted with (its manifest's ``sensors``,
-    the ADC's full scale filled), InputError naming ``sensors`` when they are missing."""
-    raw = loop.module.module.sensors
-    if raw is None:
-        raise InputError("sensors", f"{loop.module.name} has an observer but its manifest "
-                         "records no sensors: emit it again")
-    return parse_sensors(raw)
+    """The resolved sensors of the module's recorded config
+    (:func:`tpgen.control.output_feedback.resolved_sensors`: the ADC's full scale
+    filled), as emit planned the observer with them (the manifest's ``sensors``)."""
+    return resolved_sensors(loop.cfg)
 
 
 def _reader(loop: ClosedLoop, op: ObserverPlan, s: SensorsConfig, seed: int):
