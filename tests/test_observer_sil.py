@@ -246,3 +246,15 @@ def test_emit_refuses_the_host_target_in_one_line(tmp_path, capsys):
     err = capsys.readouterr().err
     assert rc == 2 and err.startswith("tpgen: error: --target: omega is estimated")
     assert err.count("\n") == 1 and not (tmp_path / "h").exists()
+
+
+def test_the_report_skips_sil_for_an_observer_module(emitted, tmp_path):
+    """`tpgen report` of an observer module says why its SIL rows are missing, instead
+    of a TypeError on the full-state rows (max |dtheta| is None) and a fixed-point
+    figure drawn at the wrong states."""
+    from tpgen.report.report import write_report
+    cfg = load_config(_config(tmp_path, SENSORS))
+    path, ctx = write_report(cfg, tmp_path / "r.html", module_dir=emitted[0])
+    html = path.read_text()
+    assert "which the report&#39;s SIL section does not run yet" in html
+    assert "fixed_point_error" not in [f["name"] for f in ctx["figures"]]

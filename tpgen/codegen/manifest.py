@@ -520,8 +520,9 @@ def _check_rendered(m: Module) -> None:
     of a dsp or host module that tpgen wrote are exactly the rendering of the manifest's
     ``plan`` for its ``target`` and ``model_sha256`` (with its ``observer`` plan when it
     has one: :func:`tpgen.codegen.observer_render.render_with_observer`). The file
-    hashes and the seal are unkeyed SHA-256s that anyone can recompute after an edit; the rendering is not: a
-    table word changed in the ``.c`` and resealed by hand is refused here. Every module
+    hashes and the seal are unkeyed SHA-256s that anyone can recompute after an edit;
+    the rendering is not: a table word changed in the ``.c`` and resealed by hand is
+    refused here. Every module
     that records a ``plan`` is checked, whoever its ``generator``; one without a plan
     (a hand-written controller, or a plant module: its own renderer) is not, and
     nothing then claims its C is a tpgen law: SIL, the sweeps, PIL and HIL need the

@@ -603,6 +603,6 @@ def plot_all(d: Designed, out_dir: str | os.PathLike[str] | None = None, *,
              plot_open_loop(d, out=dest("open_loop")),
              plot_closed_loop(d, runs, dest("closed_loop")),
              plot_weights_time(d, runs["nm-tp"], dest("weights_time"))]
-    if module is not None and not module.integral:
+    if module is not None and not module.integral and not module.has_observer:
         plots.append(plot_fixed_point_error(module, sil, dest("fixed_point_error")))
     return plots

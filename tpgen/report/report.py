@@ -25,7 +25,7 @@ import numpy as np
 
 from .. import __version__
 from ..codegen.render import template_dir
-from ..codegen.manifest import Module
+from ..codegen.manifest import Module, refuse_observer
 from ..control.certify import Certificate, zoh
 from ..control.design import Designed
 from ..control.quality import DU_RATIO, TP_ERROR_RATIO, tp_error_ratio
@@ -513,6 +513,7 @@ def report_context(d: Designed, *, module: Module | None = None,
     integral = module is not None and module.integral
     if module is not None:
         try:
+            refuse_observer(module, "the report's SIL section")   # its rows are full state
             sil = run_sil(module.dir, case="nm-tp", duration=SIL_DURATION)
         except InputError as exc:             # no compiler, a module that does not build
             sil_error = str(exc)
