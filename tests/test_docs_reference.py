@@ -3,6 +3,7 @@ checked against the code: every key the config accepts has a row (with its defau
 the code has one), and every field an emitted manifest holds is described."""
 
 import json
+import tomllib
 import re
 
 import pytest
@@ -110,6 +111,10 @@ def test_every_manifest_field_is_described(preset, plan, dsp_dir, tmp_path):
     emit_servo(design_servo(load_config(ROOT / "examples" / "dc_servo_integral.toml")),
                "dsp", integral)
     fields |= json_keys(integral)
+    raw = tomllib.loads((ROOT / "examples" / "my_motor_tuned.toml").read_text())
+    raw["sensors"] = {"observer_decay_rate": 1000.0}          # an observer module
+    emit_servo(design_servo(config_from_dict(raw)), "dsp", tmp_path / "observer")
+    fields |= json_keys(tmp_path / "observer")
     fields |= {"cortex_m4", "pil", "hil"}            # recorded by firmware, pil, hil
     assert fields - described == set()
 
