@@ -112,7 +112,9 @@ def test_sil_reports_no_mismatch_the_estimation_error_and_a_verdict(emitted, sil
     assert text.splitlines()[-1] == "  PASS"
     js = json.loads(sil.to_json())
     assert js["dx_bound"] == list(Module.from_dir(emitted[0]).dx_bound)
-    assert js["max_abs_dtheta"] is None and js["final_theta_float"] is None
+    # beside it the float output-feedback loop on the recorded gains: the same path
+    assert js["max_abs_dtheta"] < 1e-5 and js["theta_tol"] == pytest.approx(1e-4)
+    assert abs(js["final_theta_float"] - js["final_theta_c"]) < 1e-5
 
 
 @pytest.mark.parametrize("what", ["u", "xhat"])
@@ -175,6 +177,10 @@ def test_the_loop_follows_the_float_reference_of_its_delay(tmp_path, delay):
                                 duration=0.3)
     assert np.max(np.abs(r.x[:, 0] - same.x[:, 0])) < 2e-5
     assert np.max(np.abs(r.x[:, 0] - other.x[:, 0])) > 1e-4
+    rec = Module.from_dir(out).designed().observer          # the gains emit recorded
+    assert np.allclose(rec.L, d.observer.L, rtol=1e-12, atol=0)
+    assert np.array_equal(rec.C, d.observer.C) and rec.method == "lmi"
+    assert r.max_dtheta == pytest.approx(float(np.max(np.abs(r.x[:, 0] - same.x[:, 0]))))
 
 
 def _reseal(out, name, data: bytes):
@@ -211,7 +217,8 @@ def test_a_module_without_sensors_is_as_before(tmp_path):
     out, text = _emit(tmp_path, None)
     m = Module.from_dir(out, target="dsp")
     assert not m.has_observer and m.observer is None and m.dx_bound is None
-    for key in ("observer", "dx_bound", "sensors"):
+    assert m.designed().observer is None
+    for key in ("observer", "dx_bound", "sensors", "observer_gains"):
         assert key not in m.raw
     assert "observer" not in m.raw["certificate"] and "observer" not in text
     files = render_plan(m.plan, "dsp", m.model_sha256)

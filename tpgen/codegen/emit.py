@@ -95,7 +95,9 @@ def emit_servo(d: Designed, target: str, out_dir: str | os.PathLike[str], *,
     A design with a TP observer (``d.observer``; the dsp target only) is rendered with
     ``<name>_observe`` (:func:`tpgen.codegen.observer_render.render_with_observer`) from
     ``observer`` (planned here by :func:`observer_for` unless given), and the manifest
-    records its plan (``observer``), ``dx_bound`` and the resolved ``sensors``.
+    records its plan (``observer``), ``dx_bound``, the resolved ``sensors`` and the
+    float gains (``observer_gains``: C, L_r; :meth:`tpgen.codegen.manifest.Module.designed`
+    reads them back).
     """
     check_emittable(d.cfg, target)
     plan = plan_servo(d) if plan is None else plan
@@ -110,6 +112,10 @@ def emit_servo(d: Designed, target: str, out_dir: str | os.PathLike[str], *,
         manifest["observer"] = observer.to_dict()
         manifest["dx_bound"] = None if observer.dx_bound is None else list(observer.dx_bound)
         manifest["sensors"] = sensors_raw(resolved_sensors(d.cfg))
+    if d.observer is not None:
+        manifest["observer_gains"] = {"method": d.observer.method,
+                                      "C": d.observer.C.tolist(),
+                                      "L": d.observer.L.tolist()}
     manifest["tp_model"] = d.model.to_dict()
     manifest["controller"] = d.ctrl.to_dict()
     if certificate is not None:

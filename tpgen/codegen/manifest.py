@@ -44,10 +44,12 @@ from functools import cached_property
 from pathlib import Path
 
 import jinja2
+import numpy as np
 
 from .. import __version__
 from ..model.config import config_from_dict
 from ..control.design import Designed, TPController
+from ..control.observer import ObserverGains, error_matrices, observer_vertices
 from ..errors import FormatVersionError, InputError
 from ..tp.transform import TPModel
 from .observer_plan import ObserverPlan
@@ -419,10 +421,13 @@ class Module:
 
     def designed(self) -> Designed:
         """The design the module was generated from, as emit recorded it (config, TP
-        model, vertex gains): verification reads it instead of designing again."""
+        model, vertex gains, the observer's gains ``observer_gains``): verification
+        reads it instead of designing again."""
         try:
-            return Designed(cfg=config_from_dict(self.model),
-                            model=TPModel.from_dict(self._required("tp_model")),
+            cfg, model = config_from_dict(self.model), TPModel.from_dict(
+                self._required("tp_model"))
+            obs = _observer_gains(self.raw.get("observer_gains"), model, cfg)
+            return Designed(cfg=cfg, model=model, observer=obs,
                             ctrl=TPController.from_dict(self._required("controller")))
         except (KeyError, TypeError, ValueError) as exc:
             if isinstance(exc, ModuleError):
@@ -578,6 +583,21 @@ def _observer_plan(m: Module) -> ObserverPlan:
     except PlanFormatError as exc:
         raise ModuleError(where, f"'observer' is malformed ({exc}): emitted by another "
                           "version of tpgen? emit it again") from None
+
+
+def _observer_gains(rec: dict | None, model: TPModel, cfg) -> ObserverGains | None:
+    """The observer's gains as emit recorded them (``C``, ``L``, ``method``), with the
+    vertices' (Φ_r, Γ_r) of the recorded TP model at the config's sample time (None:
+    no observer)."""
+    if rec is None:
+        return None
+    Ts = cfg.control.sample_time
+    C, L = np.asarray(rec["C"], dtype=float), np.asarray(rec["L"], dtype=float)
+    Phi, Gamma = observer_vertices(model, Ts)
+    eig = np.stack([np.sort_complex(np.linalg.eigvals(E))
+                    for E in error_matrices(Phi, L, C)])
+    return ObserverGains(L=L, Phi=Phi, Gamma=Gamma, C=C, sample_time=float(Ts),
+                         method=str(rec["method"]), eigenvalues=eig)
 
 
 def _check_observer(m: Module) -> None:

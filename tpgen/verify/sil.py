@@ -32,6 +32,7 @@ import numpy as np
 from ..codegen.emit import emit_servo
 from ..codegen.manifest import Module
 from ..codegen.plant import plant_params
+from ..control.output_feedback import run_output_feedback
 from ..control.simulate import run_case
 from ..errors import InputError
 from ..model.config import Config, plant_config, plant_friction_text
@@ -41,7 +42,7 @@ from .compiled import CompiledLoop, plant_module_dir
 from .loop import (LOOP_CASES, ClosedLoop, LoopCheck, LoopRun, float_control_batch,
                    prepare_loop, verdict_lines)
 from .loop import case_module as sil_module
-from .observer_loop import judge_observer_run, run_observer_loop
+from .observer_loop import judge_observer_run, loop_sensors, run_observer_loop
 from .sweep import FRICTION_RANGE, INERTIA_RANGE, Execution, SweepSpec, execute, manifest_sha
 from .verdict import Verdict
 
@@ -95,20 +96,17 @@ class SilResult:
     @property
     def observer(self) -> bool:
         """The module estimates a state: the loop ran through the sensors and
-        ``<name>_observe`` (:mod:`tpgen.verify.observer_loop`), with no float loop
-        beside it."""
+        ``<name>_observe`` (:mod:`tpgen.verify.observer_loop`)."""
         return "sensors" in self.info
 
     def summary(self) -> dict:
-        fl = None if self.observer else float(self.x_float[-1, 0])
         return {"case": self.case, "module": self.module, "steps": self.steps,
                 "t_end": float(self.t[-1]), "mismatches": self.mismatches,
                 "max_abs_du_lsb": self.max_du_lsb, "max_abs_du_v": self.max_du_v,
-                "du_bound": self.du_bound,
-                "max_abs_dtheta": None if self.observer else self.max_dtheta,
+                "du_bound": self.du_bound, "max_abs_dtheta": self.max_dtheta,
                 "theta_tol": self.theta_tol,
                 "final_theta_c": float(self.x[-1, 0]),
-                "final_theta_float": fl,
+                "final_theta_float": float(self.x_float[-1, 0]),
                 "loop_wall_s": self.wall_s, "plant": self.plant,
                 "plant_friction": self.plant_friction, "design_plant": self.design_plant,
                 "converged": self.converged, "convergence": self.convergence,
@@ -160,7 +158,12 @@ def observer_lines(s: dict) -> list[str]:
             f"{s['xhat_mismatches']} in the estimate words",
             f"  max |du| C vs float:   {s['max_abs_du_lsb']:.3g} LSB = "
             f"{s['max_abs_du_v']:.3g} V at the estimate (bound {s['du_bound']:.3g} V)",
-            f"  final theta: {s['final_theta_c']:.6g} rad (the plant's)",
+            f"  max |dtheta|:          {s['max_abs_dtheta']:.3g} rad vs the float "
+            "output-feedback loop " + (
+                f"(limit {s['theta_tol']:.3g})" if s["theta_tol"] is not None else
+                "(not judged: with the exact sign the loop's path turns on single LSBs)"),
+            f"  final theta: C {s['final_theta_c']:.6g}, float {s['final_theta_float']:.6g}"
+            " (the plant's)",
             "  estimation error |x - xhat|, max / RMS: " + ", ".join(
                 f"{n} {e['max']:.3g} / {e['rms']:.3g} {_UNITS[n]}" for n, e in err.items()),
             "  dx_bound |xhat_C - xhat_float|: " + ("none (no observer certificate)"
@@ -223,7 +226,7 @@ def run_sil(module_dir: str | os.PathLike[str], *, case: str = "nm-tp",
     _check_observer_case(module_dir, case)
     loop = prepare_loop(module_dir, case, duration, plant_sign)
     if loop.module.module.has_observer:
-        return _observer_sil(loop, plant, progress)
+        return _observer_sil(loop, plant, theta_tol, progress)
     if plant == "compiled" and not (loop.integral or loop.tracking):
         run, z, name = _compiled_c_loop(loop), None, "compiled"
     else:
@@ -246,25 +249,31 @@ def _check_observer_case(module_dir: str | os.PathLike[str], case: str) -> None:
                          "action yet (control.integral)")
 
 
-def _observer_sil(loop: ClosedLoop, plant: str,
+def _observer_sil(loop: ClosedLoop, plant: str, theta_tol: float | None,
                   progress: Callable[[int, int], None] | None) -> SilResult:
     """SIL of a module with a TP observer: the output-feedback loop
     (:func:`tpgen.verify.observer_loop.run_observer_loop`) with the module's
-    ``<name>_step`` and ``<name>_observe``, judged on the plant's true state."""
+    ``<name>_step`` and ``<name>_observe``, judged on the plant's true state, beside the
+    float output-feedback loop (:func:`tpgen.control.output_feedback.run_output_feedback`:
+    the recorded observer gains, the same sensors, noise seed and plant)."""
     advance, name = loop.plant_stepper(plant)
     orun = run_observer_loop(loop, loop.module.stepper(), loop.module.observer(), advance,
                              progress=progress)
     check, info = judge_observer_run(loop, orun)
     run, d, Ts = orun.run, loop.design, loop.sample_time
     n = run.samples
+    fl = run_output_feedback(d, d.observer, loop_sensors(loop), duration=loop.steps * Ts,
+                             x0=loop.x0, seed=orun.seed, plant=loop.plant_cfg.servo)
+    n_ok = n + 1 if n == loop.steps else n
     info = ({"steps_run": n} if n < loop.steps else {}) | info | {
         "u_mismatches": check.u_mismatches, "xhat_mismatches": check.xhat_mismatches}
     return SilResult(case=loop.case, steps=loop.steps, t=np.arange(loop.steps + 1) * Ts,
                      x=run.x, u_words=run.u_words, x_words=run.x_words,
-                     x_float=np.full_like(run.x, np.nan), mismatches=check.mismatches,
+                     x_float=fl.x, mismatches=check.mismatches,
                      max_du_lsb=check.max_du_float_v / loop.u_scale,
                      max_du_v=check.max_du_float_v, du_bound=loop.plan.du_bound,
-                     max_dtheta=float("nan"), theta_tol=None, wall_s=run.wall_s,
+                     max_dtheta=float(np.max(np.abs(run.x[:n_ok, 0] - fl.x[:n_ok, 0]))),
+                     theta_tol=_theta_tol(loop, theta_tol), wall_s=run.wall_s,
                      plant=name, module=loop.plan.name, verdict=check.verdict, info=info,
                      plant_friction=plant_friction_text(d.cfg, loop.plant_cfg),
                      design_plant=loop.plant_cfg is d.cfg)
