@@ -82,7 +82,7 @@ static void tpsim_weights(const tpsim_sensor_t *s, double p, double w[TPSIM_MAX_
 }
 
 /* x-hat+ = sum_r w_r(w-hat) (Phi_r x-hat + Gamma_r u + L_r (y - C x-hat)), every sum
- * left to right (output_feedback._observe). */
+ * left to right (output_feedback._observer). */
 static void tpsim_observe(const tpsim_sensor_t *s, double xh[3], double u, const double y[3])
 {
     double w[TPSIM_MAX_VERTICES];
