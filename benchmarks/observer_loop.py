@@ -42,6 +42,17 @@ sys.path.insert(0, str(ROOT))
 
 import numpy as np  # noqa: E402
 
+from tpgen.codegen.fixedpoint import plan_servo  # noqa: E402
+from tpgen.control.observer import certify_observer, design_observer  # noqa: E402
+from tpgen.control.output_feedback import (resolved_sensors,  # noqa: E402
+                                           run_output_feedback)
+from tpgen.control.simulate import sampled_run  # noqa: E402
+from tpgen.model.config import load_config  # noqa: E402
+from tpgen.model.sensors import parse_sensors  # noqa: E402
+from tpgen.pipeline import design_servo  # noqa: E402
+from tpgen.verify.sweep import perturbation  # noqa: E402
+from tpgen.verify.verdict import BAND_LSB, OSC_FLOOR_LSB, judge  # noqa: E402
+
 CONFIGS = {"preset, refined grid": str(ROOT / "examples" / "dc_servo.toml"),
            "walk-through motor": str(ROOT / "examples" / "my_motor_tuned.toml")}
 ENCODERS = (2000, 500)
@@ -68,12 +79,6 @@ class Case:
 
 
 def make_case(path: str, cpr: int, observer: str, noise: bool = False) -> Case:
-    from tpgen.codegen.fixedpoint import plan_servo
-    from tpgen.control.observer import certify_observer, design_observer
-    from tpgen.control.output_feedback import resolved_sensors
-    from tpgen.model.config import load_config
-    from tpgen.model.sensors import parse_sensors
-    from tpgen.pipeline import design_servo
     d = design_servo(load_config(path))
     s = parse_sensors({"encoder_cpr": cpr, "adc_bits": 12, **OBSERVERS[observer]})
     s = resolved_sensors(dataclasses.replace(d.cfg, sensors=s))
@@ -91,7 +96,6 @@ def verdicts(c: Case, x, u) -> tuple:
     """(the verdict with SIL's floors, with the sensors' floors: θ's band and
     oscillation floor one encoder count, i's oscillation floor one ADC code, and on θ
     alone: θ's band and floor one count, ω and i not judged)."""
-    from tpgen.verify.verdict import BAND_LSB, OSC_FLOOR_LSB, judge
     T, u_max = c.d.cfg.control.sample_time, c.d.ctrl.u_max
     plain = judge(x, u, T, u_max=u_max, lsb=c.lsb, u_lsb=c.u_lsb)
     q = c.sensors.theta_quantum / BAND_LSB
@@ -110,7 +114,6 @@ def _verdict(v) -> str:
 
 def one_run(name: str, path: str, cpr: int, observer: str, duration: float) -> str:
     """Table (a)'s row of one case."""
-    from tpgen.control.output_feedback import run_output_feedback
     c = make_case(path, cpr, observer)
     t0 = time.perf_counter()
     r = run_output_feedback(c.d, c.obs, c.sensors, duration=duration)
@@ -130,7 +133,6 @@ def one_run(name: str, path: str, cpr: int, observer: str, duration: float) -> s
 
 def full_state_row(name: str, path: str, duration: float) -> str:
     """The full-state loop's row: its verdict (SIL's floors), θ at the end, settling."""
-    from tpgen.control.simulate import sampled_run
     c = make_case(path, 2000, SWEPT[0])
     r = sampled_run(c.d, "nm-tp", duration=duration)
     plain = verdicts(c, r.x, r.u[:-1])[0]
@@ -141,8 +143,6 @@ def full_state_row(name: str, path: str, duration: float) -> str:
 def sweep_run(path: str, cpr: int, observer: str, duration: float, i: int) -> tuple:
     """Run i of a sweep: (the verdicts of :func:`verdicts`, |θ_end| / q, RMS of
     |ω − ω̂| over the tail window)."""
-    from tpgen.control.output_feedback import run_output_feedback
-    from tpgen.verify.sweep import perturbation
     c = _cached_case(path, cpr, observer)
     kf, kj = perturbation(SWEEP_SEED, i)
     sv = c.d.cfg.servo
