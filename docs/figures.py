@@ -218,6 +218,10 @@ WEIGHT_TOLS = (1e-2, 3e-3, 1e-3, 3e-4, 1e-4, 3e-5, 1e-5)
 PRESET_RANGES = {"theta": [-0.2, 0.2], "omega": [-4.0, 4.0], "current": [-12.35, 12.35]}
 
 
+#: a change that emits the config's own gains with this supply (control.u_max): a motor
+#: that cannot break away, which design refuses, as a sweep's heavier friction can make it
+WEAK_SUPPLY = "emitted with control.u_max"
+
 #: the runs of the verdict examples (docs/verification.md): (config, its changes
 #: (section.key = value on a copy of its raw dict), emitted with --unsafe-unstable-plant,
 #: the ``tpgen sil`` arguments of each run); the config is a file in examples/ or "preset"
@@ -225,7 +229,7 @@ VERDICT_RUNS = (
     ("preset", {}, True, ("--duration 30", "--duration 1")),
     ("preset", {"tp.grid": "refined"}, False,
      ("--duration 30", "--duration 10", "--duration 1", "--sweep 4 --duration 30 --jobs 1")),
-    ("preset", {"tp.grid": "refined", "control.u_max": 0.05, "fixedpoint": PRESET_RANGES},
+    ("preset", {"tp.grid": "refined", "fixedpoint": PRESET_RANGES, WEAK_SUPPLY: 0.05},
      False, ("--duration 5",)),
     ("small_servo.toml", {"friction.sign_gain": 500.0, "tp.grid": "uniform",
                           "tp.points": 101}, True, ("--duration 1",)),
@@ -249,6 +253,8 @@ def _varied(config: str, changes: dict) -> dict:
     raw = copy.deepcopy(PRESETS["dc-servo"] if config == "preset"
                         else load_config(EXAMPLES / config).raw)
     for key, value in changes.items():
+        if key == WEAK_SUPPLY:
+            continue
         section, _, name = key.partition(".")
         if name:
             raw.setdefault(section, {})[name] = value
@@ -257,15 +263,20 @@ def _varied(config: str, changes: dict) -> dict:
     return raw
 
 
-def _emit_dsp(raw: dict, out: Path, unsafe: bool) -> list[str]:
+def _emit_dsp(raw: dict, out: Path, unsafe: bool, weak: float | None = None) -> list[str]:
     """``tpgen emit --target dsp`` of a raw config dict (as the CLI's emit does); returns
-    the plant gate's warnings (the module emitted anyway)."""
+    the plant gate's warnings (the module emitted anyway). ``weak``: the gains designed
+    on ``raw`` emitted with that ``control.u_max`` (:data:`WEAK_SUPPLY`)."""
+    import dataclasses
     from tpgen.control.plantloop import UNSAFE_FLAG
     from tpgen.model.config import config_from_dict
     from tpgen.pipeline import (certificate_record, certify_servo, design_servo,
                                 emit_servo, plan_servo, plant_check, plant_gate,
                                 quality_warnings, stability_gate)
     d = design_servo(config_from_dict(raw))
+    if weak is not None:
+        cfg = config_from_dict({**raw, "control": {**raw["control"], "u_max": weak}})
+        d = dataclasses.replace(d, cfg=cfg, ctrl=dataclasses.replace(d.ctrl, u_max=weak))
     cert = certify_servo(d)
     stability_gate(d, cert)
     plan = plan_servo(d)
@@ -290,7 +301,11 @@ def _verdict_lines(text: str) -> list[str]:
 def _config_cell(config: str, changes: dict, unsafe: bool) -> str:
     name = "the preset" if config == "preset" else f"`examples/{config}`"
     sets = [f"`{k} = {json.dumps(v)}`" if "." in k else f"`[{k}]` " + ", ".join(
-            f"`{n} = {json.dumps(r)}`" for n, r in v.items()) for k, v in changes.items()]
+            f"`{n} = {json.dumps(r)}`" for n, r in v.items()) for k, v in changes.items()
+            if k != WEAK_SUPPLY]
+    if WEAK_SUPPLY in changes:
+        sets.append(f"its gains {WEAK_SUPPLY} = {changes[WEAK_SUPPLY]:g} (a motor that "
+                    "cannot break away: `tpgen design` refuses it)")
     return ", ".join([name] + sets + (["emitted with `--unsafe-unstable-plant`"]
                                       if unsafe else []))
 
@@ -323,7 +338,8 @@ def verdict_job() -> tuple[dict[str, str], dict[str, str]]:
     with tempfile.TemporaryDirectory() as tmp:
         for i, (config, changes, unsafe, runs) in enumerate(VERDICT_RUNS):
             mdir = Path(tmp) / f"m{i}"
-            gate[i] = _emit_dsp(_varied(config, changes), mdir, unsafe)
+            gate[i] = _emit_dsp(_varied(config, changes), mdir, unsafe,
+                                changes.get(WEAK_SUPPLY))
             for args in runs:
                 out[i, args] = _verdict_lines(cli("sil", str(mdir), *args.split()))
                 rows.append(f"| {_config_cell(config, changes, unsafe)} | `{args}` | "
