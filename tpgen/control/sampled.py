@@ -73,7 +73,8 @@ MAX_VERTICES = 16
 # shared by the two sources, not part of the cffi interface
 _SHARED = ("#define TPSIM_MAX_VERTICES " + str(MAX_VERTICES),
            "void tpsim_f(const tpsim_loop_t *c, const double x[3], double u, double dx[3]);",
-           "void tpsim_gains(const tpsim_loop_t *c, double w, double g[4]);")
+           "void tpsim_gains(const tpsim_loop_t *c, double w, double g[4]);",
+           "int tpsim_bisect_right(const double *grid, int n, double x);")
 _REF = {"zero": 0, "step": 1, "ramp": 2}
 _TABLE = {"constant": 0, "uniform": 1, "grid": 2}
 

@@ -62,17 +62,7 @@ static void tpsim_weights(const tpsim_sensor_t *s, double p, double w[TPSIM_MAX_
         k = (!(kf >= 1.0)) ? 0 : ((kf >= (double)(s->ng - 2)) ? (s->ng - 2) : (int)kf);
         t = pos - (double)k;
     } else {
-        int a = 0;
-        int b = s->ng;
-        while (a < b) {                           /* searchsorted(side="right") */
-            const int mid = (a + b) / 2;
-            if (x < s->grid[mid]) {
-                b = mid;
-            } else {
-                a = mid + 1;
-            }
-        }
-        k = a - 1;
+        k = tpsim_bisect_right(s->grid, s->ng, x) - 1;
         k = (k < 0) ? 0 : ((k > (s->ng - 2)) ? (s->ng - 2) : k);
         t = (x - s->grid[k]) / (s->grid[k + 1] - s->grid[k]);
     }
