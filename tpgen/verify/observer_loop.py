@@ -24,8 +24,9 @@ entries and 0 in the estimated ones.
 against :func:`tpgen.codegen.observer_bitexact.observe` on the C's own x̂_k, u_k and
 y_k, u against the float law at the controller's inputs, and the loop on the plant's
 *true* state (:func:`tpgen.verify.verdict.judge`, its floors the sensors' resolution
-for the measured states: the loop cannot hold θ finer than one encoder count). It
-reports the estimation error x − x̂ (max and RMS per state).
+for the measured states: the loop cannot hold θ finer than one encoder count; with
+current noise, the limit cycle's floors raised to the noise's stationary response,
+:func:`noise_floors`). It reports the estimation error x − x̂ (max and RMS per state).
 """
 
 from __future__ import annotations
@@ -36,18 +37,24 @@ from dataclasses import dataclass
 from typing import Callable, Sequence
 
 import numpy as np
+import scipy.linalg
 
 from ..codegen import bitexact
 from ..codegen import observer_bitexact as OB
 from ..codegen.observer_plan import ObserverPlan
+from ..control.design import Designed
+from ..control.observer import flat_weights
 from ..control.output_feedback import resolved_sensors
+from ..control.simulate import blended_gains
 from ..model.sensors import SensorsConfig, measure
 from ..model.servo import STATE_NAMES
 from .loop import ClosedLoop, LoopCheck, LoopRun, float_control_batch
 from .verdict import CERTIFIED_CASES, MAX_SAMPLES, judge
 
 __all__ = ["ObserverRun", "loop_sensors", "run_observer_loop", "judge_observer_run",
-           "estimation_error"]
+           "estimation_error", "noise_sigma", "noise_floors", "NOISE_FLOOR_SIGMA"]
+
+NOISE_FLOOR_SIGMA = 4.0   # a limit cycle's floor: 4 σ of the noise's stationary response
 
 
 @dataclass
@@ -170,6 +177,76 @@ def _floors(loop: ClosedLoop, s: SensorsConfig) -> list[float]:
     return lsb
 
 
+def _linear_loop(d: Designed, s: SensorsConfig) -> tuple[np.ndarray, np.ndarray]:
+    """(A, b): the output-feedback loop linearised at rest, ξ_{k+1} = A ξ_k + b ν_k with
+    ξ = (x, x̂) and ν the current reading's noise [A] (see :func:`noise_sigma`)."""
+    obs = d.observer
+    w = flat_weights(d.model, [0.0])
+    Phi, G, L = (np.einsum("r,rij->ij", w, a) for a in (obs.Phi, obs.Gamma, obs.L))
+    K = np.asarray(blended_gains(d.model, d.ctrl)(0.0), dtype=float).reshape(1, -1)
+    C = np.asarray(obs.C, dtype=float)
+    e = C[:, STATE_NAMES.index("current")].reshape(-1, 1)   # ν enters y on the i row
+    S = np.zeros_like(Phi) if s.delay else C.T @ C         # what u reads of y, not x̂
+    A = np.block([[Phi - G @ K @ S, -G @ K @ (np.eye(len(Phi)) - S)],
+                  [L @ C - G @ K @ S, Phi - L @ C - G @ K @ (np.eye(len(Phi)) - S)]])
+    b = np.vstack([-G @ K @ S @ C.T @ e, (L - G @ K @ S @ C.T) @ e])
+    return A, b
+
+
+def noise_sigma(d: Designed, s: SensorsConfig) -> np.ndarray | None:
+    """The standard deviation of the true state (θ, ω, i) that the current sensor's
+    noise keeps up at rest: the stationary response of the linearised loop, or None
+    when there is no noise (or the current is not measured, or that loop is not
+    stable).
+
+    Parameters
+    ----------
+    d : Designed
+        The design, with its observer (the gains the module's observer was emitted from).
+    s : SensorsConfig
+        The resolved sensors (``current_noise`` σ_ν [A]).
+
+    Returns
+    -------
+    ndarray (3,) or None
+
+    Notes
+    -----
+    Bounded analytically, not measured: at rest (ω = ω̂ = 0, the weights w(0)) the loop
+    is linear, with Φ = Σ w_r Φ_r, Γ, L and K the blends at ω = 0. With the delay,
+    u_k = −K x̂_k; without it, u_k = −K x̃_k (x̃ = x̂ with the measured rows read from
+    y_k = C x_k + e_i ν_k). With ξ = (x, x̂), ξ_{k+1} = A ξ_k + b ν_k, and the
+    stationary covariance solves the discrete Lyapunov equation
+
+    .. math:: \\Sigma = A \\Sigma A^T + \\sigma_\\nu^2\\, b b^T, \\qquad
+              \\sigma_j = \\sqrt{\\Sigma_{jj}},\\ j \\in \\{\\theta, \\omega, i\\}.
+
+    A measured floor (a noise-only run of the float loop) would take in whatever the
+    loop does, a real limit cycle too; the linear loop has no cycle, so its σ is the
+    noise's share alone. On the walk-through motor (σ_ν = 0.05 A, 2000 counts,
+    observer_decay_rate = 1000) it gives σ_ω = 1.72·10⁻³ rad/s against 1.40·10⁻³
+    measured in SIL's tail: the friction holds the axis a little tighter than the
+    linear loop.
+    """
+    if not s.current_noise > 0 or "current" not in s.measured or d.observer is None:
+        return None
+    A, b = _linear_loop(d, s)
+    if not np.max(np.abs(np.linalg.eigvals(A))) < 1.0:
+        return None
+    cov = scipy.linalg.solve_discrete_lyapunov(A, float(s.current_noise) ** 2 * (b @ b.T))
+    return np.sqrt(np.clip(np.diag(cov)[:3], 0.0, None))
+
+
+def noise_floors(d: Designed, s: SensorsConfig) -> list[float] | None:
+    """The limit-cycle detector's floors of θ, ω, i from the sensors' noise:
+    :data:`NOISE_FLOOR_SIGMA` σ_j of :func:`noise_sigma` (a Gaussian's peak over the
+    tail's thousands of samples; a swing of 2 × 4 σ between reversals, which the
+    detector would need to see, is rare), None without noise. The verdict takes the
+    larger of these and its LSB floors (:func:`tpgen.verify.verdict.judge`)."""
+    sig = noise_sigma(d, s)
+    return None if sig is None else [NOISE_FLOOR_SIGMA * float(v) for v in sig]
+
+
 def judge_observer_run(loop: ClosedLoop, orun: ObserverRun) -> tuple[LoopCheck, dict]:
     """Check an output-feedback run (module docstring): the :class:`LoopCheck` (its
     ``xhat_mismatches`` the x̂ words that differ from the bit-exact model) and the
@@ -189,7 +266,8 @@ def judge_observer_run(loop: ClosedLoop, orun: ObserverRun) -> tuple[LoopCheck, 
     verdict = judge(X[:n + 1], UW * fu, m.sample_time_s, u_max=loop.cfg.control.u_max,
                     lsb=_floors(loop, s), u_lsb=fu,
                     certificate=m.certificate if certified else None,
-                    max_duration=MAX_SAMPLES * m.sample_time_s)
+                    max_duration=MAX_SAMPLES * m.sample_time_s,
+                    osc_floors=noise_floors(loop.design, s))
     check = LoopCheck(verdict=verdict, theta_ref=np.zeros(n + 1), error=X[:n + 1, 0],
                       u_exact=u_exact, u_float=u_float, u_mismatches=int(np.sum(du != 0)),
                       z_mismatches=0, max_du_exact_lsb=int(du.max(initial=0)),

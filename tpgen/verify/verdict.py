@@ -31,7 +31,8 @@ Definitions (the constants below):
 * band on e: ± max(:data:`BAND_REL` · scale, :data:`BAND_LSB` LSB of θ's input word),
   scale = |θ0| (regulation) or the reference's size (tracking: the step, or the ramp's
   travel), at least :data:`SCALE_MIN`;
-* oscillation floor of state j: :data:`OSC_FLOOR_LSB` LSB of its input word.
+* oscillation floor of state j: :data:`OSC_FLOOR_LSB` LSB of its input word (an
+  observer module: at least its sensors' noise floor, ``judge(osc_floors=)``).
 """
 
 from __future__ import annotations
@@ -350,9 +351,9 @@ def _region_start(V: np.ndarray, region: float | None) -> int | None:
 
 def judge(x: ArrayLike, u: ArrayLike, sample_time: float, *, u_max: float,
           lsb: Sequence[float], reference: ArrayLike | None = None,
-          scale: float | None = None, u_lsb: float = 0.0,
-          certificate: dict | None = None, z: ArrayLike | None = None,
-          max_duration: float | None = None) -> Verdict:
+          scale: float | None = None, u_lsb: float = 0.0, certificate: dict | None = None,
+          z: ArrayLike | None = None, max_duration: float | None = None,
+          osc_floors: Sequence[float] | None = None) -> Verdict:
     """Judge a sampled closed-loop run of the servo (see the module docstring).
 
     Parameters
@@ -381,22 +382,21 @@ def judge(x: ArrayLike, u: ArrayLike, sample_time: float, *, u_max: float,
         The integrator's values (integral action), for a 4×4 P.
     max_duration : float, optional
         The longest run there may be [s] (an inconclusive verdict says when it needs more).
+    osc_floors : sequence of float, optional
+        Per state, the limit cycle's floor from the sensors' noise (:func:`_osc_floors`).
 
     Returns
     -------
     Verdict
     """
-    x = np.asarray(x, dtype=float).reshape(-1, 3)
-    u = np.asarray(u, dtype=float).ravel()
+    x, u = np.asarray(x, dtype=float).reshape(-1, 3), np.asarray(u, dtype=float).ravel()
     m = x.shape[0]
     if m == 0 or not sample_time > 0:
         raise ValueError("judge: an empty run")
-    t = np.arange(m) * float(sample_time)
-    tracking = reference is not None
+    t, tracking = np.arange(m) * float(sample_time), reference is not None
     r = np.zeros(m) if reference is None else np.asarray(reference, dtype=float).ravel()[:m]
     e = x[:, 0] - r
-    if scale is None:
-        scale = max(abs(float(e[0])), abs(float(r[-1])), SCALE_MIN)
+    scale = max(abs(float(e[0])), abs(float(r[-1])), SCALE_MIN) if scale is None else scale
     band = max(BAND_REL * scale, BAND_LSB * float(lsb[0]))
     i0 = _tail_start(m)
     base = dict(tracking=tracking, band=band, scale=float(scale),
@@ -417,7 +417,7 @@ def judge(x: ArrayLike, u: ArrayLike, sample_time: float, *, u_max: float,
                        f"{scale:.3g} rad (the " + ("reference's size)" if tracking else
                                                   "offset at the start)"), **base)
     xe = np.column_stack([e, x[:, 1:]])
-    lc = limit_cycle(xe[i0:], t[i0:], [OSC_FLOOR_LSB * float(v) for v in lsb[:3]])
+    lc = limit_cycle(xe[i0:], t[i0:], _osc_floors(lsb, osc_floors))
     if lc is not None and not _command_cycles(u, t, i0, u_lsb):
         lc = None                        # the command's last bits dither: no cycle
     if lc is not None:
@@ -428,6 +428,14 @@ def judge(x: ArrayLike, u: ArrayLike, sample_time: float, *, u_max: float,
                        period=lc["period"], **base)
     base["decay"] = None if certificate is None else decay_check(xe, t, certificate, lsb, z)
     return _settled(e, u, t, i0, u_max, u_lsb, BAND_LSB * float(lsb[0]), max_duration, base)
+
+
+def _osc_floors(lsb: Sequence[float], noise: Sequence[float] | None) -> list[float]:
+    """The limit-cycle detector's floor of θ, ω, i: :data:`OSC_FLOOR_LSB` LSB of each
+    input word, raised to ``noise`` (an observer module's floors from its sensors'
+    noise, :func:`tpgen.verify.observer_loop.noise_floors`) where that is larger."""
+    floors = [OSC_FLOOR_LSB * float(v) for v in lsb[:3]]
+    return floors if noise is None else [max(f, float(o)) for f, o in zip(floors, noise)]
 
 
 def _settled(e: np.ndarray, u: np.ndarray, t: np.ndarray, i0: int, u_max: float,
