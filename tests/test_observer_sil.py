@@ -1,8 +1,8 @@
 """The TP observer wired in (issue 23, first "Done when"): `tpgen emit` of a config with
 [sensors] writes ``<name>_observe`` and records it; the trust check re-renders it;
 `tpgen sil` runs the output-feedback loop and reports 0 mismatches for u and every
-estimate word, the estimation errors and a verdict; PIL, HIL, the firmware and the
-sweep refuse an observer module in one line.
+estimate word, the estimation errors and a verdict; PIL, HIL and the firmware refuse
+an observer module in one line (its sweep: tests/test_observer_sweep.py).
 
 The walk-through motor (examples/my_motor_tuned.toml) with [sensors]
 observer_decay_rate = 1000, a 2000-count encoder and a 12-bit ADC of ±20 A.
@@ -239,9 +239,9 @@ def test_pil_hil_firmware_and_the_sweep_refuse_an_observer_module(emitted):
         run_pil(out)
     with pytest.raises(ModuleError, match="which HIL does not run yet"):
         run_hil(out, port="/dev/null")
-    with pytest.raises(InputError) as exc:
-        run_sweep(out, 2)
-    assert exc.value.key == "--sweep"
+    with pytest.raises(InputError) as exc:       # the sweep runs here, not on Dask
+        run_sweep(out, 2, scheduler="tcp://127.0.0.1:1")
+    assert exc.value.key == "--scheduler"
     with pytest.raises(InputError) as exc:
         run_sil(out, case="step")
     assert exc.value.key == "--case"

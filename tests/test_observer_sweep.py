@@ -16,8 +16,11 @@ import pytest
 
 from tpgen.codegen.manifest import Module
 from tpgen.control.output_feedback import resolved_sensors
-from tpgen.verify.observer_loop import NOISE_FLOOR_SIGMA, noise_floors, noise_sigma
-from tpgen.verify.sil import run_sil
+from tpgen.verify import sweep
+from tpgen.verify.observer_loop import (NOISE_FLOOR_SIGMA, SENSOR_GAIN_RANGE,
+                                        SENSOR_OFFSET_RANGE, noise_floors, noise_sigma,
+                                        sensor_errors)
+from tpgen.verify.sil import run_sil, run_sweep
 from tpgen.verify.verdict import OSC_FLOOR_LSB, judge
 from tests.test_observer_sil import SENSORS, _emit
 
@@ -79,3 +82,53 @@ def test_a_real_limit_cycle_is_still_one(tmp_path, sigma):
         assert 5e-4 < floors[1] < r.verdict.amplitude["omega"]
     else:
         assert floors is None
+
+
+def test_sensor_errors_are_drawn_within_their_bounds_per_run(noisy):
+    """Run i's offset, gain error and noise seed depend on (seed, i) alone, lie within
+    ±1 % of the full scale and ±2 %, and differ from run to run."""
+    s = resolved_sensors(Module.from_dir(noisy).designed().cfg)
+    draws = [sensor_errors(s, 3, i) for i in range(50)]
+    assert draws[7] == sensor_errors(s, 3, 7) and draws[7] != sensor_errors(s, 4, 7)
+    off = np.array([d.current_offset for d, _ in draws])
+    gain = np.array([d.current_gain_error for d, _ in draws])
+    assert np.all(np.abs(off) <= SENSOR_OFFSET_RANGE * 20.0) and np.ptp(off) > 0.2
+    assert np.all(np.abs(gain) <= SENSOR_GAIN_RANGE) and np.ptp(gain) > 0.02
+    assert len({n for _, n in draws}) == 50
+    assert all(d.current_noise == 0.05 and d.encoder_cpr == 2000 for d, _ in draws)
+
+
+def test_a_small_sweep_counts_its_runs_the_same_for_any_jobs(noisy):
+    """4 runs of 0.5 s, seed 3: 0 mismatches of u and x̂ over all runs; the plants are
+    the full-state sweep's draws; 1 of 4 converges: the current offsets (−0.045,
+    0.035, 0.177, 0.176 A) make the current hunt over about 4 ADC codes (i ±0.05 A,
+    ω ±0.016 rad/s, θ within 2·10⁻⁵ rad), a cycle the float loop shows too. The same
+    numbers with 1 and 2 worker processes."""
+    a = run_sweep(noisy, 4, duration=0.5, seed=3, jobs=1)
+    b = run_sweep(noisy, 4, duration=0.5, seed=3, jobs=2)
+    assert a.runs == 4 and a.mismatches == 0 and a.converged == 1
+    assert a.verdicts == {"converged": 1, "limit cycle": 3}
+    assert [i for i, _ in a.failures] == [0, 1, 3]
+    assert np.array_equal(a.factors, [sweep.perturbation(3, i) for i in range(4)])
+    assert (b.backend, b.workers, a.backend) == ("processes", 2, "serial")
+    assert np.array_equal(a.final_theta, b.final_theta)
+    assert (a.failures, a.verdicts, a.mismatches) == (b.failures, b.verdicts, b.mismatches)
+    assert np.array_equal(a.factors, b.factors)
+    text = a.format()
+    assert "sensors: current offset within +-1 % of 20 A, gain error within +-2 %" in text
+    assert "C vs bit-exact: 0 mismatches" in text and "converged: 1/4" in text
+    assert text.endswith("FAIL") and not a.passed
+
+
+def test_a_bad_observer_modules_sweep_reports_failures(tmp_path):
+    """The bad observer (no certificate), the runs 0-2 of seed 3: 0 mismatches, but run
+    2 (offset 0.177 A), which converges with the certified observer above, is stuck
+    9 counts from 0 (0.028 rad), and run 0 cycles. (At 0.1 mA of noise: its linear loop
+    at rest is lightly damped, so at 0.05 A its noise floors, σ_ω = 0.11 rad/s against
+    0.014 measured, would hide its cycle.)"""
+    out = _emit(tmp_path, BAD | {"current_noise": 1e-4})[0]
+    r = run_sweep(out, 3, duration=0.5, seed=3, jobs=1)
+    assert r.mismatches == 0 and r.converged == 1 and not r.passed
+    assert r.verdicts == {"converged": 1, "limit cycle": 1, "stuck": 1}
+    assert [i for i, _ in r.failures] == [0, 2] and r.failures[1][1].startswith("STUCK")
+    assert abs(r.final_theta[2]) > 5 * 2 * np.pi / 2000

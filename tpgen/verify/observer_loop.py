@@ -31,7 +31,9 @@ current noise, the limit cycle's floors raised to the noise's stationary respons
 
 from __future__ import annotations
 
+import dataclasses
 import math
+import os
 import time
 from dataclasses import dataclass
 from typing import Callable, Sequence
@@ -42,19 +44,26 @@ import scipy.linalg
 from ..codegen import bitexact
 from ..codegen import observer_bitexact as OB
 from ..codegen.observer_plan import ObserverPlan
+from ..codegen.plant import plant_params
 from ..control.design import Designed
 from ..control.observer import flat_weights
 from ..control.output_feedback import resolved_sensors
 from ..control.simulate import blended_gains
 from ..model.sensors import SensorsConfig, measure
 from ..model.servo import STATE_NAMES
-from .loop import ClosedLoop, LoopCheck, LoopRun, float_control_batch
+from .compiled import CompiledPlant, plant_module_dir
+from .loop import ClosedLoop, LoopCheck, LoopRun, float_control_batch, prepare_loop
+from .sweep import SweepChunk, perturbed_params
 from .verdict import CERTIFIED_CASES, MAX_SAMPLES, judge
 
 __all__ = ["ObserverRun", "loop_sensors", "run_observer_loop", "judge_observer_run",
-           "estimation_error", "noise_sigma", "noise_floors", "NOISE_FLOOR_SIGMA"]
+           "estimation_error", "noise_sigma", "noise_floors", "NOISE_FLOOR_SIGMA",
+           "sensor_errors", "observer_sweep_chunk", "SENSOR_OFFSET_RANGE",
+           "SENSOR_GAIN_RANGE"]
 
 NOISE_FLOOR_SIGMA = 4.0   # a limit cycle's floor: 4 σ of the noise's stationary response
+SENSOR_OFFSET_RANGE = 0.01  # a sweep run's current offset: within ±1 % of the full scale
+SENSOR_GAIN_RANGE = 0.02    # ... and its current gain error within ±2 %
 
 
 @dataclass
@@ -104,13 +113,15 @@ def _reader(loop: ClosedLoop, op: ObserverPlan, s: SensorsConfig, seed: int):
 def run_observer_loop(loop: ClosedLoop, step: Callable[[Sequence[int]], int],
                       observe: Callable[[Sequence[int], int, Sequence[int]], tuple],
                       advance: Callable[[tuple, float], tuple], *, seed: int = 0,
-                      progress: Callable[[int, int], None] | None = None) -> ObserverRun:
+                      progress: Callable[[int, int], None] | None = None,
+                      sensors: SensorsConfig | None = None) -> ObserverRun:
     """Drive ``loop.steps`` samples of the output-feedback loop (module docstring):
     ``step(words) -> u_word`` the controller, ``observe(xhat, u, y) -> xhat⁺`` the
     observer, ``advance(x, u) -> x`` the plant; the run stops at the first non-finite
-    state."""
+    state. ``sensors``: the sensors that read the plant (a sweep's, with their drawn
+    errors); default :func:`loop_sensors`, the ones the observer was planned with."""
     op = loop.module.module.observer
-    s = loop_sensors(loop)
+    s = loop_sensors(loop) if sensors is None else sensors
     read, rows = _reader(loop, op, s, seed)
     n, nx = loop.steps, op.nx
     X = np.full((n + 1, nx), np.nan)
@@ -247,14 +258,18 @@ def noise_floors(d: Designed, s: SensorsConfig) -> list[float] | None:
     return None if sig is None else [NOISE_FLOOR_SIGMA * float(v) for v in sig]
 
 
-def judge_observer_run(loop: ClosedLoop, orun: ObserverRun) -> tuple[LoopCheck, dict]:
+def judge_observer_run(loop: ClosedLoop, orun: ObserverRun, *,
+                       sensors: SensorsConfig | None = None,
+                       certified: bool = True) -> tuple[LoopCheck, dict]:
     """Check an output-feedback run (module docstring): the :class:`LoopCheck` (its
     ``xhat_mismatches`` the x̂ words that differ from the bit-exact model) and the
     observer's figures, ``sensors``: the seed, what was measured, the delay and the
-    ``estimation_error`` (:func:`estimation_error` over samples 0 … n)."""
+    ``estimation_error`` (:func:`estimation_error` over samples 0 … n). ``sensors``
+    as for :func:`run_observer_loop`; ``certified=False`` skips the decay check (a
+    sweep's perturbed plant)."""
     run, plan, op, fu = orun.run, loop.plan, loop.module.module.observer, loop.u_scale
     n, X, XW, UW = run.samples, run.x, run.x_words, run.u_words
-    XH, s = orun.xhat_words, loop_sensors(loop)
+    XH, s = orun.xhat_words, loop_sensors(loop) if sensors is None else sensors
     u_exact = bitexact.step(plan, XW)
     du = np.abs(u_exact - UW)
     xh_exact = OB.observe(op, plan, XH[:n], UW, orun.y_words) if n else XH[1:]
@@ -262,7 +277,7 @@ def judge_observer_run(loop: ClosedLoop, orun: ObserverRun) -> tuple[LoopCheck, 
     lsb = np.array([2.0 ** -i.frac_bits for i in plan.inputs[:op.nx]])
     u_float = float_control_batch(loop.design.model, loop.design.ctrl, XW * lsb)
     m = loop.module.module
-    certified = loop.plant_cfg is loop.cfg and loop.case in CERTIFIED_CASES
+    certified = certified and loop.plant_cfg is loop.cfg and loop.case in CERTIFIED_CASES
     verdict = judge(X[:n + 1], UW * fu, m.sample_time_s, u_max=loop.cfg.control.u_max,
                     lsb=_floors(loop, s), u_lsb=fu,
                     certificate=m.certificate if certified else None,
@@ -280,3 +295,76 @@ def judge_observer_run(loop: ClosedLoop, orun: ObserverRun) -> tuple[LoopCheck, 
             "dx_bound": None if m.dx_bound is None else list(m.dx_bound)}
     return check, info
 
+
+
+def sensor_errors(s: SensorsConfig, seed: int, index: int) -> tuple[SensorsConfig, int]:
+    """Run ``index`` of an observer module's sweep seeded ``seed``: its sensors and the
+    seed of its current noise.
+
+    Notes
+    -----
+    Drawn from ``SeedSequence(seed, spawn_key=(index, 1))`` (independent of the plant's
+    :func:`tpgen.verify.sweep.perturbation`, which draws from ``(index,)``): first the
+    current offset δ ~ U[−1, 1) · :data:`SENSOR_OFFSET_RANGE` · full scale [A], then
+    the gain error g ~ U[−1, 1) · :data:`SENSOR_GAIN_RANGE`, both added to the
+    config's, then the noise's seed (an integer below 2³²). The σ is the config's
+    ``current_noise``. Without a current sensor the sensors are returned as they are.
+    """
+    rng = np.random.default_rng(np.random.SeedSequence(seed, spawn_key=(index, 1)))
+    off = float(rng.uniform(-1.0, 1.0)) * SENSOR_OFFSET_RANGE
+    gain = float(rng.uniform(-1.0, 1.0)) * SENSOR_GAIN_RANGE
+    noise_seed = int(rng.integers(0, 2 ** 32))
+    if "current" not in s.measured:
+        return s, noise_seed
+    fs = float(s.current_full_scale)
+    return dataclasses.replace(s, current_offset=s.current_offset + off * fs,
+                               current_gain_error=s.current_gain_error + gain), noise_seed
+
+
+_SWEEP_LOOPS: dict = {}
+
+
+def _sweep_loop(module_dir: str, duration: float, plant_sign) -> ClosedLoop:
+    """The nm-tp loop of the module, loaded once per process (a worker's runs share it)."""
+    key = (os.fspath(module_dir), float(duration), plant_sign)
+    if key not in _SWEEP_LOOPS:
+        _SWEEP_LOOPS.clear()
+        _SWEEP_LOOPS[key] = prepare_loop(module_dir, "nm-tp", duration, plant_sign)
+    return _SWEEP_LOOPS[key]
+
+
+def observer_sweep_chunk(module_dir: str, duration: float, seed: int, plant_sign,
+                         start: int, stop: int) -> SweepChunk:
+    """Runs ``start <= i < stop`` of an observer module's sweep.
+
+    Run i: the plant's friction and inertia of :func:`tpgen.verify.sweep.perturbed_params`
+    (the full-state sweep's draws) on the compiled plant, the sensors and noise seed of
+    :func:`sensor_errors`, the module's ``<name>_step`` and ``<name>_observe`` in the
+    output-feedback loop (:func:`run_observer_loop`), checked and judged by
+    :func:`judge_observer_run` without the certificate's decay check (it is about the
+    nominal plant). ``mismatches`` counts the u and x̂ words; ``dtheta`` and ``du_v``
+    are NaN (no host double loop). Run i depends on (seed, i) alone.
+    """
+    loop = _sweep_loop(module_dir, duration, plant_sign)
+    step, observe = loop.module.stepper(), loop.module.observer()
+    base, pdir, nominal = plant_params(loop.plant_cfg), plant_module_dir(loop.plant_cfg), \
+        loop_sensors(loop)
+    n = stop - start
+    factors, finals = np.empty((n, 2)), np.empty(n)
+    mism = np.zeros(n, dtype=np.int64)
+    reasons: list = []
+    verdicts: list = []
+    for k in range(n):
+        kf, kj, p = perturbed_params(base, seed, start + k)
+        factors[k] = kf, kj
+        advance = CompiledPlant.load(pdir, params=p).stepper()
+        s, noise_seed = sensor_errors(nominal, seed, start + k)
+        orun = run_observer_loop(loop, step, observe, advance, seed=noise_seed, sensors=s)
+        check, _ = judge_observer_run(loop, orun, sensors=s, certified=False)
+        finals[k] = orun.run.x[orun.run.samples, 0]
+        mism[k] = check.mismatches
+        reasons.append(None if check.verdict.passed else check.verdict.detail)
+        verdicts.append(check.verdict.verdict)
+    return SweepChunk(start=start, factors=factors, final_theta=finals,
+                      dtheta=np.full(n, np.nan), du_v=np.full(n, np.nan), mismatches=mism,
+                      reasons=reasons, verdicts=verdicts)

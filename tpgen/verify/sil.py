@@ -22,8 +22,10 @@ closes the loop on perturbed plants.
 from __future__ import annotations
 
 import json
+import multiprocessing
 import os
 import time
+from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass, field
 from typing import Callable
 
@@ -42,8 +44,11 @@ from .compiled import CompiledLoop, plant_module_dir
 from .loop import (LOOP_CASES, ClosedLoop, LoopCheck, LoopRun, float_control_batch,
                    prepare_loop, verdict_lines)
 from .loop import case_module as sil_module
-from .observer_loop import judge_observer_run, loop_sensors, run_observer_loop
-from .sweep import FRICTION_RANGE, INERTIA_RANGE, Execution, SweepSpec, execute, manifest_sha
+from .observer_loop import (SENSOR_GAIN_RANGE, SENSOR_OFFSET_RANGE, judge_observer_run,
+                            loop_sensors, observer_sweep_chunk, run_observer_loop)
+from .sweep import (FRICTION_RANGE, INERTIA_RANGE, Execution, SweepSpec, chunk_bounds,
+                    default_jobs, execute, manifest_sha)
+from .sweep import _worker_start
 from .verdict import Verdict
 
 __all__ = ["SilResult", "SweepResult", "SIL_CASES", "run_sil", "run_sweep", "sweep_spec",
@@ -395,6 +400,7 @@ class SweepResult:
     workers: int = 1
     verdicts: dict = field(default_factory=dict)
     plant_friction: str = "the design's"   # the plant's friction sign, in words
+    sensors: str | None = None   # an observer module's sweep: its sensor errors, in words
 
     def summary(self) -> dict:
         return {"runs": self.runs, "duration": self.duration, "seed": self.seed,
@@ -413,7 +419,8 @@ class SweepResult:
                     "reason": self.failures[0][1]},
                 "requested_runs": self.runs if self.requested is None else self.requested,
                 "interrupted": self.interrupted, "backend": self.backend,
-                "workers": self.workers, "plant_friction": self.plant_friction}
+                "workers": self.workers, "plant_friction": self.plant_friction} | (
+                    {} if self.sensors is None else {"sensors": self.sensors})
 
     @property
     def passed(self) -> bool:
@@ -433,9 +440,10 @@ class SweepResult:
                  "dask": f"Dask, {s['workers']} workers"}[s["backend"]]
         out = [f"sweep: {s['runs']} runs of {s['duration']:g} s (friction x[0.7, 1.3], "
                f"inertia x[0.8, 1.2], seed {s['seed']}), {s['wall_s']:.2f} s wall, {where}",
-               f"  plant friction: {s['plant_friction']}",
+               f"  plant friction: {s['plant_friction']}"] + ([
                f"  worst |dtheta| C vs host double: {s['worst_abs_dtheta']:.3g} rad",
-               f"  worst |du|     C vs host double: {s['worst_abs_du_v']:.3g} V",
+               f"  worst |du|     C vs host double: {s['worst_abs_du_v']:.3g} V"]
+            if self.sensors is None else [f"  sensors: {self.sensors}"]) + [
                f"  C vs bit-exact: {s['mismatches']} mismatches",
                f"  converged: {s['converged']}/{s['runs']}" + (
                    " (" + ", ".join(f"{k} {n}" for k, n in s["verdicts"].items()) + ")"
@@ -509,6 +517,9 @@ def run_sweep(module_dir: str | os.PathLike[str], runs: int, *, duration: float 
     """
     if jobs is not None and jobs < 1:
         raise InputError("--jobs", f"must be an integer >= 1, got {jobs!r}")
+    if Module.from_dir(module_dir, target="dsp").has_observer:
+        return _observer_sweep(module_dir, runs, duration, seed, jobs, scheduler,
+                               plant_sign, progress)
     spec, loops, friction = _sweep_setup(module_dir, duration, seed, plant_sign)
     t0 = time.perf_counter()
     ex = execute(spec, runs, jobs=jobs, scheduler=scheduler, loops=loops,
@@ -520,6 +531,62 @@ def run_sweep(module_dir: str | os.PathLike[str], runs: int, *, duration: float 
         ex.interrupt.sweep = res
         raise ex.interrupt
     return res
+
+
+def _observer_sweep(module_dir, runs: int, duration: float, seed: int, jobs: int | None,
+                    scheduler: str | None, plant_sign, progress) -> SweepResult:
+    """:func:`run_sweep` of a module with a TP observer: the runs of
+    :func:`tpgen.verify.observer_loop.observer_sweep_chunk` (the plant's draws of the
+    full-state sweep, and the sensors' errors), in this process or in ``jobs`` worker
+    processes (``spawn``; default every core), reassembled in index order. No Dask."""
+    if scheduler is not None:
+        raise InputError("--scheduler", "an observer module's sweep runs on this machine "
+                         "only (use --jobs)")
+    loop = prepare_loop(module_dir, "nm-tp", duration, plant_sign)
+    loop.plant_stepper("compiled")          # the plant's extension built here, once
+    s = loop_sensors(loop)
+    words = (f"current offset within +-{100 * SENSOR_OFFSET_RANGE:g} % of "
+             f"{s.current_full_scale:g} A, gain error within +-{100 * SENSOR_GAIN_RANGE:g} %,"
+             f" noise {s.current_noise:g} A (seeded per run); no host double loop")
+    workers = min(default_jobs() if jobs is None else jobs, max(runs, 1))
+    bounds = chunk_bounds(runs, loop.steps, workers) if runs else []
+    args = (os.fspath(module_dir), float(duration), seed, plant_sign)
+    t0 = time.perf_counter()
+    chunks = _observer_chunks(args, bounds, workers, runs, progress)
+    ex = Execution(chunks=chunks, backend="serial" if workers <= 1 else "processes",
+                   workers=workers)
+    res = _sweep_result(ex, runs, duration, seed, time.perf_counter() - t0)
+    res.plant_friction = plant_friction_text(loop.design.cfg, loop.plant_cfg)
+    res.sensors = words
+    return res
+
+
+def _observer_chunks(args: tuple, bounds: list, workers: int, runs: int,
+                     progress) -> list:
+    """The chunks ``bounds`` of an observer sweep, in index order: here (one worker) or
+    in a pool of spawned worker processes (:func:`tpgen.verify.sweep._worker_start`)."""
+    chunks, done = [], 0
+    if workers <= 1:
+        for a, b in bounds:
+            chunks.append(observer_sweep_chunk(*args, a, b))
+            done += b - a
+            if progress is not None:
+                progress(done, runs)
+        return chunks
+    ctx = multiprocessing.get_context("spawn")
+    with ProcessPoolExecutor(workers, mp_context=ctx, initializer=_worker_start,
+                             initargs=(os.getpid(),)) as ex:
+        futs = [ex.submit(observer_sweep_chunk, *args, a, b) for a, b in bounds]
+        try:
+            for f in as_completed(futs):
+                chunks.append(f.result())
+                done += len(chunks[-1].reasons)
+                if progress is not None:
+                    progress(done, runs)
+        except BaseException:
+            ex.shutdown(wait=False, cancel_futures=True)
+            raise
+    return sorted(chunks, key=lambda c: c.start)
 
 
 def sweep_spec(module_dir: str | os.PathLike[str], *, duration: float = 1.0,
@@ -536,10 +603,6 @@ def _sweep_setup(module_dir: str | os.PathLike[str], duration: float, seed: int,
     plant is the design's servo with the friction sign of ``plant_sign``
     (:func:`tpgen.model.config.plant_config`)."""
     m = Module.from_dir(module_dir, target="dsp")
-    if m.has_observer:
-        raise InputError("--sweep", f"{m.name} estimates a state with its observer: the "
-                         "sweep does not run the sensor loop yet (run `tpgen sil` without "
-                         "--sweep)")
     mdir = m.dir
     d = m.designed()
     cfg = d.cfg

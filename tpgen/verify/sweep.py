@@ -52,7 +52,7 @@ from .compiled import CompiledLoop
 from .verdict import judge
 
 __all__ = ["FRICTION_RANGE", "INERTIA_RANGE", "SweepSpec", "SweepChunk", "Execution",
-           "perturbation", "run_chunk", "execute", "default_jobs", "max_jobs", "jobs_bound",
+           "perturbation", "perturbed_params", "run_chunk", "execute", "default_jobs", "max_jobs", "jobs_bound",
            "chunk_bounds", "bundle_of",
            "manifest_sha", "SCHEDULER_MISSING"]
 
@@ -167,6 +167,16 @@ def perturbation(seed: int, index: int) -> tuple[float, float]:
     return float(rng.uniform(*FRICTION_RANGE)), float(rng.uniform(*INERTIA_RANGE))
 
 
+def perturbed_params(base: dict, seed: int, index: int) -> tuple[float, float, dict]:
+    """``(k_F, k_J, params)``: run ``index``'s factors (:func:`perturbation`) and the
+    plant's parameters ``base`` (:func:`tpgen.verify.compiled.plant_params`) with Fc,
+    Fs and Fv scaled by k_F and J by k_J."""
+    kf, kj = perturbation(seed, index)
+    p = dict(base)
+    p.update(Fc=base["Fc"] * kf, Fs=base["Fs"] * kf, Fv=base["Fv"] * kf, J=base["J"] * kj)
+    return kf, kj, p
+
+
 def run_chunk(spec: SweepSpec, start: int, stop: int,
               loops: tuple | None = None) -> SweepChunk:
     """Run the sweep's runs ``start <= i < stop``: the one function every backend calls.
@@ -198,10 +208,8 @@ def run_chunk(spec: SweepSpec, start: int, stop: int,
     lsb = [2.0 ** -s.frac_bits for s in plan.inputs[:3]]
     steps = spec.steps
     for k in range(n):
-        kf, kj = factors[k] = perturbation(spec.seed, start + k)
-        p = dict(base)
-        p.update(Fc=base["Fc"] * kf, Fs=base["Fs"] * kf, Fv=base["Fv"] * kf,
-                 J=base["J"] * kj)
+        kf, kj, p = perturbed_params(base, spec.seed, start + k)
+        factors[k] = kf, kj
         X, U, XW, UW, k1 = c_loop.run(steps, spec.x0, p)
         Xh, Uh, _, _, k2 = h_loop.run(steps, spec.x0, p)
         if k1 == steps and k2 == steps:
