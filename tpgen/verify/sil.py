@@ -48,7 +48,7 @@ from .observer_loop import (SENSOR_GAIN_RANGE, SENSOR_OFFSET_RANGE, judge_observ
                             loop_sensors, observer_sweep_chunk, run_observer_loop)
 from .sweep import (FRICTION_RANGE, INERTIA_RANGE, Execution, SweepSpec, chunk_bounds,
                     default_jobs, execute, manifest_sha)
-from .sweep import _worker_start
+from .sweep import _stop, _worker_start
 from .verdict import Verdict
 
 __all__ = ["SilResult", "SweepResult", "SIL_CASES", "run_sil", "run_sweep", "sweep_spec",
@@ -564,7 +564,8 @@ def _observer_sweep(module_dir, runs: int, duration: float, seed: int, jobs: int
 def _observer_chunks(args: tuple, bounds: list, workers: int, runs: int,
                      progress) -> list:
     """The chunks ``bounds`` of an observer sweep, in index order: here (one worker) or
-    in a pool of spawned worker processes (:func:`tpgen.verify.sweep._worker_start`)."""
+    in a pool of spawned worker processes (:func:`tpgen.verify.sweep._worker_start`),
+    terminated on an interrupt (:func:`tpgen.verify.sweep._stop`), which is re-raised."""
     chunks, done = [], 0
     if workers <= 1:
         for a, b in bounds:
@@ -573,19 +574,19 @@ def _observer_chunks(args: tuple, bounds: list, workers: int, runs: int,
             if progress is not None:
                 progress(done, runs)
         return chunks
-    ctx = multiprocessing.get_context("spawn")
-    with ProcessPoolExecutor(workers, mp_context=ctx, initializer=_worker_start,
-                             initargs=(os.getpid(),)) as ex:
+    ex = ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn"),
+                             initializer=_worker_start, initargs=(os.getpid(),))
+    try:
         futs = [ex.submit(observer_sweep_chunk, *args, a, b) for a, b in bounds]
-        try:
-            for f in as_completed(futs):
-                chunks.append(f.result())
-                done += len(chunks[-1].reasons)
-                if progress is not None:
-                    progress(done, runs)
-        except BaseException:
-            ex.shutdown(wait=False, cancel_futures=True)
-            raise
+        for f in as_completed(futs):
+            chunks.append(f.result())
+            done += len(chunks[-1].reasons)
+            if progress is not None:
+                progress(done, runs)
+    except BaseException:                 # an interrupt: no worker outlives the sweep
+        _stop(ex)
+        raise
+    ex.shutdown(wait=True)
     return sorted(chunks, key=lambda c: c.start)
 
 
