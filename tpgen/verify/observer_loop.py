@@ -324,7 +324,8 @@ def sensor_errors(s: SensorsConfig, seed: int, index: int) -> tuple[SensorsConfi
 _SWEEP_LOOPS: dict = {}
 
 
-def _sweep_loop(module_dir: str, duration: float, plant_sign) -> ClosedLoop:
+def _sweep_loop(module_dir: str, duration: float,
+                plant_sign: str | float | None) -> ClosedLoop:
     """The nm-tp loop of the module, loaded once per process (a worker's runs share it)."""
     key = (os.fspath(module_dir), float(duration), plant_sign)
     if key not in _SWEEP_LOOPS:
@@ -333,7 +334,8 @@ def _sweep_loop(module_dir: str, duration: float, plant_sign) -> ClosedLoop:
     return _SWEEP_LOOPS[key]
 
 
-def observer_sweep_chunk(module_dir: str, duration: float, seed: int, plant_sign,
+def observer_sweep_chunk(module_dir: str, duration: float, seed: int,
+                         plant_sign: str | float | None,
                          start: int, stop: int) -> SweepChunk:
     """Runs ``start <= i < stop`` of an observer module's sweep.
 

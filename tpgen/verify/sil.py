@@ -534,7 +534,8 @@ def run_sweep(module_dir: str | os.PathLike[str], runs: int, *, duration: float 
 
 
 def _observer_sweep(module_dir, runs: int, duration: float, seed: int, jobs: int | None,
-                    scheduler: str | None, plant_sign, progress) -> SweepResult:
+                    scheduler: str | None, plant_sign: str | float | None,
+                    progress: Callable[[int, int], None] | None) -> SweepResult:
     """:func:`run_sweep` of a module with a TP observer: the runs of
     :func:`tpgen.verify.observer_loop.observer_sweep_chunk` (the plant's draws of the
     full-state sweep, and the sensors' errors), in this process or in ``jobs`` worker
