@@ -47,6 +47,7 @@ from ..util import read_limited
 from .friction import FRICTION_MODELS, Friction
 from ..tp.hull import HULL_KINDS
 from ..tp.transform import GRID_KINDS
+from .checks import checked_number
 from .sensors import FULL_STATE, SensorsConfig, parse_sensors, sensors_raw
 from .servo import STATE_NAMES, Motor, Servo
 
@@ -635,21 +636,12 @@ def _only(table: dict, section: str, allowed, required=()) -> list[str]:
 
 def _number(table: dict, section: str, key: str, *, positive=False, nonneg=False,
             integer=False) -> float:
-    value = table[key]
     name = f"{section}.{key}"
-    if isinstance(value, bool) or not isinstance(value, (int, float)):
-        raise ConfigError(name, f"must be a number, got {_tname(value)}")
-    if integer and not isinstance(value, int):
-        raise ConfigError(name, f"must be an integer, got {value!r}")
-    if not math.isfinite(value):
-        raise ConfigError(name, f"must be finite, got {value!r}")
-    if positive and not value > 0:
-        raise ConfigError(name, f"must be > 0, got {value!r}")
-    if nonneg and value < 0:
-        raise ConfigError(name, f"must be >= 0, got {value!r}")
+    value = checked_number(table[key], name, positive=positive, nonneg=nonneg,
+                           integer=integer)
     if name in LIMITS:
         _within(name, value)
-    return int(value) if integer else float(value)
+    return value
 
 
 def _within(name: str, value: float, limits: str | None = None) -> None:

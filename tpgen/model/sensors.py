@@ -31,6 +31,7 @@ import numpy as np
 from numpy.typing import ArrayLike
 
 from ..errors import ConfigError
+from .checks import checked_number
 from .servo import STATE_NAMES
 
 __all__ = ["SensorsConfig", "parse_sensors", "sensors_raw", "FULL_STATE", "SENSOR_KEYS",
@@ -130,23 +131,8 @@ def _name(key: str) -> str:
 
 def _number(table: dict, key: str, *, positive=False, nonneg=False,
             integer=False) -> float:
-    """A finite number (config.py's ``_number``: a bool is not a number)."""
-    value = table[key]
-    if isinstance(value, bool) or not isinstance(value, (int, float)):
-        raise ConfigError(_name(key), f"must be a number, got {type(value).__name__}")
-    if integer and not isinstance(value, int):
-        raise ConfigError(_name(key), f"must be an integer, got {value!r}")
-    try:
-        finite = math.isfinite(value)
-    except OverflowError:                   # an integer beyond the float range
-        finite = False
-    if not finite:
-        raise ConfigError(_name(key), f"must be finite, got {value!r}")
-    if positive and not value > 0:
-        raise ConfigError(_name(key), f"must be > 0, got {value!r}")
-    if nonneg and value < 0:
-        raise ConfigError(_name(key), f"must be >= 0, got {value!r}")
-    return int(value) if integer else float(value)
+    return checked_number(table[key], _name(key), positive=positive, nonneg=nonneg,
+                          integer=integer)
 
 
 def _measured(table: dict) -> tuple[str, ...]:
