@@ -147,14 +147,23 @@ def _pole_text(p: complex) -> str:
     return f"{p.real:g}" if not p.imag else f"{p.real:g}{p.imag:+g}j"
 
 
+_NOT_SEARCHED = "not searched: "
+
+
 def _observer_certificate(d: Designed) -> ObserverCertificate:
     o = d.observer
     try:
         return certify_observer(d.model, o.C, o.L, o.sample_time)
     except SolverMissing as exc:
         return ObserverCertificate(kind="none", rho=None, decay_rate=None, P=None,
-                                   claim=f"not searched: {exc.message}",
+                                   claim=_NOT_SEARCHED + exc.message,
                                    sample_time=o.sample_time, vertices=len(o.L))
+
+
+def _not_searched(cert: ObserverCertificate | None) -> str | None:
+    """The claim of a certificate :func:`_observer_certificate` could not search (no
+    LMI solver), else None."""
+    return cert.claim if cert is not None and cert.claim.startswith(_NOT_SEARCHED) else None
 
 
 def _observer_json(d: Designed) -> dict:
@@ -176,9 +185,8 @@ def observer_warnings(d: Designed, cert: ObserverCertificate | None) -> list[str
     fix = ("design it by LMIs instead (sensors.observer_decay_rate), or place faster "
            "poles (sensors.observer_poles)" if d.observer.method == "place" else
            "lower sensors.observer_decay_rate")
-    why = (cert.claim if cert is not None and cert.claim.startswith("not searched") else
-           "no common quadratic Lyapunov function of the vertices' error dynamics "
-           "Phi_r - L_r C was found")
+    why = _not_searched(cert) or ("no common quadratic Lyapunov function of the "
+                                  "vertices' error dynamics Phi_r - L_r C was found")
     return [f"the observer is not certified ({why}): its blend of the vertices may "
             f"diverge where each vertex converges; {fix}"]
 
@@ -202,9 +210,9 @@ def observer_text(d: Designed, cert: ObserverCertificate | None) -> str:
                      f"(the TP model's error with the premise known; not the estimated "
                      f"premise, the plant's TP error or the sensors' quantisation)")
     else:
-        why = (cert.claim if cert is not None and cert.claim.startswith("not searched")
-               else "no common quadratic Lyapunov function of the vertices' error "
-                    "dynamics found: only each frozen vertex converges")
+        why = _not_searched(cert) or ("no common quadratic Lyapunov function of the "
+                                      "vertices' error dynamics found: only each frozen "
+                                      "vertex converges")
         lines.append(f"observer certificate: none ({why})")
     return "\n".join(lines) + "\n"
 
