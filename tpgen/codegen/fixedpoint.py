@@ -53,7 +53,7 @@ from numpy.typing import ArrayLike
 
 from ..errors import FixedPointError
 from . import lut as layout_search
-from ..model.servo import SCHED, STATE_NAMES, STATE_UNITS
+from ..model.servo import SCHED, STATE_NAMES, STATE_UNITS, current_bound
 from ..control.design import Designed, TPController
 from ..control.simulate import SimResult, sampled_runs
 from ..model.config import Config
@@ -107,17 +107,19 @@ def default_ranges(cfg: Config, sims: Sequence[SimResult] | None = None) -> dict
 
     * theta:   ±2 × the largest |θ| of the published closed-loop cases (≥ 2·|x0_θ|);
     * omega:   the TP velocity domain, widened to 2 × the largest simulated |ω|;
-    * current: ±1.25 × max(stall current u_max/Ra, 2 × the largest simulated |i|).
+    * current: ±1.25 × max(stall current u_max/Ra, 2 × the largest simulated |i|)
+      (:func:`tpgen.model.servo.current_bound`).
     """
     m = cfg.servo.motor
     th = 2.0 * abs(cfg.simulation.x0[0])
     om = max(abs(cfg.tp.domain[0]), abs(cfg.tp.domain[1]))
-    cu = cfg.control.u_max / m.Ra
+    cu = 0.0                                 # the largest simulated |i| x 2
     for s in sims or ():
         th = max(th, 2.0 * float(np.max(np.abs(s.x[:, 0]))))
         om = max(om, 2.0 * float(np.max(np.abs(s.x[:, 1]))))
         cu = max(cu, 2.0 * float(np.max(np.abs(s.x[:, 2]))))
-    return {"theta": [-th, th], "omega": [-om, om], "current": [-1.25 * cu, 1.25 * cu]}
+    cu = current_bound(m, cfg.control.u_max, cu)
+    return {"theta": [-th, th], "omega": [-om, om], "current": [-cu, cu]}
 
 
 def range_warnings(cfg: Config, plan: FixedPointPlan) -> list[str]:

@@ -42,7 +42,7 @@ from .simulate import plant_function, rk4, rk4_substeps, tp_controller
 from ..errors import ConfigError
 from ..model.config import Config
 from ..model.sensors import SensorsConfig, measure
-from ..model.servo import STATE_NAMES, Servo
+from ..model.servo import STATE_NAMES, Servo, current_bound
 from ..tp.transform import TPModel
 
 __all__ = ["OutputFeedbackRun", "run_output_feedback", "resolved_sensors", "sensor_case",
@@ -272,13 +272,14 @@ def observer_table(model: TPModel, obs: ObserverGains) -> ObserverTable:
 def resolved_sensors(cfg: Config) -> SensorsConfig:
     """``cfg.sensors`` with the ADC's full scale filled when the config leaves it out:
     the declared ``[fixedpoint] current`` range's larger bound, else the fixed-point
-    plan's model-only default, 1.25 × the stall current u_max/R_a."""
+    plan's model-only default (:func:`tpgen.model.servo.current_bound`: 1.25 × the
+    stall current u_max/R_a)."""
     s = cfg.sensors
     if s.current_full_scale is not None or "current" not in s.measured:
         return s
     rng = cfg.fixedpoint.ranges.get("current")
     fs = (max(abs(rng[0]), abs(rng[1])) if rng is not None else
-          1.25 * cfg.control.u_max / cfg.servo.motor.Ra)
+          current_bound(cfg.servo.motor, cfg.control.u_max))
     return dataclasses.replace(s, current_full_scale=float(fs))
 
 

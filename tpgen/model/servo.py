@@ -29,7 +29,12 @@ from ..errors import DesignError
 from .friction import FRICTION_MODELS, Friction, equivalent_viscosity, magnitude_function
 
 __all__ = ["Motor", "Servo", "STATE_NAMES", "STATE_UNITS", "SCHED", "servo_matrices",
-           "servo_lpv", "stall_torque", "check_breakaway", "friction_stiffness"]
+           "servo_lpv", "stall_torque", "stall_current", "current_bound",
+           "CURRENT_MARGIN", "check_breakaway", "friction_stiffness"]
+
+#: The margin of the default current range over the largest current expected
+#: (:func:`current_bound`).
+CURRENT_MARGIN = 1.25
 
 STATE_NAMES = ("theta", "omega", "current")
 STATE_UNITS = ("rad", "rad/s", "A")
@@ -122,6 +127,18 @@ def stall_torque(motor: Motor, u_max: float) -> float:
     """The largest torque the motor gives at rest, :math:`K_t u_{max}/R_a` [N·m]
     (the whole supply across the winding, no back-EMF)."""
     return motor.Kt * float(u_max) / motor.Ra
+
+
+def stall_current(motor: Motor, u_max: float) -> float:
+    """The largest current at rest, :math:`u_{max}/R_a` [A]."""
+    return float(u_max) / motor.Ra
+
+
+def current_bound(motor: Motor, u_max: float, largest: float = 0.0) -> float:
+    """The default bound of the current's range [A]: :data:`CURRENT_MARGIN` × the
+    larger of the stall current and ``largest`` (e.g. twice a simulated |i|): the
+    fixed-point plan's default and the ADC's default full scale."""
+    return CURRENT_MARGIN * max(stall_current(motor, u_max), float(largest))
 
 
 def check_breakaway(servo: Servo, u_max: float) -> None:
