@@ -38,7 +38,7 @@ from .design import Designed
 from .observer import ObserverGains, flat_weights
 from .sampled import (MAX_VERTICES, ObserverTable, SensorReadout, kernel_available,
                       run_sensor_loop)
-from .simulate import plant_function, rk4, rk4_substeps, tp_controller
+from .simulate import SimResult, plant_function, rk4, rk4_substeps, tp_controller
 from ..errors import ConfigError
 from ..model.config import Config
 from ..model.sensors import SensorsConfig, measure
@@ -93,14 +93,11 @@ class OutputFeedbackRun:
         """The fields of :meth:`tpgen.control.simulate.SimResult.summary` (the true
         state), and ``sensors``: what was measured and the estimation error (max and
         RMS of |x − x̂| per state over the whole run)."""
-        xf = self.x[-1]
         Ts = float(self.t[1] - self.t[0]) if len(self.t) > 1 else None
-        return {"case": case, "t_end": float(self.t[-1]),
-                "final_state": {n: float(v) for n, v in zip(STATE_NAMES, xf)},
-                "abs_theta_error": float(abs(xf[0])),
-                "max_abs_u": float(np.max(np.abs(self.u))), "sampled": True,
-                "sample_time": Ts, "samples": int(len(self.t)),
-                "sensors": {**self.info, "estimation_error": self.estimation_error()}}
+        run = SimResult(case=case, t=self.t, x=self.x, u=self.u, sampled=True,
+                        sample_time=Ts)
+        return run.summary() | {"sensors": {**self.info,
+                                            "estimation_error": self.estimation_error()}}
 
 
 def run_output_feedback(d: Designed, obs: ObserverGains, sensors: SensorsConfig, *,
