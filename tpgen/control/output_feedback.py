@@ -45,7 +45,7 @@ from ..model.sensors import SensorsConfig, measure
 from ..model.servo import STATE_NAMES, Servo, current_bound
 from ..tp.transform import TPModel
 
-__all__ = ["OutputFeedbackRun", "run_output_feedback", "resolved_sensors", "sensor_case",
+__all__ = ["OutputFeedbackRun", "run_output_feedback", "estimation_error", "resolved_sensors", "sensor_case",
            "sensor_readout", "observer_table", "SENSOR_CASE"]
 
 #: The simulate case that runs through ``[sensors]`` (the others stay full state).
@@ -78,9 +78,8 @@ class OutputFeedbackRun:
 
     def estimation_error(self, since: float = 0.0) -> dict[str, dict[str, float]]:
         """Max and RMS of |x − x̂| per state over the samples at t ≥ ``since``."""
-        e = np.abs(self.x - self.xhat)[self.t >= since]
-        return {n: {"max": float(e[:, j].max()), "rms": float(np.sqrt(np.mean(e[:, j] ** 2)))}
-                for j, n in enumerate(STATE_NAMES)}
+        keep = self.t >= since
+        return estimation_error(self.x[keep], self.xhat[keep])
 
     def table(self) -> tuple[list[str], np.ndarray]:
         """The run as CSV columns: t, the true state, u, the estimate (``*_hat``) and
@@ -98,6 +97,15 @@ class OutputFeedbackRun:
                         sample_time=Ts)
         return run.summary() | {"sensors": {**self.info,
                                             "estimation_error": self.estimation_error()}}
+
+
+def estimation_error(x: np.ndarray, xhat: np.ndarray) -> dict[str, dict[str, float]]:
+    """Max and RMS of |x − x̂| per state over the rows (the true state and the
+    estimate's values)."""
+    e = np.abs(np.asarray(x, dtype=float) - np.asarray(xhat, dtype=float))
+    return {n: {"max": float(e[:, j].max(initial=0.0)),
+                "rms": float(np.sqrt(np.mean(e[:, j] ** 2))) if len(e) else 0.0}
+            for j, n in enumerate(STATE_NAMES[:e.shape[1]])}
 
 
 def run_output_feedback(d: Designed, obs: ObserverGains, sensors: SensorsConfig, *,

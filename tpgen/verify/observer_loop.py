@@ -47,7 +47,7 @@ from ..codegen.observer_plan import ObserverPlan
 from ..codegen.plant import plant_params
 from ..control.design import Designed
 from ..control.observer import flat_weights
-from ..control.output_feedback import resolved_sensors
+from ..control.output_feedback import estimation_error, resolved_sensors
 from ..control.simulate import blended_gains
 from ..model.sensors import SensorsConfig, measure
 from ..model.servo import STATE_NAMES
@@ -57,7 +57,7 @@ from .sweep import SweepChunk, perturbed_params
 from .verdict import CERTIFIED_CASES, MAX_SAMPLES, judge
 
 __all__ = ["ObserverRun", "loop_sensors", "run_observer_loop", "judge_observer_run",
-           "estimation_error", "noise_sigma", "noise_floors", "NOISE_FLOOR_SIGMA",
+           "noise_sigma", "noise_floors", "NOISE_FLOOR_SIGMA",
            "sensor_errors", "observer_sweep_chunk", "SENSOR_OFFSET_RANGE",
            "SENSOR_GAIN_RANGE"]
 
@@ -165,15 +165,6 @@ def run_observer_loop(loop: ClosedLoop, step: Callable[[Sequence[int]], int],
     run = LoopRun(x=X, x_words=XW[:k], u_words=UW[:k], samples=k,
                   wall_s=time.perf_counter() - t0)
     return ObserverRun(run=run, xhat_words=XH[:k + 1], y_words=YW[:k], seed=seed)
-
-
-def estimation_error(x: np.ndarray, xhat: np.ndarray) -> dict[str, dict[str, float]]:
-    """Max and RMS of |x − x̂| per state over the rows (the true state and the
-    estimate's values)."""
-    e = np.abs(np.asarray(x, dtype=float) - np.asarray(xhat, dtype=float))
-    return {n: {"max": float(e[:, j].max(initial=0.0)),
-                "rms": float(np.sqrt(np.mean(e[:, j] ** 2))) if len(e) else 0.0}
-            for j, n in enumerate(STATE_NAMES[:e.shape[1]])}
 
 
 def _floors(loop: ClosedLoop, s: SensorsConfig) -> list[float]:
