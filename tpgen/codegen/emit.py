@@ -26,8 +26,7 @@ from .observer_plan import ObserverPlan, plan_observer
 from .observer_render import render_with_observer
 from .render import jinja_env, render_plan
 from ..control.design import Designed
-from ..control.lmi import SolverMissing
-from ..control.observer import ObserverCertificate, certify_observer
+from ..control.observer import ObserverCertificate, observer_certificate
 from ..control.output_feedback import resolved_sensors
 from ..model.config import Config
 from ..model.sensors import sensors_raw
@@ -51,16 +50,10 @@ def observer_for(d: Designed, plan: FixedPointPlan
     """The fixed-point plan of the design's TP observer
     (:func:`tpgen.codegen.observer_plan.plan_observer` with the sensors of
     :func:`tpgen.control.output_feedback.resolved_sensors`) and its certificate
-    (:func:`tpgen.control.observer.certify_observer`; of kind "none", "not searched",
+    (:func:`tpgen.control.observer.observer_certificate`; of kind "none", "not searched",
     without the LMI extra). Without a common P the plan has no ``dx_bound``."""
-    o = d.observer
-    try:
-        cert = certify_observer(d.model, o.C, o.L, o.sample_time)
-    except SolverMissing as exc:
-        cert = ObserverCertificate(kind="none", rho=None, decay_rate=None, P=None,
-                                   claim=f"not searched: {exc.message}",
-                                   sample_time=o.sample_time, vertices=len(o.L))
-    return plan_observer(plan, d.model, o, resolved_sensors(d.cfg), cert), cert
+    cert = observer_certificate(d.model, d.observer)
+    return plan_observer(plan, d.model, d.observer, resolved_sensors(d.cfg), cert), cert
 
 
 @dataclass

@@ -89,13 +89,16 @@ from ..tp.transform import TPModel
 from .certify import sampled_lyapunov
 from .certify import zoh
 from .design import place
-from .lmi import (DESIGN_MARGIN, REL_MARGIN, flat_vertices, gen_max_eig, require_solver,
+from .lmi import (DESIGN_MARGIN, SolverMissing, REL_MARGIN, flat_vertices, gen_max_eig, require_solver,
                   run_solver, state_scaling, sym)
 
 __all__ = ["ObserverGains", "ObserverCertificate", "observer_vertices",
            "observer_gains_place", "observer_gains_lmi", "error_matrices",
            "certify_observer", "check_certificate", "flat_weights", "observer_step",
-           "design_observer"]
+           "design_observer", "observer_certificate", "not_searched", "NOT_SEARCHED"]
+
+#: How the claim of a certificate that could not be searched (no LMI solver) begins.
+NOT_SEARCHED = "not searched: "
 
 KEY_POLES = "sensors.observer_poles"
 KEY_RATE = "sensors.observer_decay_rate"
@@ -576,3 +579,20 @@ def design_observer(model: TPModel, sensors: SensorsConfig,
     if method == "place":
         return observer_gains_place(model, sensors.C, sensors.observer_poles, Ts)
     return observer_gains_lmi(model, sensors.C, sensors.observer_decay_rate, Ts)
+
+
+def observer_certificate(model: TPModel, obs: ObserverGains) -> ObserverCertificate:
+    """:func:`certify_observer` of the designed gains, or, without the LMI extra, a
+    certificate of kind "none" whose claim says it was :data:`NOT_SEARCHED`."""
+    try:
+        return certify_observer(model, obs.C, obs.L, obs.sample_time)
+    except SolverMissing as exc:
+        return ObserverCertificate(kind="none", rho=None, decay_rate=None, P=None,
+                                   claim=NOT_SEARCHED + exc.message,
+                                   sample_time=obs.sample_time, vertices=len(obs.L))
+
+
+def not_searched(cert: ObserverCertificate | None) -> str | None:
+    """The claim of a certificate that could not be searched (no LMI solver), else
+    None."""
+    return cert.claim if cert is not None and cert.claim.startswith(NOT_SEARCHED) else None

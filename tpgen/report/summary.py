@@ -20,8 +20,7 @@ import numpy as np
 
 from ..control.certify import Certificate
 from ..control.design import Designed
-from ..control.lmi import SolverMissing
-from ..control.observer import ObserverCertificate, certify_observer
+from ..control.observer import ObserverCertificate, not_searched, observer_certificate
 from ..control.plantloop import PlantCheck
 from ..pipeline import (certificate_record, certify_servo, plant_check, plant_warnings,
                         quality_warnings, stability_warnings)
@@ -67,7 +66,7 @@ class DesignReport:
         design warnings."""
         cert = certify_servo(d)
         check = plant_check(d)
-        obs = None if d.observer is None else _observer_certificate(d)
+        obs = None if d.observer is None else observer_certificate(d.model, d.observer)
         return cls(d, cert, check, certificate_record(cert, check)["inclusion"],
                    tuple(stability_warnings(d, cert) + plant_warnings(d, check)
                          + quality_warnings(d) + observer_warnings(d, obs)), obs)
@@ -147,25 +146,6 @@ def _pole_text(p: complex) -> str:
     return f"{p.real:g}" if not p.imag else f"{p.real:g}{p.imag:+g}j"
 
 
-_NOT_SEARCHED = "not searched: "
-
-
-def _observer_certificate(d: Designed) -> ObserverCertificate:
-    o = d.observer
-    try:
-        return certify_observer(d.model, o.C, o.L, o.sample_time)
-    except SolverMissing as exc:
-        return ObserverCertificate(kind="none", rho=None, decay_rate=None, P=None,
-                                   claim=_NOT_SEARCHED + exc.message,
-                                   sample_time=o.sample_time, vertices=len(o.L))
-
-
-def _not_searched(cert: ObserverCertificate | None) -> str | None:
-    """The claim of a certificate :func:`_observer_certificate` could not search (no
-    LMI solver), else None."""
-    return cert.claim if cert is not None and cert.claim.startswith(_NOT_SEARCHED) else None
-
-
 def _observer_json(d: Designed) -> dict:
     o, s = d.observer, d.cfg.sensors
     return {"measured": list(s.measured), "estimated": list(s.estimated),
@@ -185,7 +165,7 @@ def observer_warnings(d: Designed, cert: ObserverCertificate | None) -> list[str
     fix = ("design it by LMIs instead (sensors.observer_decay_rate), or place faster "
            "poles (sensors.observer_poles)" if d.observer.method == "place" else
            "lower sensors.observer_decay_rate")
-    why = _not_searched(cert) or ("no common quadratic Lyapunov function of the "
+    why = not_searched(cert) or ("no common quadratic Lyapunov function of the "
                                   "vertices' error dynamics Phi_r - L_r C was found")
     return [f"the observer is not certified ({why}): its blend of the vertices may "
             f"diverge where each vertex converges; {fix}"]
@@ -210,7 +190,7 @@ def observer_text(d: Designed, cert: ObserverCertificate | None) -> str:
                      f"(the TP model's error with the premise known; not the estimated "
                      f"premise, the plant's TP error or the sensors' quantisation)")
     else:
-        why = _not_searched(cert) or ("no common quadratic Lyapunov function of the "
+        why = not_searched(cert) or ("no common quadratic Lyapunov function of the "
                                       "vertices' error dynamics found: only each frozen "
                                       "vertex converges")
         lines.append(f"observer certificate: none ({why})")
