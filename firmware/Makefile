@@ -52,7 +52,10 @@ EXTRA_CFLAGS ?=
 
 HAL_SRC_pil      := hal_pil_uart.c
 HAL_SRC_skeleton := hal_skeleton.c
-HAL_SRC_drive    := hal_drive.c
+# The drive's bench mode (bench.c): its plan's DRV_BENCH 1 (tpgen_drive.h); tpgen
+# sets BENCH from the same plan, and bench.c refuses to build against DRV_BENCH 0.
+BENCH       ?= 0
+HAL_SRC_drive    := hal_drive.c $(if $(filter 1,$(BENCH)),bench.c)
 HAL_SRC     := $(HAL_SRC_$(HAL))
 
 CPPFLAGS    := -I$(GLUE_DIR) -I$(MODULE_DIR) -I$(BOARD_DIR) $(if $(FAMILY_DIR),-I$(FAMILY_DIR)) \
@@ -105,8 +108,8 @@ endif
 # Rebuild everything when the flags change (HAL, TICK_LIMIT, ...).
 $(FLAGS_STAMP): FORCE
 	@mkdir -p $(OBJ_DIR)
-	@echo '$(CC) $(CPPFLAGS) $(CFLAGS) $(LDFLAGS) $(HAL) $(BOARD)' | cmp -s - $@ || \
-	  echo '$(CC) $(CPPFLAGS) $(CFLAGS) $(LDFLAGS) $(HAL) $(BOARD)' > $@
+	@echo '$(CC) $(CPPFLAGS) $(CFLAGS) $(LDFLAGS) $(HAL) $(BENCH) $(BOARD)' | cmp -s - $@ || \
+	  echo '$(CC) $(CPPFLAGS) $(CFLAGS) $(LDFLAGS) $(HAL) $(BENCH) $(BOARD)' > $@
 FORCE:
 
 $(OBJ_DIR)/%.o: $(FW_DIR)/%.c $(GLUE_DIR)/tpgen_glue.h $(FLAGS_STAMP)

@@ -94,4 +94,9 @@ void hal_safe_state(void);
 /* Exit status to report when the loop stops (see fw.h FW_EXIT_*). */
 int hal_exit_status(void);
 
+/* The interrupt-clocked loops' background work, called by main() between its
+ * WFIs in thread mode (below every interrupt): the drive's bench mode parses
+ * set-points and sends telemetry there (bench.h); the other HALs do nothing. */
+void hal_idle(void);
+
 #endif /* TPGEN_HAL_H */

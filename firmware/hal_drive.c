@@ -30,6 +30,11 @@
  *  - latched: after a fault record or a watchdog reset the next boot reports
  *    it and stays off (FW_EXIT_LATCHED); the reset after that starts again;
  *  - the clock security system on the HSE: its NMI is a fault (fault.c).
+ *
+ * Bench mode (DRV_BENCH 1, bench.h): the encoder count handed to the loop is
+ * the count minus the tick's reference (bench_reference(), a slew-limited
+ * step towards the set-point received over the serial link), and every
+ * DRV_TELEMETRY_EVERY-th tick leaves its words for a telemetry frame.
  */
 #include <stdint.h>
 #include "ctrl.h"
@@ -42,6 +47,9 @@
 #include "pil_protocol.h"
 #include "tpgen_drive.h"
 #include "drive_regs.h"
+#if DRV_BENCH
+#include "bench.h"
+#endif
 
 #if CTRL_NY == 0
 #error "drive_needs_an_observer: the drive measures theta and i only (emit with [sensors])"
@@ -65,6 +73,12 @@ static volatile int32_t drv_code;     /* the ADC code latched, zero at mid-scale
 static volatile uint32_t drv_busy;    /* 1 from a tick's trigger to its end        */
 static uint32_t drv_phase;            /* conversions since the last tick           */
 static int32_t drv_zero;              /* the code at zero current (calibrated)     */
+/* the last estimate and command, for a debugger and the bench's telemetry */
+static volatile int32_t drv_last_xhat[CTRL_NX] __attribute__((used));
+static volatile int32_t drv_last_u __attribute__((used));
+#if DRV_BENCH
+static volatile int32_t drv_raw_count; /* the encoder count latched, before the reference */
+#endif
 #if DRV_ENC_32BIT == 0
 static uint32_t enc_last;             /* a 16-bit counter extended to 32 bits      */
 static int32_t enc_total;
@@ -91,6 +105,15 @@ static int32_t encoder_count(void)
     return enc_total;
 #endif
 }
+
+#if DRV_BENCH
+/* a - b, saturated to int32 (the loop's count relative to the reference). */
+static int32_t count_minus(int32_t a, int32_t b)
+{
+    const int64_t d = (int64_t)a - (int64_t)b;
+    return (d > INT32_MAX) ? INT32_MAX : ((d < INT32_MIN) ? INT32_MIN : (int32_t)d);
+}
+#endif
 
 /* round(u * M / 2^S), |.| <= DRV_DUTY_MAX: |u * M| < 2^62, so the sum with the
  * bias 2^62 lies in (0, 2^63) and the shift is of an unsigned value. */
@@ -134,7 +157,12 @@ static void ADC_IRQHandler(void)
                 trip((uint32_t)FW_EXIT_OVERRUN);
             }
             drv_code = (code - drv_zero) + (int32_t)DRV_ADC_MID;
+#if DRV_BENCH
+            drv_raw_count = count;
+            drv_count = count_minus(count, bench_reference());
+#else
             drv_count = count;
+#endif
             drv_busy = 1u;
             SCB_ICSR = ICSR_PENDSVSET;
         }
@@ -154,6 +182,17 @@ void PendSV_Handler(void)
     uint32_t c1;
     uint32_t dt;
     control_tick();
+#if DRV_BENCH
+    {
+        int32_t xhat[CTRL_NX];
+        uint32_t j;
+        for (j = 0u; j < (uint32_t)CTRL_NX; j++) {
+            xhat[j] = drv_last_xhat[j];
+        }
+        bench_capture(fw_tick_count, drv_raw_count, drv_code - (int32_t)DRV_ADC_MID,
+                      drv_last_u, xhat);
+    }
+#endif
     c1 = DWT_CYCCNT;
     dt = c1 - c0;
     if (dt > drv_tick_max_cycles) {
@@ -375,6 +414,9 @@ void hal_init(void)
     watchdog_setup();
     drv_phase = 0u;
     drv_busy = 0u;
+#if DRV_BENCH
+    bench_init();                               /* the UART's interrupt on */
+#endif
     TIM1->EGR = TIM_EGR_UG;
     TIM1->CR1 |= TIM_CR1_CEN;
     TIM1->BDTR |= TIM_BDTR_MOE;                 /* the outputs live: u = 0 */
@@ -396,8 +438,6 @@ void hal_read_sensors(int32_t *y, uint32_t ny)
 
 void hal_write_estimate(const int32_t *xhat, uint32_t nx)
 {
-    /* the last estimate, for a debugger (`used`: nothing here reads it) */
-    static volatile int32_t drv_last_xhat[CTRL_NX] __attribute__((used));
     uint32_t j;
     for (j = 0u; (j < nx) && (j < (uint32_t)CTRL_NX); j++) {
         drv_last_xhat[j] = xhat[j];
@@ -406,8 +446,6 @@ void hal_write_estimate(const int32_t *xhat, uint32_t nx)
 
 void hal_write_command(int32_t u)
 {
-    /* the last command, for a debugger (`used`: nothing here reads it) */
-    static volatile int32_t drv_last_u __attribute__((used));
     int32_t v = u;
     if (v > CTRL_U_MAX_Q) {
         v = CTRL_U_MAX_Q;
@@ -460,3 +498,10 @@ void hal_safe_state(void)
 }
 
 int hal_exit_status(void) { return FW_EXIT_OK; }
+
+void hal_idle(void)
+{
+#if DRV_BENCH
+    bench_poll();                               /* set-points in, telemetry out */
+#endif
+}

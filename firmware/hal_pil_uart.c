@@ -463,3 +463,8 @@ int hal_exit_status(void)
 {
     return (frames_rejected != 0u) ? FW_EXIT_PROTOCOL_ERRORS : FW_EXIT_OK;
 }
+
+void hal_idle(void)
+{
+    /* host-clocked: main() waits in hal_wait_sample(), never between WFIs */
+}

@@ -219,3 +219,8 @@ void hal_safe_state(void)
 }
 
 int hal_exit_status(void) { return FW_EXIT_OK; }
+
+void hal_idle(void)
+{
+    /* TODO: background work of the board's drivers (below every interrupt) */
+}

@@ -292,6 +292,7 @@ int main(void)
             systick_start();
         }                 /* HAL_CLOCK_DRIVE: the HAL's own interrupts tick */
         for (;;) {
+            hal_idle();   /* the HAL's background work, then sleep to the next interrupt */
             cpu_wfi();
         }
     }

@@ -31,6 +31,9 @@
 #define PIL_T_HELLO 0x03u /* payload: none; target replies HELLO (same SEQ) and
                              starts a new session: controller re-initialised,
                              next STEP SEQ 0                                  */
+#define PIL_T_SETPOINT 0x04u /* the drive's bench mode (bench.h): payload int32 LE
+                                target [encoder counts]; no reply (the
+                                telemetry carries the target)                */
 
 /* target -> host status codes */
 #define PIL_S_OK       0x00u /* payload: int32 LE u, then (NY > 0) NX x int32
@@ -47,6 +50,10 @@
                                 (magic, reason, CFSR, HFSR, MMFAR, BFAR, PC,
                                 LR, xPSR, ticks, check): sent once at boot by
                                 the drive HAL after a fault (seq 0)          */
+#define PIL_S_TELEMETRY 0x05u /* the drive's bench mode (bench.h): tick u32,
+                                target, reference, count, current code, u
+                                i32, x_hat NX x i32, flags u32; seq counts
+                                the frames sent (mod 256)                   */
 #define PIL_S_ERR_CRC     0x80u /* payload: u32 detail = CRC received        */
 #define PIL_S_ERR_SEQ     0x81u /* payload: u32 detail = SEQ expected        */
 #define PIL_S_ERR_LEN     0x82u /* payload: u32 detail = LEN expected        */

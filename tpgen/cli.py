@@ -53,6 +53,8 @@ _HELP = {
     "pil": "processor-in-the-loop on the emulated Cortex-M4",
     "hil": "hardware-in-the-loop: the PIL loop with a board over a serial port (extra [hil])",
     "vboard": "the drive image in closed loop on the virtual STM32F4 board (extra [target])",
+    "bench": "the drive's bench mode: position set-points out, telemetry in (a board or "
+             "--vboard)",
     "flash": "program a firmware build into a board",
     "plot": "the published figures as PNG files (extra [plot])",
     "report": "one self-contained HTML report (extra [plot])",
@@ -269,6 +271,51 @@ def _args_vboard(p: argparse.ArgumentParser) -> None:
     p.add_argument("-o", "--output", metavar="BUILD", type=_path,
                    help="the drive image's build folder (default <name>_drive_<board> "
                         "beside DIR)")
+    _add_setpoints(p, "sent over the serial link at S s after the disturbance; the loop "
+                      "is judged about the reference")
+    _add_json(p)
+
+
+def _setpoint(text: str) -> tuple[float, float]:
+    from .target.bench import parse_setpoint
+    try:
+        return parse_setpoint(text)
+    except InputError as exc:
+        raise argparse.ArgumentTypeError(exc.message) from None
+
+
+def _add_setpoints(p: argparse.ArgumentParser, when: str, required: bool = False) -> None:
+    p.add_argument("--setpoint", type=_setpoint, action="append", default=[],
+                   metavar="[S:]RAD", required=required,
+                   help=f"a position set-point [rad from the position at boot], {when} "
+                        f"(repeatable; needs [drive] bench = true)")
+
+
+def _args_bench(p: argparse.ArgumentParser) -> None:
+    from .target.links import DEFAULT_BAUD
+    _add_module_dir(p)
+    where = p.add_mutually_exclusive_group(required=True)
+    where.add_argument("--port", type=_path, metavar="DEVICE",
+                       help="the board's serial port (/dev/ttyACM0; extra [hil])")
+    where.add_argument("--vboard", action="store_true",
+                       help="the drive image on the virtual board instead (extra [target])")
+    p.add_argument("--baud", type=_baud, default=DEFAULT_BAUD, metavar="N",
+                   help=f"the firmware's baud (default {DEFAULT_BAUD})")
+    p.add_argument("--board", default="stm32f4", metavar="B",
+                   help="the board the drive image is built for (default stm32f4)")
+    _add_setpoints(p, "sent S s (default 0) after the first telemetry frame", required=True)
+    p.add_argument("--duration", type=_duration, default=2.0, metavar="S",
+                   help="the target's time to record [s] (default 2)")
+    p.add_argument("--hold", action="store_true",
+                   help="leave the drive on at the end (default: STOP, the outputs off "
+                        "until the board's next reset)")
+    p.add_argument("--csv", type=_path, metavar="FILE",
+                   help="the telemetry in SI units, a row per frame")
+    p.add_argument("--timeout", type=_timeout, default=5.0, metavar="S",
+                   help="the longest wait for a frame [s] (default 5)")
+    p.add_argument("-o", "--output", metavar="BUILD", type=_path,
+                   help="--vboard: the drive image's build folder (default "
+                        "<name>_drive_<board> beside DIR)")
     _add_json(p)
 
 
@@ -329,7 +376,7 @@ def _args_report(p: argparse.ArgumentParser) -> None:
 _ARGUMENTS: dict[str, Callable[[argparse.ArgumentParser], None]] = {
     "design": _args_design, "simulate": _args_simulate, "identify": _args_identify,
     "emit": _args_emit, "sil": _args_sil, "firmware": _args_firmware, "pil": _args_pil,
-    "vboard": _args_vboard,
+    "vboard": _args_vboard, "bench": _args_bench,
     "hil": _args_hil, "flash": _args_flash, "plot": _args_plot, "report": _args_report}
 
 
@@ -873,9 +920,46 @@ def _cmd_vboard(args) -> int:
     check_run(args.duration, m.sample_time_s, "--duration")
     board = load_board(args.board)
     r = run_drive(str(m.dir), board=board, duration=args.duration, kick=args.kick,
-                  build_dir=args.output)
+                  build_dir=args.output, setpoints=args.setpoint)
     print(json.dumps(r.to_dict(), indent=2) if args.json else r.format())
     return 0 if r.passed else 1
+
+
+def _cmd_bench(args) -> int:
+    from .target.bench import BenchScaling, BenchSession
+    from .target.boards import load_board
+    from .target.drive import drive_plan, module_drive_config
+    from .util import check_output
+    m = _dsp_module(args.dir)
+    board = load_board(args.board)
+    plan = drive_plan(m, board, module_drive_config(m), baud=args.baud)
+    scaling = BenchScaling.of(m, plan)
+    for _, rad in args.setpoint:
+        scaling.counts(rad)               # beyond the travel: refused before the link opens
+    if args.csv:
+        check_output(args.csv, key="--csv")
+    transport = _bench_transport(args, m, board)
+    try:
+        rec = BenchSession(transport, scaling, timeout=args.timeout).run(
+            args.setpoint, args.duration, hold=args.hold)
+    finally:
+        transport.close()
+    if args.csv:
+        rec.write_csv(args.csv)
+    print(json.dumps(rec.summary(), indent=2) if args.json else rec.format())
+    return 0 if rec.samples and not any(e.startswith("EXIT") for e in rec.events) else 1
+
+
+def _bench_transport(args, m, board):
+    """The serial port (``--port``) or the virtual board's USART (``--vboard``)."""
+    if args.vboard:
+        from .target.vboard.board import VBoardTransport
+        from .target.vboard.drive_loop import drive_board
+        d = drive_board(str(m.dir), board=board, duration=args.duration,
+                        build_dir=args.output)
+        return VBoardTransport(d.vb, f"USART{d.plan.usart}")
+    from .target.links import SerialTransport
+    return SerialTransport(args.port, args.baud).open()
 
 
 def _cmd_hil(args) -> int:
@@ -988,7 +1072,7 @@ def _cmd_report(args) -> int:
 
 _COMMANDS = {"design": _cmd_design, "simulate": _cmd_simulate, "identify": _cmd_identify,
              "emit": _cmd_emit, "sil": _cmd_sil, "firmware": _cmd_firmware, "pil": _cmd_pil,
-             "vboard": _cmd_vboard,
+             "vboard": _cmd_vboard, "bench": _cmd_bench,
              "hil": _cmd_hil, "flash": _cmd_flash, "plot": _cmd_plot, "report": _cmd_report}
 
 

@@ -16,6 +16,10 @@ STM32F4 drive HAL (``tpgen firmware --hal drive``).
     break_polarity = "active-low"   # TIM1 BKP: a driver's nFAULT pulls BKIN low
     adc_sample_cycles = 15      # ADC sampling time [ADC clocks]: 3, 15, 28, 56, 84, 112, 144, 480
     calibration_samples = 64    # conversions averaged for the current's zero (PWM off)
+    bench = false               # bench mode: a position set-point over the serial link
+    bench_slew = 1.0            # the reference's speed towards a new set-point [rad/s]
+    bench_travel = 6.283        # set-points beyond ± this [rad] are refused
+    telemetry_hz = 200.0        # telemetry frames per second in bench mode
 
 Only the values live here; :mod:`tpgen.target.drive` turns them, with the board and the
 module, into register values. Validation follows :mod:`tpgen.model.config`: every error
@@ -40,7 +44,8 @@ POLARITIES = ("active-high", "active-low")
 DRIVE_KEYS = ("pwm_hz", "bridge", "deadtime_ns", "deadtime_compensation", "supply_voltage",
               "current_trip",
               "watchdog_ms", "encoder_direction", "gate_polarity", "break_polarity",
-              "adc_sample_cycles", "calibration_samples")
+              "adc_sample_cycles", "calibration_samples", "bench", "bench_slew",
+              "bench_travel", "telemetry_hz")
 MAX_PWM_HZ = 100_000         # the bridge's switching losses, not the timer, set this
 CALIBRATION_SAMPLES = (16, 32, 64, 128, 256)
 
@@ -65,6 +70,10 @@ class DriveConfig:
     break_polarity: str = "active-low"
     adc_sample_cycles: int = 15
     calibration_samples: int = 64
+    bench: bool = False
+    bench_slew: float = 1.0
+    bench_travel: float = 6.283
+    telemetry_hz: float = 200.0
 
 
 def _name(key: str) -> str:
@@ -91,7 +100,8 @@ def _numbers(table: dict) -> dict:
             out[key] = checked_number(table[key], _name(key), nonneg=True)
             if not lo <= out[key] <= hi:
                 raise ConfigError(_name(key), f"must be {lo:g} to {hi:g}, got {out[key]:g}")
-    for key in ("supply_voltage", "current_trip"):
+    for key in ("supply_voltage", "current_trip", "bench_slew", "bench_travel",
+                "telemetry_hz"):
         if key in table:
             out[key] = checked_number(table[key], _name(key), positive=True)
     return out
@@ -112,7 +122,7 @@ def parse_drive(table: dict | None) -> DriveConfig | None:
     >>> parse_drive({"pwm": 1})
     Traceback (most recent call last):
     ...
-    tpgen.errors.ConfigError: drive.pwm: unknown key; expected one of pwm_hz, bridge, deadtime_ns, deadtime_compensation, supply_voltage, current_trip, watchdog_ms, encoder_direction, gate_polarity, break_polarity, adc_sample_cycles, calibration_samples
+    tpgen.errors.ConfigError: drive.pwm: unknown key; expected one of pwm_hz, bridge, deadtime_ns, deadtime_compensation, supply_voltage, current_trip, watchdog_ms, encoder_direction, gate_polarity, break_polarity, adc_sample_cycles, calibration_samples, bench, bench_slew, bench_travel, telemetry_hz
     """
     if table is None:
         return None
@@ -128,11 +138,11 @@ def parse_drive(table: dict | None) -> DriveConfig | None:
     for key in ("gate_polarity", "break_polarity"):
         if key in table:
             out[key] = _choice(table, key, POLARITIES)
-    if "deadtime_compensation" in table:
-        if not isinstance(table["deadtime_compensation"], bool):
-            raise ConfigError(_name("deadtime_compensation"), "must be true or false, got "
-                              f"{table['deadtime_compensation']!r}")
-        out["deadtime_compensation"] = table["deadtime_compensation"]
+    for key in ("deadtime_compensation", "bench"):
+        if key in table:
+            if not isinstance(table[key], bool):
+                raise ConfigError(_name(key), f"must be true or false, got {table[key]!r}")
+            out[key] = table[key]
     if "encoder_direction" in table:
         out["encoder_direction"] = _choice(table, "encoder_direction", (1, -1))
     if "adc_sample_cycles" in table:
@@ -141,6 +151,10 @@ def parse_drive(table: dict | None) -> DriveConfig | None:
         out["calibration_samples"] = _choice(table, "calibration_samples",
                                              CALIBRATION_SAMPLES)
     cfg = DriveConfig(**out)
+    for key in ("bench_slew", "bench_travel", "telemetry_hz"):
+        if key in table and not cfg.bench:
+            raise ConfigError(_name(key), "belongs to the bench mode: set bench = true, or "
+                              "leave it out")
     if cfg.bridge == "sign-magnitude" and "deadtime_ns" in table:
         raise ConfigError(_name("deadtime_ns"), "a sign-magnitude bridge has no "
                           "complementary gates: its driver makes its own dead time")

@@ -78,11 +78,13 @@ PIL_SYNC_T2H = 0x5A
 PIL_T_STEP = 0x01
 PIL_T_STOP = 0x02
 PIL_T_HELLO = 0x03
+PIL_T_SETPOINT = 0x04        # the drive's bench mode: int32 target [counts]
 PIL_S_OK = 0x00
 PIL_S_HELLO = 0x01
 PIL_S_BYE = 0x02
 PIL_S_EXIT = 0x03
 PIL_S_FAULT = 0x04
+PIL_S_TELEMETRY = 0x05       # the drive's bench mode (tpgen.target.bench)
 PIL_S_ERR_CRC = 0x80
 PIL_S_ERR_SEQ = 0x81
 PIL_S_ERR_LEN = 0x82
@@ -128,6 +130,7 @@ REPLY_LENGTHS = {
     PIL_S_BYE: frozenset({PIL_BYE_BYTES}),
     PIL_S_EXIT: frozenset({16}),
     PIL_S_FAULT: frozenset({44}),
+    PIL_S_TELEMETRY: frozenset(4 * (7 + nx) for nx in range(1, 57)),   # firmware/bench.h
     **{err: frozenset({4}) for err in (PIL_S_ERR_CRC, PIL_S_ERR_SEQ, PIL_S_ERR_LEN,
                                        PIL_S_ERR_TYPE, PIL_S_ERR_SESSION)},
 }

@@ -34,6 +34,15 @@ APB2 prescaler is 2, 6.2):
   counts off on the virtual board). The compensation (``deadtime_compensation``, on by
   default) adds ``sign(i) · deadtime_comp`` ticks, ``deadtime_comp = ⌈t_d / 2⌉``, by the
   sign of the current code latched with the tick (none at the zero code).
+* Bench mode (``bench = true``, ``firmware/bench.h``): the loop regulates the encoder
+  count minus a reference that moves towards the set-point received over the serial
+  link by at most ``bench_slew_q16 / 2^16`` counts a tick, ``round(bench_slew · T_s /
+  q_θ · 2^16)`` (q_θ the encoder's rad per count), rounded to whole counts;
+  set-points beyond ``±bench_travel`` counts (``⌊bench_travel / q_θ⌋``) are refused. A
+  telemetry frame of ``telemetry_bytes`` = 6 + 4 (7 + n_x) bytes goes out every
+  ``telemetry_every`` = round(1 / (T_s · telemetry_hz)) ticks; at 10 bits a byte it
+  must take at most half the link (``--baud``), the rest left to the set-points and
+  to the jitter of the thread loop that sends it.
 * Watchdog: the IWDG on the LSI (17 … 47 kHz, 32 kHz nominal: DS8626 table "LSI
   oscillator characteristics"); the timeout at the fastest LSI must be at least two
   sample times (a healthy tick kicks it every sample).
@@ -52,6 +61,7 @@ from ..errors import ConfigError, InputError
 from ..model.drive import ADC_SAMPLE_CYCLES, DriveConfig, parse_drive
 from ..util import write_output
 from .boards import Board
+from .links import DEFAULT_BAUD
 from .pins import Pin, adc_channel, encoder_timer, uart_number
 
 __all__ = ["DrivePlan", "drive_plan", "render_drive_header", "dtg_for", "dtg_ticks",
@@ -141,6 +151,11 @@ class DrivePlan:
     gpio_enable: int
     pins: tuple[tuple[int, int, int, int, int], ...]
     direction_pin: tuple[int, int] | None
+    bench: bool = False
+    bench_slew_q16: int = 0
+    bench_travel_counts: int = 0
+    telemetry_every: int = 0
+    telemetry_bytes: int = 0
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -213,6 +228,35 @@ def _current(cfg: DriveConfig, m: Module) -> tuple[int, int, int, float]:
     return bits, mid, codes, trip
 
 
+#: The share of the serial link the bench's telemetry may take.
+TELEMETRY_LINK_SHARE = 0.5
+
+
+def _bench(cfg: DriveConfig, m: Module, baud: int) -> dict[str, Any]:
+    """The bench mode's numbers (see the module docstring); {} without it."""
+    if not cfg.bench:
+        return {}
+    ts, q = m.sample_time_s, m.observer.theta_quantum
+    slew = round(cfg.bench_slew * ts / q * 65536)
+    if slew < 1:
+        raise _bad("bench_slew", f"{cfg.bench_slew:g} rad/s is less than 2^-16 encoder "
+                   f"counts a tick ({q / (65536 * ts):.3g} rad/s)")
+    travel = math.floor(cfg.bench_travel / q)
+    if not 1 <= travel < 2 ** 30:
+        raise _bad("bench_travel", f"{cfg.bench_travel:g} rad is {travel} encoder counts: "
+                   f"it must be 1 to 2^30")
+    every = max(1, round(1.0 / (ts * cfg.telemetry_hz)))
+    nbytes = 6 + 4 * (7 + m.nx)
+    need = 10 * nbytes / (every * ts)
+    if need > TELEMETRY_LINK_SHARE * baud:
+        most = TELEMETRY_LINK_SHARE * baud / (10 * nbytes)
+        raise _bad("telemetry_hz", f"{1 / (every * ts):g} frames/s of {nbytes} bytes need "
+                   f"{need:.0f} Bd, more than half the link's {baud} Bd (--baud): at most "
+                   f"{most:.0f} frames/s")
+    return {"bench": True, "bench_slew_q16": slew, "bench_travel_counts": travel,
+            "telemetry_every": every, "telemetry_bytes": nbytes}
+
+
 def _pin_rows(pins: dict[str, Pin], cfg: DriveConfig) -> list[tuple[int, int, int, int, int]]:
     roles = ["encoder_a", "encoder_b", "current", "break_in", "pwm_a_high"]
     roles += ["direction"] if cfg.bridge == "sign-magnitude" else \
@@ -247,7 +291,8 @@ def _registers(cfg: DriveConfig, dtg: int) -> tuple[int, int, int]:
     return cr2, ccer, bdtr
 
 
-def drive_plan(m: Module, board: Board, cfg: DriveConfig) -> DrivePlan:
+def drive_plan(m: Module, board: Board, cfg: DriveConfig,
+               baud: int = DEFAULT_BAUD) -> DrivePlan:
     """The drive HAL's registers for module ``m`` on ``board`` (see the module docstring).
 
     Raises
@@ -256,7 +301,9 @@ def drive_plan(m: Module, board: Board, cfg: DriveConfig) -> DrivePlan:
         Naming the ``drive.<key>`` (or ``sensors.<key>``) that cannot be met: a PWM
         frequency that does not divide the sample time or gives a 16-bit ARR out of
         range, a dead time beyond DTG, a watchdog shorter than two ticks, a trip outside
-        the ADC's range, a supply below the controller's output range.
+        the ADC's range, a supply below the controller's output range; in bench mode,
+        a slew below the reference's resolution, a travel out of range, a telemetry
+        rate over half the link's ``baud``.
     InputError
         The board has no pin table (``pins``).
     ModuleError
@@ -308,7 +355,8 @@ def drive_plan(m: Module, board: Board, cfg: DriveConfig) -> DrivePlan:
         iwdg_pr=pr, iwdg_rlr=rlr, watchdog_s=span, usart=uart_number(board.pins),
         gpio_enable=sum(1 << g for g in {r[0] for r in rows}),
         pins=tuple(rows),
-        direction_pin=None if d is None else (ord(d.port) - ord("A"), d.number))
+        direction_pin=None if d is None else (ord(d.port) - ord("A"), d.number),
+        **_bench(cfg, m, baud))
 
 
 def render_drive_header(plan: DrivePlan, m: Module, board: Board) -> str:

@@ -789,7 +789,7 @@ def build_firmware(module_dir: str | os.PathLike, build_dir: str | os.PathLike, 
     """
     b = board if isinstance(board, Board) else load_board(board)
     spec = _checked_module(module_dir, hal, tick_limit, b)
-    drive, options = _drive(spec, b, hal, options)
+    drive, options = _drive(spec, b, hal, options, baud)
     clocks = _clock_plan(spec, b, hal, options, baud, cost, board_defs)
     require_arm_build_tools()
     src = firmware_source_dir()
@@ -798,7 +798,7 @@ def build_firmware(module_dir: str | os.PathLike, build_dir: str | os.PathLike, 
     cmd = _make_command(src, bdir, spec, hal=hal, tick_limit=tick_limit,
                         semihosting=semihosting, extra_cflags=extra_cflags, jobs=jobs,
                         board=b, board_defs=[*option_defines(clocks["options"]), *board_defs],
-                        baud=baud)
+                        baud=baud, bench=drive is not None and drive.bench)
     with folder_lock(bdir, key=key):
         if drive is not None:
             write_drive_header(bdir, drive, spec, b)
@@ -809,13 +809,13 @@ def build_firmware(module_dir: str | os.PathLike, build_dir: str | os.PathLike, 
     return image
 
 
-def _drive(spec: Module, board: Board, hal: str, options: Mapping[str, Any] | None
-           ) -> tuple[Any, Mapping[str, Any] | None]:
+def _drive(spec: Module, board: Board, hal: str, options: Mapping[str, Any] | None,
+           baud: int) -> tuple[Any, Mapping[str, Any] | None]:
     """(the drive plan, the build options) of a ``"drive"`` image; (None, options)
     for the others."""
     if hal != "drive":
         return None, options
-    plan = drive_plan(spec, board, module_drive_config(spec))
+    plan = drive_plan(spec, board, module_drive_config(spec), baud=baud)
     return plan, drive_options(plan, options)
 
 
@@ -1092,8 +1092,10 @@ def _write_glue_header(bdir: Path, spec: Module, key: str = "build_dir",
 def _make_command(src: Path, bdir: Path, spec: Module, *, hal: str, tick_limit: int | None,
                   semihosting: bool, extra_cflags: Iterable[str],
                   jobs: int | None, board: Board, board_defs: Iterable[str] = (),
-                  baud: int = DEFAULT_BAUD) -> list[str]:
+                  baud: int = DEFAULT_BAUD, bench: bool = False) -> list[str]:
     """The ``make`` command line that compiles and links the image in ``bdir``.
+
+    ``bench``: the drive plan's bench mode, which links ``bench.c`` (``BENCH=1``).
 
     ``ALLOW_FLOAT=1``: the Makefile's float check only reports; the image is refused
     afterwards, by :func:`_float_link_check`, which names the symbols.
@@ -1106,6 +1108,7 @@ def _make_command(src: Path, bdir: Path, spec: Module, *, hal: str, tick_limit: 
         f"TICK_LIMIT={'' if tick_limit is None else int(tick_limit)}",
         f"CPU_FLAGS={' '.join(board.cpu_flags)}", f"OPT={TARGET_OPT}",
         f"BOARD={board.name}", f"BOARD_DEFS={' '.join(board_defs)}", f"PIL_BAUD={int(baud)}",
+        f"BENCH={int(bool(bench))}",
         f"EXTRA_CFLAGS={' '.join(extra_cflags)}", "ALLOW_FLOAT=1", "all",
     ]
 

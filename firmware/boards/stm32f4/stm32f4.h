@@ -138,6 +138,7 @@ typedef struct {
 #define USART_CR1_RE     (1u << 2)
 #define USART_CR1_TE     (1u << 3)
 #define USART_CR1_RXNEIE (1u << 5)
+#define USART_CR1_TXEIE  (1u << 7)
 #define USART_CR1_UE     (1u << 13)
 
 /* The USART, its bus clock enable (register and bit), its pins on GPIOA and
@@ -185,5 +186,21 @@ static inline int board_uart_rx_ready(void)
     return (BOARD_USART->SR & (USART_SR_RXNE | USART_SR_ORE)) != 0u;
 }
 static inline uint8_t board_uart_getc(void) { return (uint8_t)BOARD_USART->DR; }
+
+/* Interrupt-driven transmission (the drive's bench mode, firmware/bench.c): TXE
+ * set, DR takes the next byte (RM0090 30.6.1); TXEIE on or off (30.6.4). */
+static inline int board_uart_tx_ready(void)
+{
+    return (BOARD_USART->SR & USART_SR_TXE) != 0u;
+}
+static inline void board_uart_write(uint8_t b) { BOARD_USART->DR = b; }
+static inline void board_uart_tx_irq(uint32_t on)
+{
+    if (on != 0u) {
+        BOARD_USART->CR1 |= USART_CR1_TXEIE;
+    } else {
+        BOARD_USART->CR1 &= ~USART_CR1_TXEIE;
+    }
+}
 
 #endif /* TPGEN_STM32F4_H */

@@ -14,6 +14,10 @@ servo (the C plant, :mod:`.bridge`), and judges what happened:
   on the true state, sampled at each control tick, with the estimation error — and
   every u and x̂ word the firmware computed equals the bit-exact models' given the
   sensor words it read;
+* the bench mode (``setpoints``, a drive planned with ``bench = true``): each set-point
+  is sent as a ``PIL_T_SETPOINT`` frame over the USART at its time, the loop is judged
+  on the state relative to the reference the firmware used at each tick (θ − r q_θ),
+  and every telemetry frame must carry the words of its tick and none may be dropped;
 * the tick: the control tick's worst activation (PendSV, cycles as the virtual board
   counts them: one per instruction) and the ADC interrupt's, against the tick budget
   at the board's clock (:data:`tpgen.target.firmware.TICK_BUDGET`).
@@ -30,7 +34,7 @@ import os
 import struct
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Sequence
 
 import numpy as np
 
@@ -38,15 +42,17 @@ from ...model.config import Config
 from ...model.sensors import SensorsConfig
 from ...verify.loop import LoopRun, prepare_loop
 from ...verify.observer_loop import ObserverRun, judge_observer_run, loop_sensors
+from ..bench import BenchScaling, Telemetry, decode_telemetry, encode_setpoint
 from ..boards import Board, load_board
-from ..codec import EXIT_MEANING, PIL_S_EXIT, PIL_S_FAULT, FrameDecoder
+from ..codec import EXIT_MEANING, PIL_S_EXIT, PIL_S_FAULT, PIL_S_TELEMETRY, CorruptFrame, \
+    FrameDecoder
 from ..drive import DrivePlan, drive_plan, module_drive_config
 from ..firmware import TICK_BUDGET, FirmwareImage, build_firmware, elf_symbols
 from .adc import VREF
 from .board import VirtualBoard
 from .drive import DriveModels, drive_models
 
-__all__ = ["DriveRun", "run_drive", "drive_rig", "ZERO_TOLERANCE_CODES"]
+__all__ = ["DriveRun", "run_drive", "drive_rig", "drive_board", "ZERO_TOLERANCE_CODES"]
 
 #: The calibrated zero may differ from the sensor's by this many codes (noise, rounding).
 ZERO_TOLERANCE_CODES = 2
@@ -137,9 +143,11 @@ def _signed(w: int) -> int:
 class _Recorder:
     """Code hooks at the HAL's entries: y_k, x̂_k, u_k and the true state per tick."""
 
-    def __init__(self, vb: VirtualBoard, models: DriveModels, sym: dict[str, int], nx: int):
+    def __init__(self, vb: VirtualBoard, models: DriveModels, sym: dict[str, int], nx: int,
+                 theta_quantum: float = 0.0):
         self.vb, self.bridge, self.tim1 = vb, models.bridge, models.tim1
-        self.sym, self.nx = sym, nx
+        self.sym, self.nx, self.q = sym, nx, theta_quantum
+        self.ref: list[int] = []
         self.y: list[list[int]] = []
         self.x: list[tuple] = []
         self.xhat: list[list[int]] = []
@@ -162,8 +170,11 @@ class _Recorder:
 
     def _sensors(self, uc, address, size, user):
         now = self.vb.bus.clock.cycles
+        ref = self._word("bench_ref") if "bench_ref" in self.sym else 0
+        th, om, i = self.bridge.state_at(now)
         self.t.append(now)
-        self.x.append(self.bridge.state_at(now))
+        self.ref.append(ref)
+        self.x.append((th - ref * self.q, om, i))          # relative to the reference
         self.y.append([self._word("drv_count"), self._word("drv_code")])
 
     def _estimate(self, uc, address, size, user):
@@ -202,9 +213,14 @@ def _frames(data: bytes) -> list[tuple[int, bytes]]:
     dec = FrameDecoder()
     dec.feed(data)
     out = []
-    while (f := dec.next_frame()) is not None:
+    while True:
+        try:
+            f = dec.next_frame()
+        except CorruptFrame:          # a telemetry frame cut short by a trip's EXIT
+            continue
+        if f is None:
+            return out
         out.append((f[0], bytes(f[2])))
-    return out
 
 
 def _frame_reasons(frames: list[tuple[int, bytes]]) -> list[str]:
@@ -239,18 +255,26 @@ def _first_after(times: list[int], cycle: int) -> int:
     return next((k for k, t in enumerate(times) if t > cycle), len(times))
 
 
-def run_drive(module_dir: str | os.PathLike, *, board: str | Board = "stm32f4",
-              duration: float = 2.0, build_dir: str | os.PathLike | None = None,
-              kick: float = 20.0, kick_at: float = 0.02, afe_offset: float = 0.02,
-              seed: int = 0, encoder_sign: int = 1, hse_hz: float | None = 8e6,
-              image: FirmwareImage | None = None,
-              min_deadtime: float = 100e-9) -> DriveRun:
-    """Build (unless ``image`` is given) and run the drive image of ``module_dir`` on the
-    virtual board for ``duration`` s of plant time after the disturbance (see the module
-    docstring). ``kick``: the motor's speed is set to ``kick`` rad/s at ``kick_at`` s;
-    ``afe_offset``: the current sensor's front-end offset [V] that the firmware must
-    calibrate away; ``encoder_sign`` -1: the encoder wired the other way round;
-    ``hse_hz`` None: no crystal (the drive must refuse the fallback clock)."""
+@dataclass
+class DriveBoard:
+    """A drive image on its virtual board, ready to run (:func:`drive_board`)."""
+
+    vb: VirtualBoard
+    models: DriveModels
+    loop: Any
+    plan: DrivePlan
+    image: FirmwareImage
+    board: Board
+
+
+def drive_board(module_dir: str | os.PathLike, *, board: str | Board = "stm32f4",
+                duration: float = 2.0, build_dir: str | os.PathLike | None = None,
+                afe_offset: float = 0.02, seed: int = 0, encoder_sign: int = 1,
+                hse_hz: float | None = 8e6, image: FirmwareImage | None = None,
+                min_deadtime: float = 100e-9) -> DriveBoard:
+    """The drive image of ``module_dir`` (built into ``build_dir`` unless ``image`` is
+    given) on a :class:`VirtualBoard` wired to the module's motor (:func:`drive_rig`);
+    the arguments are :func:`run_drive`'s."""
     b = load_board(board) if isinstance(board, str) else board
     loop = prepare_loop(module_dir, "nm-tp", duration)
     m = loop.module.module
@@ -261,23 +285,76 @@ def run_drive(module_dir: str | os.PathLike, *, board: str | Board = "stm32f4",
         image = build_firmware(module_dir, bdir, board=b, hal="drive")
     sensors = loop_sensors(loop)
     vb, models = drive_rig(image.bin, b, plan, loop.plant_cfg, sensors, afe_offset=afe_offset,
-                       seed=seed if sensors.noisy else None, encoder_sign=encoder_sign,
+                           seed=seed if sensors.noisy else None, encoder_sign=encoder_sign,
                            hse_hz=hse_hz, min_deadtime=min_deadtime)
+    return DriveBoard(vb=vb, models=models, loop=loop, plan=plan, image=image, board=b)
+
+
+def run_drive(module_dir: str | os.PathLike, *, board: str | Board = "stm32f4",
+              duration: float = 2.0, build_dir: str | os.PathLike | None = None,
+              kick: float = 20.0, kick_at: float = 0.02, afe_offset: float = 0.02,
+              seed: int = 0, encoder_sign: int = 1, hse_hz: float | None = 8e6,
+              image: FirmwareImage | None = None, min_deadtime: float = 100e-9,
+              setpoints: Sequence[tuple[float, float]] = ()) -> DriveRun:
+    """Build (unless ``image`` is given) and run the drive image of ``module_dir`` on the
+    virtual board for ``duration`` s of plant time after the disturbance (see the module
+    docstring). ``kick``: the motor's speed is set to ``kick`` rad/s at ``kick_at`` s;
+    ``afe_offset``: the current sensor's front-end offset [V] that the firmware must
+    calibrate away; ``encoder_sign`` -1: the encoder wired the other way round;
+    ``hse_hz`` None: no crystal (the drive must refuse the fallback clock);
+    ``setpoints``: ``(seconds, rad)`` sent over the serial link at ``kick_at + seconds``
+    (a bench image only: :mod:`tpgen.target.bench`)."""
+    d = drive_board(module_dir, board=board, duration=duration, build_dir=build_dir,
+                    afe_offset=afe_offset, seed=seed, encoder_sign=encoder_sign,
+                    hse_hz=hse_hz, image=image, min_deadtime=min_deadtime)
+    vb, models, plan, m = d.vb, d.models, d.plan, d.loop.module.module
+    scaling = BenchScaling.of(m, plan) if setpoints else None
     br = models.bridge
-    sym = elf_symbols(image.elf)
-    rec = _Recorder(vb, models, sym, m.nx)
+    sym = elf_symbols(d.image.elf)
+    rec = _Recorder(vb, models, sym, m.nx, m.observer.theta_quantum)
 
     def disturb():                 # the motor stepped to now first, then its speed set
         th, _, i = br.state_at(vb.bus.clock.cycles)
         br.set_state((th, float(kick), i))
     vb.at(kick_at, disturb, "kick")
+    for k, (t, rad) in enumerate(setpoints):
+        frame = bytes(encode_setpoint(k, scaling.counts(rad)))
+        vb.at(kick_at + t, lambda f=frame: vb.host_send(f, f"USART{plan.usart}"), "setpoint")
     r = vb.run(kick_at + duration)
-    out = _judge(loop, plan, image, vb, rec, r, sym, kick_at, seed, afe_offset)
+    out = _judge(d.loop, plan, d.image, vb, rec, r, sym, kick_at, seed, afe_offset)
     out.extra.update(fault_record=_fault_record(vb, sym), exits=rec.exits,
                      tim1_bdtr=models.tim1.read(0x44, 4),
                      boot_fault=next((dict(zip(_RECORD, struct.unpack("<11I", p)))
                                       for k, p in out.frames if k == PIL_S_FAULT), None))
+    if plan.bench:
+        out.extra["telemetry"] = _telemetry(out, rec, plan)
     return out
+
+
+def _telemetry(out: DriveRun, rec: _Recorder, plan: DrivePlan) -> list[Telemetry]:
+    """The telemetry frames, each checked against the words of its tick (a reason each
+    for a frame that differs, for dropped frames, for a tick that sent none)."""
+    frames = [decode_telemetry(p) for k, p in out.frames if k == PIL_S_TELEMETRY]
+    wrong = []
+    for s in frames:
+        k = s.tick - 1                           # the k-th tick's frame: tick = k + 1
+        if not 0 <= k < min(len(rec.u), len(rec.xhat), len(rec.y)):
+            wrong.append(s.tick)
+            continue
+        y = rec.y[k]
+        if (s.u, list(s.xhat), s.count - s.reference, s.code + plan.adc_mid,
+                s.reference) != (rec.u[k], rec.xhat[k], y[0], y[1], rec.ref[k]):
+            wrong.append(s.tick)
+    if wrong:
+        out.reasons.append(f"{len(wrong)} telemetry frames differ from their tick's words "
+                           f"(first at tick {wrong[0]})")
+    if frames and frames[-1].dropped:
+        out.reasons.append(f"{frames[-1].dropped} telemetry frames dropped")
+    expect = len(rec.t) // plan.telemetry_every
+    if len(frames) < expect - 2:
+        out.reasons.append(f"{len(frames)} telemetry frames for {len(rec.t)} ticks "
+                           f"(one every {plan.telemetry_every}: {expect})")
+    return frames
 
 
 _RECORD = ("magic", "reason", "cfsr", "hfsr", "mmfar", "bfar", "pc", "lr", "psr", "ticks",
