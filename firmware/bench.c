@@ -32,6 +32,9 @@
 #define TLM_BYTES (4u * TLM_WORDS)
 #define TLM_FRAME (PIL_HEADER_BYTES + TLM_BYTES + PIL_CRC_BYTES)
 #define SETPOINT_BYTES 4u
+#define BENCH_FLAG_DROPPED_MASK   0x0000FFFFu /* the flags word: bench.h */
+#define BENCH_FLAG_REJECTED_SHIFT 16u
+#define BENCH_FLAG_STOPPED        0x80000000u
 /* the same sizes for the preprocessor (no casts there) */
 #if (4u * (7u + CTRL_NX)) > PIL_MAX_PAYLOAD
 #error "telemetry_fits_a_frame: too many states for one telemetry frame"
@@ -58,7 +61,6 @@ static uint32_t tlm_phase;               /* ticks since the last snapshot (PendS
 static volatile uint32_t tlm_dropped;
 static volatile uint32_t bench_rejected;
 static volatile uint32_t bench_stop;
-static uint8_t tlm_seq;
 
 /* round(r / 2^16) for |r| < 2^62: the bias 2^62 makes the shift one of an
  * unsigned value (no right shift of a negative number). */
@@ -66,7 +68,8 @@ static int32_t round_q16(int64_t r)
 {
     const uint64_t b = (uint64_t)r + ((uint64_t)1u << 15u) + ((uint64_t)1u << 62u);
     const uint64_t q = b >> 16u;
-    const int64_t v = (int64_t)q - ((int64_t)1 << 46u);
+    const uint64_t unbias = (uint64_t)1u << 46u;
+    const int64_t v = (int64_t)q - (int64_t)unbias;
     return (int32_t)v;                   /* |v| <= DRV_BENCH_TRAVEL < 2^31 */
 }
 
@@ -158,8 +161,6 @@ void bench_capture(uint32_t tick, int32_t count, int32_t code, int32_t u,
         }
     }
 }
-
-uint32_t bench_stopped(void) { return bench_stop; }
 
 static uint8_t rx_at(uint32_t k) { return rx_buf[(rx_tail + k) & (RX_SIZE - 1u)]; }
 
@@ -255,6 +256,7 @@ static void tx_put(uint8_t b)
 static void bench_transmit(void)
 {
     if ((snap_full != 0u) && ((TX_SIZE - (tx_head - tx_tail)) >= TLM_FRAME)) {
+        static uint8_t tlm_seq;          /* frames sent, mod 256 (the frame's seq) */
         uint8_t p[TLM_BYTES];
         uint16_t crc = 0xFFFFu;
         uint32_t k;

@@ -12,7 +12,10 @@
  *                   tick u32, target i32, reference i32, count i32 (the
  *                   encoder since boot), current code i32 (the calibrated
  *                   zero at 0), u i32 (the command word), x_hat NX x i32
- *                   (relative to the reference), flags u32 (BENCH_FLAG_*)
+ *                   (relative to the reference), flags u32: bits 0-15 the
+ *                   telemetry frames not sent, 16-23 the set-points refused
+ *                   (beyond the travel, a bad CRC or length; both saturate),
+ *                   bit 31 the host sent STOP
  *
  * The reference follows the target at DRV_BENCH_SLEW_Q16 / 2^16 counts per
  * tick at most (rounded to whole counts); the loop regulates the encoder count
@@ -31,10 +34,6 @@
 
 #include <stdint.h>
 
-#define BENCH_FLAG_DROPPED_MASK  0x0000FFFFu /* telemetry frames not sent (saturates) */
-#define BENCH_FLAG_REJECTED_SHIFT 16u        /* set-points refused: beyond the travel, */
-#define BENCH_FLAG_REJECTED_MASK 0x00FF0000u /* a bad CRC or length (saturates)        */
-#define BENCH_FLAG_STOPPED       0x80000000u /* the host sent STOP: the outputs are off */
 
 /* Rings empty, the reference at 0, the UART's interrupt on (the UART is up). */
 void bench_init(void);
@@ -50,8 +49,5 @@ void bench_capture(uint32_t tick, int32_t count, int32_t code, int32_t u,
 
 /* The thread loop: set-points and STOP in, telemetry out. */
 void bench_poll(void);
-
-/* 1 after a STOP frame. */
-uint32_t bench_stopped(void);
 
 #endif /* TPGEN_BENCH_H */

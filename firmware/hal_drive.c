@@ -47,9 +47,7 @@
 #include "pil_protocol.h"
 #include "tpgen_drive.h"
 #include "drive_regs.h"
-#if DRV_BENCH
 #include "bench.h"
-#endif
 
 #if CTRL_NY == 0
 #error "drive_needs_an_observer: the drive measures theta and i only (emit with [sensors])"
@@ -73,10 +71,10 @@ static volatile int32_t drv_code;     /* the ADC code latched, zero at mid-scale
 static volatile uint32_t drv_busy;    /* 1 from a tick's trigger to its end        */
 static uint32_t drv_phase;            /* conversions since the last tick           */
 static int32_t drv_zero;              /* the code at zero current (calibrated)     */
-/* the last estimate and command, for a debugger and the bench's telemetry */
-static volatile int32_t drv_last_xhat[CTRL_NX] __attribute__((used));
-static volatile int32_t drv_last_u __attribute__((used));
 #if DRV_BENCH
+/* the last estimate and command, for the bench's telemetry (PendSV) */
+static volatile int32_t drv_last_xhat[CTRL_NX];
+static volatile int32_t drv_last_u;
 static volatile int32_t drv_raw_count; /* the encoder count latched, before the reference */
 #endif
 #if DRV_ENC_32BIT == 0
@@ -360,29 +358,11 @@ static void vectors_setup(void)
     cpu_dsb();
 }
 
-/* A fault record left by the previous run (moved to fw_last_fault by main.c's
- * fault_boot_check()): a FAULT frame at boot. */
-static void report_last_fault(void)
-{
-    const fw_fault_record_t *const r = &fw_last_fault;
-    const uint32_t w[FW_FAULT_WORDS] = {r->magic, r->reason, r->cfsr, r->hfsr, r->mmfar,
-                                        r->bfar, r->pc, r->lr, r->psr, r->ticks, r->check};
-    uint8_t p[4u * FW_FAULT_WORDS];
-    if (r->magic == FW_FAULT_MAGIC) {           /* main.c: fault_boot_check() */
-        uint32_t k;
-        for (k = 0u; k < FW_FAULT_WORDS; k++) {
-            pil_put_u32(&p[4u * k], w[k]);
-        }
-        pil_send_frame(PIL_S_FAULT, 0u, p, (uint8_t)(4u * FW_FAULT_WORDS));
-    }
-}
-
 /* ---- HAL interface ------------------------------------------------------ */
 void hal_init(void)
 {
     const uint32_t watchdog_reset = DRV_RCC_CSR & RCC_CSR_IWDGRSTF;
-    pil_uart_init();
-    report_last_fault();
+    pil_uart_init();                            /* and a FAULT frame of the last run's record */
     /* the next reset starts afresh: RMVF, LSION kept; the flags are read-only */
     DRV_RCC_CSR = (DRV_RCC_CSR & RCC_CSR_LSION) | RCC_CSR_RMVF;
     if ((fw_last_fault.magic == FW_FAULT_MAGIC) || (watchdog_reset != 0u)) {
@@ -438,6 +418,10 @@ void hal_read_sensors(int32_t *y, uint32_t ny)
 
 void hal_write_estimate(const int32_t *xhat, uint32_t nx)
 {
+#if DRV_BENCH == 0
+    /* the last estimate, for a debugger (`used`: nothing here reads it) */
+    static volatile int32_t drv_last_xhat[CTRL_NX] __attribute__((used));
+#endif
     uint32_t j;
     for (j = 0u; (j < nx) && (j < (uint32_t)CTRL_NX); j++) {
         drv_last_xhat[j] = xhat[j];
@@ -446,6 +430,10 @@ void hal_write_estimate(const int32_t *xhat, uint32_t nx)
 
 void hal_write_command(int32_t u)
 {
+#if DRV_BENCH == 0
+    /* the last command, for a debugger (`used`: nothing here reads it) */
+    static volatile int32_t drv_last_u __attribute__((used));
+#endif
     int32_t v = u;
     if (v > CTRL_U_MAX_Q) {
         v = CTRL_U_MAX_Q;

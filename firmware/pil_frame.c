@@ -3,6 +3,7 @@
  */
 #include <stdint.h>
 #include "board_if.h"
+#include "fault.h"
 #include "fw.h"
 #include "pil_frame.h"
 #include "pil_protocol.h"
@@ -19,6 +20,8 @@
 static uint32_t uart_up;
 #endif
 
+static void report_last_fault(void);
+
 /* A skeleton image without TICK_LIMIT links this file for fw_exit()'s EXIT
  * frame but never brings the UART up (hal_skeleton.c), so nothing calls it
  * there; the other images do (where the first suppression is unmatched). */
@@ -30,6 +33,7 @@ void pil_uart_init(void)
 #if TPGEN_SEMIHOSTING == 0
     uart_up = 1u;
 #endif
+    report_last_fault();
 }
 
 #if TPGEN_SEMIHOSTING == 0
@@ -55,6 +59,25 @@ void pil_put_u32(uint8_t *p, uint32_t v)
     p[1] = (uint8_t)(v >> 8u);
     p[2] = (uint8_t)(v >> 16u);
     p[3] = (uint8_t)(v >> 24u);
+}
+
+/* A fault record left by the previous run (moved to fw_last_fault by main.c's
+ * fault_boot_check()): one FAULT frame as the UART comes up, before any other
+ * (the PIL HAL's HELLO, the drive's latch), so the host sees how the last run
+ * ended (tpgen hil, tpgen bench, tpgen vboard). */
+static void report_last_fault(void)
+{
+    const fw_fault_record_t *const r = &fw_last_fault;
+    if (r->magic == FW_FAULT_MAGIC) {
+        const uint32_t w[FW_FAULT_WORDS] = {r->magic, r->reason, r->cfsr, r->hfsr, r->mmfar,
+                                            r->bfar, r->pc, r->lr, r->psr, r->ticks, r->check};
+        uint8_t p[4u * FW_FAULT_WORDS];
+        uint32_t k;
+        for (k = 0u; k < FW_FAULT_WORDS; k++) {
+            pil_put_u32(&p[4u * k], w[k]);
+        }
+        pil_send_frame(PIL_S_FAULT, 0u, p, (uint8_t)(4u * FW_FAULT_WORDS));
+    }
 }
 
 void pil_send_frame(uint8_t status, uint8_t seq, const uint8_t *payload, uint8_t len)

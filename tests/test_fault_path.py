@@ -149,3 +149,29 @@ def test_the_stack_is_at_the_bottom_of_ram(images):
     sym = elf_symbols(images["pil"].elf)
     assert sym["_sstack"] == 0x20000000
     assert sym["_estack"] <= sym.get("_sdata", sym["_sbss"])
+
+
+def test_a_pil_image_reports_the_last_fault_before_its_hello(images):
+    """A record left in .noinit by the last run (a BusFault after 300 ticks): the next
+    boot's PIL image sends it as a FAULT frame as its UART comes up, and the host's
+    session keeps it (``tpgen hil`` prints it); a record with a wrong check is none."""
+    from tpgen.target.codec import describe_fault_record
+    from tpgen.target.pil_loop import _link_report
+    from tpgen.target.vboard.board import vboard_pil_session
+    words = [0x46415554, 6, 0x8200, 0x40000000, 0, 0x30000000, 0x08000F1C, 0x08000DEF,
+             0x01000000, 300]
+    for check, expect in ((~sum(words) & 0xFFFFFFFF, True), (0x12345678, False)):
+        session, vb = vboard_pil_session(images["pil"], startup_timeout=120.0)
+        a = elf_symbols(images["pil"].elf)["fault_noinit"]
+        vb.uc.mem_write(a, struct.pack("<11I", *words, check))
+        with session:
+            rec = session.boot_fault
+            link = _link_report(session, 1e-4)
+        if not expect:
+            assert rec is None and link["target_boot_fault"] is None
+            continue
+        assert rec["reason"] == 6 and rec["bfar"] == 0x30000000 and rec["ticks"] == 300
+        assert link["target_boot_fault"] == rec
+        assert describe_fault_record(rec) == ("BusFault after 300 "
+                                              "ticks at pc 0x08000F1C (CFSR 0x00008200, "
+                                              "BFAR 0x30000000)")

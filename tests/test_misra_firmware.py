@@ -37,7 +37,8 @@ pytestmark = [
 #: reference paths of main.c and hal_pil_uart.c; "observer" a module with a TP observer
 #: (the walk-through motor with [sensors]), which compiles the observer's tick of main.c
 #: and the sensor words of both HALs; "drive" the drive HAL (hal_drive.c with the drive
-#: plan's tpgen_drive.h) around that module, on the generic board and the Nucleo.
+#: plan's tpgen_drive.h) around that module, on the generic board and the Nucleo;
+#: "bench" that module with [drive] bench = true (bench.c, BENCH=1).
 CONFIGS = [
     ("mps2-an386", "pil", 1, None, "", "preset"),
     ("mps2-an386", "pil", 0, None, "", "preset"),
@@ -54,6 +55,7 @@ CONFIGS = [
     ("stm32f4", "skeleton", 0, None, "", "observer"),
     ("stm32f4", "drive", 0, None, "", "observer"),
     ("nucleo-f446re", "drive", 0, None, "", "observer"),
+    ("stm32f4", "drive", 0, None, "", "bench"),
     ("nucleo-f446re", "pil", 0, None, "", "preset"),
     ("stm32f4-discovery", "pil", 0, None, "", "preset"),
 ]
@@ -95,13 +97,14 @@ def deviation_record(readme: Path) -> list[dict]:
     return out
 
 
-def build_inputs(fw: Path, glue: Path, module: Module, board, hal, semi, ticks, defs):
+def build_inputs(fw: Path, glue: Path, module: Module, board, hal, semi, ticks, defs,
+                 bench: bool = False):
     """The sources and -I / -D of one build, from the Makefile itself (print-sources)."""
     out = subprocess.run(
         ["make", "-s", "--no-print-directory", "-f", str(fw / "Makefile"), "print-sources",
          f"NAME={module.name}", f"MODULE_DIR={module.dir}", f"GLUE_DIR={glue}",
          f"HAL={hal}", f"SEMIHOSTING={semi}", f"TICK_LIMIT={ticks or ''}",
-         f"BOARD={board}", f"BOARD_DEFS={defs}"],
+         f"BOARD={board}", f"BOARD_DEFS={defs}", f"BENCH={int(bench)}"],
         capture_output=True, text=True, check=True).stdout
     kv = dict(ln.split("=", 1) for ln in out.splitlines() if "=" in ln)
     flags = shlex.split(kv["CPPFLAGS"])
@@ -117,11 +120,13 @@ def analyse(fw: Path, config, modules, glue_root: Path, *, scan: bool = False):
     if not (glue / "tpgen_glue.h").is_file():
         glue.mkdir(parents=True, exist_ok=True)
         (glue / "tpgen_glue.h").write_text(render_glue_header(module, load_board(board)))
+    bench = False
     if hal == "drive":                   # the drive plan's header, as build_firmware writes it
         b = load_board(board)
         plan = drive_plan(module, b, module_drive_config(module))
         (glue / DRIVE_HEADER).write_text(render_drive_header(plan, module, b))
-    srcs, incs, dfs = build_inputs(fw, glue, module, board, hal, semi, ticks, defs)
+        bench = plan.bench
+    srcs, incs, dfs = build_inputs(fw, glue, module, board, hal, semi, ticks, defs, bench)
     # the generated module and glue are checked with the generated code, not here
     findings = [f for f in run_cppcheck(srcs, include_dirs=incs, defines=dfs)
                 if Path(f.file).resolve().is_relative_to(fw)]
@@ -143,8 +148,13 @@ def modules(dsp_dir, tmp_path_factory):
     o = cfg.parent / "my_motor"
     r = run_cli("emit", cfg, "--target", "dsp", "-o", o)
     assert r.returncode == 0, r.stderr
+    cfg_b = cfg.parent / "my_motor_bench.toml"
+    cfg_b.write_text(cfg.read_text() + "\n[drive]\nbench = true\n")
+    ob = cfg.parent / "my_motor_bench"
+    r = run_cli("emit", cfg_b, "--target", "dsp", "-o", ob)
+    assert r.returncode == 0, r.stderr
     return {"preset": Module.from_dir(dsp_dir), "integral": Module.from_dir(d),
-            "observer": Module.from_dir(o)}
+            "observer": Module.from_dir(o), "bench": Module.from_dir(ob)}
 
 
 @pytest.fixture(scope="module")

@@ -311,3 +311,48 @@ def test_stop_ends_the_session_and_hello_starts_the_next(pilmod_images):
     finally:
         link.t.close()
     assert qemu_pids() <= before
+
+
+# ------------------------------------------------------------------ boot frames
+
+
+class _Replay:
+    """A transport that delivers ``data`` to the host once and takes what it sends."""
+
+    def __init__(self, data: bytes):
+        self.data = bytearray(data)
+
+    def send(self, data):
+        pass
+
+    def recv(self, n, deadline):
+        out, self.data = bytes(self.data[:n]), self.data[n:]
+        return out
+
+    def close(self):
+        pass
+
+
+def test_a_fault_frame_before_the_hello_is_kept_and_an_exit_fails_the_hello():
+    from tpgen.errors import PilError
+    from tpgen.target.codec import (PIL_S_EXIT, PIL_S_FAULT, PIL_S_HELLO, PIL_SYNC_T2H,
+                                    encode_frame)
+    from tpgen.target.protocol import PilProtocol
+    words = [0x46415554, 3, 0, 0x40000000, 0, 0, 0x08000100, 0x08000200, 0x01000000, 7, 0]
+    fault = encode_frame(PIL_SYNC_T2H, PIL_S_FAULT, 0, struct.pack("<11I", *words))
+    info = TargetInfo(4, 3, True, 50000, "dc_servo", nr=0, cycle_counter=True,
+                      exits_on_stop=False, clock_hz=168_000_000, clock_status=0, u_frac=-3,
+                      x_frac=(29, 17, 22), r_frac=(), model_hash="0123456789abcdef",
+                      board="stm32f4")
+    hello = encode_frame(PIL_SYNC_T2H, PIL_S_HELLO, 0x40, info.to_payload())
+    p = PilProtocol(_Replay(bytes(fault + hello)), timeout=0.5)
+    assert p.hello(0.5).name == "dc_servo"
+    assert p.boot_fault["reason"] == 3 and p.boot_fault["pc"] == 0x08000100
+    # the firmware stopped (the fallback clock) before it could answer
+    ex = encode_frame(PIL_SYNC_T2H, PIL_S_EXIT, 0, struct.pack("<4I", 9, 16_000_000, 1, 0))
+    with pytest.raises(PilError, match=r"the target stopped before its HELLO: exit status "
+                                       r"9 \(on the fallback clock"):
+        PilProtocol(_Replay(bytes(ex)), timeout=0.5).hello(0.5)
+    clean = PilProtocol(_Replay(bytes(hello)), timeout=0.5)
+    clean.hello(0.5)
+    assert clean.boot_fault is None

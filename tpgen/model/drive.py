@@ -48,6 +48,7 @@ DRIVE_KEYS = ("pwm_hz", "bridge", "deadtime_ns", "deadtime_compensation", "suppl
               "bench_travel", "telemetry_hz")
 MAX_PWM_HZ = 100_000         # the bridge's switching losses, not the timer, set this
 CALIBRATION_SAMPLES = (16, 32, 64, 128, 256)
+_BENCH_KEYS = ("bench_slew", "bench_travel", "telemetry_hz")    # with bench = true only
 
 
 @dataclass(frozen=True)
@@ -151,7 +152,7 @@ def parse_drive(table: dict | None) -> DriveConfig | None:
         out["calibration_samples"] = _choice(table, "calibration_samples",
                                              CALIBRATION_SAMPLES)
     cfg = DriveConfig(**out)
-    for key in ("bench_slew", "bench_travel", "telemetry_hz"):
+    for key in _BENCH_KEYS:
         if key in table and not cfg.bench:
             raise ConfigError(_name(key), "belongs to the bench mode: set bench = true, or "
                               "leave it out")
@@ -162,5 +163,7 @@ def parse_drive(table: dict | None) -> DriveConfig | None:
 
 
 def drive_raw(cfg: DriveConfig) -> dict:
-    """The table as the manifest records it (None values left out)."""
-    return {k: v for k, v in asdict(cfg).items() if v is not None}
+    """The table as the manifest records it (None values left out, and the bench
+    mode's keys without it)."""
+    return {k: v for k, v in asdict(cfg).items()
+            if v is not None and (cfg.bench or k not in _BENCH_KEYS)}

@@ -65,6 +65,9 @@ __all__ = [
     "decode_bye",
     "decode_exit_frame",
     "describe_exit_frame",
+    "FAULT_RECORD_FIELDS",
+    "decode_fault_record",
+    "describe_fault_record",
     "describe_rejection",
     "hello_mismatch",
     "max_window",
@@ -587,6 +590,30 @@ def describe_exit_frame(payload: bytes) -> str:
     """One phrase for an EXIT frame: ``exit status 3 (HardFault)``."""
     st = decode_exit_frame(payload)["status"]
     return f"exit status {st} ({EXIT_MEANING.get(st, 'unknown')})"
+
+
+#: The words of the fault record (``firmware/fault.h``, the FAULT frame's payload).
+FAULT_RECORD_FIELDS = ("magic", "reason", "cfsr", "hfsr", "mmfar", "bfar", "pc", "lr",
+                       "psr", "ticks", "check")
+
+
+def decode_fault_record(payload: bytes) -> dict[str, int]:
+    """A FAULT frame's payload: the record's 11 words by name (:data:`FAULT_RECORD_FIELDS`)."""
+    return dict(zip(FAULT_RECORD_FIELDS, struct.unpack("<11I", payload)))
+
+
+def describe_fault_record(rec: dict[str, int]) -> str:
+    """One phrase for a fault record: ``BusFault after 300 ticks at pc 0x08000F1C (CFSR
+    0x00008200, BFAR 0x30000000)`` — the fault address only where CFSR says it is valid
+    (MMARVALID bit 7, BFARVALID bit 15; ARMv7-M ARM B3.2.15)."""
+    r = rec["reason"]
+    out = (f"{EXIT_MEANING.get(r, f'reason {r}')} after {rec['ticks']} ticks at pc "
+           f"0x{rec['pc']:08X} (CFSR 0x{rec['cfsr']:08X}")
+    if rec["cfsr"] & (1 << 7):
+        out += f", MMFAR 0x{rec['mmfar']:08X}"
+    if rec["cfsr"] & (1 << 15):
+        out += f", BFAR 0x{rec['bfar']:08X}"
+    return out + ")"
 
 
 def describe_rejection(kind: int, rseq: int, payload: bytes) -> str:

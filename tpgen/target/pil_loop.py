@@ -69,7 +69,7 @@ from .firmware import (MODEL_HASH_BYTES, FirmwareImage, build_firmware,
 from .boards import DEFAULT_BOARD, Board, board_names, load_board
 from .cycles import cycles_record
 from .links import DEFAULT_BAUD, SerialTransport
-from .codec import ModuleIdentity
+from .codec import ModuleIdentity, describe_fault_record
 from .session import PilSession, TargetSession
 from .target_cost import count_step_instructions, observe_cost
 
@@ -419,6 +419,7 @@ def _link_report(session, sample_time_s: float) -> dict:
                "clock_hz": info.clock_hz, "clock_status": info.clock_status,
                "clock": info.clock, "exits_on_stop": info.exits_on_stop},
            "target_bye": None if session.bye is None else session.bye._asdict(),
+           "target_boot_fault": session.boot_fault,
            "controller_rate_hz": 1.0 / sample_time_s}
     lat = out["latency_s"]
     out["link_rate_hz"] = 1.0 / lat["p99"] if lat and lat["p99"] > 0 else None
@@ -862,6 +863,9 @@ class HilReport(dict):
                f"{t['board']}, clock {t['clock']}, " + (
                    "cycle counter running" if self["cycle_counter"] else "no cycle counter"),
                *_mismatch_lines(self)]
+        if self.get("target_boot_fault"):
+            out.insert(2, "  the target's last run ended in a fault: "
+                       + describe_fault_record(self["target_boot_fault"]))
         if cyc:
             out.append(f"  step on the target: {cyc['min']}/{cyc['mean']:.1f}/{cyc['max']} "
                        "cycles (min/mean/max, DWT, the call included)")

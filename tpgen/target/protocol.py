@@ -38,9 +38,10 @@ from typing import Iterable, Sequence
 from ..errors import PilError
 from .channel import CurableFault, FrameChannel, LinkStats
 from .codec import (CURABLE_REJECTIONS, MAX_REPLY_BYTES, PIL_BYE_BYTES, PIL_HEADER_BYTES,
-                    PIL_S_BYE, PIL_S_ERR_CRC, PIL_S_EXIT,
+                    PIL_S_BYE, PIL_S_ERR_CRC, PIL_S_EXIT, PIL_S_FAULT,
                     PIL_S_HELLO, PIL_S_OK, REJECTION_NAMES, Bye, FrameDecoder,
-                    ModuleIdentity, TargetInfo, decode_bye, decode_exit_frame, decode_ok,
+                    ModuleIdentity, TargetInfo, decode_bye, decode_exit_frame,
+                    decode_fault_record, decode_ok,
                     decode_ok_estimate, describe_exit_frame, describe_rejection,
                     encode_hello, encode_step, encode_stop, hello_mismatch, max_window,
                     ok_lengths, restamp)
@@ -142,8 +143,14 @@ def _checked(xs: Iterable[Sequence[int]], rs: Iterable[Sequence[int]] | None,
 
 
 # ---- the handshake -------------------------------------------------------------------
-def request_hello(channel: FrameChannel, timeout: float) -> TargetInfo:
+def request_hello(channel: FrameChannel, timeout: float,
+                  faults: list[bytes] | None = None) -> TargetInfo:
     """Send HELLO requests until the target answers; its answer, read.
+
+    A FAULT frame received meanwhile (a target that boots after a fault reports its
+    record first, ``firmware/pil_frame.c``) is appended to ``faults``; an EXIT frame
+    (the target stopped: the fallback clock, a latched drive) fails the channel with
+    its status.
 
     The requests are repeated (after 0.05, 0.1, 0.2, 0.4, 0.8 s, then every 0.8 s): a
     target still booting, or a request or reply lost, is no failure until
@@ -172,7 +179,7 @@ def request_hello(channel: FrameChannel, timeout: float) -> TargetInfo:
         channel.send(encode_hello(seq))
         channel.stats.hello_requests += 1
         wait = _HELLO_WAITS[min(k, len(_HELLO_WAITS) - 1)]
-        got = _await_hello(channel, seq, min(end, time.monotonic() + wait))
+        got = _await_hello(channel, seq, min(end, time.monotonic() + wait), faults)
         if got is not None:
             break
         if time.monotonic() >= end:
@@ -186,9 +193,11 @@ def request_hello(channel: FrameChannel, timeout: float) -> TargetInfo:
         channel.fail(str(exc))
 
 
-def _await_hello(channel: FrameChannel, seq: int, deadline: float) -> bytes | None:
+def _await_hello(channel: FrameChannel, seq: int, deadline: float,
+                 faults: list[bytes] | None = None) -> bytes | None:
     """The payload of the HELLO answering request ``seq`` (None: not before
-    ``deadline``); everything else received meanwhile is dropped."""
+    ``deadline``); a FAULT frame meanwhile goes to ``faults``, an EXIT frame fails the
+    channel, everything else is dropped."""
     while True:
         try:
             kind, rseq, payload = channel.next_frame(deadline, "HELLO")
@@ -199,6 +208,11 @@ def _await_hello(channel: FrameChannel, seq: int, deadline: float) -> bytes | No
             continue                                 # a damaged frame: wait on
         if kind == PIL_S_HELLO and rseq == seq:
             return payload
+        if kind == PIL_S_FAULT and faults is not None:
+            faults.append(payload)
+        elif kind == PIL_S_EXIT:
+            channel.fail(f"the target stopped before its HELLO: "
+                         f"{describe_exit_frame(payload)}")
 
 
 def stop_session(window: StepWindow, timeout: float) -> Bye:
@@ -497,6 +511,8 @@ class PilProtocol:
         self.retries = int(retries)
         self.info: TargetInfo | None = None
         self.bye: Bye | None = None
+        #: the fault record the target reported at boot (its last run's), or None
+        self.boot_fault: dict[str, int] | None = None
         self.channel = FrameChannel(transport)
         self.window = StepWindow(self.channel, timeout=self.timeout, retries=self.retries)
 
@@ -560,8 +576,11 @@ class PilProtocol:
         for key, v in (("nx", nx), ("name", name), ("nr", nr)):
             if v is not None:
                 want = replace(want, **{key: v})
+        faults: list[bytes] = []
         with self.channel.exchange():
-            info = request_hello(self.channel, timeout)
+            info = request_hello(self.channel, timeout, faults)
+            if faults:
+                self.boot_fault = decode_fault_record(faults[-1])
             problem = hello_mismatch(info, want)
             if problem is not None:
                 self.info = info

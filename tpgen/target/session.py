@@ -107,6 +107,12 @@ class TargetSession:
         return self.protocol.stats
 
     @property
+    def boot_fault(self) -> dict[str, int] | None:
+        """The fault record the target reported at boot (how its last run ended:
+        :func:`tpgen.target.codec.decode_fault_record`), None when it had none."""
+        return self.protocol.boot_fault
+
+    @property
     def nx(self) -> int:
         """Number of state inputs of the firmware."""
         if self.info is None:

@@ -82,12 +82,17 @@ class ObserverRun:
         The sensor words the observer read (encoder count, ADC code).
     seed : int
         The seed of the current sensor's noise.
+    reference : ndarray (samples + 1,) or None
+        θ_ref at the samples [rad] of a loop that regulates θ − θ_ref (the drive's bench
+        mode: its encoder words and θ̂ are relative to it); None: regulation to θ = 0.
+        The verdict is then a tracking one, and the estimation error that of θ − θ_ref.
     """
 
     run: LoopRun
     xhat_words: np.ndarray
     y_words: np.ndarray
     seed: int
+    reference: np.ndarray | None = None
 
 
 def loop_sensors(loop: ClosedLoop) -> SensorsConfig:
@@ -326,7 +331,9 @@ def judge_observer_run(loop: ClosedLoop, orun: ObserverRun, *,
     u_float = float_control_batch(loop.design.model, loop.design.ctrl, XW * lsb)
     m = loop.module.module
     verdict, quiet = noise_free(loop, orun, s, certified, twin)
-    check = LoopCheck(verdict=verdict, theta_ref=np.zeros(n + 1), error=X[:n + 1, 0],
+    ref = np.zeros(n + 1) if orun.reference is None else orun.reference[:n + 1]
+    X = np.column_stack([X[:n + 1, 0] - ref, X[:n + 1, 1:]])      # θ relative to θ_ref
+    check = LoopCheck(verdict=verdict, theta_ref=ref, error=X[:, 0],
                       u_exact=u_exact, u_float=u_float, u_mismatches=int(np.sum(du != 0)),
                       z_mismatches=0, max_du_exact_lsb=int(du.max(initial=0)),
                       max_du_float_v=float(np.max(np.abs(UW * fu - u_float), initial=0.0)),
@@ -351,6 +358,7 @@ def loop_verdict(loop: ClosedLoop, orun: ObserverRun, s: SensorsConfig,
     certified = certified and loop.plant_cfg is loop.cfg and loop.case in CERTIFIED_CASES
     return judge(run.x[:n + 1], run.u_words * loop.u_scale, m.sample_time_s,
                  u_max=loop.cfg.control.u_max, lsb=_floors(loop, s), u_lsb=loop.u_scale,
+                 reference=None if orun.reference is None else orun.reference[:n + 1],
                  certificate=m.certificate if certified else None,
                  max_duration=MAX_SAMPLES * m.sample_time_s,
                  osc_floors=noise_floors(loop.design, s), sensor_words=orun.y_words)

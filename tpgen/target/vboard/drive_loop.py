@@ -16,7 +16,8 @@ servo (the C plant, :mod:`.bridge`), and judges what happened:
   sensor words it read;
 * the bench mode (``setpoints``, a drive planned with ``bench = true``): each set-point
   is sent as a ``PIL_T_SETPOINT`` frame over the USART at its time, the loop is judged
-  on the state relative to the reference the firmware used at each tick (θ − r q_θ),
+  as tracking the reference the firmware used at each tick (θ_ref = r q_θ; verdict
+  ``tracked``), its estimation error that of θ − θ_ref,
   and every telemetry frame must carry the words of its tick and none may be dropped;
 * the tick: the control tick's worst activation (PendSV, cycles as the virtual board
   counts them: one per instruction) and the ADC interrupt's, against the tick budget
@@ -31,7 +32,6 @@ state is the motor's at that instant (a few µs after the ADC sampled it).
 from __future__ import annotations
 
 import os
-import struct
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Sequence
@@ -42,10 +42,11 @@ from ...model.config import Config
 from ...model.sensors import SensorsConfig
 from ...verify.loop import LoopRun, prepare_loop
 from ...verify.observer_loop import ObserverRun, judge_observer_run, loop_sensors
+from ...verify.verdict import PASSING
 from ..bench import BenchScaling, Telemetry, decode_telemetry, encode_setpoint
 from ..boards import Board, load_board
-from ..codec import EXIT_MEANING, PIL_S_EXIT, PIL_S_FAULT, PIL_S_TELEMETRY, CorruptFrame, \
-    FrameDecoder
+from ..codec import (EXIT_MEANING, FAULT_RECORD_FIELDS, PIL_S_EXIT, PIL_S_FAULT,
+                     PIL_S_TELEMETRY, CorruptFrame, FrameDecoder, decode_fault_record)
 from ..drive import DrivePlan, drive_plan, module_drive_config
 from ..firmware import TICK_BUDGET, FirmwareImage, build_firmware, elf_symbols
 from .adc import VREF
@@ -170,11 +171,9 @@ class _Recorder:
 
     def _sensors(self, uc, address, size, user):
         now = self.vb.bus.clock.cycles
-        ref = self._word("bench_ref") if "bench_ref" in self.sym else 0
-        th, om, i = self.bridge.state_at(now)
         self.t.append(now)
-        self.ref.append(ref)
-        self.x.append((th - ref * self.q, om, i))          # relative to the reference
+        self.ref.append(self._word("bench_ref") if "bench_ref" in self.sym else 0)
+        self.x.append(self.bridge.state_at(now))
         self.y.append([self._word("drv_count"), self._word("drv_code")])
 
     def _estimate(self, uc, address, size, user):
@@ -247,8 +246,12 @@ def _observer_run(rec: _Recorder, first: int, seed: int) -> ObserverRun | None:
     uw = np.asarray(rec.u[first:first + n], dtype=np.int64)
     run = LoopRun(x=np.asarray(rec.x[first:first + n + 1], dtype=float), x_words=xh[:n],
                   u_words=uw, samples=n)
+    ref = None
+    if "bench_ref" in rec.sym:                 # the bench mode: θ relative to its reference
+        ref = np.asarray(rec.ref[first:first + n + 1], dtype=float) * rec.q
     return ObserverRun(run=run, xhat_words=xh,
-                       y_words=np.asarray(rec.y[first:first + n], dtype=np.int64), seed=seed)
+                       y_words=np.asarray(rec.y[first:first + n], dtype=np.int64), seed=seed,
+                       reference=ref)
 
 
 def _first_after(times: list[int], cycle: int) -> int:
@@ -324,7 +327,7 @@ def run_drive(module_dir: str | os.PathLike, *, board: str | Board = "stm32f4",
     out = _judge(d.loop, plan, d.image, vb, rec, r, sym, kick_at, seed, afe_offset)
     out.extra.update(fault_record=_fault_record(vb, sym), exits=rec.exits,
                      tim1_bdtr=models.tim1.read(0x44, 4),
-                     boot_fault=next((dict(zip(_RECORD, struct.unpack("<11I", p)))
+                     boot_fault=next((decode_fault_record(p)
                                       for k, p in out.frames if k == PIL_S_FAULT), None))
     if plan.bench:
         out.extra["telemetry"] = _telemetry(out, rec, plan)
@@ -357,17 +360,13 @@ def _telemetry(out: DriveRun, rec: _Recorder, plan: DrivePlan) -> list[Telemetry
     return frames
 
 
-_RECORD = ("magic", "reason", "cfsr", "hfsr", "mmfar", "bfar", "pc", "lr", "psr", "ticks",
-           "check")
-
-
 def _fault_record(vb: VirtualBoard, sym: dict[str, int]) -> dict[str, int] | None:
     """The .noinit fault record (firmware/fault.h), None when it holds none."""
     a = sym.get("fault_noinit")
     if a is None:
         return None
-    words = [vb.read_word(a + 4 * k) for k in range(len(_RECORD))]
-    return dict(zip(_RECORD, words)) if words[0] == 0x46415554 else None
+    words = [vb.read_word(a + 4 * k) for k in range(len(FAULT_RECORD_FIELDS))]
+    return dict(zip(FAULT_RECORD_FIELDS, words)) if words[0] == 0x46415554 else None
 
 
 def _zero_codes(vb: VirtualBoard, sym: dict[str, int], afe_offset: float,
@@ -399,7 +398,7 @@ def _judge(loop, plan, image, vb, rec, r, sym, kick_at, seed, afe_offset) -> Dri
     else:
         check, info = judge_observer_run(loop, orun, certified=False)
         verdict = check.verdict.verdict
-        if verdict != "converged":
+        if verdict not in PASSING:
             reasons.append(f"the loop did not converge: {verdict} "
                            f"({check.verdict.reason})")
         if check.u_mismatches or check.xhat_mismatches:
