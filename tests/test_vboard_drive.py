@@ -470,6 +470,53 @@ def test_full_bridge_average_voltage_with_dead_time_following_the_current(i):
     assert not rig.bus.faults
 
 
+class _Hold:
+    """A motor held at (0, 0, i): the bridge's mean voltage of each period recorded."""
+
+    def __init__(self, i):
+        self.i, self.calls = i, []
+
+    def __call__(self, x, u, dt):
+        self.calls.append(u)
+        return (x[0], 0.0, self.i)
+
+
+def _mean_volts(i, c, la=0.5e-3, ra=1.5):
+    """The third period's mean V_A - V_B of the walk-through motor's bridge scaled to
+    16 MHz: 20 kHz (ARR 400), 500 ns of dead time (DTG 8), CCR1/2 = 200 ± c."""
+    rig = Rig()
+    tim = _pwm(rig, arr=400, ccr=(200 + c, 200 - c), dtg=8)
+    step = _Hold(i)
+    rig.bus.add(HBridge(tim, step, vbus=24.0, x0=(0.0, 0.0, i), la=la, ra=ra, ke=0.05))
+    rig.run_to(8000)
+    assert not rig.bus.faults
+    return step.calls[2]
+
+
+def test_the_dead_time_error_ramps_through_zero_current_with_the_ripple():
+    """With La the current is followed through the period (HBridge._ripple): at c = 0
+    the first dead interval of the period (both legs floating, -(Vbus + 2 Vd)) takes a
+    small current to zero, and the diodes clamp it there, so the period loses L i / T
+    (10 Ω · i), not the relay's 2 t_d Vbus / T; beyond 2 Vbus t_d / L (48 mA) the full
+    relay of the sign held (la = 0). At i = 0 a pulse 2c shorter than the dead time
+    drives nothing (a dead zone), and the drive's compensation c + t_d / 2 by the
+    command's sign (tpgen/target/drive.py) gives the ideal 2 c / ARR · Vbus less the
+    diodes' share once the current flows (4-9 %)."""
+    la, ra, T = 0.5e-3, 1.5, 50e-6
+    for i in (-0.02, -0.012, 0.002, 0.012, 0.024):
+        decay = math.exp(-T / 4 * ra / la)           # R alone until the first dead interval
+        assert _mean_volts(i, 0) == pytest.approx(-la / T * i * decay, rel=1e-3)
+    relay = 2 * 8 * (24.0 + 1.4) / 800               # both legs' dead intervals, -sign(i)
+    for i in (-0.1, 0.1):
+        assert _mean_volts(i, 0) == pytest.approx(-math.copysign(relay, i), rel=1e-9)
+    for i in (-0.012, 0.002, 0.012, 0.1):            # the sign held: a relay at any i != 0
+        assert _mean_volts(i, 0, la=0.0) == pytest.approx(-math.copysign(relay, i), rel=1e-9)
+    assert [_mean_volts(0.0, c) for c in (0, 2, 4, -4)] == [0.0] * 4
+    for cu in (2, 4, -4):                            # compensated: 2 cu / 400 * 24 V, -9 %
+        c = cu + math.copysign(4, cu)
+        assert _mean_volts(0.0, int(c)) == pytest.approx(cu * 0.12, rel=0.1)
+
+
 def test_dead_time_zero_is_shoot_through():
     rig = Rig()
     tim = _pwm(rig, arr=1000, ccr=(700, 300), dtg=0)

@@ -24,8 +24,19 @@ the project's C plant, ``templates/plant.c.j2``, whose step integrates one sampl
 ``Ts`` seconds with u held; ``Ts`` is set to the period). That is the state-space
 average of the switched circuit: the RL part is linear in u, so the average voltage
 gives the average current to first order in T / (La / Ra) (50 µs against 0.41 ms on the
-preset); the ripple is not modelled. Between steps the state is extrapolated
-(:meth:`HBridge.state_at`: θ + ω Δt) for the encoder and the ADC.
+preset). Between steps the state is extrapolated (:meth:`HBridge.state_at`: θ + ω Δt)
+for the encoder and the ADC.
+
+The average is not taken with the current's sign held over the period: the voltage of
+a dead interval depends on the current's sign at that instant, and near i = 0 the
+ripple crosses zero inside the period. With the motor's ``la`` given, the period's
+mean voltage follows the current through its switching segments (:func:`_ripple`,
+from the period's start, where the ADC samples): each dead interval's diode by the
+instantaneous sign, and a current that reaches zero in a dead interval clamped there
+until a gate drives the leg again. The dead time's error is then a ramp over
+``|i| < 2 Vbus t_d / La`` (48 mA on the walk-through motor at 500 ns), and at i = 0 a
+pulse shorter than the dead time drives no current, as on a real bridge; with the
+sign held it was a relay at every |i| > 0.
 """
 
 from __future__ import annotations
@@ -274,23 +285,29 @@ class HBridge(Peripheral):
             self._on_end[g] = bool(sg[-1][2]) if sg else False
 
     def _full_bridge(self, gates: dict, t0: int, t1: int) -> float:
-        """The period's mean of V_A - V_B (module docstring)."""
-        th, w, i = self.x
-        total = 0.0
-        vleg = []
+        """The period's mean of V_A - V_B (module docstring): with ``la`` > 0 the
+        current is followed through the period's segments (:func:`_ripple`), without
+        it each dead interval takes the sign of the current at the period's start."""
+        legs = []
         for leg, (hn, ln) in zip("AB", self.legs):
             hs, ls = gates[hn], gates[ln]
             self._check_leg(leg, (hn, ln), (hs, ls), t1)
-            vleg.append(self._leg_volts(hs, ls, leg, i))
-        cuts = sorted({t0} | {a for segs in vleg for a, _, _ in segs})
-        for k, a in enumerate(cuts):
-            b = cuts[k + 1] if k + 1 < len(cuts) else t1
-            va, vb = (_level_at(v, a) for v in vleg)
-            if va is None or vb is None:             # a floating leg at i = 0
-                total += (b - a) * max(-self.vbus, min(self.vbus, self.ke * w))
-            else:
-                total += (b - a) * (va - vb)
+            legs.append(_leg_levels(hs, ls))
+        cuts = sorted({t0} | {a for segs in legs for a, _, _ in segs})
+        spans = [(cuts[k + 1] if k + 1 < len(cuts) else t1) - a for k, a in enumerate(cuts)]
+        levels = [(_level_at(legs[0], a), _level_at(legs[1], a)) for a in cuts]
+        if self.la > 0:
+            return _ripple(self, levels, spans, self._hz()) / (t1 - t0)
+        i = self.x[2]
+        total = 0.0
+        for (lv_a, lv_b), n in zip(levels, spans):
+            v = _pair_volts(lv_a, lv_b, i, self.vbus, self.vd)
+            total += n * (self._emf() if v is None else v)
         return total / (t1 - t0)
+
+    def _emf(self) -> float:
+        """The terminals of a motor without current: its back-EMF, within ±Vbus."""
+        return max(-self.vbus, min(self.vbus, self.ke * self.x[1]))
 
     def _all_off(self, gates: dict) -> bool:
         return all(not lvl for leg in self.legs for g in leg for _, _, lvl in gates[g])
@@ -316,31 +333,102 @@ class HBridge(Peripheral):
         self.x = (float(x[0]), float(x[1]), 0.0)
         return (tc * v + (T - tc) * e) / T
 
-    def _leg_volts(self, hs, ls, leg: str, i: float) -> list:
-        out = []
-        cuts = sorted({a for a, _, _ in hs} | {a for a, _, _ in ls})
-        end = max(b for _, b, _ in hs)
-        for k, a in enumerate(cuts):
-            b = cuts[k + 1] if k + 1 < len(cuts) else end
-            h, lo = bool(_level_at(hs, a)), bool(_level_at(ls, a))
-            if h:
-                v = self.vbus
-            elif lo:
-                v = 0.0
-            elif i == 0.0:
-                v = None
-            elif (i > 0) == (leg == "A"):            # current out of the leg: low diode
-                v = -self.vd
-            else:
-                v = self.vbus + self.vd
-            out.append((a, b, v))
-        return out
-
     def _sign_magnitude(self, gates: dict, t0: int, t1: int) -> float:
         """PWM high: +Vbus with DIR at ``forward``, -Vbus otherwise; low: brake, 0 V."""
         s = 1.0 if self.direction() == self.forward else -1.0
         on = sum(b - a for a, b, lvl in gates[self.pwm] if lvl)
         return s * self.vbus * on / (t1 - t0)
+
+
+def _pair_volts(lv_a, lv_b, i: float, vbus: float, vd: float) -> float | None:
+    """V_A - V_B of the legs' levels (1 high gate on, 0 low gate on, None both off:
+    the diode the current ``i`` takes), None with a leg floating at i = 0."""
+    out = []
+    for lvl, leg in ((lv_a, "A"), (lv_b, "B")):
+        if lvl is not None:
+            out.append(vbus if lvl else 0.0)
+        elif i == 0.0:
+            return None
+        elif (i > 0) == (leg == "A"):                # current out of the leg: low diode
+            out.append(-vd)
+        else:
+            out.append(vbus + vd)
+    return out[0] - out[1]
+
+
+def _ripple(br: HBridge, levels: list, spans: list, hz: float) -> float:
+    """The period's volt-cycles ∫ (V_A - V_B) dt of bridge ``br`` (its motor's state
+    at the period's start, its La, Ra, Ke, Vbus, Vd) with the current followed
+    through the period's segments, ``levels`` (leg A, leg B) held for ``spans``
+    cycles of ``hz`` each.
+
+    Notes
+    -----
+    In a segment the armature obeys L di/dt = V - E - R i (E = Ke ω, ω held over
+    the period), i(t) = i_∞ + (i - i_∞) e^(-t/τ), i_∞ = (V - E)/R, τ = L/R. A
+    floating leg's diode follows the sign of the current at each instant, and
+    the voltage it applies drives the current towards zero: when the current
+    reaches zero inside a dead interval the diode blocks, the current stays 0
+    (the terminal floats at E) until a gate drives the leg again. This is the
+    zero-current clamping of the dead time (J.-W. Choi, S.-K. Sul, "A new
+    compensation strategy reducing voltage/current distortion in PWM VSI systems
+    operating with low output voltages", IEEE Trans. Ind. Appl. 31(5), 1995). At
+    c = 0 both legs float together, at -sign(i) (Vbus + 2 Vd): a current below
+    (Vbus + 2 Vd) t_d / L reaches zero in the period's first dead interval and
+    stays there, and the period loses L |i| / T of voltage (10 Ω · i on the
+    walk-through motor) instead of the relay's 2 t_d (Vbus + 2 Vd) / T, which it
+    reaches at about 2 Vbus t_d / L (48 mA at 500 ns): the dead time's error goes
+    through zero current on a ramp. Held over the period, the current's sign at
+    its start makes it a relay at every i != 0, which the motor does not have."""
+    i, e = br.x[2], br.ke * br.x[1]
+    la, ra = br.la, br.ra
+    tau = la / ra if ra > 0 else math.inf
+    total = 0.0
+    for (lv_a, lv_b), n in zip(levels, spans):
+        v = _pair_volts(lv_a, lv_b, i, br.vbus, br.vd)
+        dt = n / hz
+        if v is None:                        # at zero, a leg floating: stays 0
+            total += n * br._emf()
+            continue
+        i1 = _rl(i, v - e, la, ra, tau, dt)
+        if (lv_a is None or lv_b is None) and i1 * i < 0:  # a diode's current reaches 0
+            tc = _zero_time(i, v - e, la, ra, tau)
+            total += tc * hz * v + (n - tc * hz) * br._emf()
+            i = 0.0
+        else:
+            total += n * v
+            i = i1
+    return total
+
+
+def _leg_levels(hs, ls) -> list:
+    """A leg's (start, end, level) segments: 1 with its high gate on, 0 with its low
+    gate on, None with both off (the dead interval)."""
+    out = []
+    cuts = sorted({a for a, _, _ in hs} | {a for a, _, _ in ls})
+    end = max(b for _, b, _ in hs)
+    for k, a in enumerate(cuts):
+        b = cuts[k + 1] if k + 1 < len(cuts) else end
+        h, lo = bool(_level_at(hs, a)), bool(_level_at(ls, a))
+        out.append((a, b, 1 if h else 0 if lo else None))
+    return out
+
+
+def _rl(i: float, v: float, la: float, ra: float, tau: float, t: float) -> float:
+    """The armature current after t [s] under v = V - E: L di/dt = v - R i."""
+    if ra <= 0:
+        return i + v * t / la
+    inf = v / ra
+    return inf + (i - inf) * math.exp(-t / tau)
+
+
+def _zero_time(i: float, v: float, la: float, ra: float, tau: float) -> float:
+    """When the current of :func:`_rl` reaches 0 (it does: the caller saw its sign
+    change)."""
+    if ra <= 0:
+        return -i * la / v
+    inf = v / ra
+    return tau * math.log((i - inf) / (0.0 - inf))
 
 
 def _level_at(segs, t: int):
