@@ -425,18 +425,25 @@ void hal_write_command(int32_t u)
     }
 #else
     {
-        /* the dead time's loss added back by the sign of the current latched
-         * with this tick (tpgen/target/drive.py), then the duty limit */
+        /* the dead time's loss added back (tpgen/target/drive.py): DRV_DT_COMP
+         * ticks in the direction of the current in the dead intervals -- the
+         * sign of the current latched with this tick beyond +-DRV_DT_BAND codes,
+         * inside that band (the ripple crosses zero, the diodes clamp it there)
+         * the sign of the command -- then the duty limit */
         const int32_t i = drv_code - (int32_t)DRV_ADC_MID;
         int32_t c = duty(v);
         int32_t ccr1;
         int32_t ccr2;
-        if (i > 0) {
+        if (i >= (int32_t)DRV_DT_BAND) {
             c += (int32_t)DRV_DT_COMP;
-        } else if (i < 0) {
+        } else if (i <= -(int32_t)DRV_DT_BAND) {
+            c -= (int32_t)DRV_DT_COMP;
+        } else if (c > 0) {
+            c += (int32_t)DRV_DT_COMP;
+        } else if (c < 0) {
             c -= (int32_t)DRV_DT_COMP;
         } else {
-            /* zero current code: no correction */
+            /* no current beyond the band and no command: no correction */
         }
         if (c > (int32_t)DRV_DUTY_MAX) {
             c = (int32_t)DRV_DUTY_MAX;

@@ -113,6 +113,26 @@ def test_the_header_prints_the_plan(module, board):
     assert "{ 0u, 4u, 3u, 0u, 0u }" in h                           # PA4 analog
 
 
+def test_the_dead_time_compensations_band(module, board):
+    """The compensation adds t_d / 2 ticks by the current code's sign beyond the band
+    and by the command's inside it (tpgen/target/drive.py, hal_write_command): the
+    band is the ripple of the period's two dead intervals, I_band = 2 V_bus t_d / L_a,
+    in codes of the current's LSB, and the header prints both numbers."""
+    q = module.observer.current_quantum
+    assert q == 20.0 / 2048
+    for ns, band in ((500, 5), (1000, 10), (0, 1)):
+        p = drive_plan(module, board, DriveConfig(pwm_hz=20000, deadtime_ns=ns))
+        amps = 2 * 24.0 * p.deadtime_ticks / F / 0.5e-3           # La = 0.5 mH
+        assert p.deadtime_band_a == pytest.approx(amps, rel=1e-12)
+        assert p.deadtime_band == band == max(1, round(amps / q))
+        assert p.deadtime_comp == (p.deadtime_ticks + 1) // 2
+    h = render_drive_header(drive_plan(module, board, DriveConfig()), module, board)
+    assert "#define DRV_DT_COMP         42 " in h and "#define DRV_DT_BAND         5 " in h
+    raw = {**module.raw, "model": {**module.raw["model"], "motor": {"J": 5e-5}}}
+    with pytest.raises(ConfigError, match="motor.La"):
+        drive_plan(dataclasses.replace(module, raw=raw), board, DriveConfig())
+
+
 @pytest.mark.parametrize("table,key", [
     ({"pwm": 1}, "drive.pwm"), ({"bridge": "half"}, "drive.bridge"),
     ({"pwm_hz": 500}, "drive.pwm_hz"), ({"encoder_direction": 2}, "drive.encoder_direction"),

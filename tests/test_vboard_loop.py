@@ -14,9 +14,11 @@ from __future__ import annotations
 import contextlib
 import io
 import json
+import math
 import shutil
 import struct
 
+import numpy as np
 import pytest
 
 import tpgen.target.firmware as firmware_mod
@@ -86,29 +88,47 @@ def test_the_loop_closes_through_the_drive_image(clean):
     assert r.frames == [] and r.resets == []
 
 
-def test_the_dead_time_is_compensated_and_its_residue_reported(real, tmp_path):
-    """500 ns of dead time on the real bridge: around i = 0 each leg's dead intervals
-    follow the current's sign, a relay of ±t_d/ARR·V_bus. Compensated by the sign of the
-    current code, 0.3 s after the kick the tail still chatters, and the check must report
-    it as the limit cycle it is: the shaft ±0.13 mrad (1/24 of a count), the current ±3
-    codes at 4 kHz. (Measured at other lengths: 1 s still 6.3 mrad off, 2 s converged.)"""
-    r = run_drive(real, duration=0.3, build_dir=tmp_path / "fw")
-    assert r.plan.deadtime_comp == 42
-    assert not r.passed and r.verdict == "limit cycle"
-    assert any("did not converge: limit cycle" in x for x in r.reasons)
+@pytest.fixture(scope="module")
+def real_image(real, tmp_path_factory):
+    return build_firmware(real, tmp_path_factory.mktemp("vbr") / "fw", board="stm32f4",
+                          hal="drive")
+
+
+@pytest.mark.parametrize("kick", [20.0, 5.0])
+def test_the_dead_time_is_compensated_and_the_loop_converges(real, real_image, kick):
+    """500 ns of dead time on the real bridge: each leg's dead intervals follow the
+    current, a relay of ±t_d/ARR·V_bus beyond the ripple's band (2 V_bus t_d / L_a =
+    48 mA, 5 codes) and, at i = 0, a dead zone of t_d / 2 ticks of the command. The
+    compensation adds t_d / 2 ticks by the current code's sign beyond the band and by
+    the command's inside it: the kick is regulated away, and the motor creeps to its
+    target (the tail within 0.82 mrad) and stands still 0.019 mrad (1/160 of a count)
+    from it with no current, no cycle and no dither.
+    (By the code's sign alone the tail chattered, ±3 codes at 4 kHz, or stuck 1 count
+    off; measured with this compensation: 0.3, 1 and 2 s converged 0.019 mrad off,
+    1000 ns and 1 s 0.003 mrad. The kick of 5 rad/s was not tuned on.)"""
+    r = run_drive(real, duration=0.3, kick=kick, image=real_image)
+    assert (r.plan.deadtime_comp, r.plan.deadtime_band) == (42, 5)
+    assert r.passed, r.reasons
+    assert r.verdict == "converged" and r.check.verdict.dither is None
     assert r.check.u_mismatches == 0 and r.check.xhat_mismatches == 0
-    amp = r.check.verdict.amplitude
-    assert amp["theta"] < 5e-4 and 0.005 < amp["current"] < 0.1
+    e = r.check.error
+    assert np.max(np.abs(e[-len(e) // 5:])) < 1e-3      # the tail: 0.82 / 0.02 mrad at most
+    assert abs(e[-1]) < 1e-4 and np.ptp(e[-50:]) < 1e-6  # 0.019 mrad, standing for 5 ms
+    assert r.frames == [] and r.resets == []
 
 
 def test_without_the_compensation_the_dead_time_holds_the_motor_off(tmp_path):
-    """The same bridge, deadtime_compensation = false: the relay acts as friction in the
-    voltage, and the motor stops 6 counts (19 mrad) from its target."""
+    """The same bridge, deadtime_compensation = false: the relay (and at i = 0 the
+    dead zone) acts as friction in the voltage, and the motor stops 21 mrad (6.8
+    counts) from its target, frozen. (From θ0 = 0 the verdict's scale is SCALE_MIN, 1
+    mrad, so a frozen offset that is not shrinking is named "diverged", not "stuck".)"""
     d = _emit(tmp_path / "nocomp", {"pwm_hz": 20000, "deadtime_ns": 500,
                                     "deadtime_compensation": False})
     r = run_drive(d, duration=0.3, build_dir=tmp_path / "fw")
-    assert r.plan.deadtime_comp == 0
-    assert r.verdict == "stuck" and abs(r.check.error[-1]) > 0.01
+    assert r.plan.deadtime_comp == 0 and not r.passed
+    assert r.verdict in ("stuck", "diverged")
+    e = r.check.error
+    assert abs(e[-1]) > 6 * 2 * math.pi / 2000 and np.ptp(e[-len(e) // 5:]) < 1e-9
 
 
 # ------------------------------------------------------------------ mutations

@@ -30,10 +30,29 @@ APB2 prescaler is 2, 6.2):
   current through a diode: with i > 0 (out of leg A, into leg B) leg A sits at 0 and
   leg B at V_bus, so the terminal voltage loses ``t_d / ARR · V_bus``: ``c`` is short by
   ``t_d / 2`` ticks. With both legs near 50 % (u near 0) no other ripple hides it: a
-  relay around i = 0 that acts like friction (the walk-through motor stops 6 encoder
-  counts off on the virtual board). The compensation (``deadtime_compensation``, on by
-  default) adds ``sign(i) · deadtime_comp`` ticks, ``deadtime_comp = ⌈t_d / 2⌉``, by the
-  sign of the current code latched with the tick (none at the zero code).
+  relay around i = 0 that acts like friction (without compensation the walk-through
+  motor stops 6 encoder counts, 19 mrad, off on the virtual board). The compensation
+  (``deadtime_compensation``, on by default) adds ``dir · deadtime_comp`` ticks,
+  ``deadtime_comp = ⌈t_d / 2⌉``, in the direction ``dir`` of the current in the dead
+  intervals:
+
+  - beyond ``deadtime_band`` codes, ``|i_code| ≥ band``, the sign of the current code
+    latched with the tick: the current keeps its sign through the period;
+  - inside it the sign of the command ``c`` (none at c = 0). There the ripple the dead
+    intervals themselves drive, ``V_bus t_d / L_a`` per interval, takes the current to
+    zero inside the period, and the diodes clamp it there (the zero-current clamping
+    of the virtual board's bridge, ``tpgen.target.vboard.bridge._ripple``): at i = 0 a pulse of
+    ``2|c|`` ticks shorter than ``t_d`` drives no current at all, so the bridge is a
+    dead zone ``V = sign(c) max(0, 2|c| - t_d) / ARR · V_bus``, whose inverse is
+    ``c + sign(c) t_d / 2``: the command's sign, not the current's, which is 0.
+
+  ``band = max(1, round(I_band / q_i))``, ``I_band = 2 V_bus t_d / L_a`` (the two dead
+  intervals of a period; q_i the current code's LSB, L_a the module's ``motor.La``):
+  48 mA, 5 codes, on the walk-through motor at 500 ns. By the current code's sign
+  alone (the compensation before issue 24's fix) the code at 0 gets no correction and
+  ±1 code the full one: on the virtual board the loop chattered (±3 codes at 4 kHz
+  0.3 s after the kick) or stuck 1-2 counts off. With the band it converges at 500
+  and 1000 ns of dead time (figures in docs/virtual_board_drive.md).
 * Watchdog: the IWDG on the LSI (17 … 47 kHz, 32 kHz nominal: DS8626 table "LSI
   oscillator characteristics"); the timeout at the fastest LSI must be at least two
   sample times (a healthy tick kicks it every sample).
@@ -112,6 +131,8 @@ class DrivePlan:
     dtg: int
     deadtime_ns: float
     deadtime_comp: int
+    deadtime_band: int
+    deadtime_band_a: float
     supply_voltage: float
     duty_m: int
     duty_shift: int
@@ -176,6 +197,18 @@ def _deadtime(cfg: DriveConfig, f: int) -> tuple[int, int]:
         raise _bad("deadtime_ns", f"{cfg.deadtime_ns:g} ns is {ticks} timer clocks, more "
                    f"than BDTR.DTG reaches (1008)") from None
     return dtg, dtg_ticks(dtg)
+
+
+def _deadtime_band(m: Module, vbus: float, dt_ticks: int, f: int) -> tuple[int, float]:
+    """(band [codes], band [A]) of the dead-time compensation (module docstring):
+    ``I_band = 2 V_bus t_d / L_a``, ``band = max(1, round(I_band / q_i))``."""
+    motor = (m.raw.get("model") or {}).get("motor") or {}
+    la = motor.get("La")
+    if not isinstance(la, (int, float)) or not la > 0:
+        raise ConfigError("motor.La", f"the module records no armature inductance "
+                          f"({la!r}): the dead-time compensation's band needs it")
+    amps = 2.0 * vbus * dt_ticks / (f * float(la))
+    return max(1, round(amps / m.observer.current_quantum)), amps
 
 
 def _watchdog(cfg: DriveConfig, ts: float) -> tuple[int, int, tuple[float, float]]:
@@ -256,7 +289,8 @@ def drive_plan(m: Module, board: Board, cfg: DriveConfig) -> DrivePlan:
         Naming the ``drive.<key>`` (or ``sensors.<key>``) that cannot be met: a PWM
         frequency that does not divide the sample time or gives a 16-bit ARR out of
         range, a dead time beyond DTG, a watchdog shorter than two ticks, a trip outside
-        the ADC's range, a supply below the controller's output range.
+        the ADC's range, a supply below the controller's output range; ``motor.La``
+        when the module records no armature inductance (the compensation's band).
     InputError
         The board has no pin table (``pins``).
     ModuleError
@@ -278,6 +312,7 @@ def drive_plan(m: Module, board: Board, cfg: DriveConfig) -> DrivePlan:
         raise _bad("supply_voltage", f"{vbus:g} V is less than the controller's output "
                    f"range ±{u_lim:g} V: commands beyond it could not be applied")
     sign_mag = cfg.bridge == "sign-magnitude"
+    band, band_a = _deadtime_band(m, vbus, dt_ticks, f)
     shift = m.output.frac_bits + DUTY_EXTRA_SHIFT
     duty_m = round(arr * (1 << DUTY_EXTRA_SHIFT) / (vbus if sign_mag else 2 * vbus))
     bits, mid, trip_codes, trip = _current(cfg, m)
@@ -296,6 +331,7 @@ def drive_plan(m: Module, board: Board, cfg: DriveConfig) -> DrivePlan:
         timer_hz=f, arr=arr, pwm_hz=f / (2 * arr), decimation=n, bridge=cfg.bridge,
         deadtime_ticks=dt_ticks, dtg=dtg, deadtime_ns=dt_ticks * 1e9 / f,
         deadtime_comp=(dt_ticks + 1) // 2 if cfg.deadtime_compensation else 0,
+        deadtime_band=band, deadtime_band_a=band_a,
         supply_voltage=vbus, duty_m=duty_m, duty_shift=shift,
         duty_max=arr if sign_mag else arr // 2, cr2=cr2, ccer=ccer, bdtr=bdtr,
         encoder_timer=timer, encoder_base=base, encoder_rcc_bit=rcc_bit,
