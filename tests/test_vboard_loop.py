@@ -22,6 +22,7 @@ import numpy as np
 import pytest
 
 import tpgen.target.firmware as firmware_mod
+import tpgen.target.vboard.drive_loop as drive_loop
 from tpgen import cli
 from tpgen.target.codec import (FW_EXIT_BUSFAULT, FW_EXIT_FALLBACK_CLOCK, FW_EXIT_LATCHED,
                                 FW_EXIT_OVERRUN, PIL_S_EXIT)
@@ -115,6 +116,42 @@ def test_the_dead_time_is_compensated_and_the_loop_converges(real, real_image, k
     assert np.max(np.abs(e[-len(e) // 5:])) < 1e-3      # the tail: 0.82 / 0.02 mrad at most
     assert abs(e[-1]) < 1e-4 and np.ptp(e[-50:]) < 1e-6  # 0.019 mrad, standing for 5 ms
     assert r.frames == [] and r.resets == []
+
+
+def test_the_firmware_compensates_the_dead_time_as_the_plan_says(real, real_image,
+                                                                  monkeypatch):
+    """Every CCR1/CCR2 pair hal_write_command writes is ARR/2 ± (the duty of u, then
+    deadtime_comp in the plan's direction: the current code's sign beyond
+    ±deadtime_band codes, the command's inside, none at c = 0, then the duty limit),
+    over a run that visits the three cases. CCR1 at a call's entry is the previous
+    call's (the preload register)."""
+    seen = []
+    command = drive_loop._Recorder._command
+
+    def spy(self, uc, address, size, user):
+        command(self, uc, address, size, user)
+        seen.append((self.u[-1], self._word("drv_code"), self.tim1.read(0x34, 4),
+                     self.tim1.read(0x38, 4)))
+    monkeypatch.setattr(drive_loop._Recorder, "_command", spy)
+    p = run_drive(real, duration=0.3, image=real_image).plan
+
+    def limit(c):
+        return max(-p.duty_max, min(p.duty_max, c))
+
+    def expected(u, code):
+        c = limit((u * p.duty_m + (1 << (p.duty_shift - 1))) >> p.duty_shift)
+        i = code - p.adc_mid
+        d = 1 if i >= p.deadtime_band else -1 if i <= -p.deadtime_band else \
+            (c > 0) - (c < 0)
+        return p.arr // 2 + limit(c + d * p.deadtime_comp), ("beyond" if abs(i) >=
+                                                            p.deadtime_band else
+                                                            "inside" if c else "none")
+    cases = {}
+    for (u, code, _, _), (_, _, ccr1, ccr2) in zip(seen, seen[1:]):
+        want, case = expected(u, code)
+        assert (ccr1, ccr2) == (want, p.arr - want), (u, code)
+        cases[case] = cases.get(case, 0) + 1
+    assert set(cases) == {"beyond", "inside", "none"} and sum(cases.values()) > 3000
 
 
 def test_without_the_compensation_the_dead_time_holds_the_motor_off(tmp_path):
