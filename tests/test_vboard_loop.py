@@ -141,11 +141,11 @@ def test_the_firmware_compensates_the_dead_time_as_the_plan_says(real, real_imag
     def expected(u, code):
         c = limit((u * p.duty_m + (1 << (p.duty_shift - 1))) >> p.duty_shift)
         i = code - p.adc_mid
-        d = 1 if i >= p.deadtime_band else -1 if i <= -p.deadtime_band else \
-            (c > 0) - (c < 0)
-        return p.arr // 2 + limit(c + d * p.deadtime_comp), ("beyond" if abs(i) >=
-                                                            p.deadtime_band else
-                                                            "inside" if c else "none")
+        if abs(i) >= p.deadtime_band:
+            d, case = (1 if i > 0 else -1), "beyond"
+        else:
+            d, case = (c > 0) - (c < 0), ("inside" if c else "none")
+        return p.arr // 2 + limit(c + d * p.deadtime_comp), case
     cases = {}
     for (u, code, _, _), (_, _, ccr1, ccr2) in zip(seen, seen[1:]):
         want, case = expected(u, code)
