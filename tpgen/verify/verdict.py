@@ -15,7 +15,8 @@ so every verification run is also judged on its own trajectory by :func:`judge`:
     (or still moving), with no cycle; the duration that would decide, estimated from the
     decay over the tail.
 ``diverged`` (fail)
-    A state is not finite, or the error in the tail is no smaller than the initial one.
+    A state is not finite, or the error in the tail is no smaller than the initial one
+    and outside the band (an error that stays inside the band is judged by the band).
 ``stuck`` / ``not tracked`` (fail)
     The error is outside the band and no longer changes (settled at an offset), or the
     command is held at the actuator limit over the whole tail and the error does not
@@ -482,11 +483,13 @@ def judge(x: ArrayLike, u: ArrayLike, sample_time: float, *, u_max: float,
         return Verdict("diverged", why, **base)
     base.update(settling_time=_settling(e, t, band), overshoot=_overshoot(e, band, scale))
     a1, a2 = _halves(np.abs(e[i0:]))
-    if a2 > scale and a2 >= a1:          # beyond the start, and not shrinking
+    if a2 > max(scale, band) and a2 >= a1:   # beyond the start and the band, not shrinking
         what = "|theta - theta_ref|" if tracking else "|theta|"
         return Verdict("diverged", f"{what} = {a2:.3g} rad in the tail, not below "
-                       f"{scale:.3g} rad (the " + ("reference's size)" if tracking else
-                                                  "offset at the start)"), **base)
+                       f"{max(scale, band):.3g} rad (the " + (
+                           "band" if band > scale else
+                           "reference's size" if tracking else "offset at the start")
+                       + ")", **base)
     xe = np.column_stack([e, x[:, 1:]])
     lc, base["dither"] = _tail_cycle(xe, u, t, i0, u_lsb, lsb, osc_floors, sensor_words)
     if lc is not None:
