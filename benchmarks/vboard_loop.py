@@ -54,15 +54,17 @@ def main() -> None:
     ap.add_argument("--seconds", type=float, default=2.0, help="plant time after the kick")
     args = ap.parse_args()
     print("| module | verdict | plant s | wall s | plant s / wall s | ticks | worst tick "
-          "[cycles] | budget | ADC interrupt | flash [B] | RAM [B] |")
-    print("| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |")
+          "[instructions] | ADC interrupt [instructions] | worst tick + ADC [cycles, worst "
+          "case] | period [cycles] | flash [B] | RAM [B] |")
+    print("| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |")
     with tempfile.TemporaryDirectory() as tmp:
         for name, example, sensors, kick in CASES:
             d = _module(Path(tmp), example, sensors)
             r = run_drive(d, duration=args.seconds, kick=kick, build_dir=Path(tmp) / f"{d.name}_fw")
             print(f"| {name} | {r.verdict}{'' if r.passed else ' (FAIL)'} | "
                   f"{r.plant_seconds:.3g} | {r.wall_s:.3g} | {r.speed:.3g} | {r.ticks} | "
-                  f"{r.worst_tick_cycles} | {r.budget_cycles:g} | {r.worst_adc_cycles} | "
+                  f"{r.worst_tick_instructions} | {r.worst_adc_instructions} | "
+                  f"{r.worst_tick_cycles} | {r.period_cycles:g} | "
                   f"{r.image.flash_bytes} | {r.image.ram_bytes} |", flush=True)
 
 

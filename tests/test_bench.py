@@ -45,14 +45,6 @@ def bench(tmp_path_factory):
 
 
 @pytest.fixture(scope="module")
-def bench_ideal(tmp_path_factory):
-    """The same on a bridge without dead time (no switching delay either): the loop
-    settles without the dead time's chatter (tests/test_vboard_loop.py)."""
-    return _emit(tmp_path_factory.mktemp("bench") / "i", {
-        "pwm_hz": 20000, "deadtime_ns": 0, "bench": True, "bench_slew": 2.0})
-
-
-@pytest.fixture(scope="module")
 def bench_image(bench, tmp_path_factory):
     return build_firmware(bench, tmp_path_factory.mktemp("benchfw") / "fw", board="stm32f4",
                           hal="drive")
@@ -108,12 +100,12 @@ def test_the_frames():
 # ------------------------------------------------------------------ on the virtual board
 
 
-def test_set_points_are_followed_and_every_frame_is_its_ticks(bench_ideal, tmp_path):
+def test_set_points_are_followed_and_every_frame_is_its_ticks(bench, bench_image):
     """0.2 rad at 10 ms, then −0.1 rad at 0.15 s: the reference ramps at 2 rad/s, the
     loop is judged as tracking it (every word the bit-exact models'), and each of the
     telemetry frames carries the words of its tick."""
-    r = run_drive(bench_ideal, duration=0.5, kick=0.0, build_dir=tmp_path / "fw",
-                  min_deadtime=0.0, setpoints=[(0.01, 0.2), (0.15, -0.1)])
+    r = run_drive(bench, duration=0.5, kick=0.0, image=bench_image,
+                  setpoints=[(0.01, 0.2), (0.15, -0.1)])
     assert r.passed, r.reasons
     assert r.verdict == "tracked"
     assert r.check.u_mismatches == 0 and r.check.xhat_mismatches == 0
@@ -128,7 +120,7 @@ def test_set_points_are_followed_and_every_frame_is_its_ticks(bench_ideal, tmp_p
     up = next(k for k, s in enumerate(tl) if s.reference == 64)
     start = next(k for k, s in enumerate(tl) if s.target == 64)
     assert (up - start) * 50e-4 == pytest.approx(64 * Q / 2.0, abs=0.011)
-    assert r.worst_adc_cycles < 150 and r.worst_tick_cycles < r.budget_cycles
+    assert r.worst_adc_instructions < 150 and r.worst_tick_cycles < r.budget_cycles
 
 
 def _session(bench, bench_image):

@@ -85,7 +85,7 @@ def test_the_loop_closes_through_the_drive_image(clean):
     err = r.info["sensors"]["estimation_error"]
     assert err["omega"]["max"] == pytest.approx(20.0, abs=0.1)  # the kick itself
     assert err["omega"]["rms"] < 2.0 and err["theta"]["max"] < 0.01
-    assert 100 < r.worst_tick_cycles < r.budget_cycles == 8400
+    assert 100 < r.worst_tick_instructions < r.worst_tick_cycles < r.budget_cycles == 8400
     assert r.frames == [] and r.resets == []
 
 
@@ -154,16 +154,28 @@ def test_the_firmware_compensates_the_dead_time_as_the_plan_says(real, real_imag
     assert set(cases) == {"beyond", "inside", "none"} and sum(cases.values()) > 3000
 
 
+def test_a_sign_magnitude_bridge_closes_the_loop(tmp_path):
+    """bridge = "sign-magnitude" (PWM on CH1, the direction on PB10, the driver's own
+    dead time): the module emits (its manifest's [drive] parses back, no dead time
+    recorded) and the loop converges word for word."""
+    d = _emit(tmp_path / "sm", {"pwm_hz": 20000, "bridge": "sign-magnitude"})
+    r = run_drive(d, duration=0.3, build_dir=tmp_path / "fw")
+    assert r.passed, r.reasons
+    assert (r.plan.bridge, r.plan.deadtime_ns, r.plan.direction_pin) == ("sign-magnitude",
+                                                                         0.0, (1, 10))
+    assert r.check.u_mismatches == 0 and r.check.xhat_mismatches == 0
+
+
 def test_without_the_compensation_the_dead_time_holds_the_motor_off(tmp_path):
     """The same bridge, deadtime_compensation = false: the relay (and at i = 0 the
     dead zone) acts as friction in the voltage, and the motor stops 21 mrad (6.8
-    counts) from its target, frozen. (From θ0 = 0 the verdict's scale is SCALE_MIN, 1
-    mrad, so a frozen offset that is not shrinking is named "diverged", not "stuck".)"""
+    counts) from its target, frozen: "stuck" (a frozen error is not "diverged", however
+    small the start's offset, here 0)."""
     d = _emit(tmp_path / "nocomp", {"pwm_hz": 20000, "deadtime_ns": 500,
                                     "deadtime_compensation": False})
     r = run_drive(d, duration=0.3, build_dir=tmp_path / "fw")
     assert r.plan.deadtime_comp == 0 and not r.passed
-    assert r.verdict in ("stuck", "diverged")
+    assert r.verdict == "stuck"
     e = r.check.error
     assert abs(e[-1]) > 6 * 2 * math.pi / 2000 and np.ptp(e[-len(e) // 5:]) < 1e-9
 
@@ -221,6 +233,24 @@ def test_a_watchdog_not_kicked_resets_the_part(tmp_path, monkeypatch, ideal):
     assert exits == [FW_EXIT_LATCHED]                        # and stays off after it
 
 
+def test_the_ticks_worst_case_cycles_follow_its_instructions(tmp_path, monkeypatch, ideal,
+                                                             clean):
+    """Ten cpu_nop4() more in every tick: 40 NOPs of 16 bits, each one cycle and one flash
+    fetch of 5 wait states (tpgen.target.cycles), so the worst tick's bound grows by
+    40 x 6 cycles, less the address-dependency stall (1) of the load after them that
+    now follows a NOP, and its instructions and flash accesses by 40; the ADC
+    interrupt's is unchanged. (Traced: every tick from power-on to 50 ms after the kick.)"""
+    img = _mutant(tmp_path, monkeypatch, ideal, "    control_tick();\n",
+                  "    control_tick();\n" + "    cpu_nop4();\n" * 10)
+    r = run_drive(ideal, duration=0.3, image=img, min_deadtime=0.0)
+    t0, t1 = clean.tick_bound, r.tick_bound
+    assert t1.wait_states == 5 and t1.activations == t0.activations > 600
+    assert (t1.instructions - t0.instructions, t1.cycles - t0.cycles) == (40, 239)
+    assert t1.flash_accesses - t0.flash_accesses == 40
+    assert r.adc_bound == clean.adc_bound
+    assert r.worst_tick_cycles == t1.cycles + 2 * r.adc_bound.cycles
+
+
 def test_a_tick_overrunning_its_period_stops_the_drive(tmp_path, monkeypatch, ideal):
     img = _mutant(tmp_path, monkeypatch, ideal, "    control_tick();\n",
                   "    { volatile uint32_t k; for (k = 0u; k < 20000u; k++) { } }\n"
@@ -231,6 +261,8 @@ def test_a_tick_overrunning_its_period_stops_the_drive(tmp_path, monkeypatch, id
     assert exits == [FW_EXIT_OVERRUN, FW_EXIT_LATCHED] and r.resets == ["IWDGRST"]
     assert any("control tick overrun" in x for x in r.reasons), r.reasons
     assert any("a fault record at boot: control tick overrun" in x for x in r.reasons)
+    # the ADC interrupt that tripped parked the core in fw_exit(): not a tick to bound
+    assert r.adc_bound.stopped == 1 and r.tick_bound.stopped == 0
 
 
 def test_a_fault_in_the_tick_leaves_the_bridge_safe_and_a_record(tmp_path, monkeypatch, ideal):
@@ -266,7 +298,9 @@ def test_the_preset_lmi_design_converges_on_a_real_bridge(preset_lmi, tmp_path):
     assert r.passed, r.reasons
     assert r.plan.decimation == 1 and r.plan.deadtime_ns == 500.0
     assert r.check.u_mismatches == 0 and r.check.xhat_mismatches == 0
-    assert r.worst_tick_cycles < r.budget_cycles == 4200
+    assert r.worst_tick_instructions < r.budget_cycles == 4200
+    # worst case (5 wait states, ART off), the first tick's two steps: 60 % of the period
+    assert r.budget_cycles < r.worst_tick_cycles < r.period_cycles == 8400
 
 
 def test_tpgen_vboard_prints_the_run(real, ideal, tmp_path, capsys):

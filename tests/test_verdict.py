@@ -72,10 +72,12 @@ def test_zero_offset_must_stay_at_zero():
     x = np.zeros((1001, 3))
     u = np.zeros(1000)
     assert _judge(x, u).verdict == "converged"
-    x[:, 0] = 1e-6 * np.arange(1001) / 1000         # creeping away from 0
-    x[-300:, 0] = 0.01
+    x[:, 0] = 0.01 * np.arange(1001) / 1000         # running away from 0
     v = _judge(x, u)
     assert v.verdict == "diverged" and "not below 0.001 rad" in v.reason
+    x[-300:, 0] = 0.01                               # away from 0, and frozen there
+    v = _judge(x, u)
+    assert v.verdict == "stuck" and "steady outside the band" in v.reason
 
 
 @pytest.mark.parametrize("u_end", [22.0, -22.0, 30.0])

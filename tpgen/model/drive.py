@@ -162,8 +162,20 @@ def parse_drive(table: dict | None) -> DriveConfig | None:
     return cfg
 
 
+_COMPLEMENTARY_KEYS = ("deadtime_ns", "deadtime_compensation")
+
+
 def drive_raw(cfg: DriveConfig) -> dict:
-    """The table as the manifest records it (None values left out, and the bench
-    mode's keys without it)."""
+    """The table as the manifest records it, which :func:`parse_drive` takes back: None
+    values left out, the bench mode's keys without it, the dead time's on a
+    sign-magnitude bridge (whose driver makes its own).
+
+    >>> drive_raw(parse_drive({"bridge": "sign-magnitude"}))["bridge"]
+    'sign-magnitude'
+    >>> "deadtime_ns" in drive_raw(parse_drive({"bridge": "sign-magnitude"}))
+    False
+    """
+    sign_mag = cfg.bridge == "sign-magnitude"
     return {k: v for k, v in asdict(cfg).items()
-            if v is not None and (cfg.bench or k not in _BENCH_KEYS)}
+            if v is not None and (cfg.bench or k not in _BENCH_KEYS)
+            and not (sign_mag and k in _COMPLEMENTARY_KEYS)}

@@ -493,8 +493,9 @@ class PilProtocol:
     ----------
     info : TargetInfo or None
         The firmware's HELLO, once :meth:`hello` has read it.
-    bye : Bye or None
-        What the firmware counted, from its BYE frame.
+    bye, boot_fault : Bye or None, dict or None
+        What the firmware counted, from its BYE frame; the fault record it reported at
+        boot (its last run's, :func:`~tpgen.target.codec.decode_fault_record`).
     channel : FrameChannel
         The frames over the transport, and the link's state.
     window : StepWindow
@@ -506,12 +507,9 @@ class PilProtocol:
             raise ValueError("timeouts must be positive")
         if int(retries) != retries or retries < 0:
             raise ValueError(f"retries must be a non-negative integer, got {retries!r}")
-        self.transport = transport
-        self.timeout = float(timeout)
-        self.retries = int(retries)
+        self.transport, self.timeout, self.retries = transport, float(timeout), int(retries)
         self.info: TargetInfo | None = None
         self.bye: Bye | None = None
-        #: the fault record the target reported at boot (its last run's), or None
         self.boot_fault: dict[str, int] | None = None
         self.channel = FrameChannel(transport)
         self.window = StepWindow(self.channel, timeout=self.timeout, retries=self.retries)
@@ -579,8 +577,7 @@ class PilProtocol:
         faults: list[bytes] = []
         with self.channel.exchange():
             info = request_hello(self.channel, timeout, faults)
-            if faults:
-                self.boot_fault = decode_fault_record(faults[-1])
+            self.boot_fault = decode_fault_record(faults[-1]) if faults else None
             problem = hello_mismatch(info, want)
             if problem is not None:
                 self.info = info

@@ -61,7 +61,7 @@ from ..util import scratch_folder
 
 __all__ = ["CostImage", "build_cost_image", "step_footprint", "count_step_instructions",
            "count_observe_instructions", "observe_inputs", "observe_cost", "stack_usage",
-           "StackUsage", "disassembly", "CODE_BASE", "RAM_BASE", "RETURN_STUB"]
+           "StackUsage", "disassembly", "trace_cycles", "CODE_BASE", "RAM_BASE", "RETURN_STUB"]
 
 COST_PREFIX = "tpgen-cost-"          # the private folders of cost images
 
@@ -635,14 +635,14 @@ def _run_steps(img: CostImage, rows: list[list[int]], refs: list[list[int]] | No
         counts.append(n)
         outputs.append(u)
         stack = max(stack, used)
-        c = _trace_cycles(emu.trace, listing, img.flash)
+        c = trace_cycles(emu.trace, listing, img.flash)
         cycles.append(c.core)
         flash.append(c.flash_accesses)
     return {"counts": counts, "outputs": outputs, "init_instructions": init_count,
             "stack_bytes": stack, "cycles": cycles, "flash_accesses": flash}
 
 
-def _trace_cycles(trace: list[list], listing: dict[int, tuple[int, str, str]],
+def trace_cycles(trace: list[list], listing: dict[int, tuple[int, str, str]],
                   flash: tuple[int, int]) -> StepCycles:
     """:func:`tpgen.target.cycles.step_cycles` of one call's trace (decoded with the
     image's objdump listing; data reads in ``flash`` are flash accesses)."""
@@ -791,7 +791,7 @@ def _run_observes(img: CostImage, rows: list[list[int]], us: list[int],
                         for i in range(nx)])
         counts.append(n)
         stack = max(stack, used)
-        c = _trace_cycles(emu.trace, listing, img.flash)
+        c = trace_cycles(emu.trace, listing, img.flash)
         cycles.append(c.core)
         flash.append(c.flash_accesses)
     return {"counts": counts, "outputs": outputs, "stack_bytes": stack, "cycles": cycles,

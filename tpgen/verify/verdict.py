@@ -15,8 +15,9 @@ so every verification run is also judged on its own trajectory by :func:`judge`:
     (or still moving), with no cycle; the duration that would decide, estimated from the
     decay over the tail.
 ``diverged`` (fail)
-    A state is not finite, or the error in the tail is no smaller than the initial one
-    and outside the band (an error that stays inside the band is judged by the band).
+    A state is not finite, or the error in the tail is larger than the initial one,
+    outside the band, and still growing (a frozen error is ``stuck``, one inside the
+    band judged by the band).
 ``stuck`` / ``not tracked`` (fail)
     The error is outside the band and no longer changes (settled at an offset), or the
     command is held at the actuator limit over the whole tail and the error does not
@@ -483,13 +484,9 @@ def judge(x: ArrayLike, u: ArrayLike, sample_time: float, *, u_max: float,
         return Verdict("diverged", why, **base)
     base.update(settling_time=_settling(e, t, band), overshoot=_overshoot(e, band, scale))
     a1, a2 = _halves(np.abs(e[i0:]))
-    if a2 > max(scale, band) and a2 >= a1:   # beyond the start and the band, not shrinking
-        what = "|theta - theta_ref|" if tracking else "|theta|"
-        return Verdict("diverged", f"{what} = {a2:.3g} rad in the tail, not below "
-                       f"{max(scale, band):.3g} rad (the " + (
-                           "band" if band > scale else
-                           "reference's size" if tracking else "offset at the start")
-                       + ")", **base)
+    still = BAND_LSB * float(lsb[0])     # a change of the error below this is none
+    if a2 > max(scale, band) and a2 > a1 + still:   # beyond the start and the band, growing
+        return Verdict("diverged", _diverged_reason(a2, scale, band, tracking), **base)
     xe = np.column_stack([e, x[:, 1:]])
     lc, base["dither"] = _tail_cycle(xe, u, t, i0, u_lsb, lsb, osc_floors, sensor_words)
     if lc is not None:
@@ -499,7 +496,14 @@ def judge(x: ArrayLike, u: ArrayLike, sample_time: float, *, u_max: float,
                        + f", period {lc['period']:.3g} s", amplitude=a,
                        period=lc["period"], **base)
     base["decay"] = None if certificate is None else decay_check(xe, t, certificate, lsb, z)
-    return _settled(e, u, t, i0, u_max, u_lsb, BAND_LSB * float(lsb[0]), max_duration, base)
+    return _settled(e, u, t, i0, u_max, u_lsb, still, max_duration, base)
+
+
+def _diverged_reason(a2: float, scale: float, band: float, tracking: bool) -> str:
+    what = "|theta - theta_ref|" if tracking else "|theta|"
+    limit = ("band" if band > scale else "reference's size" if tracking
+             else "offset at the start")
+    return f"{what} = {a2:.3g} rad in the tail, not below {max(scale, band):.3g} rad (the {limit})"
 
 
 def _not_finite(x: np.ndarray, u: np.ndarray) -> str | None:

@@ -178,10 +178,9 @@ class Cpu(CycleCounter):
         super().__init__(uc, bus)
         self.log: list[tuple[float, str]] = []   # (seconds, what): faults, resets, lockup
         self.stop: str | None = None
-        self.sleeping = False
-        self._unmapped: tuple[int, int] | None = None
+        self.sleeping, self._unmapped = False, None               # bool, (access, addr)
         self.handler_cycles: dict[int, int] = {}  # exception -> worst cycles in it
-        self._entered: list[tuple[int, int]] = []  # (exception, cycle entered)
+        self.entered: list[tuple[int, int]] = []  # the active: (exception, cycle entered)
         a = self.a
         uc.hook_add(self.uni.UC_HOOK_INTR, self._on_intr)
         uc.hook_add(self.uni.UC_HOOK_MEM_UNMAPPED | self.uni.UC_HOOK_MEM_PROT, self._on_unmapped)
@@ -257,7 +256,7 @@ class Cpu(CycleCounter):
         """Take the reset vector (B1.5.5): MSP from word 0, PC from word 1 of the
         table at address 0 (the boot alias of flash, RM0090 2.4)."""
         self.ex.active.clear()
-        self.sleeping, self._entered = False, []
+        self.sleeping, self.entered = False, []
         for r in [f"R{i}" for i in range(13)] + ["PRIMASK", "FAULTMASK", "BASEPRI", "CONTROL"]:
             self.set_reg(r, 0)
         self.set_reg("SP", self._word(0) & ~3)
@@ -286,7 +285,7 @@ class Cpu(CycleCounter):
         self.set_reg("LR", EXC_RETURN_HANDLER if self.ex.active else EXC_RETURN_THREAD)
         self.ex.pending[exc] = False
         self.ex.active.append(exc)
-        self._entered.append((exc, self.bus.clock.cycles))
+        self.entered.append((exc, self.bus.clock.cycles))
         vec = self._word((self.scs.vtor + 4 * exc) & 0xFFFFFFFF)
         self.set_reg("XPSR", 0x01000000 | (xpsr & 0xF8000000))
         self.set_reg("PC", vec & ~1)
@@ -300,7 +299,7 @@ class Cpu(CycleCounter):
         exc = self.ex.active.pop()
         if exc >= 16 and self.bus.irq_level(exc - 16):
             self.ex.pending[exc] = True           # the line is still high (B3.4.1)
-        e, t0 = self._entered.pop()
+        e, t0 = self.entered.pop()
         self.handler_cycles[e] = max(self.handler_cycles.get(e, 0), self.bus.clock.cycles - t0)
         sp = self.reg("SP")
         w = [int.from_bytes(self.uc.mem_read(sp + 4 * i, 4), "little") for i in range(8)]

@@ -19,9 +19,16 @@ servo (the C plant, :mod:`.bridge`), and judges what happened:
   as tracking the reference the firmware used at each tick (θ_ref = r q_θ; verdict
   ``tracked``), its estimation error that of θ − θ_ref,
   and every telemetry frame must carry the words of its tick and none may be dropped;
-* the tick: the control tick's worst activation (PendSV, cycles as the virtual board
-  counts them: one per instruction) and the ADC interrupt's, against the tick budget
-  at the board's clock (:data:`tpgen.target.firmware.TICK_BUDGET`).
+* the tick: the control tick's worst activation (PendSV) and the ADC interrupt's, in
+  instructions over the whole run and, from power-on (the first tick, which primes the
+  observer) to :data:`TRACE_S` after the disturbance, in worst-case cycles (:mod:`.tick_cycles`: the TRM's cycles, the board's flash wait
+  states with the ART accelerator taken as off, the exception's entry and return). The
+  worst tick's cycles with the ``decimation`` ADC interrupts of its period must fit the
+  sample period at the board's clock: a tick that could outlast it would be an overrun
+  on a part whose flash is as slow as it may be. Their share of the period is reported
+  against the tick budget of the build's check (:data:`tpgen.target.firmware.TICK_BUDGET`,
+  which bounds the step and the observer only and leaves the rest to the HAL and the
+  interrupts); the instructions the virtual board counts must fit that budget.
 
 The words are taken where the firmware hands them to its HAL: ``hal_read_sensors``
 (the latched encoder count and ADC code), ``hal_write_estimate`` (x̂_k) and
@@ -52,12 +59,17 @@ from ..firmware import TICK_BUDGET, FirmwareImage, build_firmware, elf_symbols
 from .adc import VREF
 from .board import VirtualBoard
 from .drive import DriveModels, drive_models
+from .tick_cycles import HandlerCycles, TickTracer
 
 __all__ = ["DriveRun", "run_drive", "drive_rig", "drive_board", "ZERO_TOLERANCE_CODES"]
 
 #: The calibrated zero may differ from the sensor's by this many codes (noise, rounding).
 ZERO_TOLERANCE_CODES = 2
 _PENDSV, _ADC_EXC = 14, 16 + 18
+#: The virtual time after the disturbance up to which the handlers' activations are
+#: traced for their worst-case cycles, from power-on (every instruction is hooked then:
+#: slow, so not the whole run).
+TRACE_S = 0.05
 
 
 @dataclass
@@ -74,9 +86,10 @@ class DriveRun:
     ticks: int
     plant_seconds: float
     wall_s: float
-    worst_tick_cycles: int
-    worst_adc_cycles: int
+    worst_tick_instructions: int
+    worst_adc_instructions: int
     budget_cycles: float
+    period_cycles: float
     zero_code: int
     true_zero_code: int
     frames: list[tuple[int, bytes]]
@@ -85,10 +98,18 @@ class DriveRun:
     plan: DrivePlan
     image: Any
     extra: dict = field(default_factory=dict)
+    tick_bound: HandlerCycles | None = None
+    adc_bound: HandlerCycles | None = None
 
     @property
     def passed(self) -> bool:
         return not self.reasons
+
+    @property
+    def worst_tick_cycles(self) -> int | None:
+        """The worst tick's cycles with the ADC interrupts of its period (worst case,
+        :mod:`.tick_cycles`); None when no tick was traced."""
+        return _tick_load(self.tick_bound, self.adc_bound, self.plan.decimation)
 
     @property
     def speed(self) -> float:
@@ -102,7 +123,11 @@ class DriveRun:
                 "verdict_reason": None if c is None else c.verdict.reason,
                 "ticks": self.ticks, "plant_s": self.plant_seconds, "wall_s": self.wall_s,
                 "speed": self.speed, "worst_tick_cycles": self.worst_tick_cycles,
-                "worst_adc_cycles": self.worst_adc_cycles, "budget_cycles": self.budget_cycles,
+                "worst_tick_instructions": self.worst_tick_instructions,
+                "worst_adc_instructions": self.worst_adc_instructions,
+                "tick_bound": None if self.tick_bound is None else self.tick_bound.to_dict(),
+                "adc_bound": None if self.adc_bound is None else self.adc_bound.to_dict(),
+                "budget_cycles": self.budget_cycles, "period_cycles": self.period_cycles,
                 "zero_code": self.zero_code, "true_zero_code": self.true_zero_code,
                 "u_mismatches": None if c is None else c.u_mismatches,
                 "xhat_mismatches": None if c is None else c.xhat_mismatches,
@@ -130,11 +155,32 @@ class DriveRun:
             err = d["estimation_error"] or {}
             lines.append("estimation error (max): " + ", ".join(
                 f"{k} {v['max']:.3g}" for k, v in err.items()))
-        lines.append(f"tick: worst {self.worst_tick_cycles} cycles (one per instruction) of a "
-                     f"{self.budget_cycles:g}-cycle budget; ADC interrupt {self.worst_adc_cycles}")
+        lines.append(_tick_line(self))
         lines.append(f"current zero: code {self.zero_code} (the sensor's {self.true_zero_code})")
         lines.append("PASS" if self.passed else "FAIL: " + "; ".join(self.reasons))
         return "\n".join(lines)
+
+
+def _tick_load(tick: HandlerCycles | None, adc: HandlerCycles | None,
+               decimation: int) -> int | None:
+    if tick is None:
+        return None
+    return tick.cycles + decimation * (0 if adc is None else adc.cycles)
+
+
+def _tick_line(r: DriveRun) -> str:
+    """``tick: 5011 cycles worst case (PendSV 4611 + 1 x ADC 400, 5 wait states): 60 %
+    of the 8400-cycle period (budget 4200); 402 and 35 instructions at most over the
+    run``."""
+    t, a = r.tick_bound, r.adc_bound
+    head = "tick: not traced" if t is None else (
+        f"tick: {r.worst_tick_cycles} cycles worst case (PendSV {t.cycles}"
+        + ("" if a is None else f" + {r.plan.decimation} x ADC {a.cycles}")
+        + f", {t.wait_states} wait states)")
+    share = "" if t is None else f": {100 * r.worst_tick_cycles / r.period_cycles:.0f} % of"
+    return (f"{head}{share} the {r.period_cycles:g}-cycle period (budget "
+            f"{r.budget_cycles:g}); {r.worst_tick_instructions} and "
+            f"{r.worst_adc_instructions} instructions at most over the run")
 
 
 def _signed(w: int) -> int:
@@ -320,11 +366,13 @@ def run_drive(module_dir: str | os.PathLike, *, board: str | Board = "stm32f4",
         th, _, i = br.state_at(vb.bus.clock.cycles)
         br.set_state((th, float(kick), i))
     vb.at(kick_at, disturb, "kick")
+    tracer = TickTracer(vb, d.image.elf, d.board, {"tick": _PENDSV, "adc": _ADC_EXC},
+                        0.0, kick_at + min(duration, TRACE_S))
     for k, (t, rad) in enumerate(setpoints):
         frame = bytes(encode_setpoint(k, scaling.counts(rad)))
         vb.at(kick_at + t, lambda f=frame: vb.host_send(f, f"USART{plan.usart}"), "setpoint")
     r = vb.run(kick_at + duration)
-    out = _judge(d.loop, plan, d.image, vb, rec, r, sym, kick_at, seed, afe_offset)
+    out = _judge(d.loop, plan, d.image, vb, rec, r, sym, kick_at, seed, afe_offset, tracer)
     out.extra.update(fault_record=_fault_record(vb, sym), exits=rec.exits,
                      tim1_bdtr=models.tim1.read(0x44, 4),
                      boot_fault=next((decode_fault_record(p)
@@ -376,7 +424,8 @@ def _zero_codes(vb: VirtualBoard, sym: dict[str, int], afe_offset: float,
     return _signed(vb.read_word(sym["drv_zero"])), true
 
 
-def _judge(loop, plan, image, vb, rec, r, sym, kick_at, seed, afe_offset) -> DriveRun:
+def _judge(loop, plan, image, vb, rec, r, sym, kick_at, seed, afe_offset,
+           tracer: TickTracer) -> DriveRun:
     reasons: list[str] = []
     if r.stop:
         reasons.append(f"the virtual board stopped: {r.stop}")
@@ -407,10 +456,20 @@ def _judge(loop, plan, image, vb, rec, r, sym, kick_at, seed, afe_offset) -> Dri
     budget = TICK_BUDGET * plan.timer_hz * loop.sample_time
     worst = r.handler_cycles.get(_PENDSV, 0)
     if worst > budget:
-        reasons.append(f"the worst tick took {worst} cycles, over the budget {budget:g}")
+        reasons.append(f"the worst tick ran {worst} instructions, over the budget {budget:g} "
+                       f"cycles")
+    bounds = tracer.worst()
+    load = _tick_load(bounds["tick"], bounds["adc"], plan.decimation)
+    period = plan.timer_hz * loop.sample_time
+    if load is not None and load > period:
+        reasons.append(f"the worst tick takes up to {load} cycles with its ADC interrupts, "
+                       f"more than the sample period's {period:g}")
     return DriveRun(reasons=reasons, verdict=verdict, check=check, info=info,
                     ticks=len(rec.t), plant_seconds=r.seconds, wall_s=r.wall_s,
-                    worst_tick_cycles=worst, worst_adc_cycles=r.handler_cycles.get(_ADC_EXC, 0),
-                    budget_cycles=budget, zero_code=zero, true_zero_code=true_zero,
+                    worst_tick_instructions=worst,
+                    worst_adc_instructions=r.handler_cycles.get(_ADC_EXC, 0),
+                    tick_bound=bounds["tick"], adc_bound=bounds["adc"],
+                    budget_cycles=budget, period_cycles=period, zero_code=zero,
+                    true_zero_code=true_zero,
                     frames=frames, log=r.log, resets=r.resets, plan=plan, image=image,
                     extra={"faults": list(getattr(vb.bus, "faults", []))})
