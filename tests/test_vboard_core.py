@@ -296,6 +296,26 @@ def test_an_interrupt_line_still_high_at_return_pends_again(vb_build):
     assert _word(vb, s, "entries") == 6 and _word(vb, s, "rx_irqs") == 2
 
 
+def test_clearing_the_pending_state_of_a_line_still_high_pends_it_again(vb_build):
+    """NVIC_ICPR on an interrupt whose line is still asserted (a USART with RXNE and
+    RXNEIE: a byte that came before the firmware enabled its interrupt) leaves it
+    pending (B3.4.1): cleared, a level-sensitive line would lose that byte's interrupt
+    and the receiver would never run. With the line low, ICPR clears it."""
+    binf, s = vb_build("sys_usart", "-DLAZY")
+    vb = VirtualBoard(binf, "stm32f4")
+    vb.run(0.001)                                   # USART1 up, RXNEIE set
+    u, n = vb.usarts["USART1"], 37
+    u.sr |= 0x20                                    # RXNE, as a received byte sets it,
+    u._irq()                                        # and the line it asserts
+    assert vb.bus.irq_level(n)
+    vb.scs.write(0x280 + 4 * (n // 32), 4, 1 << (n % 32))       # NVIC_ICPR1
+    assert vb.scs.ex.pending[16 + n]
+    u.sr &= ~0x20
+    u._irq()
+    vb.scs.write(0x280 + 4 * (n // 32), 4, 1 << (n % 32))
+    assert not vb.scs.ex.pending[16 + n]
+
+
 def test_hse_failure_without_css_stops_the_core(vb_build):
     binf, _ = vb_build("sys_css", "-DNO_CSS")
     r = VirtualBoard(binf, "stm32f4", hse_fail_at=0.01).run(0.02)

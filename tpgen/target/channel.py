@@ -179,7 +179,8 @@ class FrameChannel:
         except LinkError as exc:
             self._link_down(exc, exc.reason)
 
-    def next_frame(self, deadline: float, what: str) -> tuple[int, int, bytes]:
+    def next_frame(self, deadline: float, what: str,
+                   keep: bool = False) -> tuple[int, int, bytes]:
         """The next complete, CRC-valid frame received.
 
         Parameters
@@ -188,6 +189,10 @@ class FrameChannel:
             A ``time.monotonic()`` value.
         what : str
             What is awaited, for the messages (``"reply to frame seq 3"``).
+        keep : bool
+            At the deadline keep the bytes of a frame still arriving (the handshake,
+            whose replies carry the request's seq: a frame that straddles one wait is
+            read in the next, such as the FAULT frame a target sends as it boots).
 
         Returns
         -------
@@ -197,7 +202,7 @@ class FrameChannel:
         Raises
         ------
         CurableFault
-            ``"timeout"`` at ``deadline`` (the buffer is then dropped), or ``"corrupt
+            ``"timeout"`` at ``deadline`` (the buffer is then dropped unless ``keep``), or ``"corrupt
             reply"`` for a damaged frame (skipped).
         PilError
             The link died (the channel has failed).
@@ -208,7 +213,8 @@ class FrameChannel:
             if got is not None:
                 return got
             if time.monotonic() >= deadline:
-                have, need = self.decoder.clear()
+                have, need = (len(self.decoder.buffer), "its") if keep else \
+                    self.decoder.clear()
                 raise CurableFault("timeout", f"timeout: no complete {what} within "
                                    f"{budget:.3g} s (frame lost, or target stalled); "
                                    f"{have} of {need} bytes received")

@@ -200,11 +200,10 @@ def _await_hello(channel: FrameChannel, seq: int, deadline: float,
     channel, everything else is dropped."""
     while True:
         try:
-            kind, rseq, payload = channel.next_frame(deadline, "HELLO")
+            kind, rseq, payload = channel.next_frame(deadline, "HELLO", keep=True)
         except CurableFault:
             if time.monotonic() >= deadline:
-                channel.decoder.clear()
-                return None
+                return None                          # a frame still arriving is kept
             continue                                 # a damaged frame: wait on
         if kind == PIL_S_HELLO and rseq == seq:
             return payload

@@ -333,8 +333,11 @@ class Scs(Peripheral):
             bank, kind = (offset & 0x7F) // 4, (offset - 0x100) // 0x80
             flags = ex.enabled if kind < 2 else ex.pending
             for i in range(32):
-                if value >> i & 1 and 32 * bank + i < ex.n_irq:
-                    flags[16 + 32 * bank + i] = kind in (0, 2)     # set / clear enable
+                n = 32 * bank + i
+                if value >> i & 1 and n < ex.n_irq:
+                    flags[16 + n] = kind in (0, 2)     # set / clear enable, pending
+                    if kind == 3 and self.bus.irq_level(n):
+                        flags[16 + n] = True   # a line still asserted pends again (B3.4.1)
         elif offset == 0xD04:
             self.unmodelled("ICSR", value, 0x9E5FF9FF)   # VECTACTIVE etc. read-only
             ex.write_icsr(value)
