@@ -161,7 +161,7 @@ def test_a_pil_image_reports_the_last_fault_before_its_hello(images):
     words = [0x46415554, 6, 0x8200, 0x40000000, 0, 0x30000000, 0x08000F1C, 0x08000DEF,
              0x01000000, 300]
     for check, expect in ((~sum(words) & 0xFFFFFFFF, True), (0x12345678, False)):
-        session, vb = vboard_pil_session(images["pil"], startup_timeout=120.0)
+        session, vb = vboard_pil_session(images["pil"], startup_timeout=30.0)
         a = elf_symbols(images["pil"].elf)["fault_noinit"]
         vb.uc.mem_write(a, struct.pack("<11I", *words, check))
         with session:
