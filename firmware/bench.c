@@ -28,7 +28,7 @@
 
 #define RX_SIZE 64u                                 /* powers of two */
 #define TX_SIZE 256u
-#define TLM_WORDS (7u + (uint32_t)CTRL_NX)
+#define TLM_WORDS (9u + (uint32_t)CTRL_NX)
 #define TLM_BYTES (4u * TLM_WORDS)
 #define TLM_FRAME (PIL_HEADER_BYTES + TLM_BYTES + PIL_CRC_BYTES)
 #define SETPOINT_BYTES 4u
@@ -36,10 +36,10 @@
 #define BENCH_FLAG_REJECTED_SHIFT 16u
 #define BENCH_FLAG_STOPPED        0x80000000u
 /* the same sizes for the preprocessor (no casts there) */
-#if (4u * (7u + CTRL_NX)) > PIL_MAX_PAYLOAD
+#if (4u * (9u + CTRL_NX)) > PIL_MAX_PAYLOAD
 #error "telemetry_fits_a_frame: too many states for one telemetry frame"
 #endif
-#if (PIL_HEADER_BYTES + (4u * (7u + CTRL_NX)) + PIL_CRC_BYTES) > TX_SIZE
+#if (PIL_HEADER_BYTES + (4u * (9u + CTRL_NX)) + PIL_CRC_BYTES) > TX_SIZE
 #error "telemetry_fits_the_ring: a telemetry frame is longer than the transmit ring"
 #endif
 
@@ -136,7 +136,7 @@ static uint32_t bench_flags(void)
 }
 
 void bench_capture(uint32_t tick, int32_t count, int32_t code, int32_t u,
-                   const int32_t *xhat)
+                   const int32_t *xhat, int32_t index_count, uint32_t index_seen)
 {
     tlm_phase++;
     if (tlm_phase >= DRV_TELEMETRY_EVERY) {
@@ -156,7 +156,9 @@ void bench_capture(uint32_t tick, int32_t count, int32_t code, int32_t u,
             for (j = 0u; j < (uint32_t)CTRL_NX; j++) {
                 snap[6u + j] = (uint32_t)xhat[j];
             }
-            snap[6u + (uint32_t)CTRL_NX] = bench_flags();
+            snap[6u + (uint32_t)CTRL_NX] = (uint32_t)index_count;
+            snap[7u + (uint32_t)CTRL_NX] = index_seen;
+            snap[8u + (uint32_t)CTRL_NX] = bench_flags();
             snap_full = 1u;
         }
     }

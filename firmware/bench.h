@@ -12,7 +12,9 @@
  *                   tick u32, target i32, reference i32, count i32 (the
  *                   encoder since boot), current code i32 (the calibrated
  *                   zero at 0), u i32 (the command word), x_hat NX x i32
- *                   (relative to the reference), flags u32: bits 0-15 the
+ *                   (relative to the reference), index count i32 (the
+ *                   count at the encoder's last index edge, 0 before one or
+ *                   without an index), index edges seen u32, flags u32: bits 0-15 the
  *                   telemetry frames not sent, 16-23 the set-points refused
  *                   (beyond the travel, a bad CRC or length; both saturate),
  *                   bit 31 the host sent STOP
@@ -45,7 +47,7 @@ int32_t bench_reference(void);
 /* The control tick's words, for the next telemetry frame (every
  * DRV_TELEMETRY_EVERY-th call; dropped when the last one is not sent yet). */
 void bench_capture(uint32_t tick, int32_t count, int32_t code, int32_t u,
-                   const int32_t *xhat);
+                   const int32_t *xhat, int32_t index_count, uint32_t index_seen);
 
 /* The thread loop: set-points and STOP in, telemetry out. */
 void bench_poll(void);

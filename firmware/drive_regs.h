@@ -9,7 +9,9 @@
  * (firmware/README.md, the deviation record).
  *
  * ENC needs DRV_ENC_BASE, the encoder timer the drive plan chose
- * (tpgen_drive.h), where it is used.
+ * (tpgen_drive.h), where it is used.  The index's status bits (SR CC3IF,
+ * CC3OF) are local constants of hal_drive.c's index_latch(): a macro here
+ * would be unused in every image without the index (MISRA rule 2.5).
  */
 #ifndef TPGEN_DRIVE_REGS_H
 #define TPGEN_DRIVE_REGS_H
@@ -33,7 +35,7 @@ typedef struct {
     volatile uint32_t RCR;   /* 0x30 repetition counter (TIM1, TIM8)     */
     volatile uint32_t CCR1;  /* 0x34 compare 1                           */
     volatile uint32_t CCR2;  /* 0x38 compare 2                           */
-    volatile uint32_t CCR3;  /* 0x3C compare 3                           */
+    volatile uint32_t CCR3;  /* 0x3C compare 3 (the encoder's index capture) */
     volatile uint32_t CCR4;  /* 0x40 compare 4                           */
     volatile uint32_t BDTR;  /* 0x44 break and dead time: MOE, OSSI/OSSR */
     volatile uint32_t DCR;   /* 0x48 DMA control                         */

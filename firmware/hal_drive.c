@@ -35,6 +35,12 @@
  * the count minus the tick's reference (bench_reference(), a slew-limited
  * step towards the set-point received over the serial link), and every
  * DRV_TELEMETRY_EVERY-th tick leaves its words for a telemetry frame.
+ *
+ * Encoder index (DRV_ENC_INDEX 1): channel 3 of the encoder timer captures
+ * the count at the index's rising edge into CCR3 in hardware (RM0090 18.3.5,
+ * CCMR2 CC3S = 01, CCER CC3E), exact at any speed; the tick's latch reads it
+ * when CC3IF is set (the read clears CC3IF, 18.4.5) into drv_index_count, the
+ * count at the last index edge, and counts the edges read in drv_index_seen.
  */
 #include <stdint.h>
 #include "ctrl.h"
@@ -81,6 +87,11 @@ static volatile int32_t drv_raw_count; /* the encoder count latched, before the 
 static uint32_t enc_last;             /* a 16-bit counter extended to 32 bits      */
 static int32_t enc_total;
 #endif
+#if DRV_ENC_INDEX
+/* the count at the last index edge and the edges read (`used`: a debugger's) */
+static volatile int32_t drv_index_count __attribute__((used));
+static volatile uint32_t drv_index_seen __attribute__((used));
+#endif
 
 /* A fault found in software (a trip): interrupts off, then the fault record
  * with no stacked frame (fault.h: safe state first, then fw_exit(reason)). */
@@ -103,6 +114,32 @@ static int32_t encoder_count(void)
     return enc_total;
 #endif
 }
+
+#if DRV_ENC_INDEX
+/* After encoder_count(): the count captured at the last index edge, if CC3IF
+ * says there is a new one.  A 16-bit counter's capture is extended like its
+ * count: the 32-bit count latched minus (CNT - CCR3) mod 2^16 as a signed
+ * difference (an edge captured after CNT was read is one count ahead). */
+static void index_latch(void)
+{
+    const uint32_t cc3if = 0x0008u;              /* SR bit 3: a capture (RM0090 18.4.5) */
+    const uint32_t cc3of = 0x0800u;              /* SR bit 11: a capture over one unread */
+    const uint32_t sr = ENC->SR;
+    if ((sr & cc3if) != 0u) {
+        const uint32_t ccr3 = ENC->CCR3;         /* the read clears CC3IF */
+#if DRV_ENC_32BIT
+        drv_index_count = (int32_t)ccr3;
+#else
+        const uint32_t d = (enc_last - ccr3) & 0xFFFFu;
+        drv_index_count = enc_total - ((d >= 0x8000u) ? ((int32_t)d - 65536) : (int32_t)d);
+#endif
+        drv_index_seen = drv_index_seen + 1u;
+        if ((sr & cc3of) != 0u) {
+            ENC->SR = ~cc3of;                    /* rc_w0: only CC3OF cleared */
+        }
+    }
+}
+#endif
 
 #if DRV_BENCH
 /* a - b, saturated to int32 (the loop's count relative to the reference). */
@@ -155,6 +192,9 @@ static void ADC_IRQHandler(void)
                 trip((uint32_t)FW_EXIT_OVERRUN);
             }
             drv_code = (code - drv_zero) + (int32_t)DRV_ADC_MID;
+#if DRV_ENC_INDEX
+            index_latch();
+#endif
 #if DRV_BENCH
             drv_raw_count = count;
             drv_count = count_minus(count, bench_reference());
@@ -187,8 +227,13 @@ void PendSV_Handler(void)
         for (j = 0u; j < (uint32_t)CTRL_NX; j++) {
             xhat[j] = drv_last_xhat[j];
         }
+#if DRV_ENC_INDEX
         bench_capture(fw_tick_count, drv_raw_count, drv_code - (int32_t)DRV_ADC_MID,
-                      drv_last_u, xhat);
+                      drv_last_u, xhat, drv_index_count, drv_index_seen);
+#else
+        bench_capture(fw_tick_count, drv_raw_count, drv_code - (int32_t)DRV_ADC_MID,
+                      drv_last_u, xhat, 0, 0u);
+#endif
     }
 #endif
     c1 = DWT_CYCCNT;
@@ -257,6 +302,7 @@ static void encoder_setup(void)
     ENC->CR1 = 0u;
     ENC->SMCR = TIM_SMCR_ENC3;
     ENC->CCMR1 = TIM_CCMR1_ENC;
+    ENC->CCMR2 = DRV_ENC_CCMR2;                 /* the index: IC3 on TI3 (or off) */
     ENC->CCER = DRV_ENC_CCER;
     ENC->ARR = (DRV_ENC_32BIT != 0) ? 0xFFFFFFFFu : 0xFFFFu;
     ENC->CNT = 0u;
@@ -264,6 +310,11 @@ static void encoder_setup(void)
 #if DRV_ENC_32BIT == 0
     enc_last = 0u;
     enc_total = 0;
+#endif
+#if DRV_ENC_INDEX
+    drv_index_count = 0;
+    drv_index_seen = 0u;
+    ENC->SR = 0u;                               /* no capture before the start */
 #endif
 }
 

@@ -268,7 +268,8 @@ def test_options_and_pins_of_the_boards():
     assert st.options == {"usart": 1, "hse_hz": 8_000_000, "hse_bypass": False}
     assert st.part == "STM32F405RG" and st.package == "LQFP64"
     assert st.pins["pwm_a_high"] == boards_mod.Pin("A", 8, 1, "TIM1_CH1")
-    assert st.pins["direction"] == boards_mod.Pin("B", 10, None, "GPIO")
+    assert st.pins["direction"] == boards_mod.Pin("B", 5, None, "GPIO")
+    assert st.pins["encoder_index"] == boards_mod.Pin("B", 10, 1, "TIM2_CH3")
     assert st.pins["current"].af is None and st.pins["pwm_b_high"].name == "PA9"
     assert (st.encoder_timer, st.adc_channel, st.pin_usart) == ("TIM2", 4, 2)
     assert st.reserved["PA13"] == {"reason": "SWDIO", "role": None}
@@ -286,7 +287,9 @@ def test_options_and_pins_of_the_boards():
     ('pin = "PA1",  af = 1', 'pin = "PA1"', "pins.encoder_b", "af must be an integer"),
     ('signal = "GPIO" }', 'signal = "GPIO", af = 0 }', "pins.direction", "takes no af"),
     ('pin = "PA1", ', 'pin = "PA0", ', "pins.encoder_b", "pin PA0 is also encoder_a"),
-    ('pin = "PB10", ', 'pin = "PA13", ', "pins.direction", "is reserved: SWDIO"),
+    ('pin = "PB5",  signal', 'pin = "PA13", signal', "pins.direction", "is reserved: SWDIO"),
+    ('"TIM2_CH3"', '"TIM3_CH3"', "pins.encoder_index", "must be on encoder_a's timer (TIM2)"),
+    ('"TIM2_CH3"', '"TIM2_CH4"', "pins.encoder_index", "cannot be encoder_index"),
     ('"TIM1_CH2N"', '"TIM8_CH2N"', "pins.pwm_b_low", "cannot be pwm_b_low"),
     ('"TIM2_CH2"', '"TIM3_CH2"', "pins.encoder_b", "must be on encoder_a's timer (TIM2)"),
     ('"TIM2_CH2"', '"TIM2_CH3"', "pins.encoder_b", "cannot be encoder_b"),
@@ -308,6 +311,13 @@ def test_a_bad_pin_table_is_refused_naming_the_role(tmp_path, monkeypatch, old, 
     with pytest.raises(InputError) as exc:
         boards_mod.load_board("stm32f4")
     assert exc.value.key == f"stm32f4/board.toml: {key}" and what in exc.value.message
+
+
+def test_the_encoder_index_is_an_optional_role(tmp_path, monkeypatch):
+    line = 'encoder_index = { pin = "PB10", af = 1, signal = "TIM2_CH3" }'
+    _board_copy(tmp_path, monkeypatch, lambda s: s.replace(line, "") if line in s else 1 / 0)
+    b = boards_mod.load_board("stm32f4")
+    assert "encoder_index" not in b.pins and len(b.pins) == 11
 
 
 def test_a_role_may_use_a_pin_reserved_for_it(tmp_path, monkeypatch):
@@ -373,11 +383,12 @@ def _af_problems(part: str, pins: dict, rows) -> list[str]:
 def test_pin_tables_match_the_datasheets(name):
     b = load_board(name)
     rows = _af_rows()
-    assert len(b.pins) == 11 and _af_problems(b.part, b.pins, rows) == []
+    assert len(b.pins) == 12 and _af_problems(b.part, b.pins, rows) == []
     # a wrong af, a wrong pin, an analog input on a pin without it: each is caught
     for role, change in (("pwm_a_high", {"af": 7}), ("pwm_b_high", {"number": 10}),
                          ("uart_rx", {"af": 1}), ("current", {"number": 8}),
-                         ("encoder_b", {"signal": "TIM4_CH2"})):
+                         ("encoder_b", {"signal": "TIM4_CH2"}),
+                         ("encoder_index", {"af": 3 - b.pins["encoder_index"].af})):
         bad = dict(b.pins, **{role: dataclasses.replace(b.pins[role], **change)})
         assert [p.split(":")[0] for p in _af_problems(b.part, bad, rows)] == [role]
 

@@ -79,9 +79,38 @@ def test_polarities_and_the_sign_magnitude_bridge(module, board):
     assert off.deadtime_comp == 0 and off.dtg == 84
     sm = drive_plan(module, board, DriveConfig(bridge="sign-magnitude"))
     assert sm.ccer == 1 and sm.dtg == 0 and sm.duty_max == sm.arr
-    assert sm.duty_m == round(4200 * 65536 / 24) and sm.direction_pin == (1, 10)
+    assert sm.duty_m == round(4200 * 65536 / 24) and sm.direction_pin == (1, 5)
     roles = {(g, n) for g, n, *_ in sm.pins}
-    assert (1, 10) in roles and (1, 13) not in roles               # DIR, no low gates
+    assert (1, 5) in roles and (1, 13) not in roles                # DIR, no low gates
+
+
+def test_the_encoder_index(module, board):
+    """encoder_index = true: TIM2's CH3 an input capture of TI3 (CC3S = 01, IC3F =
+    0011 as A and B), CC3E on its rising edge (CC3P = CC3NP = 0), PB10 in AF1 with a
+    pull-up; off by default (CCMR2 0, no CC3E, PB10 left alone); a board without the
+    pin refuses it naming the key."""
+    p = drive_plan(module, board, DriveConfig(encoder_index=True, encoder_direction=-1))
+    assert (p.encoder_index, p.encoder_ccmr2, p.encoder_ccer) == (True, 0x31, 0x102)
+    assert (1, 10, 2, 1, 1) in p.pins
+    h = render_drive_header(p, module, board)
+    assert "#define DRV_ENC_INDEX       1 " in h and "#define DRV_ENC_CCMR2       0x0031u" in h
+    assert "#define DRV_ENC_CCER        0x0102u" in h
+    off = drive_plan(module, board, DriveConfig())
+    assert (off.encoder_index, off.encoder_ccmr2, off.encoder_ccer) == (False, 0, 0)
+    assert not any(r[:2] == (1, 10) for r in off.pins)
+    assert "#define DRV_ENC_INDEX       0 " in render_drive_header(off, module, board)
+    bare = dataclasses.replace(board, pins={k: v for k, v in board.pins.items()
+                                            if k != "encoder_index"})
+    assert not drive_plan(module, bare, DriveConfig()).encoder_index
+    with pytest.raises(ConfigError, match=r"drive.encoder_index: board stm32f4 has no "
+                       r"encoder_index pin"):
+        drive_plan(module, bare, DriveConfig(encoder_index=True))
+    disc = drive_plan(module, load_board("stm32f4-discovery"), DriveConfig(encoder_index=True))
+    assert (disc.encoder_timer, disc.encoder_32bit) == ("TIM3", False)
+    assert (1, 0, 2, 2, 1) in disc.pins                            # PB0, AF2
+    assert parse_drive({"encoder_index": True}).encoder_index
+    with pytest.raises(ConfigError, match="drive.encoder_index: must be true or false"):
+        parse_drive({"encoder_index": 1})
 
 
 @pytest.mark.parametrize("cfg,key", [

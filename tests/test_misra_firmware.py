@@ -38,7 +38,9 @@ pytestmark = [
 #: (the walk-through motor with [sensors]), which compiles the observer's tick of main.c
 #: and the sensor words of both HALs; "drive" the drive HAL (hal_drive.c with the drive
 #: plan's tpgen_drive.h) around that module, on the generic board and the Nucleo;
-#: "bench" that module with [drive] bench = true (bench.c, BENCH=1).
+#: "bench" that module with [drive] bench = true (bench.c, BENCH=1); "index" the bench
+#: with the encoder's index (encoder_index = true: TIM2's 32-bit capture on the generic
+#: board, TIM3's 16-bit one, extended, on the Discovery).
 CONFIGS = [
     ("mps2-an386", "pil", 1, None, "", "preset"),
     ("mps2-an386", "pil", 0, None, "", "preset"),
@@ -56,6 +58,8 @@ CONFIGS = [
     ("stm32f4", "drive", 0, None, "", "observer"),
     ("nucleo-f446re", "drive", 0, None, "", "observer"),
     ("stm32f4", "drive", 0, None, "", "bench"),
+    ("stm32f4", "drive", 0, None, "", "index"),
+    ("stm32f4-discovery", "drive", 0, None, "", "index"),
     ("nucleo-f446re", "pil", 0, None, "", "preset"),
     ("stm32f4-discovery", "pil", 0, None, "", "preset"),
 ]
@@ -153,8 +157,14 @@ def modules(dsp_dir, tmp_path_factory):
     ob = cfg.parent / "my_motor_bench"
     r = run_cli("emit", cfg_b, "--target", "dsp", "-o", ob)
     assert r.returncode == 0, r.stderr
+    cfg_i = cfg.parent / "my_motor_index.toml"
+    cfg_i.write_text(cfg.read_text() + "\n[drive]\nbench = true\nencoder_index = true\n")
+    oi = cfg.parent / "my_motor_index"
+    r = run_cli("emit", cfg_i, "--target", "dsp", "-o", oi)
+    assert r.returncode == 0, r.stderr
     return {"preset": Module.from_dir(dsp_dir), "integral": Module.from_dir(d),
-            "observer": Module.from_dir(o), "bench": Module.from_dir(ob)}
+            "observer": Module.from_dir(o), "bench": Module.from_dir(ob),
+            "index": Module.from_dir(oi)}
 
 
 @pytest.fixture(scope="module")

@@ -155,14 +155,14 @@ def test_the_firmware_compensates_the_dead_time_as_the_plan_says(real, real_imag
 
 
 def test_a_sign_magnitude_bridge_closes_the_loop(tmp_path):
-    """bridge = "sign-magnitude" (PWM on CH1, the direction on PB10, the driver's own
+    """bridge = "sign-magnitude" (PWM on CH1, the direction on PB5, the driver's own
     dead time): the module emits (its manifest's [drive] parses back, no dead time
     recorded) and the loop converges word for word."""
     d = _emit(tmp_path / "sm", {"pwm_hz": 20000, "bridge": "sign-magnitude"})
     r = run_drive(d, duration=0.3, build_dir=tmp_path / "fw")
     assert r.passed, r.reasons
     assert (r.plan.bridge, r.plan.deadtime_ns, r.plan.direction_pin) == ("sign-magnitude",
-                                                                         0.0, (1, 10))
+                                                                         0.0, (1, 5))
     assert r.check.u_mismatches == 0 and r.check.xhat_mismatches == 0
 
 

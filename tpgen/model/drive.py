@@ -12,6 +12,7 @@ STM32F4 drive HAL (``tpgen firmware --hal drive``).
     current_trip = 15.0         # over-current trip [A] (default: 90 % of the ADC's range)
     watchdog_ms = 5.0           # IWDG timeout [ms]
     encoder_direction = 1       # -1: the encoder counts the other way (TIM CC1P)
+    encoder_index = false       # true: the index (Z) latched on the board's encoder_index pin
     gate_polarity = "active-high"   # TIM1 CCxP/CCxNP
     break_polarity = "active-low"   # TIM1 BKP: a driver's nFAULT pulls BKIN low
     adc_sample_cycles = 15      # ADC sampling time [ADC clocks]: 3, 15, 28, 56, 84, 112, 144, 480
@@ -43,7 +44,8 @@ ADC_SAMPLE_CYCLES = (3, 15, 28, 56, 84, 112, 144, 480)
 POLARITIES = ("active-high", "active-low")
 DRIVE_KEYS = ("pwm_hz", "bridge", "deadtime_ns", "deadtime_compensation", "supply_voltage",
               "current_trip",
-              "watchdog_ms", "encoder_direction", "gate_polarity", "break_polarity",
+              "watchdog_ms", "encoder_direction", "encoder_index", "gate_polarity",
+              "break_polarity",
               "adc_sample_cycles", "calibration_samples", "bench", "bench_slew",
               "bench_travel", "telemetry_hz")
 MAX_PWM_HZ = 100_000         # the bridge's switching losses, not the timer, set this
@@ -67,6 +69,7 @@ class DriveConfig:
     current_trip: float | None = None
     watchdog_ms: float = 5.0
     encoder_direction: int = 1
+    encoder_index: bool = False
     gate_polarity: str = "active-high"
     break_polarity: str = "active-low"
     adc_sample_cycles: int = 15
@@ -123,7 +126,7 @@ def parse_drive(table: dict | None) -> DriveConfig | None:
     >>> parse_drive({"pwm": 1})
     Traceback (most recent call last):
     ...
-    tpgen.errors.ConfigError: drive.pwm: unknown key; expected one of pwm_hz, bridge, deadtime_ns, deadtime_compensation, supply_voltage, current_trip, watchdog_ms, encoder_direction, gate_polarity, break_polarity, adc_sample_cycles, calibration_samples, bench, bench_slew, bench_travel, telemetry_hz
+    tpgen.errors.ConfigError: drive.pwm: unknown key; expected one of pwm_hz, bridge, deadtime_ns, deadtime_compensation, supply_voltage, current_trip, watchdog_ms, encoder_direction, encoder_index, gate_polarity, break_polarity, adc_sample_cycles, calibration_samples, bench, bench_slew, bench_travel, telemetry_hz
     """
     if table is None:
         return None
@@ -139,7 +142,7 @@ def parse_drive(table: dict | None) -> DriveConfig | None:
     for key in ("gate_polarity", "break_polarity"):
         if key in table:
             out[key] = _choice(table, key, POLARITIES)
-    for key in ("deadtime_compensation", "bench"):
+    for key in ("deadtime_compensation", "bench", "encoder_index"):
         if key in table:
             if not isinstance(table[key], bool):
                 raise ConfigError(_name(key), f"must be true or false, got {table[key]!r}")

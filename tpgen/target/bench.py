@@ -9,10 +9,11 @@ This module is the host's side of that link:
   counts from the position at boot), :func:`tpgen.target.codec.encode_stop` (the
   outputs off until the next reset) and :func:`decode_telemetry` (``PIL_S_TELEMETRY``:
   the tick, the target, the slew-limited reference, the encoder count, the current
-  code, the command word u, the estimate x̂ relative to the reference, and the flags);
+  code, the command word u, the estimate x̂ relative to the reference, the count at the
+  encoder's last index edge and the index edges seen, and the flags);
 * :class:`BenchScaling`: counts, codes and words to SI units, from the module and
   its drive plan — θ = count · q_θ, i = code · q_i, u = word · 2^−u_frac,
-  x̂_j = word_j · 2^−frac_j (+ reference · q_θ for θ̂);
+  x̂_j = word_j · 2^−frac_j (+ reference · q_θ for θ̂), the index at index_count · q_θ;
 * :class:`BenchSession`: a set-point profile run over any transport
   (:class:`tpgen.target.links.Transport`: a serial port for ``tpgen bench --port``, the
   virtual board's USART for ``--vboard``), timed by the target's own tick counter, so
@@ -42,7 +43,7 @@ __all__ = ["Telemetry", "decode_telemetry", "encode_setpoint", "BenchScaling",
 FLAG_DROPPED_MASK = 0x0000FFFF       # firmware/bench.h BENCH_FLAG_*
 FLAG_REJECTED_SHIFT = 16
 FLAG_STOPPED = 0x80000000
-_FIXED_WORDS = 7                     # tick, target, reference, count, code, u, flags
+_FIXED_WORDS = 9     # tick, target, reference, count, code, u, index count, index seen, flags
 
 
 @dataclass(frozen=True)
@@ -54,7 +55,10 @@ class Telemetry:
     ``code``: the current code, the calibrated zero at 0; ``u`` and ``xhat``: the
     command word the tick wrote and the estimate it was computed from (θ̂ relative to
     ``reference``); ``dropped``, ``rejected``: frames not sent, set-points refused so
-    far (saturating); ``stopped``: the host sent STOP.
+    far (saturating); ``stopped``: the host sent STOP; ``index_count`` [encoder counts
+    since boot]: the count the encoder timer captured at the last index edge (0 before
+    the first, and without an index, ``[drive] encoder_index``), ``index_seen``: the
+    index edges read so far.
     """
 
     tick: int
@@ -67,20 +71,23 @@ class Telemetry:
     dropped: int
     rejected: int
     stopped: bool
+    index_count: int = 0
+    index_seen: int = 0
 
 
 def decode_telemetry(payload: bytes) -> Telemetry:
-    """A telemetry frame's payload (its n_x from its length, ``4 (7 + n_x)`` bytes)."""
+    """A telemetry frame's payload (its n_x from its length, ``4 (9 + n_x)`` bytes)."""
     n, rem = divmod(len(payload), 4)
     if rem or n < _FIXED_WORDS + 1:
-        raise ValueError(f"a telemetry payload of {len(payload)} bytes: expected 4 (7 + nx)")
+        raise ValueError(f"a telemetry payload of {len(payload)} bytes: expected 4 (9 + nx)")
     tick, target, ref, count, code, u = struct.unpack_from("<I5i", payload)
     xhat = struct.unpack_from(f"<{n - _FIXED_WORDS}i", payload, 24)
-    (flags,) = struct.unpack_from("<I", payload, 4 * (n - 1))
+    index_count, index_seen, flags = struct.unpack_from("<iII", payload, 4 * (n - 3))
     return Telemetry(tick=tick, target=target, reference=ref, count=count, code=code, u=u,
                      xhat=tuple(xhat), dropped=flags & FLAG_DROPPED_MASK,
                      rejected=(flags >> FLAG_REJECTED_SHIFT) & 0xFF,
-                     stopped=bool(flags & FLAG_STOPPED))
+                     stopped=bool(flags & FLAG_STOPPED), index_count=index_count,
+                     index_seen=index_seen)
 
 
 def encode_setpoint(seq: int, counts: int) -> bytearray:
@@ -146,7 +153,8 @@ class BenchScaling:
 
     def row(self, s: Telemetry) -> dict[str, float]:
         """One frame in SI units: t [s] since boot, the positions [rad], i [A], u [V],
-        and the estimate (θ̂ absolute)."""
+        the estimate (θ̂ absolute), and ``index`` [rad], the angle of the count at the
+        last index edge (NaN, an empty CSV cell, before the first)."""
         q = self.theta_quantum
         out = {"t": s.tick * self.sample_time, "target": s.target * q,
                "reference": s.reference * q, "theta": s.count * q,
@@ -154,6 +162,7 @@ class BenchScaling:
         for j, (name, frac) in enumerate(zip(self.x_names, self.x_frac)):
             v = math.ldexp(s.xhat[j], -frac)
             out[f"{name}_hat"] = v + s.reference * q if j == 0 else v
+        out["index"] = s.index_count * q if s.index_seen else math.nan
         return out
 
 
@@ -172,8 +181,10 @@ class BenchRecord:
         return [self.scaling.row(s) for s in self.samples]
 
     def write_csv(self, path: str | Path) -> None:
-        """The telemetry in SI units, a row per frame."""
-        rows = self.rows()
+        """The telemetry in SI units, a row per frame (``index`` empty before the first
+        index edge)."""
+        rows = [{k: "" if isinstance(v, float) and math.isnan(v) else v for k, v in r.items()}
+                for r in self.rows()]
         with open(path, "w", newline="") as f:
             w = csv.DictWriter(f, fieldnames=list(rows[0]) if rows else ["t"])
             w.writeheader()
@@ -188,6 +199,8 @@ class BenchRecord:
                 "target": last.get("target"), "theta": last.get("theta"),
                 "error": None if not rows else last["theta"] - last["target"],
                 "peak_current": max((abs(r["current"]) for r in rows), default=None),
+                "index_seen": self.samples[-1].index_seen if self.samples else 0,
+                "index": None if not rows or math.isnan(last["index"]) else last["index"],
                 "setpoints": [{"t": t, "rad": r, "counts": c} for t, r, c in self.setpoints],
                 "events": list(self.events), "stopped": self.stopped_by_host}
 

@@ -133,7 +133,7 @@ REPLY_LENGTHS = {
     PIL_S_BYE: frozenset({PIL_BYE_BYTES}),
     PIL_S_EXIT: frozenset({16}),
     PIL_S_FAULT: frozenset({44}),
-    PIL_S_TELEMETRY: frozenset(4 * (7 + nx) for nx in range(1, 57)),   # firmware/bench.h
+    PIL_S_TELEMETRY: frozenset(4 * (9 + nx) for nx in range(1, 55)),   # firmware/bench.h
     **{err: frozenset({4}) for err in (PIL_S_ERR_CRC, PIL_S_ERR_SEQ, PIL_S_ERR_LEN,
                                        PIL_S_ERR_TYPE, PIL_S_ERR_SESSION)},
 }

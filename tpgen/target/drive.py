@@ -58,10 +58,19 @@ APB2 prescaler is 2, 6.2):
   link by at most ``bench_slew_q16 / 2^16`` counts a tick, ``round(bench_slew · T_s /
   q_θ · 2^16)`` (q_θ the encoder's rad per count), rounded to whole counts;
   set-points beyond ``±bench_travel`` counts (``⌊bench_travel / q_θ⌋``) are refused. A
-  telemetry frame of ``telemetry_bytes`` = 6 + 4 (7 + n_x) bytes goes out every
+  telemetry frame of ``telemetry_bytes`` = 6 + 4 (9 + n_x) bytes goes out every
   ``telemetry_every`` = round(1 / (T_s · telemetry_hz)) ticks; at 10 bits a byte it
   must take at most half the link (``--baud``), the rest left to the set-points and
   to the jitter of the thread loop that sends it.
+* Encoder index (``encoder_index = true``, a board with an ``encoder_index`` pin):
+  channel 3 of the encoder's timer captures the count at the index's rising edge
+  (RM0090 18.3.5 input capture, 18.4.7-18.4.9: ``CCMR2`` CC3S = 01, IC3 mapped on TI3,
+  IC3F = 0011 the A and B inputs' filter of N = 8 samples at f_CK_INT, IC3PSC = 00 every
+  edge; ``CCER`` CC3E with CC3P = CC3NP = 0, the rising edge), so CCR3 holds the count at
+  the edge whatever the speed and the ISR's latency. The ADC interrupt reads CCR3 when
+  CC3IF is set (the read clears it, 18.4.5) as it latches the count: a 16-bit timer's
+  capture is extended like its count, the latched 32-bit count minus ``(CNT - CCR3)
+  mod 2^16`` taken as a signed 16-bit difference.
 * Watchdog: the IWDG on the LSI (17 … 47 kHz, 32 kHz nominal: DS8626 table "LSI
   oscillator characteristics"); the timeout at the fastest LSI must be at least two
   sample times (a healthy tick kicks it every sample).
@@ -98,6 +107,10 @@ _ENCODER_TIMERS = {         # base, APB1ENR bit, 32-bit counter
     "TIM4": (0x40000800, 2, False)}
 _ADC_RES = {12: 0, 10: 1, 8: 2, 6: 3}     # ADC_CR1 RES (RM0090 13.13.2)
 _MODE_IN, _MODE_OUT, _MODE_AF, _MODE_ANALOG = 0, 1, 2, 3
+#: The index's channel 3 (RM0090 18.4.7/18.4.9): CC3S = 01 (IC3 on TI3), IC3F = 0011,
+#: IC3PSC = 00; CC3E, CC3P = CC3NP = 0 (the rising edge).
+ENC_INDEX_CCMR2 = 0b01 | (0b0011 << 4)
+ENC_INDEX_CCER = 1 << 8
 
 
 def dtg_ticks(dtg: int) -> int:
@@ -177,6 +190,8 @@ class DrivePlan:
     bench_travel_counts: int = 0
     telemetry_every: int = 0
     telemetry_bytes: int = 0
+    encoder_index: bool = False
+    encoder_ccmr2: int = 0
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -279,19 +294,20 @@ def _bench(cfg: DriveConfig, m: Module, baud: int) -> dict[str, Any]:
         raise _bad("bench_travel", f"{cfg.bench_travel:g} rad is {travel} encoder counts: "
                    f"it must be 1 to 2^30")
     every = max(1, round(1.0 / (ts * cfg.telemetry_hz)))
-    nbytes = 6 + 4 * (7 + m.nx)
+    nbytes = 6 + 4 * (9 + m.nx)
     need = 10 * nbytes / (every * ts)
     if need > TELEMETRY_LINK_SHARE * baud:
         most = TELEMETRY_LINK_SHARE * baud / (10 * nbytes)
         raise _bad("telemetry_hz", f"{1 / (every * ts):g} frames/s of {nbytes} bytes need "
                    f"{need:.0f} Bd, more than half the link's {baud} Bd (--baud): at most "
-                   f"{most:.0f} frames/s")
+                   f"{math.floor(most)} frames/s")
     return {"bench": True, "bench_slew_q16": slew, "bench_travel_counts": travel,
             "telemetry_every": every, "telemetry_bytes": nbytes}
 
 
 def _pin_rows(pins: dict[str, Pin], cfg: DriveConfig) -> list[tuple[int, int, int, int, int]]:
     roles = ["encoder_a", "encoder_b", "current", "break_in", "pwm_a_high"]
+    roles += ["encoder_index"] if cfg.encoder_index else []
     roles += ["direction"] if cfg.bridge == "sign-magnitude" else \
         ["pwm_a_low", "pwm_b_high", "pwm_b_low"]
     rows = []
@@ -301,7 +317,7 @@ def _pin_rows(pins: dict[str, Pin], cfg: DriveConfig) -> list[tuple[int, int, in
         pull = 0
         if role == "break_in":
             pull = 1 if cfg.break_polarity == "active-low" else 2   # idle = not tripped
-        if role in ("encoder_a", "encoder_b"):
+        if role in ("encoder_a", "encoder_b", "encoder_index"):
             pull = 1                          # open-collector encoders
         rows.append((ord(p.port) - ord("A"), p.number, mode, p.af or 0, pull))
     return rows
@@ -337,7 +353,8 @@ def drive_plan(m: Module, board: Board, cfg: DriveConfig,
         the ADC's range, a supply below the controller's output range; in bench mode,
         a slew below the reference's resolution, a travel out of range, a telemetry
         rate over half the link's ``baud``; ``motor.La`` when the module records no
-        armature inductance (the compensation's band).
+        armature inductance (the compensation's band); ``drive.encoder_index`` on a
+        board without an ``encoder_index`` pin.
     InputError
         The board has no pin table (``pins``).
     ModuleError
@@ -369,6 +386,12 @@ def drive_plan(m: Module, board: Board, cfg: DriveConfig,
         raise InputError("--board", f"{board.name}: the encoder's timer {timer} is none "
                          f"of {', '.join(_ENCODER_TIMERS)}")
     base, rcc_bit, is32 = _ENCODER_TIMERS[timer]
+    if cfg.encoder_index and "encoder_index" not in board.pins:
+        raise _bad("encoder_index", f"board {board.name} has no encoder_index pin in its "
+                   f"pin table (channel 3 of {timer}): no index to latch")
+    enc_ccer = (1 << 1) if cfg.encoder_direction < 0 else 0
+    if cfg.encoder_index:
+        enc_ccer |= ENC_INDEX_CCER
     ch = adc_channel(board.pins)
     smp = ADC_SAMPLE_CYCLES.index(cfg.adc_sample_cycles)
     rows = _pin_rows(board.pins, cfg)
@@ -382,7 +405,8 @@ def drive_plan(m: Module, board: Board, cfg: DriveConfig,
         supply_voltage=vbus, duty_m=duty_m, duty_shift=shift,
         duty_max=arr if sign_mag else arr // 2, cr2=cr2, ccer=ccer, bdtr=bdtr,
         encoder_timer=timer, encoder_base=base, encoder_rcc_bit=rcc_bit,
-        encoder_32bit=is32, encoder_ccer=(1 << 1) if cfg.encoder_direction < 0 else 0,
+        encoder_32bit=is32, encoder_ccer=enc_ccer, encoder_index=cfg.encoder_index,
+        encoder_ccmr2=ENC_INDEX_CCMR2 if cfg.encoder_index else 0,
         adc_channel=ch, adc_smpr_reg=0x0C if ch >= 10 else 0x10,
         adc_smpr=smp << (3 * (ch % 10)), adc_res=_ADC_RES[bits], adc_bits=bits,
         adc_mid=mid, trip_codes=trip_codes, current_trip=trip,

@@ -9,7 +9,8 @@ that pin and AF::
     package = "LQFP64"                    # which ports and pins exist
     [pins]
     pwm_a_high = { pin = "PA8",  af = 1, signal = "TIM1_CH1" }
-    direction  = { pin = "PB10", signal = "GPIO" }        # a plain output: no AF
+    direction  = { pin = "PB5", signal = "GPIO" }         # a plain output: no AF
+    encoder_index = { pin = "PB10", af = 1, signal = "TIM2_CH3" }   # optional: Z
     current    = { pin = "PA4",  signal = "ADC12_IN4" }   # analog: no AF
     [reserved]                            # pins the board's own hardware uses
     PA13 = "SWDIO"
@@ -17,7 +18,10 @@ that pin and AF::
 
 A reserved pin takes no role, unless its entry names the role it is reserved for
 (the ST-LINK's VCP pins are reserved for the PIL UART). An empty ``[pins]`` (the
-MPS2) means the board has no drive HAL.
+MPS2) means the board has no drive HAL. Every role is required but the optional
+``encoder_index`` (:data:`OPTIONAL_ROLES`): the encoder's index (Z) on channel 3 of the
+encoder's timer, whose input capture latches the count at the index edge (RM0090
+18.3.5).
 
 :func:`parse_pins` checks the table (:func:`tpgen.target.boards.load_board` calls
 it); :func:`encoder_timer`, :func:`adc_channel` and :func:`uart_number` give the
@@ -31,12 +35,15 @@ from dataclasses import dataclass
 
 from ..errors import InputError
 
-__all__ = ["Pin", "ROLES", "PACKAGES", "DATASHEETS", "datasheet", "package_pins",
-           "parse_pins", "parse_reserved", "encoder_timer", "adc_channel", "uart_number"]
+__all__ = ["Pin", "ROLES", "OPTIONAL_ROLES", "PACKAGES", "DATASHEETS", "datasheet",
+           "package_pins", "parse_pins", "parse_reserved", "encoder_timer", "adc_channel",
+           "uart_number"]
 
 #: The drive HAL's roles: what must be a PWM output of TIM1, an encoder input, ...
 ROLES = ("pwm_a_high", "pwm_a_low", "pwm_b_high", "pwm_b_low", "break_in", "direction",
-         "encoder_a", "encoder_b", "current", "uart_tx", "uart_rx")
+         "encoder_a", "encoder_b", "current", "uart_tx", "uart_rx", "encoder_index")
+#: The roles a pin table may leave out.
+OPTIONAL_ROLES = ("encoder_index",)
 
 #: The signal each role must have (a regular expression over the datasheet's name).
 _ROLE_SIGNAL = {
@@ -44,6 +51,7 @@ _ROLE_SIGNAL = {
     "pwm_b_high": r"TIM1_CH2", "pwm_b_low": r"TIM1_CH2N", "break_in": r"TIM1_BKIN",
     "direction": r"GPIO",
     "encoder_a": r"TIM[234]_CH1", "encoder_b": r"TIM[234]_CH2",
+    "encoder_index": r"TIM[234]_CH3",
     "current": r"ADC(1|12|123)_IN(1[0-5]|[0-9])",
     "uart_tx": r"USART[1-3]_TX", "uart_rx": r"USART[1-3]_RX",
 }
@@ -173,14 +181,14 @@ def _one_pin(role: str, v: object, where: str, pins: frozenset[str]) -> Pin:
 
 def parse_pins(t: object, where: str, pins: frozenset[str],
                reserved: dict[str, dict]) -> dict[str, Pin]:
-    """``[pins]``: role -> :class:`Pin`, every role or none.
+    """``[pins]``: role -> :class:`Pin`, every role (but :data:`OPTIONAL_ROLES`) or none.
 
     Checks, naming ``<where>: pins.<role>``: the pin's name, that the package has it,
     ``af`` 0..15 (none for ``direction`` and ``current``), the signal fits the role,
     no pin in two roles, no role on a reserved pin (unless reserved for that role),
     the peripherals consistent: every PWM signal on TIM1, both encoder inputs on one
-    of TIM2/TIM3/TIM4 (CH1 and CH2: its encoder mode, RM0090 14.3.16), TX and RX on
-    one USART.
+    of TIM2/TIM3/TIM4 (CH1 and CH2: its encoder mode, RM0090 14.3.16), the index on
+    CH3 of the same timer, TX and RX on one USART.
 
     Raises
     ------
@@ -192,7 +200,7 @@ def parse_pins(t: object, where: str, pins: frozenset[str],
         return {}
     out = {role: _one_pin(role, v, where, pins) for role, v in t.items()}
     for role in ROLES:
-        if role not in out:
+        if role not in out and role not in OPTIONAL_ROLES:
             raise _bad(where, f"pins.{role}", "is missing (a pin table gives every role: "
                        f"{', '.join(ROLES)})")
     seen: dict[str, str] = {}
@@ -207,6 +215,10 @@ def parse_pins(t: object, where: str, pins: frozenset[str],
     if enc_a.split("_")[0] != enc_b.split("_")[0]:
         raise _bad(where, "pins.encoder_b", f"{enc_b} must be on encoder_a's timer "
                    f"({enc_a.split('_')[0]})")
+    idx = out.get("encoder_index")
+    if idx is not None and idx.signal.split("_")[0] != enc_a.split("_")[0]:
+        raise _bad(where, "pins.encoder_index", f"{idx.signal} must be on encoder_a's "
+                   f"timer ({enc_a.split('_')[0]})")
     tx, rx = out["uart_tx"].signal, out["uart_rx"].signal
     if tx.split("_")[0] != rx.split("_")[0]:
         raise _bad(where, "pins.uart_rx", f"{rx} must be on uart_tx's USART "
