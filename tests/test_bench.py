@@ -55,16 +55,16 @@ def bench_image(bench, tmp_path_factory):
 
 def test_the_plan_of_the_bench(bench):
     """Slew 2 rad/s at 10 kHz: 2 · 1e-4 / q · 2^16 = 4172.1 → 4172 (counts · 2^16 a tick);
-    the travel ⌊6.283 / q⌋ = 1999 counts; 200 frames/s of 6 + 4 · 10 bytes: every 50th
-    tick, 92 kBd of the 921.6 kBd link."""
+    the travel ⌊6.283 / q⌋ = 1999 counts; 200 frames/s of 6 + 4 (9 + 3) bytes: every
+    50th tick, 108 kBd of the 921.6 kBd link."""
     m = Module.from_dir(bench)
     plan = drive_plan(m, load_board("stm32f4"), module_drive_config(m))
     assert (plan.bench, plan.bench_slew_q16, plan.bench_travel_counts) == (True, 4172, 1999)
-    assert (plan.telemetry_every, plan.telemetry_bytes) == (50, 46)
-    # 115 200 Bd carries at most 0.5 · 115200 / 460 = 125 frames/s of 46 bytes
-    with pytest.raises(ConfigError, match=r"drive.telemetry_hz: 200 frames/s of 46 bytes "
-                       r"need 92000 Bd, more than half the link's 115200 Bd \(--baud\): at "
-                       r"most 125 frames/s"):
+    assert (plan.telemetry_every, plan.telemetry_bytes) == (50, 54)
+    # 115 200 Bd carries at most 0.5 · 115200 / 540 = 106.7 frames/s of 54 bytes
+    with pytest.raises(ConfigError, match=r"drive.telemetry_hz: 200 frames/s of 54 bytes "
+                       r"need 108000 Bd, more than half the link's 115200 Bd \(--baud\): at "
+                       r"most 106 frames/s"):
         drive_plan(m, load_board("stm32f4"), module_drive_config(m), baud=115200)
     off = drive_plan(m, load_board("stm32f4"), parse_drive({"deadtime_ns": 500}))
     assert not off.bench and off.telemetry_every == 0
@@ -85,11 +85,13 @@ def test_the_frames():
     assert bytes(f[:4]) == bytes([0xA5, 0x04, 3, 4])
     assert struct.unpack_from("<i", f, 4)[0] == -1234
     assert int.from_bytes(f[8:10], "little") == crc16_ccitt_false(bytes(f[1:8]))
-    p = struct.pack("<I5i3iI", 51, 64, 10, 9, -3, 777, -5, 6, -7, 0x80000000 | (2 << 16) | 4)
+    p = struct.pack("<I5i3iiII", 51, 64, 10, 9, -3, 777, -5, 6, -7, -1234, 3,
+                    0x80000000 | (2 << 16) | 4)
     s = decode_telemetry(p)
     assert (s.tick, s.target, s.reference, s.count, s.code, s.u) == (51, 64, 10, 9, -3, 777)
     assert s.xhat == (-5, 6, -7) and (s.dropped, s.rejected, s.stopped) == (4, 2, True)
-    with pytest.raises(ValueError, match="4 \\(7 \\+ nx\\)"):
+    assert (s.index_count, s.index_seen) == (-1234, 3)
+    with pytest.raises(ValueError, match="4 \\(9 \\+ nx\\)"):
         decode_telemetry(p[:-2])
     assert parse_setpoint("0.5") == (0.0, 0.5) and parse_setpoint("0.2:-1") == (0.2, -1.0)
     for bad in ("x", "1:2:3", "-1:0.5", "nan"):
@@ -197,7 +199,8 @@ def test_tpgen_bench_on_the_virtual_board(bench, bench_image, tmp_path, capsys):
     rows = list(csv.DictReader(out.open()))
     assert len(rows) == d["frames"]
     assert set(rows[0]) == {"t", "target", "reference", "theta", "current", "u",
-                            "theta_hat", "omega_hat", "current_hat"}
+                            "theta_hat", "omega_hat", "current_hat", "index"}
+    assert rows[-1]["index"] == "" and d["index"] is None and d["index_seen"] == 0
     assert float(rows[-1]["target"]) == pytest.approx(32 * Q)
     # refused before a link is opened: one line, exit 2
     assert cli.main(["bench", str(bench), "--vboard", "--setpoint", "7"]) == 2
@@ -205,3 +208,68 @@ def test_tpgen_bench_on_the_virtual_board(bench, bench_image, tmp_path, capsys):
         capsys.readouterr().err
     assert cli.main(["bench", str(bench), "--vboard", "--setpoint", "a:b"]) == 2
     assert cli.main(["bench", str(bench), "--setpoint", "0.1"]) == 2     # no --port/--vboard
+
+
+# ------------------------------------------------------------------ the encoder's index
+
+INDEX_AT = 1234                           # the index's count from θ = 0 (0.617 rev)
+
+
+@pytest.fixture(scope="module")
+def indexed(tmp_path_factory):
+    return _emit(tmp_path_factory.mktemp("index") / "i", {
+        "pwm_hz": 20000, "deadtime_ns": 500, "bench": True, "bench_slew": 10.0,
+        "bench_travel": 8.0, "encoder_index": True})
+
+
+def _index_run(module, image, board="stm32f4", duration=1.0):
+    """1.2 revolutions (7.54 rad of the 8 rad travel) at 10 rad/s, over the index at
+    count 1234 (0.39 s in), once: the board and the record."""
+    d = drive_board(module, board=board, duration=1.2, image=image)
+    d.models.encoder.index = (2000, INDEX_AT)
+    s = BenchSession(VBoardTransport(d.vb, f"USART{d.plan.usart}"),
+                     BenchScaling.of(Module.from_dir(module), d.plan))
+    rec = s.run([(0.0, 1.2 * 2 * math.pi)], duration=duration, hold=True)
+    return d, rec
+
+
+@pytest.mark.parametrize("board", ["stm32f4", "stm32f4-discovery"])
+def test_the_index_count_is_the_count_at_the_index(indexed, tmp_path, board):
+    """TIM2's 32-bit capture (stm32f4) and TIM3's 16-bit one extended by the latch
+    (the Discovery): the telemetry carries the count at the index edge, exactly, with
+    one edge seen; the frames before it none; the CSV's index in rad."""
+    img = build_firmware(indexed, tmp_path / "fw", board=board, hal="drive")
+    d, rec = _index_run(indexed, img, board)
+    tl = rec.samples
+    assert not rec.events and tl[-1].target == round(1.2 * 2000) == 2400
+    assert abs(tl[-1].count - 2400) <= 2
+    first = next(k for k, s in enumerate(tl) if s.index_seen)
+    assert all(s.index_count == 0 for s in tl[:first])
+    assert tl[first - 1].count < INDEX_AT <= tl[first].count
+    assert (tl[-1].index_count, tl[-1].index_seen) == (INDEX_AT, 1)
+    assert d.models.encoder.captures[-1] == INDEX_AT
+    assert rec.rows()[-1]["index"] == pytest.approx(INDEX_AT * Q)
+    assert rec.summary()["index_seen"] == 1
+
+
+@pytest.mark.parametrize("old, new, got", [
+    ("ENC->CCER = DRV_ENC_CCER;", "ENC->CCER = DRV_ENC_CCER | (1u << 9);",    # falling
+     lambda s: (s.index_count, s.index_seen) == (INDEX_AT + 1, 1)),
+    ("const uint32_t ccr3 = ENC->CCR3;", "const uint32_t ccr3 = ENC->CNT;",   # no CCR3 read
+     lambda s: s.index_seen > 1 and s.index_count != INDEX_AT),
+])
+def test_a_wrong_index_capture_fails(indexed, tmp_path, monkeypatch, old, new, got):
+    """CC3P set (the falling edge: the count leaving the index, 1235) or the ISR not
+    reading CCR3 (the count at the tick, CC3IF never cleared): the index count is not
+    the count at the index."""
+    fw = tmp_path / "firmware"
+    shutil.copytree(firmware_source_dir(), fw, ignore=shutil.ignore_patterns("__pycache__"))
+    src = fw / "hal_drive.c"
+    text = src.read_text()
+    assert text.count(old) == 1
+    src.write_text(text.replace(old, new))
+    monkeypatch.setattr(firmware_mod, "firmware_source_dir", lambda: fw)
+    img = build_firmware(indexed, tmp_path / "fw", board="stm32f4", hal="drive")
+    _, rec = _index_run(indexed, img, duration=0.6)
+    last = rec.samples[-1]
+    assert (last.index_count, last.index_seen) != (INDEX_AT, 1) and got(last), last

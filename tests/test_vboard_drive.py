@@ -709,7 +709,7 @@ def test_set_state_steps_to_now_first():
 
 def test_drive_models_sign_magnitude_reads_the_dir_pin():
     """drive_models(kind="sign-magnitude") on the stm32f4 board: PWM on CH1 (PA8), DIR on
-    PB10 (a GPIO output): DIR low drives forward (+Vbus x duty), high reverse."""
+    PB5 (a GPIO output): DIR low drives forward (+Vbus x duty), high reverse."""
     from tpgen.model.config import load_config
     from tpgen.target.boards import load_board
     from tpgen.target.vboard.bus import Pin
@@ -718,7 +718,7 @@ def test_drive_models_sign_magnitude_reads_the_dir_pin():
     for dir_level in (0, 1):
         rig = Rig()
         rig.bus.gpio = _Gpio()
-        rig.bus.gpio.modes[("B", 10)] = Pin("output", 0, dir_level, 0, dir_level)
+        rig.bus.gpio.modes[("B", 5)] = Pin("output", 0, dir_level, 0, dir_level)
         s = SensorsConfig(current_full_scale=8.0)
         m = drive_models(load_board("stm32f4"), load_config("dc-servo"), s,
                          kind="sign-magnitude", vbus=12.0)
@@ -771,3 +771,95 @@ def test_all_gates_off_the_current_freewheels_to_zero_and_stops():
     rig.run_to(int(16e6 * 3e-3))
     times, states, volts = br.trajectory()
     assert volts[0] < 0 and states[1][2] == 0.0 and states[-1][2] == 0.0
+
+
+# -- the encoder's index on channel 3 (RM0090 18.3.5 input capture, 18.4.5-18.4.9) ---
+
+CCR3 = 0x3C
+CC3IF, CC3OF = 1 << 3, 1 << 11
+
+
+def _indexed(name="TIM2", ccer=0x111, ccmr2=0x31, period=2000, offset=700, pins=()):
+    """An encoder timer with Z high at n mod period == offset, CH3 capturing it (CC3S =
+    01, IC3F = 3; CCER CC1E CC2E CC3E, rising); enabled at n = 0, so CNT = n."""
+    rig, ang = Rig(), _Angle()
+    base = {"TIM2": 0x40000000, "TIM3": 0x40000400}[name]
+    enc = rig.bus.add(EncoderTimer(name, ang, pins=pins, index=(period, offset)))
+    for reg, v in ((0x08, 3), (CCMR1, 0x3131), (CCMR2, ccmr2), (CCER, ccer), (CR1, 1)):
+        rig.w(base + reg, v)
+    return rig, ang, base, enc
+
+
+def _turn(rig, ang, counts, t0=0, dt=100):
+    for k, n in enumerate(counts):
+        ang.n = n
+        rig.run_to(t0 + dt * (k + 1))
+
+
+def test_the_index_edge_is_captured_with_the_count_at_the_edge():
+    """Forward over the index (n = 700), several A/B edges a sample: its rising edge,
+    the edge into n = 700, latches CNT = 700 into CCR3 and sets CC3IF while CNT goes
+    on; reading CCR3 clears CC3IF. Back over it, the rising edge is the one into 700
+    from 701: the count 700 again; nothing on the way out."""
+    rig, ang, b, enc = _indexed()
+    _turn(rig, ang, range(690, 720, 3))
+    assert rig.r(b + CNT) == 717
+    assert rig.r(b + SR) & CC3IF and not rig.r(b + SR) & CC3OF
+    assert rig.r(b + CCR3) == 700
+    assert not rig.r(b + SR) & CC3IF                       # cleared by the read
+    assert rig.r(b + CCR3) == 700                          # the capture stays
+    rig, ang, b, enc = _indexed()
+    _turn(rig, ang, [695, 700, 710, 705, 701, 699, 690])
+    assert enc.captures == [700, 700] and rig.r(b + CNT) == 690
+
+
+def test_the_capture_follows_the_polarity_and_not_without_cc3e():
+    rig, ang, b, enc = _indexed(ccer=0x311)                # CC3P: the falling edge
+    _turn(rig, ang, [695, 705, 690])
+    assert enc.captures == [701, 699]                      # leaving n = 700
+    rig, ang, b, enc = _indexed(ccer=0xB11)                # CC3P + CC3NP: both edges
+    _turn(rig, ang, [699, 700, 701])
+    assert enc.captures == [700, 701] and rig.r(b + SR) & CC3OF
+    for ccer, ccmr2 in ((0x011, 0x31), (0x111, 0x00)):     # CC3E off, or CH3 not an input
+        rig, ang, b, enc = _indexed(ccer=ccer, ccmr2=ccmr2)
+        _turn(rig, ang, [695, 705])
+        assert rig.r(b + SR) & CC3IF == 0 and rig.r(b + CCR3) == 0 and enc.captures == []
+    rig, ang, b, enc = _indexed(ccer=0x113)                # CC1P: counting down
+    _turn(rig, ang, [695, 705])
+    assert enc.captures == [-700 % 2 ** 32]
+    with pytest.raises(VBoardError, match=r"TIM2.CCER.*reserved"):
+        _indexed(ccer=0x911)                               # CC3NP alone
+    with pytest.raises(VBoardError, match=r"TIM2.CCMR2: bit 2"):
+        _indexed(ccmr2=0x35)                               # IC3PSC = 01: not modelled
+
+
+def test_a_second_index_edge_before_the_read_is_an_overcapture():
+    """Two revolutions without reading CCR3: CC3OF, CCR3 the last edge's count; CC3OF
+    stays until written 0 (rc_w0): a 1 written leaves the flags."""
+    rig, ang, b, enc = _indexed(period=100, offset=10)
+    _turn(rig, ang, [5, 20, 105, 115])
+    sr = rig.r(b + SR)
+    assert sr & CC3IF and sr & CC3OF and enc.captures == [10, 110]
+    assert rig.r(b + CCR3) == 110
+    rig.w(b + SR, 0xFFFFFFFF)
+    assert rig.r(b + SR) & CC3OF
+    rig.w(b + SR, ~CC3OF & 0xFFFFFFFF)
+    assert rig.r(b + SR) & CC3OF == 0
+    _turn(rig, ang, [205, 215], t0=1000)                   # CC3IF clear: no overcapture
+    assert rig.r(b + SR) & CC3OF == 0 and rig.r(b + CCR3) == 210
+
+
+def test_a_16_bit_timer_captures_modulo_its_arr_and_only_with_the_pin_in_the_af():
+    from tpgen.target.vboard.bus import Pin
+    rig, ang = Rig(), _Angle()
+    rig.bus.gpio = _Gpio()
+    rig.bus.gpio.modes[("B", 0)] = Pin("input", 0, 0, 0, None)        # PB0 not in its AF
+    pins = (("B", 4, 1), ("B", 5, 1), ("B", 0, 1))        # (_Gpio: the others in AF1)
+    enc = rig.bus.add(EncoderTimer("TIM3", ang, pins=pins, index=(2000, 3)))
+    for reg, v in ((0x08, 3), (CCMR1, 0x3131), (CCMR2, 0x31), (CCER, 0x111), (CR1, 1)):
+        rig.w(0x40000400 + reg, v)
+    _turn(rig, ang, [-10, 10])
+    assert rig.r(0x40000400 + SR) & CC3IF == 0 and enc.captures == []   # Z not routed
+    del rig.bus.gpio.modes[("B", 0)]
+    _turn(rig, ang, [9, 5, -1990, -2010], t0=10000, dt=10 ** 6)   # at n = 3, -1997
+    assert enc.captures == [3, 65536 - 1997] and rig.r(0x40000400 + CNT) == 65536 - 2010

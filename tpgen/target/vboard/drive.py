@@ -5,8 +5,9 @@
 (:class:`~.adc.ADC`, the current sensor on ``pins.current``'s channel) and the bridge
 with the motor (:class:`~.bridge.HBridge`, its gates on ``pins.pwm_*``, the direction
 pin ``pins.direction`` for a sign-magnitude driver), connected as on the board: the
-plant's angle to the encoder's inputs, its current to the ADC channel, TIM1's outputs
-through the GPIO to the gates. Pass ``models.peripherals`` to
+plant's angle to the encoder's inputs (and its index Z, once a motor revolution, to
+``pins.encoder_index`` when the board has one), its current to the ADC channel,
+TIM1's outputs through the GPIO to the gates. Pass ``models.peripherals`` to
 :class:`~.board.VirtualBoard`.
 """
 
@@ -54,7 +55,7 @@ def drive_models(board: Board, cfg: Config, sensors: SensorsConfig, *,
                  kind: str = "complementary", vbus: float = 24.0,
                  min_deadtime: float = 100e-9, afe_offset: float = 0.0,
                  seed: int | None = 0, x0: Sequence[float] = (0.0, 0.0, 0.0),
-                 trip_current: float | None = None) -> DriveModels:
+                 trip_current: float | None = None, index_offset: int = 0) -> DriveModels:
     """TIM1, the encoder timer, ADC1 and the bridge with the motor of ``cfg``.
 
     Parameters
@@ -74,6 +75,12 @@ def drive_models(board: Board, cfg: Config, sensors: SensorsConfig, *,
         the firmware's offset calibration must remove).
     seed : int or None
         The current noise's seed (None: noise-free).
+    index_offset : int
+        Where the encoder's index lies: Z is high while the quadrature index n (the
+        count from θ = 0) has ``n mod encoder_cpr == index_offset`` (0 to cpr - 1), a
+        quarter of a line once a motor revolution (:class:`.timers.EncoderTimer`); it
+        reaches the timer's channel 3 on ``pins.encoder_index`` (a board without that
+        pin: no index input).
     """
     tim = AdvancedTimer()
     gates = {ch: _pin(board, role) for ch, role in GATE_ROLES.items()}
@@ -86,8 +93,13 @@ def drive_models(board: Board, cfg: Config, sensors: SensorsConfig, *,
     br = HBridge(tim, c_plant_step(cfg), kind=kind, vbus=vbus, ke=motor.Ke,
                  la=motor.La, ra=motor.Ra, min_deadtime=min_deadtime,
                  direction=direction, x0=x0, pins=gates, trip_current=trip_current)
-    enc = EncoderTimer(board.encoder_timer, encoder_input(br, sensors),
-                       pins=(_pin(board, "encoder_a"), _pin(board, "encoder_b")))
+    pins = [_pin(board, "encoder_a"), _pin(board, "encoder_b")]
+    index = None
+    if "encoder_index" in board.pins:
+        pins.append(_pin(board, "encoder_index"))
+        index = (sensors.encoder_cpr, index_offset)
+    enc = EncoderTimer(board.encoder_timer, encoder_input(br, sensors), pins=tuple(pins),
+                       index=index)
     adc = ADC({board.adc_channel: current_sensor(br, sensors, afe_offset=afe_offset,
                                                  seed=seed)})
     return DriveModels(tim, enc, adc, br)

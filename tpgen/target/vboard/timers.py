@@ -16,7 +16,8 @@ every gate edge to the cycle.
 (quadrature edges since θ = 0, :func:`tpgen.model.sensors.encoder_count`) an
 ``encoder`` callable gives at a core cycle (RM0090 18.3.12, the counting-direction
 table): x4 with SMS = 011, x2 on one input with SMS = 001/010, the direction from the
-phase order, CCxP inverting an input and so the direction.
+phase order, CCxP inverting an input and so the direction. Its channel 3 captures the
+count at the edges of the encoder's index pulse Z (18.3.5 input capture mode).
 
 Bits a model does not implement raise :class:`~.bus.VBoardError` when written with a
 value other than their reset value (``Peripheral.unmodelled``).
@@ -645,9 +646,13 @@ def _pin_level(ch: int, neg: int, ccer: int, bdtr: int, cr2: int, ref: int, hi: 
 
 _ENC_OFFSETS = {0x00: "CR1", 0x04: "CR2", 0x08: "SMCR", 0x0C: "DIER", 0x10: "SR",
                 0x14: "EGR", 0x18: "CCMR1", 0x1C: "CCMR2", 0x20: "CCER", 0x24: "CNT",
-                0x28: "PSC", 0x2C: "ARR"}
-_ENC_BITS = {"CR1": 0x0397, "CR2": 0, "SMCR": 0x0007, "DIER": 0x0001, "CCMR1": 0xF3F3,
-             "CCMR2": 0, "CCER": 0x0033, "PSC": 0, "CNT": 0xFFFFFFFF, "ARR": 0xFFFFFFFF}
+                0x28: "PSC", 0x2C: "ARR", 0x3C: "CCR3"}
+# DIER: UIE, CC3IE; CCMR2: CC3S, IC3F (IC3PSC = 00 only); CCER: CC1E/P CC1NP, CC2E/P,
+# CC3E CC3P CC3NP (18.4.4, 18.4.8, 18.4.9)
+_ENC_BITS = {"CR1": 0x0397, "CR2": 0, "SMCR": 0x0007, "DIER": 0x0009, "CCMR1": 0xF3F3,
+             "CCMR2": 0x00F3, "CCER": 0x0B33, "PSC": 0, "CNT": 0xFFFFFFFF,
+             "ARR": 0xFFFFFFFF, "CCR3": 0}
+_SR_UIF, _SR_CC3IF, _SR_CC3OF = 1 << 0, 1 << 3, 1 << 11
 _ENC_BASE = {"TIM2": (0x40000000, 0, 32), "TIM3": (0x40000400, 1, 16),
              "TIM4": (0x40000800, 2, 16)}
 
@@ -684,14 +689,31 @@ class EncoderTimer(Peripheral):
     interrupt with UIE, the ARR shadow loaded; UG clears CNT and updates (UIF not with
     URS). ICxF is checked: edges closer than the filter's length are a fault (counts
     would be lost, 18.3.5).
+
+    The index: ``index`` = (period, offset) makes the encoder's Z output high while the
+    quadrature index n satisfies ``n mod period == offset``: one pulse a revolution
+    (period = ``encoder_cpr`` counts), a quarter of a line wide, gated by A and B as a
+    real encoder's Z is; ``pins`` may give its pin third (TI3, none: always routed).
+    Channel 3 in input capture (18.3.5; CCMR2 CC3S = 01: IC3 on TI3, 18.4.8) with CC3E
+    latches CNT into CCR3 at the edge CCER's CC3P/CC3NP selects (00 rising, 01
+    falling, 11 both; 10 reserved, 18.4.9), sets CC3IF (and its interrupt with CC3IE),
+    and sets CC3OF when CC3IF was still set (18.4.5). Reading CCR3 clears CC3IF; CC3OF
+    and CC3IF are rc_w0. The count latched at an edge is the count after the A/B edge
+    that makes it (the edge entering the index state, or leaving it). IC3F joins the
+    filter check (the pulse is as long as the gap between two A/B edges); IC3PSC must
+    be 00 (every edge).
     """
 
     size = 0x400
 
     def __init__(self, name: str, encoder: Callable[[int], int] | None = None,
-                 pins: tuple[tuple[str, int, int], ...] = ()) -> None:
+                 pins: tuple[tuple[str, int, int], ...] = (),
+                 index: tuple[int, int] | None = None) -> None:
         super().__init__()
-        self.pins = tuple(pins)       # (port, n, AF) of TI1 and TI2: through the GPIO
+        self.pins = tuple(pins)       # (port, n, AF) of TI1, TI2 (and TI3): through the GPIO
+        if index is not None and not (index[0] >= 1 and 0 <= index[1] < index[0]):
+            raise VBoardError(name, f"index {index!r}: (period >= 1, 0 <= offset < period)")
+        self.index = index
         if name not in _ENC_BASE:
             raise VBoardError(name, "not an encoder timer of the board (TIM2, TIM3, TIM4)")
         self.name = name
@@ -707,6 +729,7 @@ class EncoderTimer(Peripheral):
         self._cnt, self._dir, self._n, self._ntime = 0, 0, None, 0
         self._win: tuple[int, int] | None = None    # (t_a, t_b] of the last edge
         self._arr = self.top                        # the ARR shadow (ARPE, 18.3.1)
+        self.captures: list[int] = []               # CCR3 values latched (a test's view)
 
     def _counting(self) -> bool:
         return bool(self.r["CR1"] & 1) and _field(self.r["SMCR"], 0, 3) in (1, 2, 3)
@@ -716,7 +739,7 @@ class EncoderTimer(Peripheral):
             self._n = None
             return
         n = int(self.encoder(now))
-        if self.pins and not self._routed():       # the edges do not reach TI1/TI2
+        if self.pins and not self._routed(self.pins[:2]):   # no edges reach TI1/TI2
             self._n, self._ntime = n, now
             return
         if self._n is None:
@@ -724,8 +747,10 @@ class EncoderTimer(Peripheral):
             return
         sms = _field(self.r["SMCR"], 0, 3)
         d = quadrature_count(n, sms) - quadrature_count(self._n, sms)
-        if d and _field(self.r["CCER"], 1, 1) ^ _field(self.r["CCER"], 5, 1):
-            d = -d
+        sign = -1 if _field(self.r["CCER"], 1, 1) ^ _field(self.r["CCER"], 5, 1) else 1
+        d *= sign
+        if n != self._n:
+            self._index_edges(self._n, n, sms, sign, self._arr + 1)
         if d:
             self._check_filter(abs(n - self._n), self._ntime, now)
             self._dir = int(d < 0)
@@ -745,9 +770,39 @@ class EncoderTimer(Peripheral):
             if self.r["DIER"] & 1:
                 self.bus.irq(ENCODER_IRQ[self.name])
 
-    def _routed(self) -> bool:
-        """Whether both encoder pins are in their timer's AF (RM0090 8.3.2)."""
-        for port, n, af in self.pins:
+    def _index_edges(self, n0: int, n1: int, sms: int, sign: int, m: int) -> None:
+        """The captures of channel 3 as the quadrature index moves from n0 to n1 (one
+        way: the edges between two samples), in path order (see the class docstring):
+        CNT after each edge of Z that CC3P/CC3NP selects, into CCR3 (18.3.5)."""
+        ccer, cc3s = self.r["CCER"], _field(self.r["CCMR2"], 0, 2)
+        if self.index is None or not ccer & 0x100 or cc3s != 1:
+            return
+        if len(self.pins) > 2 and not self._routed(self.pins[2:3]):
+            return                                 # Z does not reach TI3
+        period, offset = self.index
+        pol = (ccer >> 9 & 1) | (ccer >> 10 & 2)   # CC3NP:CC3P
+        step = 1 if n1 > n0 else -1
+        edges = []                                 # (the state after the edge)
+        first = n0 + step                          # states entered: n0 + step .. n1
+        for s in range(first, n1 + step, step):
+            if pol in (0, 3) and s % period == offset:
+                edges.append(s)                    # rising: entering the index state
+            if pol in (1, 3) and (s - step) % period == offset:
+                edges.append(s)                    # falling: leaving it
+        for s in edges:
+            moved = quadrature_count(s, sms) - quadrature_count(n0, sms)
+            cnt = (self._cnt + sign * moved) % m
+            if self.r["SR"] & _SR_CC3IF:
+                self.r["SR"] |= _SR_CC3OF          # a capture before CCR3 was read
+            self.r["CCR3"] = cnt
+            self.r["SR"] |= _SR_CC3IF
+            self.captures.append(cnt)
+            if self.r["DIER"] & 0x8:
+                self.bus.irq(ENCODER_IRQ[self.name])
+
+    def _routed(self, pins: tuple[tuple[str, int, int], ...]) -> bool:
+        """Whether the encoder's pins are in their timer's AF (RM0090 8.3.2)."""
+        for port, n, af in pins:
             pin = self.bus.pin(port, n)
             if pin.mode != "af" or pin.af != af:
                 return False
@@ -767,8 +822,11 @@ class EncoderTimer(Peripheral):
         else:
             return
         worst = 0
-        for ch in (0, 1):
-            f = _field(self.r["CCMR1"], 4 + 8 * ch, 4)
+        chans = [("CCMR1", 0), ("CCMR1", 1)]
+        if self.index is not None and self.r["CCER"] & 0x100:
+            chans.append(("CCMR2", 0))             # the index's IC3F (18.4.8)
+        for reg, ch in chans:
+            f = _field(self.r[reg], 4 + 8 * ch, 4)
             div, n = IC_FILTER[f]
             # ICxF 0001-0011 sample at f_CK_INT, the others at f_DTS / div (18.4.7)
             ckd = (1, 2, 4, 4)[_field(self.r["CR1"], 8, 2)] if f > 3 else 1
@@ -785,6 +843,8 @@ class EncoderTimer(Peripheral):
             raise VBoardError(f"{self.name}+0x{offset:03X}", "register not modelled")
         v = {"CNT": self._cnt, "EGR": 0,
              "CR1": (self.r["CR1"] & ~0x10) | (self._dir << 4)}.get(name, self.r.get(name))
+        if name == "CCR3" and _field(self.r["CCMR2"], 0, 2):
+            self.r["SR"] &= ~_SR_CC3IF             # reading the capture clears CC3IF
         return (v >> (8 * (offset & 3))) & ((1 << (8 * size)) - 1)
 
     def write(self, offset: int, size: int, value: int) -> None:
@@ -794,7 +854,7 @@ class EncoderTimer(Peripheral):
         _, v = merge_write(self._cnt if name == "CNT" else self.r[name], offset, size,
                            value)
         if name == "SR":
-            self.r["SR"] &= v | ~1                 # rc_w0
+            self.r["SR"] &= v | ~(_SR_UIF | _SR_CC3IF | _SR_CC3OF)   # rc_w0
             return
         if name == "EGR":
             self.unmodelled("EGR", v, 1)
@@ -808,6 +868,12 @@ class EncoderTimer(Peripheral):
         if name == "CCMR1" and v & 0x0303 and v & 0x0303 != 0x0101:
             raise VBoardError(f"{self.name}.CCMR1", "CC1S/CC2S other than 01 (TI1 on IC1,"
                               " TI2 on IC2, the encoder inputs, 18.3.12): not modelled")
+        if name == "CCMR2" and v & 0x3 > 1:
+            raise VBoardError(f"{self.name}.CCMR2", "CC3S other than 00 or 01 (IC3 on TI3, "
+                              "the index's capture, 18.4.8): not modelled")
+        if name == "CCER" and (v >> 9 & 1, v >> 11 & 1) == (0, 1):
+            raise VBoardError(f"{self.name}.CCER", "CC3P = 0 with CC3NP = 1 is reserved in "
+                              "input mode (18.4.9)")
         if name == "CNT":
             self._cnt = v
         else:
