@@ -320,6 +320,22 @@ def test_the_encoder_index_is_an_optional_role(tmp_path, monkeypatch):
     assert "encoder_index" not in b.pins and len(b.pins) == 11
 
 
+
+def test_an_index_on_a_board_without_the_pin_is_one_line_exit_2(tmp_path, monkeypatch,
+                                                                  capsys):
+    from tpgen import cli
+    from tests.test_vboard_loop import _emit
+    m = _emit(tmp_path / "m", {"pwm_hz": 20000, "encoder_index": True})
+    line = 'encoder_index = { pin = "PB10", af = 1, signal = "TIM2_CH3" }'
+    _board_copy(tmp_path, monkeypatch, lambda s: s.replace(line, ""))
+    capsys.readouterr()
+    assert cli.main(["firmware", str(m), "--hal", "drive", "--board", "stm32f4",
+                     "-o", str(tmp_path / "fw")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "drive.encoder_index: board stm32f4 has no encoder_index " \
+        "pin" in err[0], err
+
+
 def test_a_role_may_use_a_pin_reserved_for_it(tmp_path, monkeypatch):
     _board_copy(tmp_path, monkeypatch, lambda s: s.replace(
         'PA13 = "SWDIO"', 'PA13 = "SWDIO"\nPA2 = { reason = "VCP TX", role = "uart_tx" }'))
