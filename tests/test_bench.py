@@ -250,6 +250,7 @@ def test_the_index_count_is_the_count_at_the_index(indexed, tmp_path, board):
     assert d.models.encoder.captures[-1] == INDEX_AT
     assert rec.rows()[-1]["index"] == pytest.approx(INDEX_AT * Q)
     assert rec.summary()["index_seen"] == 1
+    assert f"index: {INDEX_AT * Q:.6g} rad (count 1234), 1 edges seen" in rec.format()
 
 
 @pytest.mark.parametrize("old, new, got", [

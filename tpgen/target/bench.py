@@ -211,6 +211,9 @@ class BenchRecord:
         if d["frames"]:
             lines.append(f"last: target {d['target']:.6g} rad, theta {d['theta']:.6g} rad "
                          f"(error {d['error']:+.3g} rad); peak current {d['peak_current']:.3g} A")
+        if d["index_seen"]:
+            lines.append(f"index: {d['index']:.6g} rad (count {self.samples[-1].index_count}"
+                         f"), {d['index_seen']} edges seen")
         lines += [f"target: {e}" for e in d["events"]]
         if d["stopped"]:
             lines.append("outputs off (STOP sent): reset the board to drive again")
