@@ -569,10 +569,8 @@ class PilProtocol:
             No answer in time, or a protocol version, module, model or plan that
             disagrees (the message names both sides).
         """
-        want = expect or ModuleIdentity()
-        for key, v in (("nx", nx), ("name", name), ("nr", nr)):
-            if v is not None:
-                want = replace(want, **{key: v})
+        want = replace(expect or ModuleIdentity(), **{k: v for k, v in (
+            ("nx", nx), ("name", name), ("nr", nr)) if v is not None})
         faults: list[bytes] = []
         with self.channel.exchange():
             info = request_hello(self.channel, timeout, faults)
