@@ -72,6 +72,7 @@ def failpoint(name: str) -> None:
     ``TPGEN_FAILPOINTS`` names it."""
     spec = os.environ.get("TPGEN_FAILPOINTS")
     if not spec:
+        _counts.clear()                      # the same spec set again counts from zero
         return
     if _counts.get("\0spec") != spec:       # a new spec counts from zero
         _counts.clear()
