@@ -947,7 +947,7 @@ def _cmd_bench(args) -> int:
     if args.csv:
         rec.write_csv(args.csv)
     print(json.dumps(rec.summary(), indent=2) if args.json else rec.format())
-    return 0 if rec.samples and not any(e.startswith("EXIT") for e in rec.events) else 1
+    return 0 if rec.samples and rec.exit_status is None else 1
 
 
 def _bench_transport(args, m, board):

@@ -33,7 +33,8 @@ from typing import Any, Sequence
 from ..codegen.manifest import Module
 from ..errors import InputError
 from .codec import (EXIT_MEANING, PIL_S_EXIT, PIL_S_FAULT, PIL_S_TELEMETRY, PIL_SYNC_H2T,
-                    PIL_T_SETPOINT, CorruptFrame, FrameDecoder, encode_frame, encode_stop)
+                    PIL_T_SETPOINT, CorruptFrame, FrameDecoder, decode_exit_frame,
+                    decode_fault_record, describe_fault_record, encode_frame, encode_stop)
 from .drive import DrivePlan
 from .links import LinkError, Transport
 
@@ -169,13 +170,15 @@ class BenchScaling:
 @dataclass
 class BenchRecord:
     """What a bench run received: the telemetry, the set-points sent, the target's
-    EXIT or FAULT frames (``events``)."""
+    EXIT or FAULT frames (``events``), the EXIT frame's status (``exit_status``, None
+    while the target runs)."""
 
     scaling: BenchScaling
     samples: list[Telemetry] = field(default_factory=list)
     setpoints: list[tuple[float, float, int]] = field(default_factory=list)
     events: list[str] = field(default_factory=list)
     stopped_by_host: bool = False
+    exit_status: int | None = None
 
     def rows(self) -> list[dict[str, float]]:
         return [self.scaling.row(s) for s in self.samples]
@@ -274,6 +277,7 @@ class BenchSession:
             if kind in (PIL_S_EXIT, PIL_S_FAULT):
                 rec.events.append(_describe(kind, payload))
                 if kind == PIL_S_EXIT:
+                    rec.exit_status = decode_exit_frame(payload)["status"]
                     return rec
                 continue
             if kind != PIL_S_TELEMETRY:
@@ -294,9 +298,8 @@ class BenchSession:
 
 
 def _describe(kind: int, payload: bytes) -> str:
+    """An EXIT or FAULT frame in one line (the codec's decoders)."""
     if kind == PIL_S_EXIT:
-        status = int.from_bytes(payload[:4], "little")
+        status = decode_exit_frame(payload)["status"]
         return f"EXIT status {status}: {EXIT_MEANING.get(status, 'unknown')}"
-    reason = int.from_bytes(payload[4:8], "little")
-    return (f"FAULT record of the last run: {EXIT_MEANING.get(reason, reason)} "
-            f"(pc 0x{int.from_bytes(payload[24:28], 'little'):08X})")
+    return "FAULT record of the last run: " + describe_fault_record(decode_fault_record(payload))

@@ -53,7 +53,8 @@ from ...verify.verdict import PASSING
 from ..bench import BenchScaling, Telemetry, decode_telemetry, encode_setpoint
 from ..boards import Board, load_board
 from ..codec import (EXIT_MEANING, FAULT_RECORD_FIELDS, PIL_S_EXIT, PIL_S_FAULT,
-                     PIL_S_TELEMETRY, CorruptFrame, FrameDecoder, decode_fault_record)
+                     PIL_S_TELEMETRY, CorruptFrame, FrameDecoder, decode_exit_frame,
+                     decode_fault_record)
 from ..drive import DrivePlan, drive_plan, module_drive_config
 from ..firmware import TICK_BUDGET, FirmwareImage, build_firmware, elf_symbols
 from .adc import VREF
@@ -272,11 +273,11 @@ def _frame_reasons(frames: list[tuple[int, bytes]]) -> list[str]:
     out = []
     for kind, payload in frames:
         if kind == PIL_S_EXIT:
-            status = int.from_bytes(payload[:4], "little")
+            status = decode_exit_frame(payload)["status"]
             out.append(f"the firmware stopped the drive: {EXIT_MEANING.get(status, status)} "
                        f"(EXIT status {status})")
         elif kind == PIL_S_FAULT:
-            reason = int.from_bytes(payload[4:8], "little")
+            reason = decode_fault_record(payload)["reason"]
             out.append(f"a fault record at boot: {EXIT_MEANING.get(reason, reason)}")
     return out
 
